@@ -1,0 +1,32 @@
+# Scan Changes: two commands do everything on a fresh machine.
+#   make demo   set up .venv, then detect changes on the bundled demo pair
+#   make test   set up .venv, then run the test suite
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: setup demo test test-fast benchmark bench extension clean
+
+setup: $(STAMP)
+
+$(STAMP): requirements.txt requirements-dev.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements.txt -r requirements-dev.txt
+	# embreex declares numpy>=2 but works with 1.26; --no-deps keeps numpy pinned.
+	$(PY) -m pip install --quiet --no-deps embreex==4.4.0.post1
+	$(PY) -c "import bpy, numpy, embreex, pycut_pursuit, onnxruntime, cv2; assert numpy.__version__.startswith('1.26')"
+	touch $(STAMP)
+
+demo: setup
+	$(PY) headless/run.py demo --out out/demo
+
+test: setup
+	$(PY) -m pytest -q tests
+
+test-fast: setup
+	$(PY) -m pytest -q tests/core
+
+clean:
+	rm -rf $(VENV) out dist

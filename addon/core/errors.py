@@ -1,0 +1,32 @@
+"""The tool's own error for bad input: one clear line naming the file and the problem.
+
+Every reader and stage raises :class:`InputError` for anything a user got wrong (a
+missing file, a malformed header, NaN vertices, a pose that is not rigid ...). The CLI
+prints ``str(error)`` on one line and exits with code 2; the Blender operators pass it
+to ``self.report({'ERROR'}, ...)``. Internal bugs stay ordinary exceptions (exit 1).
+"""
+from __future__ import annotations
+
+import os
+
+
+class InputError(Exception):
+    """Bad input, explained in one line.
+
+    Parameters
+    ----------
+    path : str or os.PathLike or None
+        The file (or folder) the problem is in; ``None`` when no file is involved
+        (e.g. a bad command-line value).
+    problem : str
+        What is wrong, in words a user understands, without a trailing period.
+    """
+
+    def __init__(self, path: "str | os.PathLike | None", problem: str):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path else problem)
+
+
+class Cancelled(Exception):
+    """Raised inside a pipeline run when the user cancelled it; nothing was written."""

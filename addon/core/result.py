@@ -1,0 +1,101 @@
+"""What a detection run returns: changed objects and per-vertex labels of both scans.
+
+:meth:`DetectionResult.to_json` produces the binding ``changes.json`` contract
+(ARCHITECTURE §3).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+SCANS = ("reference", "rescan")
+TYPES = ("added", "removed", "moved")
+
+
+@dataclass
+class ChangeObject:
+    """One changed object, on one scan.
+
+    Attributes
+    ----------
+    id : int
+        1-based id, unique within a run.
+    scan : {"reference", "rescan"}
+        The scan whose vertices hold it (added / moved-to live in the rescan; removed /
+        moved-from in the reference).
+    type : {"added", "removed", "moved"}
+    vertex_indices : (k,) int64
+        Indices into that scan's input vertex order, sorted.
+    score : float
+        Confidence in [0, 1], used to rank detections (AP).
+    bbox_min, bbox_max, centroid : (3,) float64
+        In the reference frame, metres.
+    match : int or None
+        For a moved object paired across scans: the id of its other place.
+    transform : (4, 4) float64 or None
+        For a paired moved object: old place -> new place (reference frame).
+    """
+
+    id: int
+    scan: str
+    type: str
+    vertex_indices: np.ndarray
+    score: float
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    centroid: np.ndarray
+    match: Optional[int] = None
+    transform: Optional[np.ndarray] = None
+
+    def to_json(self) -> dict:
+        d = {
+            "id": int(self.id), "scan": self.scan, "type": self.type,
+            "vertex_indices": [int(i) for i in self.vertex_indices],
+            "n_vertices": int(len(self.vertex_indices)),
+            "bbox_min": [float(x) for x in self.bbox_min],
+            "bbox_max": [float(x) for x in self.bbox_max],
+            "centroid": [float(x) for x in self.centroid],
+            "score": float(self.score),
+        }
+        if self.match is not None:
+            d["match"] = int(self.match)
+        if self.transform is not None:
+            d["transform"] = [float(x) for x in np.asarray(self.transform).reshape(-1)]
+        return d
+
+
+@dataclass
+class DetectionResult:
+    """Changed objects plus per-vertex labels of both scans.
+
+    Attributes
+    ----------
+    reference_id, rescan_id : str
+    objects : list of ChangeObject
+    labels : dict scan -> (n,) int32
+        Change id per vertex of that scan, -1 where unchanged.
+    scores : dict scan -> (n,) float32
+        Per-vertex change score in [0, 1] (0 where unchanged).
+    params : dict
+        Every parameter of the run (method, segmenter, thresholds ...), JSON-ready.
+    timings : dict
+        Seconds per stage.
+    """
+
+    reference_id: str
+    rescan_id: str
+    objects: list
+    labels: dict
+    scores: dict
+    params: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "version": 1, "reference": self.reference_id, "rescan": self.rescan_id,
+            "objects": [o.to_json() for o in self.objects],
+            "params": self.params,
+            "timings": {k: round(float(v), 4) for k, v in self.timings.items()},
+        }
