@@ -28,5 +28,18 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -q tests/core
 
+# The benchmark: synthetic changing rooms with exact ground truth, every method, a table in README.md.
+benchmark: setup
+	$(PY) headless/benchmark.py --root out/bench_data --out out/bench --readme README.md
+
+# Speed and memory of the stages (results go into README by hand).
+bench: setup
+	$(PY) headless/bench.py render
+	$(PY) headless/bench.py detect
+
+# The Blender extension zip(s) in dist/.
+extension: setup
+	$(PY) headless/build_extension.py --out dist
+
 clean:
 	rm -rf $(VENV) out dist

@@ -1,0 +1,426 @@
+"""The method end to end: seeds, supervoxels, mask constraint, l0 cut pursuit, objects.
+
+One run is a :class:`Detection`. Its :meth:`Detection.steps` generator advances stage by
+stage and yields ``(stage, fraction)`` so the Blender modal operator can show progress and
+cancel (closing the generator stops the run; nothing is written by this module), and the
+headless CLI can print progress. When the generator is exhausted ``Detection.result``
+holds the :class:`~addon.core.result.DetectionResult`.
+
+Stages (ARCHITECTURE §1), per scan of the pair:
+
+1. poses: the rescan's frames (already in the reference frame) or coverage viewpoints;
+2. align: refine the rescan→reference alignment on the scans themselves (trimmed ICP);
+3. supervoxels: VCCS on each scan's vertices, with the adjacency graph;
+4. render: depth, colour (and triangle id) of both scans from the same poses;
+5. seeds: render-and-compare in both directions, GHT threshold, back-projection;
+6. masks: 2D label maps on colour and/or depth images, projected onto supervoxels;
+7. optimise: l0 cut pursuit, KL fidelity, Potts weight on same-mask edges;
+8. objects: connected components of changed vertices on a 10 cm grid, scored and typed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError
+from .result import ChangeObject, DetectionResult
+from .scan import Frames, Intrinsics, Scan
+
+METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
+RENDERERS = ("cycles", "embree")
+SEGMENTERS = ("default", "sam")
+VIEWPOINTS = ("frames", "auto", "both")
+
+
+@dataclass
+class DetectParams:
+    """Every parameter of a run, with the paper's defaults (JSON-ready via ``asdict``).
+
+    The method's parameters follow the paper and its predecessor's public code
+    (ARCHITECTURE §4); the ones the paper leaves open were chosen on the benchmark's
+    tuning seed (see README, "Parameters").
+    """
+
+    method: str = "sam-depth"
+    segmenter: str = "default"
+    sam_encoder: str = ""
+    sam_decoder: str = ""
+    renderer: str = "cycles"
+    viewpoints: str = "frames"      # frames | auto (coverage viewpoints) | both
+    width: int = 320                # render width, pixels (height keeps the frames' aspect)
+    max_views: int = 40             # poses used, evenly spaced along the sequence
+    refine_alignment: bool = True
+    seed_threshold: float = 0.10    # metres of depth difference (predecessor: 0.10)
+    seed_view_share: float = 0.3    # a vertex is a seed when seeded in this share of its views
+    sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
+    sv_seed: float = 0.10           # VCCS seed resolution
+    unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
+    lam: float = 0.05               # Potts weight on same-mask edges
+    photo_gamma: float = 0.05       # photoconsistency baseline's weight scale
+    c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
+    voxel: float = 0.10             # object grid (connected components)
+    min_vertices: int = 80          # smallest object kept
+    cache_dir: str = ""             # mask cache ("" = no cache)
+
+    def validate(self) -> "DetectParams":
+        """Check choices and ranges; raises InputError naming the parameter."""
+        for name, allowed in (("method", METHODS), ("renderer", RENDERERS),
+                              ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS)):
+            if getattr(self, name) not in allowed:
+                raise InputError(None, f"--{name} must be one of {', '.join(allowed)}, "
+                                       f"not {getattr(self, name)!r}")
+        for name in ("seed_threshold", "sv_voxel", "sv_seed", "voxel", "lam"):
+            v = getattr(self, name)
+            if not np.isfinite(v) or v < 0 or (v == 0 and name != "lam"):
+                raise InputError(None, f"{name} must be a positive number, not {v!r}")
+        if not 0.5 < self.unary_seed < 1.0:
+            raise InputError(None, f"unary_seed must lie in (0.5, 1), not {self.unary_seed!r}")
+        if self.width < 16 or self.max_views < 1:
+            raise InputError(None, "width must be >= 16 pixels and max_views >= 1")
+        if self.segmenter == "sam" and not (self.sam_encoder and self.sam_decoder):
+            raise InputError(None, "the SAM segmenter needs --sam-encoder and --sam-decoder ONNX files")
+        return self
+
+
+@dataclass
+class _Side:
+    """Everything computed for one scan of the pair."""
+
+    name: str
+    scan: Scan
+    normals: np.ndarray = None
+    sv: object = None                     # Supervoxels
+    depth: list = field(default_factory=list)
+    color: list = field(default_factory=list)
+    pixel_vertex: list = field(default_factory=list)
+    seed: np.ndarray = None               # (n,) bool per vertex
+    sv_seed: np.ndarray = None            # (S,) bool: supervoxel holds seed vertices
+    changed: np.ndarray = None            # (n,) bool per vertex
+    value: np.ndarray = None              # (n,) float P(changed) per vertex
+
+
+class Detection:
+    """One change-detection run on a reference scan and a rescan.
+
+    Parameters
+    ----------
+    reference : Scan
+    rescan : Scan
+        Already mapped into the reference frame (``ScanPair.rescan``), with its frames.
+    params : DetectParams
+    segmenter : object, optional
+        A ready segmenter (``.name``, ``.params``, ``.segment(image)``); default: built
+        from ``params``.
+    log : callable(str), optional
+        Receives one line per notable event (alignment correction, views used ...).
+    """
+
+    def __init__(self, reference: Scan, rescan: Scan, params: DetectParams | None = None,
+                 segmenter=None, log=None, methods=None):
+        self.params = (params or DetectParams()).validate()
+        self.methods = list(methods or [self.params.method])
+        for m in self.methods:
+            if m not in METHODS:
+                raise InputError(None, f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+        self.results: dict = {}
+        self.reference, self.rescan = reference, rescan
+        self.segmenter = segmenter
+        self.log = log or (lambda msg: None)
+        self.timings: dict = {}
+        self.info: dict = {}
+        self.alignment_correction = np.eye(4)
+        self.result: DetectionResult | None = None
+
+    # -- helpers ---------------------------------------------------------------------
+    def _timed(self, stage, t0):
+        self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
+
+    def _poses(self):
+        """Intrinsics and poses both scans are rendered from (reference frame)."""
+        from .viewpoints import coverage_poses, default_intrinsics
+
+        p = self.params
+        frames: Frames | None = self.rescan.frames
+        poses, intr = [], None
+        if p.viewpoints in ("frames", "both") and frames is not None and len(frames):
+            idx = np.unique(np.linspace(0, len(frames) - 1, min(p.max_views, len(frames))).round().astype(int))
+            self._frame_index = idx
+            src = frames.intrinsics
+            height = max(8, int(round(p.width * src.height / src.width)))
+            intr = src.scaled(p.width, height)
+            poses.append(frames.poses[idx])
+        else:
+            self._frame_index = np.zeros(0, dtype=int)
+        if p.viewpoints in ("auto", "both") or not poses:
+            if p.viewpoints == "frames":
+                self.log("the rescan has no frames: using coverage viewpoints")
+            if intr is None:
+                intr = default_intrinsics(p.width, int(round(p.width * 0.75)))
+            poses.append(coverage_poses(self.reference.vertices))
+        return intr, np.concatenate(poses)
+
+    def _captured_color(self, view: int, intr: Intrinsics):
+        """The rescan's captured colour image for render view ``view``, or None."""
+        import cv2
+
+        frames = self.rescan.frames
+        if view >= len(self._frame_index) or frames is None or not frames.color_paths:
+            return None
+        path = frames.color_paths[self._frame_index[view]]
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(path, "cannot read this colour image")
+        img = cv2.resize(img, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
+        return img[:, :, ::-1].copy()
+
+    def _make_segmenter(self):
+        if self.segmenter is None:
+            from ..segmenters import make_segmenter
+
+            p = self.params
+            opts = {"encoder": p.sam_encoder, "decoder": p.sam_decoder} if p.segmenter == "sam" else {}
+            self.segmenter = make_segmenter(p.segmenter, **opts)
+        if self.params.cache_dir:
+            from ..segmenters.cache import MaskCache
+
+            cache = MaskCache(self.params.cache_dir)
+            return lambda img: cache.get(self.segmenter, img)
+        return self.segmenter.segment
+
+    # -- the run ---------------------------------------------------------------------
+    def steps(self):
+        """Run the detection; yields ``(stage, fraction)``. Sets ``self.result`` at the end.
+
+        With several ``methods`` the shared stages (poses, alignment, supervoxels, renders,
+        seeds, masks of each kind) run once and every method's result lands in
+        ``self.results``; ``self.result`` is the first method's.
+        """
+        p = self.params
+        t0 = time.perf_counter()
+        yield "poses", 0.0
+        intr, poses = self._poses()
+        self.info["views"] = int(len(poses))
+        self.info["render_size"] = [intr.width, intr.height]
+        self._timed("poses", t0)
+
+        if p.refine_alignment:
+            yield "align", 0.0
+            t0 = time.perf_counter()
+            self._refine_alignment()
+            poses = np.einsum("ij,njk->nik", self.alignment_correction, poses)
+            self._timed("align", t0)
+
+        sides = ()
+        if any(m != "c2c" for m in self.methods):
+            sides = (_Side("reference", self.reference), _Side("rescan", self.rescan))
+            yield from self._supervoxels(sides)
+            yield from self._render(sides, intr, poses)
+            yield from self._seeds(*sides, intr, poses)
+
+        self._mask_labels = {}  # kind -> per side: list of (S,) mask labels per image
+        for method in self.methods:
+            timings = dict(self.timings)
+            if method == "c2c":
+                result = self._c2c(timings)
+            else:
+                yield from self._changed(method, sides, intr, poses, timings)
+                yield "objects", 0.0
+                t0 = time.perf_counter()
+                result = self._objects(sides)
+                timings["objects"] = time.perf_counter() - t0
+            result.params = self._params_json(method)
+            result.timings = timings
+            self.results[method] = result
+        self.result = self.results[self.methods[0]]
+        yield "done", 1.0
+
+    def _supervoxels(self, sides):
+        from .normals import vertex_normals
+        from .supervoxels import vccs
+
+        p = self.params
+        yield "supervoxels", 0.0
+        t0 = time.perf_counter()
+        for k, s in enumerate(sides):
+            s.normals = vertex_normals(s.scan.vertices, s.scan.faces)
+            s.sv = vccs(s.scan.vertices, s.scan.colors, s.normals, voxel=p.sv_voxel,
+                        seed=p.sv_seed, faces=s.scan.faces)
+            yield "supervoxels", (k + 1) / 2
+        self.info["supervoxels"] = {s.name: int(s.sv.n) for s in sides}
+        self._timed("supervoxels", t0)
+
+    def _changed(self, method, sides, intr, poses, timings):
+        """Per side: which vertices changed under ``method`` (sets ``changed``, ``value``)."""
+        from .optimise import optimise_changes
+
+        p = self.params
+        for s in sides:
+            s.sv_seed = np.bincount(s.sv.labels, weights=s.seed, minlength=s.sv.n) > 0
+        if method == "seeds":
+            for s in sides:  # the paper's ablation: seed supervoxels are the answer
+                s.changed = s.sv_seed[s.sv.labels]
+                s.value = np.where(s.changed, p.unary_seed, 0.0)
+            return
+        t0 = time.perf_counter()
+        if method == "photo":
+            from .graph import photo_weights
+
+            weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) for s in sides]
+        else:
+            kinds = {"sam-color": ("color",), "sam-depth": ("depth",),
+                     "sam-both": ("color", "depth")}[method]
+            for kind in kinds:
+                if kind not in self._mask_labels:
+                    t1 = time.perf_counter()
+                    self._mask_labels[kind] = yield from self._masks(kind, sides, intr, poses)
+                    timings["masks_" + kind] = time.perf_counter() - t1
+                    t0 += time.perf_counter() - t1
+            from .graph import same_mask_edges
+
+            weights = []
+            for k, s in enumerate(sides):
+                per_image = [lab for kind in kinds for lab in self._mask_labels[kind][k]]
+                weights.append(np.where(same_mask_edges(s.sv.edges, per_image), p.lam, 0.0))
+        yield "optimise", 0.0
+        for k, s in enumerate(sides):
+            opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
+                                   node_weights=s.sv.sizes.astype(float),
+                                   unary=(p.unary_seed, 1 - p.unary_seed))
+            s.changed = opt.changed[s.sv.labels]
+            s.value = opt.value[s.sv.labels]
+            yield "optimise", (k + 1) / 2
+        timings["optimise"] = time.perf_counter() - t0
+
+    def _c2c(self, timings) -> DetectionResult:
+        """The cloud-to-cloud baseline on the (aligned) scans; it renders nothing."""
+        from .c2c import detect_c2c
+
+        t0 = time.perf_counter()
+        res = detect_c2c(self.reference, self.rescan, tau=self.params.c2c_tau,
+                         voxel=self.params.voxel, min_vertices=self.params.min_vertices)
+        for stage in ("supervoxels", "render", "seeds"):  # shared stages c2c does not use
+            timings.pop(stage, None)
+        timings["c2c"] = time.perf_counter() - t0
+        return res
+
+    def _refine_alignment(self):
+        """Trimmed point-to-plane ICP of the rescan onto the reference (ARCHITECTURE §7)."""
+        from .align import refine_alignment
+        from .normals import vertex_normals
+
+        ref = self.reference
+        T, stats = refine_alignment(ref.vertices, vertex_normals(ref.vertices, ref.faces),
+                                    self.rescan.vertices)
+        self.alignment_correction = T
+        self.info["alignment"] = {k: (float(v) if np.isscalar(v) else v) for k, v in stats.items()}
+        self.log(f"alignment refined: {stats.get('translation_m', 0) * 100:.1f} cm, "
+                 f"{stats.get('rotation_deg', 0):.2f} deg")
+        self.rescan = self.rescan.transformed(T)
+
+    def _render(self, sides, intr, poses):
+        from .projection import pixel_vertices, pixel_vertices_from_tri
+        from .rendering import make_renderer
+        from scipy.spatial import cKDTree
+
+        n = len(poses)
+        for k, s in enumerate(sides):
+            t0 = time.perf_counter()
+            tree = None
+            with make_renderer(self.params.renderer, s.scan, intr) as renderer:
+                for i, pose in enumerate(poses):
+                    view = renderer.render(pose)
+                    s.depth.append(view.depth)
+                    s.color.append(view.color)
+                    if view.tri_id is not None:
+                        pv = pixel_vertices_from_tri(view.tri_id, view.depth, intr, pose,
+                                                     s.scan.vertices, s.scan.faces)
+                    else:
+                        tree = tree or cKDTree(s.scan.vertices)
+                        pv = pixel_vertices(view.depth, intr, pose, tree)
+                    s.pixel_vertex.append(pv)
+                    if i % 4 == 3:
+                        self._timed("render", t0)
+                        yield "render", (k * n + i + 1) / (2 * n)
+                        t0 = time.perf_counter()
+            self._timed("render", t0)
+
+    def _seeds(self, ref, res, intr, poses):
+        from .seeds import compute_seeds
+
+        yield "seeds", 0.0
+        t0 = time.perf_counter()
+        sr = compute_seeds(np.stack(ref.depth), np.stack(res.depth), intr, poses,
+                           np.stack(ref.pixel_vertex), np.stack(res.pixel_vertex),
+                           ref.scan.n_vertices, res.scan.n_vertices,
+                           min_diff=self.params.seed_threshold,
+                           min_view_share=self.params.seed_view_share)
+        ref.seed, res.seed = sr.ref_seed, sr.rescan_seed
+        self.info["seed_vertices"] = {"reference": int(ref.seed.sum()), "rescan": int(res.seed.sum())}
+        self._timed("seeds", t0)
+
+    def _masks(self, kind, sides, intr, poses):
+        """Segment every view of both scans (``kind`` = "color" or "depth") and give each
+        supervoxel its most frequent mask per image. Returns, per side, a list of (S,)
+        int64 arrays (-1 = no mask)."""
+        from .graph import mask_labels_per_supervoxel
+
+        segment = self._make_segmenter()
+        n = len(poses)
+        out = []
+        for k, s in enumerate(sides):
+            per_image = []
+            for i in range(n):
+                if kind == "depth":
+                    image = s.depth[i]
+                else:  # the rescan's own photos where it has them (ARCHITECTURE §1)
+                    image = self._captured_color(i, intr) if s.name == "rescan" else None
+                    image = s.color[i] if image is None else image
+                per_image.append(mask_labels_per_supervoxel(
+                    s.sv.labels, s.pixel_vertex[i], segment(image), s.sv.n))
+                if i % 4 == 3:
+                    yield "masks", (k * n + i + 1) / (2 * n)
+            out.append(per_image)
+        self.info["segmenter"] = {"name": self.segmenter.name, "params": self.segmenter.params}
+        return out
+
+    def _objects(self, sides) -> DetectionResult:
+        from .objects import connected_objects, object_score
+
+        p = self.params
+        objects, labels, scores = [], {}, {}
+        next_id = 1
+        for s in sides:
+            lab = np.full(s.scan.n_vertices, -1, dtype=np.int32)
+            sc = np.zeros(s.scan.n_vertices, dtype=np.float32)
+            changed_idx = np.flatnonzero(s.changed)
+            for comp in connected_objects(s.scan.vertices[changed_idx], voxel=p.voxel,
+                                          min_points=p.min_vertices):
+                idx = np.sort(changed_idx[comp])
+                score = object_score(s.value[idx], s.seed[idx], len(idx))
+                pts = s.scan.vertices[idx]
+                objects.append(ChangeObject(
+                    id=next_id, scan=s.name, type="added" if s.name == "rescan" else "removed",
+                    vertex_indices=idx, score=float(score), bbox_min=pts.min(0),
+                    bbox_max=pts.max(0), centroid=pts.mean(0)))
+                lab[idx] = next_id
+                sc[idx] = score
+                next_id += 1
+            labels[s.name], scores[s.name] = lab, sc
+        return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores,
+                               params={}, timings={})
+
+    def _params_json(self, method) -> dict:
+        d = dataclasses.asdict(self.params)
+        d["method"] = method
+        d["alignment_correction"] = [float(x) for x in self.alignment_correction.reshape(-1)]
+        d.update({k: v for k, v in self.info.items()})
+        return d
+
+    def run(self) -> DetectionResult:
+        """Run to the end without progress reporting."""
+        for _ in self.steps():
+            pass
+        return self.result

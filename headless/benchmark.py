@@ -1,0 +1,111 @@
+"""``make benchmark``: synthetic changing rooms, every method, the paper's metrics.
+
+1. Generates the benchmark set with ``headless/synth.py`` (fixed seed) unless it exists.
+2. Runs every method on every pair; the stages the methods share (alignment, supervoxels,
+   renders, seeds, masks) run once per pair. Predictions go to ``OUT/<method>/<rescan>/
+   changes.json``.
+3. Evaluates each method with ``headless/evaluate.py``'s library and writes a table
+   (like the paper's Table 1, plus seconds per pair) into README.md between the markers
+   ``<!-- benchmark:start -->`` and ``<!-- benchmark:end -->``.
+
+Parameters are tuned on seed 0 (``--seed 0``) and reported on seed 1 (the default), so the
+README's numbers come from rooms the parameters never saw.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
+
+START, END = "<!-- benchmark:start -->", "<!-- benchmark:end -->"
+
+
+def generate(root: Path, pairs: int, seed: int) -> None:
+    stamp = root / "benchmark_truth.json"
+    if stamp.exists():
+        truth = json.loads(stamp.read_text())
+        if truth.get("seed") == seed and truth.get("pairs") == pairs:
+            return
+    cmd = [sys.executable, str(ROOT / "headless" / "synth.py"), "--out", str(root),
+           "--pairs", str(pairs), "--seed", str(seed)]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    print(f"generated {pairs} pairs (seed {seed}) in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def run_methods(root: Path, out: Path, methods, params: DetectParams) -> dict:
+    """Run ``methods`` on every rescan; returns seconds per pair per method."""
+    from addon.core.io_3rscan import list_rescans, load_3rscan_pair
+    from addon.core.outputs import write_json_atomic
+
+    seconds = {m: [] for m in methods}
+    ids = list_rescans(root)
+    for k, rid in enumerate(ids):
+        t0 = time.perf_counter()
+        pair = load_3rscan_pair(root, rid)
+        run = Detection(pair.reference, pair.rescan, params, methods=methods)
+        for _ in run.steps():
+            pass
+        for m, res in run.results.items():
+            d = out / m / rid
+            d.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(d / "changes.json", res.to_json())
+            seconds[m].append(sum(res.timings.values()))
+        print(f"[{k + 1}/{len(ids)}] {rid}: {time.perf_counter() - t0:.1f} s  " +
+              "  ".join(f"{m}={len(r.objects)}" for m, r in run.results.items()), flush=True)
+    return {m: sum(v) / max(len(v), 1) for m, v in seconds.items()}
+
+
+def table(scores: dict, seconds: dict) -> str:
+    rows = ["| method | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | s / pair |",
+            "|---|---:|---:|---:|---:|---:|---:|"]
+    for m, s in scores.items():
+        rows.append(f"| {m} | {s['recall_vertex@0.20']:.1f} | {s['recall_vertex@0.25']:.1f} | "
+                    f"{s['recall_vertex@0.50']:.1f} | {s['ap_vertex@0.25']:.1f} | "
+                    f"{s['recall_voxel@0.25']:.1f} | {seconds[m]:.1f} |")
+    return "\n".join(rows)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--root", default="out/bench_data")
+    ap.add_argument("--out", default="out/bench")
+    ap.add_argument("--pairs", type=int, default=12)
+    ap.add_argument("--seed", type=int, default=1, help="1 = report seed; 0 = tuning seed")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--renderer", default="embree", choices=("embree", "cycles"))
+    ap.add_argument("--readme", default="", help="README.md to update with the table")
+    args = ap.parse_args(argv)
+
+    from addon.core.evaluate import evaluate_root
+
+    root, out = Path(args.root), Path(args.out)
+    generate(root, args.pairs, args.seed)
+    methods = [m for m in args.methods.split(",") if m]
+    params = DetectParams(method=methods[0], renderer=args.renderer)
+    seconds = run_methods(root, out, methods, params)
+    scores = {m: evaluate_root(root, out / m) for m in methods}
+    (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds}, indent=1))
+    text = (f"{args.pairs} pairs, seed {args.seed}, renderer {args.renderer}; IoU on vertex sets "
+            f"(and on a 10 cm voxel grid), recall pooled over objects.\n\n" + table(scores, seconds))
+    print(text)
+    if args.readme:
+        readme = Path(args.readme)
+        s = readme.read_text()
+        if START in s and END in s:
+            s = s[: s.index(START) + len(START)] + "\n" + text + "\n" + s[s.index(END):]
+            readme.write_text(s)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

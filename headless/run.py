@@ -1,0 +1,258 @@
+"""Scan Changes from the command line (the binding CLI of ARCHITECTURE §3).
+
+Runs as ``python headless/run.py SUBCOMMAND ...`` (with the ``bpy`` wheel) and as
+``blender -b --python-exit-code 1 -P headless/run.py -- SUBCOMMAND ...``.
+
+Subcommands:
+
+* ``detect``  find changed objects; writes ``changes.json``, labelled PLYs, one GLB per
+  object and ``report.png`` into ``--out`` (atomically).
+* ``render``  write depth and colour renders of both scans from the rescan's poses
+  (PNG previews and ``.npy``), to look at.
+* ``demo``    ``detect`` on the bundled demo pair in ``assets/demo``.
+
+Exit codes: 0 success, 2 bad input or arguments (one line on stderr), 1 internal error,
+130 interrupted (no partial output left behind).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from addon.core.errors import InputError  # noqa: E402
+from addon.core.pipeline import METHODS, RENDERERS, SEGMENTERS, VIEWPOINTS, DetectParams  # noqa: E402
+
+DEMO_ROOT = ROOT / "assets" / "demo"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument as one line (exit 2), not a usage dump."""
+
+    def error(self, message):
+        raise InputError(None, f"{self.prog}: {message} (see --help)")
+
+
+def script_argv(argv=None):
+    """The script's own arguments: what follows ``--`` under Blender, else ``argv[1:]``."""
+    argv = list(sys.argv if argv is None else argv)
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv[1:]
+
+
+def _add_pair_args(p):
+    g = p.add_argument_group("scan pair (one of)")
+    g.add_argument("--3rscan", dest="root", help="3RScan root (holds 3RScan.json)")
+    g.add_argument("--rescan", help="rescan id in the 3RScan root")
+    g.add_argument("--all", action="store_true", help="every rescan listed in 3RScan.json")
+    g.add_argument("--reference", help="reference mesh (PLY, OBJ, GLB)")
+    g.add_argument("--rescan-mesh", help="rescan mesh (PLY, OBJ, GLB)")
+    g.add_argument("--transform", help="rescan→reference 4x4 (text or JSON)")
+    g.add_argument("--frames", help="frames.json with the rescan's poses")
+
+
+def build_parser():
+    parser = _Parser(prog="run.py", description="Scan Changes: find what changed between two scans.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    defaults = DetectParams()
+
+    det = sub.add_parser("detect", help="detect changed objects")
+    _add_pair_args(det)
+    det.add_argument("--out", required=True, help="output folder")
+    det.add_argument("--method", choices=METHODS, default=defaults.method)
+    det.add_argument("--segmenter", choices=SEGMENTERS, default=defaults.segmenter)
+    det.add_argument("--sam-encoder", default="", help="SAM/SAM2 encoder ONNX file")
+    det.add_argument("--sam-decoder", default="", help="SAM/SAM2 decoder ONNX file")
+    det.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
+    det.add_argument("--viewpoints", choices=VIEWPOINTS, default=defaults.viewpoints)
+    det.add_argument("--save-blend", default="", help="also save a .blend with the results")
+    det.add_argument("--no-refine-alignment", action="store_true",
+                     help="trust the given alignment (skip ICP refinement)")
+    for f in dataclasses.fields(DetectParams):
+        if f.name in ("method", "segmenter", "sam_encoder", "sam_decoder", "renderer",
+                      "viewpoints", "refine_alignment"):
+            continue
+        det.add_argument("--" + f.name.replace("_", "-"), type=type(f.default),
+                         default=getattr(defaults, f.name), help=f"default {f.default!r}")
+
+    ren = sub.add_parser("render", help="render both scans from the rescan's poses")
+    _add_pair_args(ren)
+    ren.add_argument("--out", required=True)
+    ren.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
+    ren.add_argument("--width", type=int, default=defaults.width)
+    ren.add_argument("--max-views", type=int, default=8)
+
+    demo = sub.add_parser("demo", help="detect changes on the bundled demo pair")
+    demo.add_argument("--out", default="out/demo")
+    demo.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
+    return parser
+
+
+def load_pairs(args):
+    """Yield ``(name, ScanPair-loader)`` for the pair(s) the arguments name."""
+    from addon.core import io_3rscan
+
+    if args.root:
+        if args.reference or args.rescan_mesh:
+            raise InputError(None, "give either --3rscan or --reference/--rescan-mesh, not both")
+        if getattr(args, "all", False):
+            ids = io_3rscan.list_rescans(args.root)
+        elif args.rescan:
+            ids = [args.rescan]
+        else:
+            raise InputError(None, "--3rscan needs --rescan ID or --all")
+        return [(i, (lambda i=i: io_3rscan.load_3rscan_pair(args.root, i))) for i in ids]
+    if args.reference and args.rescan_mesh:
+        return [(Path(args.rescan_mesh).stem, lambda: io_3rscan.load_generic_pair(
+            args.reference, args.rescan_mesh, args.transform, args.frames))]
+    raise InputError(None, "name a scan pair: --3rscan ROOT --rescan ID, or --reference A --rescan-mesh B")
+
+
+def _reset_blender():
+    """Blender starts with a default cube, camera and light: start from an empty file."""
+    if "bpy" in sys.modules:
+        import bpy
+
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") -> dict:
+    """Run one pair and write its outputs; returns a summary dict."""
+    import numpy as np
+
+    from addon.core.outputs import write_outputs
+    from addon.core.pipeline import Detection
+
+    run = Detection(pair.reference, pair.rescan, params, log=lambda m: print(f"  {m}", flush=True))
+    t0 = time.perf_counter()
+    last = None
+    for stage, frac in run.steps():
+        if stage != last:
+            print(f"  [{time.perf_counter() - t0:6.1f}s] {stage}", flush=True)
+            last = stage
+    result = run.result
+    to_own = np.linalg.inv(run.alignment_correction @ pair.transform)
+    t1 = time.perf_counter()
+    write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own)
+    result.timings["write"] = time.perf_counter() - t1
+    if save_blend:
+        from addon.blender.results import save_results_blend
+
+        save_results_blend(save_blend, run.reference, run.rescan, result)
+    counts = {t: sum(o.type == t for o in result.objects) for t in ("added", "removed", "moved")}
+    return {"objects": len(result.objects), **counts, "seconds": time.perf_counter() - t0}
+
+
+def cmd_detect(args) -> int:
+    fields = {f.name for f in dataclasses.fields(DetectParams)}
+    params = DetectParams(**{k: v for k, v in vars(args).items() if k in fields})
+    params.refine_alignment = not args.no_refine_alignment
+    params.validate()
+    if params.renderer == "cycles" or args.save_blend:
+        _reset_blender()
+    pairs = load_pairs(args)
+    out = Path(args.out)
+    failures = 0
+    for k, (name, load) in enumerate(pairs):
+        target = out / name if len(pairs) > 1 or getattr(args, "all", False) else out
+        print(f"[{k + 1}/{len(pairs)}] {name} -> {target}", flush=True)
+        try:
+            summary = detect_one(load(), params, target, args.save_blend)
+        except InputError as e:
+            if len(pairs) == 1:
+                raise
+            failures += 1
+            print(f"  failed: {e}", file=sys.stderr, flush=True)
+            continue
+        print(f"  {summary['objects']} changed objects ({summary['added']} added, "
+              f"{summary['removed']} removed, {summary['moved']} moved) in "
+              f"{summary['seconds']:.1f} s -> {target / 'changes.json'}", flush=True)
+    if failures:
+        print(f"{failures} of {len(pairs)} pairs failed", file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_render(args) -> int:
+    import cv2
+    import numpy as np
+
+    from addon.core.rendering import make_renderer
+    from addon.core.viewpoints import coverage_poses, default_intrinsics
+
+    if args.renderer == "cycles":
+        _reset_blender()
+    pairs = load_pairs(args)
+    if len(pairs) != 1:
+        raise InputError(None, "render takes one pair (no --all)")
+    pair = pairs[0][1]()
+    frames = pair.rescan.frames
+    if frames is not None and len(frames):
+        idx = np.unique(np.linspace(0, len(frames) - 1, min(args.max_views, len(frames))).round().astype(int))
+        src = frames.intrinsics
+        intr = src.scaled(args.width, max(8, round(args.width * src.height / src.width)))
+        poses = frames.poses[idx]
+    else:
+        intr = default_intrinsics(args.width, round(args.width * 0.75))
+        poses = coverage_poses(pair.reference.vertices)[: args.max_views]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, scan in (("reference", pair.reference), ("rescan", pair.rescan)):
+        with make_renderer(args.renderer, scan, intr) as r:
+            views = [r.render(p) for p in poses]
+        depth = np.stack([v.depth for v in views])
+        color = np.stack([v.color for v in views])
+        np.save(out / f"{name}_depth.npy", depth)
+        np.save(out / f"{name}_color.npy", color)
+        finite = depth[np.isfinite(depth)]
+        hi = float(np.percentile(finite, 99)) if finite.size else 1.0
+        for i in range(len(views)):
+            d = np.nan_to_num(depth[i] / hi, nan=0.0)
+            cv2.imwrite(str(out / f"{name}_{i:03d}_depth.png"), (np.clip(d, 0, 1) * 255).astype(np.uint8))
+            cv2.imwrite(str(out / f"{name}_{i:03d}_color.png"), color[i][:, :, ::-1])
+    print(f"{len(poses)} views of both scans at {intr.width}x{intr.height} -> {out}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    if not (DEMO_ROOT / "3RScan.json").exists():
+        raise InputError(DEMO_ROOT, "the demo pair is missing (assets/demo/3RScan.json)")
+    from addon.core.io_3rscan import list_rescans
+
+    rescan = list_rescans(DEMO_ROOT)[0]
+    ns = build_parser().parse_args(["detect", "--3rscan", str(DEMO_ROOT), "--rescan", rescan,
+                                    "--out", args.out, "--renderer", args.renderer])
+    code = cmd_detect(ns)
+    if code == 0:
+        print(f"demo done: open {Path(args.out) / 'report.png'} to see what changed")
+    return code
+
+
+def _sigterm(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv=None) -> int:
+    signal.signal(signal.SIGTERM, _sigterm)
+    try:
+        args = build_parser().parse_args(script_argv(argv))
+        return {"detect": cmd_detect, "render": cmd_render, "demo": cmd_demo}[args.command](args)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: no partial output was left", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    # Under `blender -b --python-exit-code 1 -P`, SystemExit ends Blender with this code too.
+    sys.exit(main())
