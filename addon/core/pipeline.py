@@ -352,13 +352,14 @@ class Detection:
 
         yield "seeds", 0.0
         t0 = time.perf_counter()
-        sr = compute_seeds(np.stack(ref.depth), np.stack(res.depth), intr, poses,
+        sr = compute_seeds(np.stack(ref.depth), np.stack(res.depth),
                            np.stack(ref.pixel_vertex), np.stack(res.pixel_vertex),
                            ref.scan.n_vertices, res.scan.n_vertices,
                            min_diff=self.params.seed_threshold,
                            min_view_share=self.params.seed_view_share)
         ref.seed, res.seed = sr.ref_seed, sr.rescan_seed
         self.info["seed_vertices"] = {"reference": int(ref.seed.sum()), "rescan": int(res.seed.sum())}
+        self.info["seed_threshold_m"] = float(sr.threshold)
         self._timed("seeds", t0)
 
     def _masks(self, kind, sides, intr, poses):
