@@ -58,8 +58,8 @@ class DetectParams:
     sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
     sv_seed: float = 0.10           # VCCS seed resolution
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
-    lam: float = 0.05               # Potts weight on same-mask edges
-    photo_gamma: float = 0.05       # photoconsistency baseline's weight scale
+    lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
+    photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
     voxel: float = 0.10             # object grid (connected components)
     min_vertices: int = 80          # smallest object kept
@@ -268,7 +268,8 @@ class Detection:
         if method == "photo":
             from .graph import photo_weights
 
-            weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) for s in sides]
+            weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) / p.lam
+                       if p.lam > 0 else np.zeros(len(s.sv.edges)) for s in sides]
         else:
             kinds = {"sam-color": ("color",), "sam-depth": ("depth",),
                      "sam-both": ("color", "depth")}[method]
@@ -283,11 +284,11 @@ class Detection:
             weights = []
             for k, s in enumerate(sides):
                 per_image = [lab for kind in kinds for lab in self._mask_labels[kind][k]]
-                weights.append(np.where(same_mask_edges(s.sv.edges, per_image), p.lam, 0.0))
+                weights.append(same_mask_edges(s.sv.edges, per_image).astype(float))
         yield "optimise", 0.0
         for k, s in enumerate(sides):
             opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
-                                   node_weights=s.sv.sizes.astype(float),
+                                   node_weights=s.sv.sizes.astype(float), lam=p.lam,
                                    unary=(p.unary_seed, 1 - p.unary_seed))
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
@@ -400,7 +401,7 @@ class Detection:
             for comp in connected_objects(s.scan.vertices[changed_idx], voxel=p.voxel,
                                           min_points=p.min_vertices):
                 idx = np.sort(changed_idx[comp])
-                score = object_score(s.value[idx], s.seed[idx], len(idx))
+                score = object_score(s.scan.vertices[idx], s.seed[idx], voxel=p.voxel)
                 pts = s.scan.vertices[idx]
                 objects.append(ChangeObject(
                     id=next_id, scan=s.name, type="added" if s.name == "rescan" else "removed",

@@ -1,0 +1,134 @@
+"""Changed points -> objects: connected components on a 10 cm voxel grid (paper, supp. §B).
+
+An object split by the masks into several segments (a couch's back, seat and arms) is put
+back together because its parts touch on the grid. Two groups of points are joined when
+some pair of them is less than one voxel (10 cm) apart along every axis, and kept apart
+when every pair is two voxels (20 cm) or more apart along some axis (and no other changed
+points bridge them); in between it depends on where the grid lines fall. The grid is
+sparse (sorted keys of occupied voxels), so memory grows with the number of points, not
+with the room's extent.
+"""
+from __future__ import annotations
+
+from typing import List
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+#: Grid step of the connected-component analysis (metres), as in the paper.
+DEFAULT_VOXEL = 0.10
+#: Objects with fewer points are dropped: at ~2500 vertices per m^2 (3RScan meshes are of
+#: that order) 100 points is a 20 x 20 cm patch; smaller leftovers are mostly seed noise.
+DEFAULT_MIN_POINTS = 100
+#: Size (occupied voxels) at which the size term of :func:`object_score` is one half.
+SCORE_HALF_VOXELS = 8.0
+#: Seeded share of an object's points at which the seed term of :func:`object_score` is 1.
+SCORE_FULL_SEED_SHARE = 0.5
+
+_BITS = 21                   # bits per axis in a voxel key: 2^21 voxels = 209 km at 10 cm
+
+
+def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(n,) int64 key of each point's voxel; neighbours differ by fixed key offsets."""
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points must be finite")
+    if not voxel > 0:
+        raise ValueError(f"voxel must be positive, got {voxel}")
+    # +1 keeps a free layer at 0 so that the "-1" neighbour of any voxel has a valid key.
+    ijk = np.floor((points - points.min(axis=0)) / voxel).astype(np.int64) + 1
+    if ijk.max() >= (1 << _BITS) - 1:
+        raise ValueError(f"points span more than {(1 << _BITS) - 2} voxels of {voxel} m")
+    return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
+                      min_points: int = DEFAULT_MIN_POINTS) -> List[np.ndarray]:
+    """Group points into objects by 26-connectivity of their occupied voxels.
+
+    Parameters
+    ----------
+    points : (n, 3) float64
+        Changed points (metres).
+    voxel : float
+        Grid step (metres).
+    min_points : int
+        Objects with fewer points are dropped.
+
+    Returns
+    -------
+    list of (k,) int64
+        Sorted indices into ``points``, one array per object, largest object first (ties:
+        the object holding the smaller first index first).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        return []
+    keys = _voxel_keys(points, voxel)
+    vox, point_voxel = np.unique(keys, return_inverse=True)     # vox is sorted
+    point_voxel = point_voxel.ravel()
+
+    # 13 of the 26 neighbour offsets: each undirected voxel pair is found once.
+    d = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                  if (a, b, c) > (0, 0, 0)], dtype=np.int64)
+    offsets = (d[:, 0] << (2 * _BITS)) + (d[:, 1] << _BITS) + d[:, 2]
+    src, dst = [], []
+    for off in offsets:
+        target = vox + off
+        pos = np.searchsorted(vox, target)
+        pos = np.minimum(pos, len(vox) - 1)
+        hit = vox[pos] == target
+        src.append(np.flatnonzero(hit))
+        dst.append(pos[hit])
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    m = len(vox)
+    graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(m, m))
+    _, vox_label = connected_components(graph, directed=False)
+
+    label = vox_label[point_voxel]
+    order = np.argsort(label, kind="stable")                    # indices sorted per label
+    counts = np.bincount(label)
+    groups = np.split(order, np.cumsum(counts)[:-1])
+    groups = [g.astype(np.int64) for g in groups if len(g) >= min_points]
+    groups.sort(key=lambda g: (-len(g), g[0]))
+    return groups
+
+
+def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_VOXEL
+                 ) -> float:
+    """Confidence in [0, 1] used to rank detections (AP).
+
+    ``score = size_term * seed_term`` with
+
+    - ``size_term = n / (n + 8)``, n = occupied voxels of the object on the grid: a
+      one-voxel blob scores 0.11, a 30 x 30 cm patch (~9 voxels) 0.53, a chair (~60
+      voxels) 0.88. Tiny detections are mostly leftover noise.
+    - ``seed_term = min(1, f / 0.5)``, f = share of the object's points that are seeds:
+      how much of the object the depth comparison itself saw change, as opposed to what
+      the mask propagation added. Half seeded or more counts as fully supported.
+
+    Parameters
+    ----------
+    points : (k, 3) float64
+        The object's points (metres).
+    seeded : (k,) bool
+        Which of them are seed points.
+    voxel : float
+        Grid step (metres).
+
+    Returns
+    -------
+    float in [0, 1]
+    """
+    points = np.asarray(points, dtype=np.float64)
+    seeded = np.asarray(seeded, dtype=bool)
+    if seeded.shape != (len(points),):
+        raise ValueError(f"seeded must be ({len(points)},), got {seeded.shape}")
+    if len(points) == 0:
+        return 0.0
+    n_vox = len(np.unique(_voxel_keys(points, voxel)))
+    size_term = n_vox / (n_vox + SCORE_HALF_VOXELS)
+    seed_term = min(1.0, float(seeded.mean()) / SCORE_FULL_SEED_SHARE)
+    return float(size_term * seed_term)

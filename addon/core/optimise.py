@@ -1,0 +1,344 @@
+"""Propagate the seeds of change along same-mask edges: l0 cut pursuit (paper §3.3, eq. 1-3).
+
+The energy over a piecewise-constant labelling ``x`` (one distribution over
+{changed, unchanged} per supervoxel) is
+
+    F(x) = sum_v w_v KL_s(y_v, x_v) + lam * sum_{(u,v) in E} e_uv [x_u != x_v]
+
+with ``y_v = (0.8, 0.2)`` for a supervoxel holding seed points and ``(0.5, 0.5)``
+otherwise, ``KL_s`` the smoothed Kullback-Leibler divergence of ``pycut_pursuit``, ``w_v``
+the node weights and ``e_uv`` the edge weights (1 on same-mask edges for the paper's
+method). ``pycut_pursuit.cp_d0_dist`` minimises it greedily and returns a partition of
+the supervoxels into components; with KL fidelity each component's value is the
+node-weighted mean of its members' ``y``, i.e. ``0.5 + 0.3 * share`` where ``share`` is
+the component's node-weighted share of seeded supervoxels.
+
+How "changed" is decided (ARCHITECTURE §7): a component is changed when its seed share is
+at least ``min_seed_share`` (default 0.2). The plain rule ``value > 0.5`` is wrong twice
+over: the big background component keeps a handful of seeds the solver did not split off
+(value 0.504 .. 0.508) and would be all "changed"; and one noisy seed that the solver
+leaves inside a floor-sized same-mask region would flood the floor. With the share rule
+the solver's partition says *which* supervoxels belong together and the seeds say
+*whether* that group changed: one seed can complete a run of up to 1/0.2 = 5
+supervoxels, never a floor of hundreds; a floor only floods if a fifth of it is seeded.
+
+Scale of ``lam``: node weights (e.g. points per supervoxel) are divided by their mean, so
+scaling them all (a denser scan) changes nothing and ``lam`` is measured against the
+fidelity of one average supervoxel; each connected component of the weighted graph is
+solved on its own, so unrelated parts of the scene (a bigger room, more supervoxels
+elsewhere) do not change the result for an object. Landmarks with the default unary and
+smoothing: an isolated seed supervoxel pays 0.19 for joining a large unseeded component;
+a seeded and an unseeded supervoxel pay 0.10 for merging; a seed patch of n supervoxels
+with seed share t pays about ``n * 0.036`` (t = 0.25) .. ``n * 0.050`` (t = 0.5) for staying
+in one component with the rest of its region. So with ``lam = 0.15`` a lone seed with two
+or more same-mask edges goes with its region (whose share decides: noise on a floor is
+removed, a small object completed), while a seed patch is completed over its region only
+if ``0.15 * (boundary edges)`` exceeds that mixing cost: small objects (tens of
+supervoxels) are completed, large ones keep their seeded part. Larger ``lam`` completes
+larger objects but also lets a few same-mask edges that bleed from an object onto the
+floor pull the object's seeds into the floor's component, where they are lost. Measured
+on a synthetic 40 x 40 floor with objects of 36, 100 and 225 supervoxels (30 % or 60 %
+seeded, 20 runs): lam = 0.15 completed 20 of the 60 objects (14 when 5 % of the
+object-floor edges bleed) and lost none (3 lost at 10 % bleeding); lam = 0.2 completed
+27 but lost 7 at 5 %; lam = 0.1 never completed nor lost one. The cut depends on the
+supervoxel size through the boundary length in edges, so ``lam`` goes with the VCCS seed
+resolution (0.1 m).
+
+``pycut_pursuit`` 0.1.4 facts this module relies on (checked against its source and by
+tests): Y is D x V, Fortran order; the graph is a forward star listing each undirected
+edge once (listing both directions doubles its weight); component ids are uint16 and the
+library calls ``exit()`` past 65535 components, so one connected component may hold at
+most 65534 supervoxels; its k-means initialisation compares cross-entropies with the
+centroid first, which ties exactly on the uniform (0.5, 0.5) row and then lets a seed
+centroid swallow every unseeded supervoxel (a chain of 10 with one seed in the middle was
+never split, even at lam = 0.001): unseeded rows are offset by 1e-6 to break that tie (the
+decision uses the exact seed share, so nothing else moves). With unequal node weights its
+3 default k-means++ draws still often all miss the seeds and the component is never split
+(on 300 random 7-node graphs, 15 ended > 10 % above the exhaustive l0 optimum); 10 draws
+leave 1 of 300 (289 exactly optimal).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence, Tuple
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .errors import InputError
+
+#: Potts weight of a same-mask edge, in units of one average supervoxel's fidelity.
+DEFAULT_LAM = 0.15
+#: Smoothing of the KL loss (``loss`` argument of cp_d0_dist, 0 < s < 1).
+DEFAULT_SMOOTHING = 0.01
+#: A component is changed when at least this node-weighted share of it is seeded.
+DEFAULT_MIN_SEED_SHARE = 0.2
+#: Largest connected component cp_d0_dist can take (uint16 component ids).
+MAX_COMPONENT_SIZE = 65534
+#: Offset of the unseeded row away from the exact 0.5 tie (see the module docstring).
+_TIE_BREAK = 1e-6
+#: k-means++ draws per split (library default 3, see the module docstring).
+_KMPP_INITS = 10
+
+
+@dataclass(frozen=True)
+class OptimisationResult:
+    """Outcome of :func:`optimise_changes`.
+
+    Attributes
+    ----------
+    changed : (S,) bool
+        Supervoxel labelled changed.
+    value : (S,) float64
+        P(changed) of the supervoxel's component: the node-weighted mean of its members'
+        unary, ``0.5 + (p - 0.5) * seed_share`` (the solver's component value).
+    component : (S,) int64
+        Component id, 0 .. n_components-1; supervoxels without a weighted edge are
+        components of their own.
+    seed_share : (S,) float64 in [0, 1]
+        Node-weighted share of seeded supervoxels in the supervoxel's component.
+    """
+
+    changed: np.ndarray
+    value: np.ndarray
+    component: np.ndarray
+    seed_share: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Problem:
+    seeded: np.ndarray       # (S,) bool
+    edges: np.ndarray        # (E', 2) int64, i < j, unique, weight > 0
+    weights: np.ndarray      # (E',) float64, lam * edge weight
+    node_w: np.ndarray       # (S,) float64, mean 1
+    p: float                 # P(changed) of a seeded supervoxel
+
+
+def _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
+             min_seed_share) -> _Problem:
+    """Validate and normalise the inputs shared by both solvers."""
+    seeded = np.asarray(seeded)
+    if seeded.ndim != 1 or seeded.dtype != bool:
+        raise ValueError(f"seeded must be a (S,) bool array, got {seeded.dtype} {seeded.shape}")
+    S = len(seeded)
+    edges = np.asarray(edges)
+    if edges.ndim != 2 or edges.shape[1] != 2:
+        raise ValueError(f"edges must be (E, 2), got {edges.shape}")
+    edges = edges.astype(np.int64, copy=False)
+    edge_weights = np.asarray(edge_weights, dtype=np.float64)
+    if edge_weights.shape != (len(edges),):
+        raise ValueError(f"edge_weights must be ({len(edges)},), got {edge_weights.shape}")
+    if len(edges) and (edges.min() < 0 or edges.max() >= S):
+        raise ValueError(f"edges index supervoxels outside [0, {S})")
+    if not np.all(np.isfinite(edge_weights)) or (edge_weights < 0).any():
+        raise ValueError("edge_weights must be finite and >= 0")
+    if node_weights is None:
+        node_w = np.ones(S)
+    else:
+        node_w = np.asarray(node_weights, dtype=np.float64)
+        if node_w.shape != (S,):
+            raise ValueError(f"node_weights must be ({S},), got {node_w.shape}")
+        if not np.all(np.isfinite(node_w)) or (node_w <= 0).any():
+            raise ValueError("node_weights must be finite and > 0")
+        node_w = node_w / node_w.mean()
+    # User-facing parameters (they come from the CLI / UI): InputError, one clear line.
+    if not (np.isfinite(lam) and lam > 0):
+        raise InputError(None, f"lambda (Potts weight) must be positive, got {lam}")
+    p, q = (float(u) for u in unary)
+    if not (0.5 < p < 1.0 and abs(p + q - 1.0) < 1e-9):
+        raise InputError(None, f"unary must be (p, 1 - p) with 0.5 < p < 1, got {tuple(unary)}")
+    if not 0.0 < smoothing < 1.0:
+        raise InputError(None, f"KL smoothing must lie in (0, 1), got {smoothing}")
+    if not 0.0 < min_seed_share <= 1.0:
+        raise InputError(None, f"min seed share must lie in (0, 1], got {min_seed_share}")
+
+    keep = (edge_weights > 0) & (edges[:, 0] != edges[:, 1])
+    e = np.sort(edges[keep], axis=1)
+    w = lam * edge_weights[keep]
+    # One undirected edge per pair: (i, j) and (j, i) listed by the caller are the same
+    # edge, and the solver would count it twice. Keep the largest weight.
+    order = np.lexsort((-w, e[:, 1], e[:, 0]))
+    e, w = e[order], w[order]
+    first = np.r_[True, (e[1:] != e[:-1]).any(axis=1)] if len(e) else np.zeros(0, bool)
+    return _Problem(seeded, e[first], w[first], node_w, p)
+
+
+def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: float
+                        ) -> OptimisationResult:
+    n = int(component.max()) + 1 if len(component) else 0
+    mass = np.bincount(component, weights=prob.node_w, minlength=n)
+    seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
+    share = (seed_mass / mass)[component]
+    # Tolerance: a share of exactly min_seed_share (e.g. 1 seed in 10) must not fall on
+    # either side by rounding of the weight sums.
+    changed = share >= min_seed_share - 1e-12
+    value = 0.5 + (prob.p - 0.5) * share
+    return OptimisationResult(changed, value, component.astype(np.int64), share)
+
+
+def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
+                     node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
+                     unary: Sequence[float] = (0.8, 0.2),
+                     smoothing: float = DEFAULT_SMOOTHING,
+                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE) -> OptimisationResult:
+    """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
+
+    Parameters
+    ----------
+    seeded : (S,) bool
+        Supervoxel holds seed points (initial detections).
+    edges : (E, 2) int
+        Supervoxel adjacency; each pair once (a pair listed in both orientations is one
+        edge; the larger weight is kept).
+    edge_weights : (E,) float >= 0
+        Per-edge factor; the solver's Potts weight is ``lam * edge_weights``. For the
+        paper's method pass ``same_mask_edges(...).astype(float)``; for the photo
+        baseline ``photo_weights(...)``. Edges of weight 0 are not given to the solver.
+    node_weights : (S,) float > 0, optional
+        E.g. points per supervoxel; divided by their mean (see module docstring).
+        Default: all 1.
+    lam : float > 0
+        Potts weight, in units of one average supervoxel's fidelity.
+    unary : (p, 1 - p)
+        P(changed), P(unchanged) of a seeded supervoxel (unseeded: 0.5, 0.5).
+    smoothing : float in (0, 1)
+        KL smoothing ``s`` of cp_d0_dist.
+    min_seed_share : float in (0, 1]
+        Decision rule: a component is changed when at least this node-weighted share of it
+        is seeded. A seed-free component is never changed.
+
+    Returns
+    -------
+    OptimisationResult
+        20k supervoxels / 100k edges: ~0.1 s.
+    """
+    from pycut_pursuit.cp_d0_dist import cp_d0_dist  # compiled extension: import on use
+
+    prob = _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
+                    min_seed_share)
+    S = len(prob.seeded)
+    component = np.empty(S, dtype=np.int64)
+    if S == 0:
+        return _components_summary(component, prob, min_seed_share)
+
+    graph = coo_matrix((np.ones(len(prob.edges)), (prob.edges[:, 0], prob.edges[:, 1])),
+                       shape=(S, S))
+    n_cc, cc = connected_components(graph, directed=False)
+    sizes = np.bincount(cc, minlength=n_cc)
+    if sizes.max() > MAX_COMPONENT_SIZE:
+        raise InputError(None, f"{sizes.max()} supervoxels form one connected same-mask "
+                               f"region; the cut-pursuit solver handles at most "
+                               f"{MAX_COMPONENT_SIZE}: use a coarser supervoxel resolution")
+
+    # Renumber supervoxels so that each connected component is a contiguous block; then
+    # every block's forward star is a slice of one global forward star.
+    perm = np.argsort(cc, kind="stable")            # new index -> old index
+    rank = np.empty(S, dtype=np.int64)
+    rank[perm] = np.arange(S)                       # old index -> new index
+    src, dst = rank[prob.edges[:, 0]], rank[prob.edges[:, 1]]
+    swap = src > dst                                # source = smaller new index
+    src, dst = np.where(swap, dst, src), np.where(swap, src, dst)
+    order = np.argsort(src, kind="stable")
+    src, dst, w = src[order], dst[order], prob.weights[order]
+    first_edge = np.searchsorted(src, np.arange(S + 1))
+    block_start = np.r_[0, np.cumsum(sizes)]
+
+    y0 = np.where(prob.seeded[perm], prob.p, 0.5 - _TIE_BREAK)
+    y = np.asfortranarray(np.stack([y0, 1.0 - y0]))
+    node_w = prob.node_w[perm]
+    comp_new = np.empty(S, dtype=np.int64)
+    next_id = 0
+    for b in range(n_cc):
+        lo, hi = block_start[b], block_start[b + 1]
+        if hi - lo == 1:                            # no weighted edge: its own component
+            comp_new[lo] = next_id
+            next_id += 1
+            continue
+        e_lo, e_hi = first_edge[lo], first_edge[hi]
+        comp, _ = cp_d0_dist(
+            smoothing, y[:, lo:hi], (first_edge[lo:hi + 1] - e_lo).astype(np.uint32),
+            (dst[e_lo:e_hi] - lo).astype(np.uint32), w[e_lo:e_hi],
+            vert_weights=np.ascontiguousarray(node_w[lo:hi]), verbose=False,
+            # One thread and no balanced split: the same partition on any machine.
+            max_num_threads=1, balance_parallel_split=False,
+            kmpp_init_num=_KMPP_INITS)
+        comp_new[lo:hi] = comp.astype(np.int64) + next_id
+        next_id += int(comp.max()) + 1
+    component[perm] = comp_new
+    return _components_summary(component, prob, min_seed_share)
+
+
+def _changed_reference(p: float, smoothing: float, min_seed_share: float) -> float:
+    """P(changed) ``c1`` of the binary model's "changed" label.
+
+    The binary model labels every supervoxel with one of two fixed values, a = (0.5, 0.5)
+    and c; after smoothing, c becomes (0.5 + delta, 0.5 - delta). For a group of
+    supervoxels with seed share t held in one label, c is cheaper than a exactly when
+    t > g(delta) (the two cross-entropies against the group's mean cross there). delta is
+    chosen so that g(delta) = min_seed_share: the binary model then decides such a group
+    the way :func:`optimise_changes` decides a component.
+    """
+    s = smoothing
+    beta = (1.0 - s) * (p - 0.5)                    # smoothed seeded row: 0.5 + beta
+
+    def g(d):
+        return -0.5 * np.log1p(-4 * d * d) / (beta * np.log((1 + 2 * d) / (1 - 2 * d)))
+
+    lo, hi = 1e-9, (1.0 - s) / 2 - 1e-12            # smoothed c stays inside the simplex
+    if not g(hi) > min_seed_share:
+        raise InputError(None, f"min seed share {min_seed_share} is out of reach of the "
+                               f"binary model with unary p={p}")
+    for _ in range(100):                           # g is increasing in delta
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if g(mid) < min_seed_share else (lo, mid)
+    return 0.5 + (0.5 * (lo + hi)) / (1.0 - s)     # un-smooth: c1 = 0.5 + delta / (1 - s)
+
+
+def _kl_smoothed(y1: np.ndarray, x1: float, s: float) -> np.ndarray:
+    """KL_s(y, x) for 2-class rows given by their first entry; (n,) float64."""
+    yh = np.stack([s / 2 + (1 - s) * y1, s / 2 + (1 - s) * (1 - y1)])
+    xh = np.array([s / 2 + (1 - s) * x1, s / 2 + (1 - s) * (1 - x1)])[:, None]
+    return np.sum(yh * (np.log(yh) - np.log(xh)), axis=0)
+
+
+def exact_binary_cut(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
+                     node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
+                     unary: Sequence[float] = (0.8, 0.2),
+                     smoothing: float = DEFAULT_SMOOTHING,
+                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE
+                     ) -> Tuple[np.ndarray, float]:
+    """Exact minimiser of the binary version of the energy, by one min-cut (PyMaxflow).
+
+    The same energy as :func:`optimise_changes` with every ``x_v`` restricted to two
+    values: unchanged a = (0.5, 0.5) and changed c (see :func:`_changed_reference`, chosen
+    so that a component is labelled c exactly when its seed share reaches
+    ``min_seed_share``). Two labels with a Potts term are submodular, so the min-cut is
+    the global optimum: a cross-check of the greedy l0 solver.
+
+    Returns
+    -------
+    changed : (S,) bool
+    energy : float
+        The minimum binary energy.
+    """
+    import maxflow  # optional dependency, only needed for this cross-check
+
+    prob = _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
+                    min_seed_share)
+    S = len(prob.seeded)
+    c1 = _changed_reference(prob.p, smoothing, min_seed_share)
+    y1 = np.where(prob.seeded, prob.p, 0.5)
+    cost_a = prob.node_w * _kl_smoothed(y1, 0.5, smoothing)
+    cost_c = prob.node_w * _kl_smoothed(y1, c1, smoothing)
+    g = maxflow.Graph[float]()
+    nodes = g.add_nodes(S)
+    if len(prob.edges):
+        g.add_edges(nodes[prob.edges[:, 0]], nodes[prob.edges[:, 1]], prob.weights,
+                    prob.weights)
+    # A node ending on the sink side has its source edge cut and pays the source
+    # capacity: sink side = changed, paying cost_c.
+    g.add_grid_tedges(nodes, cost_c, cost_a)
+    flow = g.maxflow()
+    changed = g.get_grid_segments(nodes).astype(bool)
+    return changed, float(flow)

@@ -1,0 +1,109 @@
+"""Connected components of changed points on a 10 cm grid, and the detection score."""
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from addon.core.objects import connected_objects, object_score
+
+
+def blob(rng, lo, size=0.2, n=500):
+    """n points uniformly in an axis-aligned cube of side ``size`` with corner ``lo``."""
+    return np.asarray(lo, float) + rng.random((n, 3)) * size
+
+
+def test_two_blobs_30cm_apart_are_two_objects_5cm_apart_one():
+    rng = np.random.default_rng(0)
+    a = blob(rng, [0.0, 0.0, 0.0])
+    for gap, expected in ((0.30, 2), (0.05, 1)):
+        b = blob(rng, [0.2 + gap, 0.0, 0.0], n=300)       # nearest faces `gap` apart
+        objs = connected_objects(np.r_[a, b], min_points=10)
+        assert len(objs) == expected, gap
+        if expected == 2:
+            assert objs[0].tolist() == list(range(500))   # larger first, sorted indices
+            assert objs[1].tolist() == list(range(500, 800))
+        else:
+            assert objs[0].tolist() == list(range(800))
+
+
+def test_diagonal_neighbours_connect_and_an_empty_voxel_separates():
+    # 26-connectivity: voxels (0,0,0) and (1,1,1) touch at a corner only.
+    pts = np.array([[0.05, 0.05, 0.05], [0.17, 0.17, 0.17]])
+    assert len(connected_objects(pts, min_points=1)) == 1
+    # Voxels 0 and 2 on x, with voxel 1 empty.
+    pts = np.array([[0.05, 0.05, 0.05], [0.25, 0.05, 0.05]])
+    assert [o.tolist() for o in connected_objects(pts, min_points=1)] == [[0], [1]]
+
+
+def test_min_points_filter():
+    rng = np.random.default_rng(1)
+    pts = np.r_[blob(rng, [0, 0, 0], n=500), blob(rng, [2, 0, 0], n=50)]
+    assert [len(o) for o in connected_objects(pts, min_points=100)] == [500]
+    assert [len(o) for o in connected_objects(pts, min_points=10)] == [500, 50]
+    assert connected_objects(pts, min_points=1000) == []
+    assert connected_objects(np.zeros((0, 3))) == []
+
+
+def test_a_chain_of_parts_joins_into_one_object_and_voxel_size_matters():
+    # A couch-like object split by the masks into 5 flat 20 cm parts with 4 cm gaps.
+    lattice = np.stack(np.meshgrid(np.arange(21) * 0.01, np.arange(21) * 0.01, [0.0],
+                                   indexing="ij"), -1).reshape(-1, 3)     # 1 cm spacing
+    pts = np.concatenate([lattice + [0.24 * k, 0.0, 0.0] for k in range(5)])
+    assert len(connected_objects(pts, voxel=0.10, min_points=10)) == 1
+    # 1.5 cm voxels: each part stays connected (1 cm spacing), the 4 cm gaps separate.
+    objs = connected_objects(pts, voxel=0.015, min_points=10)
+    assert [o.tolist() for o in objs] == [list(range(441 * k, 441 * (k + 1))) for k in range(5)]
+
+
+def test_huge_extent_stays_sparse():
+    # Two blobs 1 km apart: a dense 10 cm grid would hold 10^4 x 2 x 2 voxels, fine, but
+    # over a 1 km cube 10^12 -- the sparse grid only stores the occupied ones.
+    rng = np.random.default_rng(3)
+    pts = np.r_[blob(rng, [0, 0, 0], n=20_000), blob(rng, [1000, 1000, 1000], n=20_000)]
+    tracemalloc.start()
+    objs = connected_objects(pts)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert [len(o) for o in objs] == [20_000, 20_000]
+    assert peak < 50e6, peak
+
+
+def test_a_20m_room_of_scattered_changes():
+    # 200 chair-sized blobs on a 20 x 20 m grid, 1 m apart: 200 objects, nothing merged.
+    rng = np.random.default_rng(4)
+    corners = [(x, y, 0.0) for x in np.arange(0.0, 20.0, 1.0) for y in np.arange(0.0, 10.0, 1.0)]
+    pts = np.concatenate([blob(rng, c, size=0.5, n=300) for c in corners])
+    objs = connected_objects(pts)
+    assert len(objs) == 200 and all(len(o) == 300 for o in objs)
+
+
+def test_bad_points_raise():
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        connected_objects(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="finite"):
+        connected_objects(np.array([[0.0, 0.0, np.nan]]))
+    with pytest.raises(ValueError, match="positive"):
+        connected_objects(np.zeros((5, 3)), voxel=0.0)
+
+
+def test_object_score_terms():
+    rng = np.random.default_rng(5)
+    one_voxel = blob(rng, [0.01, 0.01, 0.01], size=0.05, n=100)
+    all_seeded = np.ones(100, bool)
+    assert object_score(one_voxel, all_seeded) == pytest.approx(1 / 9)
+    # 20k points filling a 40 cm cube: 64 voxels -> size term 64 / 72.
+    cube = blob(rng, [0.0, 0.0, 0.0], size=0.4, n=20_000)
+    n_vox = len(np.unique(np.floor((cube - cube.min(0)) / 0.1).astype(int), axis=0))
+    assert n_vox == 64
+    assert object_score(cube, np.ones(20_000, bool)) == pytest.approx(64 / 72)
+    # Seed term: linear up to half seeded, then 1.
+    quarter = np.arange(20_000) < 5_000
+    assert object_score(cube, quarter) == pytest.approx(64 / 72 * 0.5)
+    assert object_score(cube, np.arange(20_000) < 12_000) == pytest.approx(64 / 72)
+    assert object_score(cube, np.zeros(20_000, bool)) == 0.0
+    # Bigger and better seeded objects rank higher, always within [0, 1].
+    scores = [object_score(blob(rng, [0, 0, 0], size=s, n=5000), np.ones(5000, bool))
+              for s in (0.05, 0.2, 0.5, 1.0)]
+    assert scores == sorted(scores) and 0.0 < scores[0] and scores[-1] < 1.0
+    with pytest.raises(ValueError, match="seeded"):
+        object_score(cube, np.ones(3, bool))

@@ -1,0 +1,368 @@
+"""l0 cut pursuit on the supervoxel graph: decision rule, balance, cross-checks, speed."""
+import itertools
+import time
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+import addon.core.optimise as opt
+from addon.core.errors import InputError
+from addon.core.optimise import exact_binary_cut, optimise_changes
+
+P, SMOOTH = 0.8, opt.DEFAULT_SMOOTHING
+
+
+# ---------------------------------------------------------------- helpers (independent code)
+
+def grid(nx, ny, offset=0):
+    """(E, 2) edges of an nx x ny 8-neighbour grid (like supervoxels on a surface)."""
+    ids = np.arange(nx * ny).reshape(nx, ny) + offset
+    pairs = [(ids[:-1, :], ids[1:, :]), (ids[:, :-1], ids[:, 1:]),
+             (ids[:-1, :-1], ids[1:, 1:]), (ids[:-1, 1:], ids[1:, :-1])]
+    return np.concatenate([np.stack([a.ravel(), b.ravel()], 1) for a, b in pairs])
+
+
+def chain(n):
+    return np.stack([np.arange(n - 1), np.arange(1, n)], 1)
+
+
+def kl(y1, x1, s=SMOOTH):
+    """Smoothed KL between 2-class rows given by their first entries (broadcasting)."""
+    yh = [s / 2 + (1 - s) * y1, s / 2 + (1 - s) * (1 - y1)]
+    xh = [s / 2 + (1 - s) * x1, s / 2 + (1 - s) * (1 - x1)]
+    return sum(a * (np.log(a) - np.log(b)) for a, b in zip(yh, xh))
+
+
+def l0_energy(labels, seeded, edges, w, nw, lam):
+    """F of a partition (n,) or of a batch of partitions (B, n) of int block ids, each
+    block at its optimal value (the weighted mean of its unaries)."""
+    labels = np.asarray(labels)
+    single = labels.ndim == 1
+    if single:
+        labels = np.unique(labels, return_inverse=True)[1].reshape(1, -1)
+    nw = nw / nw.mean()
+    onehot = labels[:, :, None] == np.arange(labels.max() + 1)       # (B, n, K)
+    mass = (onehot * nw[:, None]).sum(1)
+    share = (onehot * (nw * seeded)[:, None]).sum(1) / np.where(mass > 0, mass, 1.0)
+    x = 0.5 + (P - 0.5) * np.take_along_axis(share, labels, 1)
+    f = (nw * kl(np.where(seeded, P, 0.5), x)).sum(1)
+    cut = lam * ((labels[:, edges[:, 0]] != labels[:, edges[:, 1]]) * w).sum(1)
+    return (f + cut)[0] if single else f + cut
+
+
+def parts(changed, edges, w):
+    """Connected pieces of equal label over weighted edges (a binary labelling's partition)."""
+    keep = (w > 0) & (changed[edges[:, 0]] == changed[edges[:, 1]])
+    n = len(changed)
+    g = coo_matrix((np.ones(keep.sum()), (edges[keep, 0], edges[keep, 1])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def random_graph(rng, n=40, k=4, n_masks=4):
+    """kNN graph in the unit square, Voronoi "masks", a seed blob plus 3 % noise seeds."""
+    pts = rng.random((n, 2))
+    _, nb = cKDTree(pts).query(pts, k + 1)
+    e = np.unique(np.sort(np.stack([np.repeat(np.arange(n), k), nb[:, 1:].ravel()], 1), 1),
+                  axis=0)
+    region = cKDTree(rng.random((n_masks, 2))).query(pts)[1]
+    w = (region[e[:, 0]] == region[e[:, 1]]).astype(float)
+    centre, radius = pts[rng.integers(n)], rng.uniform(0.1, 0.3)
+    seeded = (np.linalg.norm(pts - centre, axis=1) < radius) | (rng.random(n) < 0.03)
+    return seeded, e, w, rng.uniform(0.5, 2.0, n)
+
+
+# ------------------------------------------------------------------------ decision rule
+
+def test_seed_free_region_stays_unchanged_although_the_background_value_exceeds_half():
+    rng = np.random.default_rng(0)
+    pts = rng.random((3000, 2)) * [2.0, 1.0]
+    _, nb = cKDTree(pts).query(pts, 7)
+    e = np.unique(np.sort(np.stack([np.repeat(np.arange(3000), 6), nb[:, 1:].ravel()], 1), 1),
+                  axis=0)
+    right = pts[:, 0] > 1.0
+    w = (right[e[:, 0]] == right[e[:, 1]]).astype(float)    # two masks: left and right
+    seeded = right & (rng.random(3000) < 0.03)               # scattered noise, right only
+    r = optimise_changes(seeded, e, w)
+    assert not r.changed[~right].any()
+    assert np.all(r.value[~right] == 0.5) and np.all(r.seed_share[~right] == 0)
+    assert r.changed[right].mean() < 0.01
+    # The pitfall the share rule avoids: the right half's component keeps its scattered
+    # seeds, so "value > 0.5" would call nearly all of it changed.
+    assert (r.value[right] > 0.5).mean() > 0.95
+    # No seed at all: nothing changes, whatever lambda.
+    for lam in (1e-3, 0.15, 10.0):
+        r = optimise_changes(np.zeros(3000, bool), e, w, lam=lam)
+        assert not r.changed.any() and np.all(r.value == 0.5)
+
+
+def test_floor_with_one_noisy_seed_is_not_flooded():
+    e = grid(30, 30)                                     # a 900-supervoxel same-mask floor
+    w = np.ones(len(e))
+    seeded = np.zeros(900, bool)
+    seeded[15 * 30 + 15] = True
+    r = optimise_changes(seeded, e, w)
+    assert not r.changed.any()                              # the noisy seed is absorbed too
+    assert r.seed_share.max() == pytest.approx(1 / 900)
+    assert (r.value > 0.5).all()                            # "x > 0.5" would flood the floor
+    # Still no flood with 2 % scattered noise seeds, nor with a huge lambda.
+    rng = np.random.default_rng(1)
+    noisy = rng.random(900) < 0.02
+    for lam in (opt.DEFAULT_LAM, 100.0):
+        assert not optimise_changes(noisy, e, w, lam=lam).changed.any()
+
+
+def _floor_and_object(seeds_on_object):
+    """30x30 floor (ids 0..899) and a 4x4 object (900..915) touching it by 4 edges of
+    different masks (weight 0); seeds on the object's listed cells."""
+    floor = grid(30, 30)
+    obj = grid(4, 4, offset=900)
+    contact = np.array([[900 + 0, 0], [900 + 1, 1], [900 + 2, 2], [900 + 3, 3]])
+    edges = np.concatenate([floor, obj, contact])
+    w = np.concatenate([np.ones(len(floor) + len(obj)), np.zeros(len(contact))])
+    seeded = np.zeros(916, bool)
+    seeded[900 + np.asarray(seeds_on_object)] = True
+    return seeded, edges, w
+
+
+def test_small_object_with_seeds_on_a_part_of_it_is_completed():
+    corner = [0, 1, 4, 5]                                   # a 2x2 corner: 25 % of the object
+    seeded, edges, w = _floor_and_object(corner)
+    r = optimise_changes(seeded, edges, w)
+    assert r.changed[900:].all()                            # all 16 supervoxels
+    assert not r.changed[:900].any()
+    assert r.seed_share[900] == pytest.approx(0.25)
+    assert r.value[900] == pytest.approx(0.5 + 0.3 * 0.25)
+    # Lambda decides how far seeds spread: at a tenth of the default only the seeds stay.
+    r = optimise_changes(seeded, edges, w, lam=opt.DEFAULT_LAM / 10)
+    assert np.flatnonzero(r.changed).tolist() == [900 + c for c in corner]
+
+
+def test_chain_one_seed_fills_its_same_mask_run_and_stops_at_mask_borders():
+    n = 24
+    e = chain(n)
+    w = np.ones(n - 1)
+    w[[7, 11]] = 0                                          # borders 7|8 and 11|12
+    seeded = np.zeros(n, bool)
+    seeded[9] = True                                        # inside the run 8..11
+    r = optimise_changes(seeded, e, w)
+    assert np.flatnonzero(r.changed).tolist() == [8, 9, 10, 11]
+    # A single seed in the long run 12..23 is 1/12 < min_seed_share of it: noise, removed.
+    seeded[:] = False
+    seeded[17] = True
+    assert not optimise_changes(seeded, e, w).changed.any()
+
+
+def test_decision_flips_at_the_seed_share_in_both_solvers():
+    n = 20
+    e = np.array(list(itertools.combinations(range(n), 2)))    # one clique = one mask
+    w = np.ones(len(e))
+    for k in (3, 4, 5):                                     # shares 0.15, 0.2, 0.25
+        changed = optimise_changes(np.arange(n) < k, e, w, lam=10.0).changed
+        assert changed.all() if k >= 4 else not changed.any()
+    for k in (3, 5):                    # (at exactly 0.2 the binary model is at a tie)
+        binary, _ = exact_binary_cut(np.arange(n) < k, e, w, lam=10.0)
+        assert binary.all() if k == 5 else not binary.any()
+
+
+# -------------------------------------------------------------- invariances and solver quirks
+
+def test_scaling_node_weights_and_adding_unrelated_parts_change_nothing():
+    rng = np.random.default_rng(4)
+    seeded, e, w, nw = random_graph(rng, n=200, k=5, n_masks=6)
+    base = optimise_changes(seeded, e, w, nw)
+    scaled = optimise_changes(seeded, e, w, nw * 1000.0)
+    assert np.array_equal(base.changed, scaled.changed)
+    assert np.array_equal(base.component, scaled.component)
+    # A second, disconnected scene with 10x heavier supervoxels: the first is untouched.
+    s2, e2, w2, nw2 = random_graph(rng, n=300, k=5, n_masks=3)
+    both = optimise_changes(np.r_[seeded, s2], np.r_[e, e2 + 200], np.r_[w, w2],
+                            np.r_[nw, 10 * nw2])
+    assert np.array_equal(both.changed[:200], base.changed)
+    assert base.changed.any() and not base.changed.all()
+
+
+def test_an_edge_listed_in_both_orientations_counts_once():
+    e = grid(6, 6)
+    seeded = np.zeros(36, bool)
+    seeded[[0, 1, 6]] = True
+    w = np.ones(len(e))
+    differs = False
+    for lam in (0.02, 0.05, 0.15, 0.5):
+        once = optimise_changes(seeded, e, w, lam=lam)
+        twice = optimise_changes(seeded, np.r_[e, e[:, ::-1]], np.r_[w, w], lam=lam)
+        assert np.array_equal(once.changed, twice.changed)
+        assert np.array_equal(once.component, twice.component)
+        differs |= not np.array_equal(once.component,
+                                      optimise_changes(seeded, e, w, lam=2 * lam).component)
+    assert differs                      # the check is not vacuous: weight does matter here
+
+
+def test_a_seed_in_the_middle_of_a_chain_is_split_off_at_small_lambda():
+    # cp_d0_dist 0.1.4 itself never splits this when unseeded rows are exactly (0.5, 0.5)
+    # (its k-means++ ties); the module's 1e-6 offset is what makes this pass.
+    from pycut_pursuit.cp_d0_dist import cp_d0_dist
+    n = 10
+    e = chain(n)
+    seeded = np.zeros(n, bool)
+    seeded[5] = True
+    r = optimise_changes(seeded, e, np.ones(n - 1), lam=0.01)
+    assert np.flatnonzero(r.changed).tolist() == [5]
+    assert len(np.unique(r.component)) == 3
+    y = np.asfortranarray(np.stack([np.where(seeded, P, 0.5), np.where(seeded, 1 - P, 0.5)]))
+    comp, _ = cp_d0_dist(SMOOTH, y, np.r_[np.arange(n), n - 1].astype(np.uint32),
+                         e[:, 1].astype(np.uint32), np.full(n - 1, 0.01), verbose=False)
+    assert len(np.unique(comp)) == 1                        # the library quirk, documented
+
+
+def test_component_value_is_the_weighted_mean_of_the_unaries():
+    rng = np.random.default_rng(5)
+    seeded, e, w, nw = random_graph(rng, n=100, k=5, n_masks=1)   # one mask: one component
+    r = optimise_changes(seeded, e, w, nw, lam=100.0)
+    assert len(np.unique(r.component)) == 1
+    expected = np.sum(nw * np.where(seeded, P, 0.5)) / nw.sum()
+    assert np.allclose(r.value, expected)
+
+
+# ------------------------------------------------------------------- cross-checks (exact)
+
+def test_exact_binary_cut_is_the_brute_force_optimum():
+    rng = np.random.default_rng(6)
+    c1 = opt._changed_reference(P, SMOOTH, opt.DEFAULT_MIN_SEED_SHARE)
+    for _ in range(20):
+        n = 10
+        seeded, e, w, nw = random_graph(rng, n=n, k=3, n_masks=2)
+        w = w * rng.uniform(0.5, 1.5, len(w))
+        lam = rng.choice([0.05, 0.15, 0.5])
+        labels = np.array(list(itertools.product([0, 1], repeat=n)), dtype=bool)  # 1024
+        nwn = nw / nw.mean()
+        y = np.where(seeded, P, 0.5)
+        unary = np.where(labels, nwn * kl(y, c1), nwn * kl(y, 0.5)).sum(1)
+        pair = lam * ((labels[:, e[:, 0]] != labels[:, e[:, 1]]) * w).sum(1)
+        brute = unary + pair
+        changed, energy = exact_binary_cut(seeded, e, w, nw, lam=lam)
+        assert energy == pytest.approx(brute.min(), abs=1e-9)
+        assert brute[int(np.flatnonzero((labels == changed).all(1))[0])] == \
+            pytest.approx(brute.min(), abs=1e-9)
+
+
+def test_l0_solver_agrees_with_the_exact_binary_min_cut():
+    rng = np.random.default_rng(1)
+    agree, identical, disagree_lower = [], 0, []
+    for _ in range(100):
+        seeded, e, w, nw = random_graph(rng)
+        a = optimise_changes(seeded, e, w, nw).changed
+        b, _ = exact_binary_cut(seeded, e, w, nw)
+        agree.append((a == b).mean())
+        if np.array_equal(a, b):
+            identical += 1
+        else:
+            # Where they differ, is the greedy solver just worse on its own energy?
+            r = optimise_changes(seeded, e, w, nw)
+            lam = opt.DEFAULT_LAM
+            disagree_lower.append(l0_energy(r.component, seeded, e, w, nw, lam)
+                                  <= l0_energy(parts(b, e, w), seeded, e, w, nw, lam) + 1e-12)
+    agree = np.array(agree)
+    # Measured: mean 97.4 % of nodes (min 65 %), 86 graphs >= 95 %, 84 identical. The
+    # binary model's fixed "changed" value makes absorbing unseeded supervoxels cheaper
+    # than in the l0 model, so where they differ the binary cut has completed more; this
+    # is a model difference, not a solver failure: in all 16 differing graphs the l0
+    # partition has the lower l0 energy.
+    assert agree.mean() >= 0.95
+    assert identical >= 75
+    assert np.mean(disagree_lower) >= 0.9
+    # With a strong Potts term both reduce to a vote per mask and agree everywhere.
+    for _ in range(30):
+        seeded, e, w, nw = random_graph(rng)
+        assert np.array_equal(optimise_changes(seeded, e, w, nw, lam=1.0).changed,
+                              exact_binary_cut(seeded, e, w, nw, lam=1.0)[0])
+
+
+def _set_partitions(n):
+    """All partitions of n items as restricted growth strings, (B_n, n) int."""
+    out = [[0]]
+    for _ in range(n - 1):
+        out = [p + [k] for p in out for k in range(max(p) + 2)]
+    return np.array(out)
+
+
+def test_l0_solver_reaches_the_exhaustive_optimum_on_tiny_graphs():
+    parts_all = _set_partitions(7)                          # 877 partitions
+    rng = np.random.default_rng(0)
+    optimal, far = 0, 0
+    for _ in range(100):
+        n = 7
+        perm = rng.permutation(n)
+        e = [(perm[i], perm[i + 1]) for i in range(n - 1)]
+        e += [tuple(rng.choice(n, 2, replace=False)) for _ in range(4)]
+        e = np.unique(np.sort(np.array(e), 1), axis=0)
+        w = rng.uniform(0.3, 1.5, len(e))
+        seeded = rng.random(n) < 0.4
+        nw = rng.uniform(0.5, 2.0, n)
+        lam = rng.choice([0.05, 0.15, 0.3])
+        best = l0_energy(parts_all, seeded, e, w, nw, lam).min()
+        got = l0_energy(optimise_changes(seeded, e, w, nw, lam=lam).component, seeded, e, w,
+                        nw, lam)
+        assert got >= best - 1e-9
+        optimal += got <= best + 1e-9
+        far += got > 1.1 * best
+    # Measured 97 / 100 optimal, none more than 10 % above (library's 3 k-means++ draws: 91
+    # and 4).
+    assert optimal >= 90
+    assert far <= 2
+
+
+# ------------------------------------------------------------------------ speed and errors
+
+def test_20k_supervoxels_100k_edges_under_two_seconds():
+    rng = np.random.default_rng(0)
+    S = 20_000
+    pts = rng.random((S, 3)) * [20.0, 10.0, 1.0]
+    _, nb = cKDTree(pts).query(pts, 11)
+    e = np.unique(np.sort(np.stack([np.repeat(np.arange(S), 10), nb[:, 1:].ravel()], 1), 1),
+                  axis=0)[:100_000]
+    region = cKDTree(rng.random((300, 3)) * [20.0, 10.0, 1.0]).query(pts)[1]
+    w = (region[e[:, 0]] == region[e[:, 1]]).astype(float)
+    seeded = rng.random(S) < 0.03
+    seeded |= region < 10                                   # ten fully seeded "objects"
+    nw = rng.integers(20, 200, S).astype(float)
+    t = time.perf_counter()
+    r = optimise_changes(seeded, e, w, nw)
+    elapsed = time.perf_counter() - t
+    assert elapsed < 2.0, elapsed
+    objects = region < 10
+    assert r.changed[objects].mean() > 0.99 and r.changed[~objects].mean() < 0.01
+
+
+def test_bad_inputs():
+    e = chain(4)
+    s = np.array([True, False, False, False])
+    w = np.ones(3)
+    with pytest.raises(InputError, match="lambda"):
+        optimise_changes(s, e, w, lam=0.0)
+    with pytest.raises(InputError, match="unary"):
+        optimise_changes(s, e, w, unary=(0.4, 0.6))
+    with pytest.raises(InputError, match="seed share"):
+        optimise_changes(s, e, w, min_seed_share=0.0)
+    with pytest.raises(ValueError, match="edge_weights"):
+        optimise_changes(s, e, w[:2])
+    with pytest.raises(ValueError, match="node_weights"):
+        optimise_changes(s, e, w, node_weights=np.array([1.0, 0.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="outside"):
+        optimise_changes(s, e + 1, w)
+
+
+def test_too_big_a_connected_region_is_refused_before_the_solver_exits(monkeypatch):
+    s = np.zeros(20, bool)
+    s[[3, 4, 5, 12]] = True
+    w = np.ones(19)
+    w[9] = 0                                                # two regions of 10
+    expected = optimise_changes(s, chain(20), w)
+    monkeypatch.setattr(opt, "MAX_COMPONENT_SIZE", 10)
+    with pytest.raises(InputError, match="coarser"):
+        optimise_changes(s, chain(20), np.ones(19))
+    got = optimise_changes(s, chain(20), w)                 # regions of 10 are fine
+    assert np.array_equal(got.changed, expected.changed)
+    assert np.flatnonzero(got.changed).tolist() == [3, 4, 5]
