@@ -202,7 +202,9 @@ def cmd_render(args) -> int:
         poses = frames.poses[idx]
     else:
         intr = default_intrinsics(args.width, round(args.width * 0.75))
-        poses = coverage_poses(pair.reference.vertices)[: args.max_views]
+        ref, res = pair.reference, pair.rescan
+        poses = coverage_poses(ref.vertices, ref.faces, rescan_vertices=res.vertices,
+                               rescan_faces=res.faces, intrinsics=intr, max_views=args.max_views)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name, scan in (("reference", pair.reference), ("rescan", pair.rescan)):

@@ -78,8 +78,10 @@ DEFAULT_MIN_SEED_SHARE = 0.2
 MAX_COMPONENT_SIZE = 65534
 #: Offset of the unseeded row away from the exact 0.5 tie (see the module docstring).
 _TIE_BREAK = 1e-6
-#: k-means++ draws per split (library default 3, see the module docstring).
+#: k-means++ draws per split: at least this many (library default 3, see the module
+#: docstring), more where seeds are rare (:func:`_kmpp_inits`).
 _KMPP_INITS = 10
+_KMPP_MAX_INITS = 3000
 
 
 @dataclass(frozen=True)
@@ -177,6 +179,25 @@ def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: f
     return OptimisationResult(changed, value, component.astype(np.int64), share)
 
 
+def _kmpp_inits(seed_fraction: float, miss_probability: float = 1e-4) -> int:
+    """k-means++ draws so that a split's initialisation holds a seed with high probability.
+
+    Measured on a room's floor-and-walls component with 2.5 % seeded supervoxels:
+    cp_d0_dist's draws behave like uniform picks of the two initial centres (10 draws
+    never split the seeds off, even at lam = 0.001; 30 did), so the chance that one draw
+    holds a seed is ``q = 1 - (1 - f)^2`` for a seed fraction ``f``. We draw until a miss
+    on every draw is less likely than ``miss_probability``. Each draw costs a few k-means
+    passes over the component (about 1 ms per 1000 draws per 1000 supervoxels).
+    """
+    if seed_fraction <= 0:
+        return _KMPP_INITS
+    q = 1.0 - (1.0 - min(seed_fraction, 1.0)) ** 2
+    if q >= 1.0:
+        return _KMPP_INITS
+    n = int(np.ceil(np.log(miss_probability) / np.log1p(-q)))
+    return int(np.clip(n, _KMPP_INITS, _KMPP_MAX_INITS))
+
+
 def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
                      node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
                      unary: Sequence[float] = (0.8, 0.2),
@@ -251,8 +272,11 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     next_id = 0
     for b in range(n_cc):
         lo, hi = block_start[b], block_start[b + 1]
-        if hi - lo == 1:                            # no weighted edge: its own component
-            comp_new[lo] = next_id
+        seeds_in_block = int(prob.seeded[perm[lo:hi]].sum())
+        if hi - lo == 1 or seeds_in_block == 0:
+            # A lone supervoxel, or a region with no seed: the optimum is one constant
+            # component (nothing to split off), and it is unchanged.
+            comp_new[lo:hi] = next_id
             next_id += 1
             continue
         e_lo, e_hi = first_edge[lo], first_edge[hi]
@@ -262,7 +286,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
             vert_weights=np.ascontiguousarray(node_w[lo:hi]), verbose=False,
             # One thread and no balanced split: the same partition on any machine.
             max_num_threads=1, balance_parallel_split=False,
-            kmpp_init_num=_KMPP_INITS)
+            kmpp_init_num=_kmpp_inits(seeds_in_block / (hi - lo)))
         comp_new[lo:hi] = comp.astype(np.int64) + next_id
         next_id += int(comp.max()) + 1
     component[perm] = comp_new

@@ -63,6 +63,7 @@ class DetectParams:
     c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
     voxel: float = 0.10             # object grid (connected components)
     min_vertices: int = 80          # smallest object kept
+    pair_moves: bool = True         # pair old and new places into "moved" objects
     cache_dir: str = ""             # mask cache ("" = no cache)
 
     def validate(self) -> "DetectParams":
@@ -133,6 +134,7 @@ class Detection:
         self.info: dict = {}
         self.alignment_correction = np.eye(4)
         self.result: DetectionResult | None = None
+        self.sides: tuple = ()
 
     # -- helpers ---------------------------------------------------------------------
     def _timed(self, stage, t0):
@@ -159,7 +161,9 @@ class Detection:
                 self.log("the rescan has no frames: using coverage viewpoints")
             if intr is None:
                 intr = default_intrinsics(p.width, int(round(p.width * 0.75)))
-            poses.append(coverage_poses(self.reference.vertices))
+            ref, res = self.reference, self.rescan
+            poses.append(coverage_poses(ref.vertices, ref.faces, rescan_vertices=res.vertices,
+                                        rescan_faces=res.faces, intrinsics=intr))
         return intr, np.concatenate(poses)
 
     def _captured_color(self, view: int, intr: Intrinsics):
@@ -216,6 +220,7 @@ class Detection:
         sides = ()
         if any(m != "c2c" for m in self.methods):
             sides = (_Side("reference", self.reference), _Side("rescan", self.rescan))
+            self.sides = sides  # kept for diagnostics (seeds, supervoxels per scan)
             yield from self._supervoxels(sides)
             yield from self._render(sides, intr, poses)
             yield from self._seeds(*sides, intr, poses)
@@ -411,6 +416,13 @@ class Detection:
                 sc[idx] = score
                 next_id += 1
             labels[s.name], scores[s.name] = lab, sc
+        if p.pair_moves and objects:
+            # Old and new places of the same object become one "moved" pair (issue 7).
+            from .pairing import pair_objects
+
+            objects = pair_objects(self.reference, self.rescan, objects)
+            for o in objects:
+                scores[o.scan][o.vertex_indices] = o.score
         return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores,
                                params={}, timings={})
 
