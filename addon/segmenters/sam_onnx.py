@@ -1,0 +1,330 @@
+"""SAM and SAM2 through onnxruntime, with the paper's automatic mask generator.
+
+Supported model pairs (told apart by the decoder's tensor names, ARCHITECTURE §4):
+
+**SAM** (segment-anything ``scripts/export_onnx_model.py``; samexporter)
+    decoder inputs ``image_embeddings [1,256,64,64]``, ``point_coords [1,N,2]``,
+    ``point_labels [1,N]``, ``mask_input [1,1,256,256]``, ``has_mask_input [1]``,
+    ``orig_im_size [2]``; outputs ``masks``, ``iou_predictions``, ``low_res_masks``.
+    Point coordinates are in the frame of the image resized to long side 1024
+    (``ResizeLongestSide``), with the padding point ``(0, 0)`` label -1 appended.
+    The encoder's one input is either ``[1,3,1024,1024]`` (normalised with SAM's pixel
+    mean / std, zero-padded bottom-right) or samexporter's preprocess-inside variant
+    ``[H,W,3]`` (RGB 0..255, long side 1024) -> ``image_embeddings``.
+    We read ``low_res_masks`` when present and upscale them ourselves: the exported
+    ``masks`` bake the crop of the dummy image's aspect ratio into the graph when traced.
+    Decoders returning 4 masks (all mask tokens) use tokens 1..3 (multimask output, as
+    the generator does); ``--return-single-mask`` exports (1 mask) use theirs.
+    Exports with a fixed batch of 1 prompt (the official one) run one prompt per call.
+
+**SAM2** (samexporter / ONNX-SAM2 exports)
+    encoder ``[1,3,1024,1024]`` (the image stretched to 1024x1024, same normalisation)
+    -> ``high_res_feats_0``, ``high_res_feats_1``, ``image_embed``; batched decoder
+    inputs ``image_embed``, ``high_res_feats_0``, ``high_res_feats_1``,
+    ``point_coords [B,N,2]``, ``point_labels [B,N]``, ``mask_input [B,1,256,256]``,
+    ``has_mask_input`` (+ ``orig_im_size`` in some exports); outputs ``masks`` (low
+    resolution, 3 per prompt) and ``iou_predictions``. Coordinates are scaled by
+    1024 / width and 1024 / height; the model adds its padding point itself.
+
+The encoder's input is found from the session, never by name. Mask logits go back to
+the image with one bilinear resampling of the low-resolution logits over exactly the
+region the image occupies in the model frame (SAM upsamples, crops and resizes: the
+same geometry with one interpolation instead of two). Resizing the image to the model
+uses OpenCV bilinear (``INTER_AREA`` when shrinking, as anti-aliasing), where SAM uses
+PIL bilinear.
+
+onnxruntime is imported only when a SAM segmenter is built; without it the error says
+which package to install, and the default segmenter keeps working.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+
+import cv2
+import numpy as np
+
+from ..core.errors import InputError
+from .amg import AmgParams, MaskSet, generate_masks
+from .base import COLOR, Segmenter, depth_to_rgb8, image_kind
+
+SAM_DECODER_INPUTS = ("image_embeddings", "point_coords", "point_labels", "mask_input",
+                      "has_mask_input", "orig_im_size")
+SAM2_DECODER_INPUTS = ("image_embed", "high_res_feats_0", "high_res_feats_1", "point_coords",
+                       "point_labels", "mask_input", "has_mask_input")
+SAM2_OPTIONAL_INPUTS = ("orig_im_size",)
+SAM_ENCODER_OUTPUTS = ("image_embeddings",)
+SAM2_ENCODER_OUTPUTS = ("image_embed", "high_res_feats_0", "high_res_feats_1")
+# SAM's pixel normalisation (0..255 RGB); SAM2's ImageNet mean / std on 0..1 is the same.
+PIXEL_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
+PIXEL_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
+MODEL_SIZE = 1024
+_ORT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16,
+              "tensor(double)": np.float64, "tensor(int64)": np.int64,
+              "tensor(int32)": np.int32, "tensor(uint8)": np.uint8}
+
+
+def import_onnxruntime():
+    """The onnxruntime module, or :class:`InputError` naming the package to install."""
+    try:
+        import onnxruntime
+    except ImportError:
+        raise InputError(None, "SAM needs the onnxruntime package: pip install onnxruntime") from None
+    return onnxruntime
+
+
+def model_fingerprint(path) -> str:
+    """12 hex digits identifying a model file cheaply: sha1 of its size and first and
+    last MiB (weights in external data files are not covered)."""
+    size = os.path.getsize(path)
+    h = hashlib.sha1(str(size).encode())
+    with open(path, "rb") as f:
+        h.update(f.read(1 << 20))
+        if size > 2 << 20:
+            f.seek(-(1 << 20), os.SEEK_END)
+            h.update(f.read())
+    return h.hexdigest()[:12]
+
+
+def _open_session(ort, path, role: str):
+    if not path:
+        raise InputError(None, f"no SAM {role} ONNX file given")
+    if not os.path.isfile(path):
+        raise InputError(path, f"SAM {role} model not found")
+    options = ort.SessionOptions()
+    options.log_severity_level = 3  # errors only: unused-initialiser warnings are noise here
+    try:
+        return ort.InferenceSession(os.fspath(path), options, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime raises its own pybind exception types
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(path, f"cannot load the SAM {role} as an ONNX model ({first[:200]})") from None
+
+
+def _names(items) -> list:
+    return [x.name for x in items]
+
+
+def _static(dim):
+    """A declared dimension as an int, or None when it is dynamic."""
+    return dim if isinstance(dim, int) and dim > 0 else None
+
+
+def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    shrink = width < image.shape[1] or height < image.shape[0]
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+class OnnxSamPredictor:
+    """A promptable SAM / SAM2 predictor on an encoder and a decoder ONNX file.
+
+    Implements the predictor interface of :mod:`.amg` (``set_image``, ``predict``,
+    ``to_image``). ``variant`` is ``"sam"`` or ``"sam2"``; ``decoder_runs`` counts
+    decoder calls.
+    """
+
+    def __init__(self, encoder_path, decoder_path):
+        ort = import_onnxruntime()
+        self.encoder_path, self.decoder_path = os.fspath(encoder_path), os.fspath(decoder_path)
+        self._enc = _open_session(ort, self.encoder_path, "encoder")
+        self._dec = _open_session(ort, self.decoder_path, "decoder")
+        self.variant = self._check_decoder()
+        self._check_encoder()
+        self.decoder_runs = 0
+        self._image_shape = None
+        self._embedding = None
+
+    # -- interface checks ------------------------------------------------------------
+    def _check_decoder(self) -> str:
+        inputs = _names(self._dec.get_inputs())
+        have = set(inputs)
+        if set(SAM_DECODER_INPUTS) == have:
+            variant = "sam"
+        elif set(SAM2_DECODER_INPUTS) <= have <= set(SAM2_DECODER_INPUTS + SAM2_OPTIONAL_INPUTS):
+            variant = "sam2"
+        else:
+            raise InputError(self.decoder_path,
+                             f"not a SAM or SAM2 decoder: its inputs are [{', '.join(inputs)}]; expected "
+                             f"SAM [{', '.join(SAM_DECODER_INPUTS)}] or SAM2 [{', '.join(SAM2_DECODER_INPUTS)}"
+                             f" (+ orig_im_size)]")
+        outputs = _names(self._dec.get_outputs())
+        mask_out = [n for n in ("low_res_masks", "masks") if n in outputs]
+        if "iou_predictions" not in outputs or not mask_out:
+            raise InputError(self.decoder_path,
+                             f"{variant.upper()} decoder outputs are [{', '.join(outputs)}]; expected "
+                             "iou_predictions and masks (or low_res_masks)")
+        self._dec_outputs = ["iou_predictions", mask_out[0]]
+        dims = {i.name: i.shape for i in self._dec.get_inputs()}
+        batch = _static(dims["point_coords"][0]) if len(dims["point_coords"]) == 3 else None
+        if batch not in (None, 1):
+            raise InputError(self.decoder_path, f"decoder takes a fixed batch of {batch} prompts; "
+                                                "only 1 or a dynamic batch is supported")
+        self._batched = batch is None
+        self._dec_types = {i.name: _ORT_TYPES.get(i.type, np.float32) for i in self._dec.get_inputs()}
+        self._dec_dims = dims
+        return variant
+
+    def _check_encoder(self):
+        inputs = self._enc.get_inputs()
+        if len(inputs) != 1:
+            raise InputError(self.encoder_path, "a SAM encoder has one input, this one has "
+                                                f"[{', '.join(_names(inputs))}]")
+        inp = inputs[0]
+        self._enc_input, self._enc_type = inp.name, _ORT_TYPES.get(inp.type, np.float32)
+        shape = list(inp.shape)
+        if len(shape) == 4 and _static(shape[1]) == 3:
+            self._enc_layout = "nchw"
+            self._size = _static(shape[2]) or MODEL_SIZE
+        elif len(shape) == 3 and _static(shape[2]) == 3 and self.variant == "sam":
+            self._enc_layout = "hwc"  # samexporter --use-preprocess: normalises and pads inside
+            self._size = MODEL_SIZE
+        else:
+            raise InputError(self.encoder_path, f"encoder input {inp.name} has shape {shape}; expected "
+                                                "[1, 3, 1024, 1024] (or [H, W, 3] for SAM)")
+        want = SAM_ENCODER_OUTPUTS if self.variant == "sam" else SAM2_ENCODER_OUTPUTS
+        outputs = _names(self._enc.get_outputs())
+        if not set(want) <= set(outputs):
+            raise InputError(self.encoder_path,
+                             f"encoder outputs are [{', '.join(outputs)}]; the {self.variant.upper()} "
+                             f"decoder needs [{', '.join(want)}]")
+        self._enc_outputs = list(want)
+
+    # -- the predictor interface -----------------------------------------------------
+    def _model_frame(self, h: int, w: int):
+        """(frame_h, frame_w): the image's size inside the model's square input."""
+        if self.variant == "sam2":
+            return self._size, self._size  # stretched to the whole square
+        scale = self._size / max(h, w)
+        return int(h * scale + 0.5), int(w * scale + 0.5)  # ResizeLongestSide
+
+    def set_image(self, image: np.ndarray) -> None:
+        """Encode an ``(h, w, 3) uint8`` RGB image."""
+        h, w = image.shape[:2]
+        fh, fw = self._model_frame(h, w)
+        resized = _resize(image, fw, fh).astype(np.float32)
+        if self._enc_layout == "hwc":
+            x = resized
+        else:
+            x = np.zeros((1, 3, self._size, self._size), dtype=np.float32)
+            x[0, :, :fh, :fw] = ((resized - PIXEL_MEAN) / PIXEL_STD).transpose(2, 0, 1)
+        out = self._enc.run(self._enc_outputs, {self._enc_input: x.astype(self._enc_type, copy=False)})
+        # Cast once here, not on every decoder call (embeddings are megabytes).
+        self._embedding = {k: v.astype(self._dec_types.get(k, v.dtype), copy=False)
+                           for k, v in zip(self._enc_outputs, out)}
+        self._image_shape = (h, w)
+
+    def _feeds(self, coords: np.ndarray, labels: np.ndarray) -> dict:
+        h, w = self._image_shape
+        n = coords.shape[0]
+        emb = self._embedding["image_embeddings" if self.variant == "sam" else "image_embed"]
+        mask_dims = self._dec_dims["mask_input"]
+        mh = _static(mask_dims[2]) or 4 * emb.shape[2]
+        mw = _static(mask_dims[3]) or 4 * emb.shape[3]
+        t = self._dec_types
+        feeds = {k: v for k, v in self._embedding.items() if k in t}
+        feeds.update(point_coords=coords.astype(t["point_coords"]),
+                     point_labels=labels.astype(t["point_labels"]),
+                     mask_input=np.zeros((n, 1, mh, mw), dtype=t["mask_input"]),
+                     # shape [1] broadcasts against any batch inside the exported graphs
+                     has_mask_input=np.zeros(1, dtype=t["has_mask_input"]))
+        if "orig_im_size" in t:
+            feeds["orig_im_size"] = np.array([h, w], dtype=t["orig_im_size"])
+        return feeds
+
+    def predict(self, points: np.ndarray):
+        """Masks for single-point prompts: points ``(B, 2)`` ``(x, y)`` image pixels.
+
+        Returns ``low_res (B, C, mh, mw)`` float32 logits and ``iou (B, C)`` float32.
+        """
+        h, w = self._image_shape
+        fh, fw = self._model_frame(h, w)
+        pts = np.asarray(points, dtype=np.float64) * np.array([fw / w, fh / h])
+        if self.variant == "sam":  # the official export expects the padding point
+            coords = np.stack([pts, np.zeros_like(pts)], axis=1)
+            labels = np.tile(np.array([[1.0, -1.0]]), (len(pts), 1))
+        else:
+            coords, labels = pts[:, None, :], np.ones((len(pts), 1))
+        if self._batched:
+            chunks = [(coords, labels)]
+        else:
+            chunks = [(coords[i:i + 1], labels[i:i + 1]) for i in range(len(pts))]
+        ious, masks = [], []
+        for c, lab in chunks:
+            iou, m = self._dec.run(self._dec_outputs, self._feeds(c, lab))
+            self.decoder_runs += 1
+            ious.append(iou)
+            masks.append(m)
+        iou, masks = (ious[0], masks[0]) if len(ious) == 1 else (np.concatenate(ious), np.concatenate(masks))
+        C = iou.shape[1]
+        if C == 4:  # all mask tokens: token 0 is the single-mask output
+            iou, masks = iou[:, 1:], masks[:, 1:]
+        elif C not in (1, 3):
+            raise InputError(self.decoder_path, f"decoder returns {C} masks per prompt; expected 1, 3 or 4")
+        return masks.astype(np.float32, copy=False), iou.astype(np.float32, copy=False)
+
+    def to_image(self, low_res: np.ndarray) -> np.ndarray:
+        """``(N, mh, mw)`` decoder logits -> ``(N, h, w)`` float32 logits on the image."""
+        h, w = self._image_shape
+        n, mh, mw = low_res.shape
+        if (mh, mw) == (h, w):
+            return low_res.astype(np.float32)
+        fh, fw = self._model_frame(h, w)
+        sx, sy = fw * mw / (self._size * w), fh * mh / (self._size * h)
+        # dst pixel centre (x + 0.5) * s - 0.5 in source pixel coordinates (half-pixel rule).
+        M = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
+        out = np.empty((n, h, w), dtype=np.float32)
+        for s in range(0, n, 128):  # OpenCV resamples up to a few hundred channels at once
+            block = np.ascontiguousarray(low_res[s:s + 128].transpose(1, 2, 0), dtype=np.float32)
+            warped = cv2.warpAffine(block, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                    borderMode=cv2.BORDER_REPLICATE)
+            out[s:s + 128] = warped.reshape(h, w, -1).transpose(2, 0, 1)
+        return out
+
+
+class SamSegmenter(Segmenter):
+    """SAM / SAM2 masks from the automatic mask generator.
+
+    Parameters
+    ----------
+    encoder, decoder : path
+        The ONNX pair (SAM or SAM2, detected from the tensor names).
+    depth_low_pct, depth_high_pct : float
+        Percentiles stretched to the 8-bit range when a depth image is segmented
+        (:func:`.base.depth_to_rgb8`).
+    **amg_options
+        :class:`.amg.AmgParams` fields (defaults: the paper's settings).
+    """
+
+    name = "sam"
+
+    def __init__(self, encoder, decoder, depth_low_pct: float = 1.0, depth_high_pct: float = 99.0,
+                 **amg_options):
+        known = set(AmgParams.__dataclass_fields__)
+        unknown = set(amg_options) - known
+        if unknown:
+            raise InputError(None, f"unknown SAM option(s): {', '.join(sorted(unknown))}; "
+                                   f"known: {', '.join(sorted(known))}")
+        self.amg = AmgParams(**amg_options)
+        self.predictor = OnnxSamPredictor(encoder, decoder)
+        self._depth = {"low_pct": float(depth_low_pct), "high_pct": float(depth_high_pct)}
+        self._models = {
+            "encoder": os.path.basename(self.predictor.encoder_path),
+            "encoder_fingerprint": model_fingerprint(self.predictor.encoder_path),
+            "decoder": os.path.basename(self.predictor.decoder_path),
+            "decoder_fingerprint": model_fingerprint(self.predictor.decoder_path),
+        }
+
+    @property
+    def params(self) -> dict:
+        return {"variant": self.predictor.variant, **self._models, "amg": self.amg.to_json(),
+                "depth_to_rgb8": {**self._depth, "near": "bright", "no_depth": 0}}
+
+    def masks(self, image: np.ndarray) -> MaskSet:
+        """All masks the generator keeps for ``image`` (colour or depth)."""
+        if image_kind(image) == COLOR:
+            rgb = image
+        else:
+            rgb = depth_to_rgb8(image, self._depth["low_pct"], self._depth["high_pct"])
+        return generate_masks(rgb, self.predictor, self.amg)
+
+    def segment(self, image: np.ndarray) -> np.ndarray:
+        return self.masks(image).label_map()
