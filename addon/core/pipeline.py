@@ -86,6 +86,19 @@ class DetectParams:
         return self
 
 
+def _json_ready(value):
+    """``value`` with numpy scalars and arrays turned into plain Python (for changes.json)."""
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
 @dataclass
 class _Side:
     """Everything computed for one scan of the pair."""
@@ -180,12 +193,15 @@ class Detection:
         img = cv2.resize(img, (intr.width, intr.height), interpolation=cv2.INTER_AREA)
         return img[:, :, ::-1].copy()
 
-    def _make_segmenter(self):
+    def _make_segmenter(self, intr: Intrinsics):
         if self.segmenter is None:
             from ..segmenters import make_segmenter
 
             p = self.params
-            opts = {"encoder": p.sam_encoder, "decoder": p.sam_decoder} if p.segmenter == "sam" else {}
+            if p.segmenter == "sam":
+                opts = {"encoder": p.sam_encoder, "decoder": p.sam_decoder}
+            else:  # the depth crease test needs the renders' focal length
+                opts = {"depth": {"focal_px": float(intr.fx)}}
             self.segmenter = make_segmenter(p.segmenter, **opts)
         if self.params.cache_dir:
             from ..segmenters.cache import MaskCache
@@ -321,7 +337,7 @@ class Detection:
         T, stats = refine_alignment(ref.vertices, vertex_normals(ref.vertices, ref.faces),
                                     self.rescan.vertices)
         self.alignment_correction = T
-        self.info["alignment"] = {k: (float(v) if np.isscalar(v) else v) for k, v in stats.items()}
+        self.info["alignment"] = _json_ready(stats)
         self.log(f"alignment refined: {stats.get('translation_m', 0) * 100:.1f} cm, "
                  f"{stats.get('rotation_deg', 0):.2f} deg")
         self.rescan = self.rescan.transformed(T)
@@ -374,7 +390,7 @@ class Detection:
         int64 arrays (-1 = no mask)."""
         from .graph import mask_labels_per_supervoxel
 
-        segment = self._make_segmenter()
+        segment = self._make_segmenter(intr)
         n = len(poses)
         out = []
         for k, s in enumerate(sides):
@@ -430,7 +446,7 @@ class Detection:
         d = dataclasses.asdict(self.params)
         d["method"] = method
         d["alignment_correction"] = [float(x) for x in self.alignment_correction.reshape(-1)]
-        d.update({k: v for k, v in self.info.items()})
+        d.update(_json_ready(self.info))
         return d
 
     def run(self) -> DetectionResult:
