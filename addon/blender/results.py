@@ -1,0 +1,350 @@
+"""A detection result inside Blender (ARCHITECTURE §3, "In Blender").
+
+* On each scan mesh: the POINT attributes ``_change_id`` (INT, -1 = unchanged) and
+  ``_change_score`` (FLOAT), and a FLOAT_COLOR POINT attribute ``Changes`` (the type colour
+  on changed vertices, a dimmed grey elsewhere) made the active colour attribute. The name
+  of the colour attribute that was active before is kept in the mesh's custom property
+  :data:`PREVIOUS_COLOR`, which also marks the mesh as holding results. Positions, faces
+  and every existing attribute stay bit-identical.
+* A collection ``Changes`` with the children ``Added``, ``Removed`` and ``Moved``, holding
+  one object per change: its own mesh cut from the scan (the faces whose corners are all in
+  the change, positions copied exactly, the scan's colours), with the POINT attributes
+  ``_change_id``, ``_change_score`` and ``_scan_index`` (the vertex's index in its scan) and
+  the change's fields (``changes.json``) as custom properties.
+
+:func:`apply_result` replaces any earlier result (no duplicates); :func:`clear_results`
+removes one and restores the previous active colour attribute.
+"""
+from __future__ import annotations
+
+import contextlib
+
+import bpy
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.outputs import TYPE_COLORS, change_colors
+from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
+
+CHANGE_ID = "_change_id"
+CHANGE_SCORE = "_change_score"
+SCAN_INDEX = "_scan_index"
+COLOR_ATTRIBUTE = "Changes"
+COLLECTION = "Changes"
+TYPE_COLLECTIONS = {"added": "Added", "removed": "Removed", "moved": "Moved"}
+# Mesh custom property: the colour attribute that was active before results were written.
+PREVIOUS_COLOR = "scan_changes_previous_color"
+# Collection custom property marking the collections this module made.
+OWNED = "scan_changes_owned"
+# Object custom property holding a change object's id (marks change objects).
+CHANGE_ID_PROP = "change_id"
+
+
+def _owned_collections():
+    return [c for c in bpy.data.collections if c.get(OWNED)]
+
+
+def results_collection(scene=None):
+    """The ``Changes`` collection linked in ``scene`` (context scene), or None."""
+    scene = scene or bpy.context.scene
+    for coll in _owned_collections():
+        if coll.get(OWNED) == "root" and coll in scene.collection.children_recursive:
+            return coll
+    return None
+
+
+def change_objects(scene=None) -> list:
+    """The change objects of ``scene``'s result, sorted by change id."""
+    coll = results_collection(scene)
+    if coll is None:
+        return []
+    objs = [o for o in coll.all_objects if CHANGE_ID_PROP in o.keys()]
+    return sorted(objs, key=lambda o: int(o[CHANGE_ID_PROP]))
+
+
+def result_meshes() -> list:
+    """Meshes that hold result attributes (marked by :data:`PREVIOUS_COLOR`)."""
+    return [m for m in bpy.data.meshes if PREVIOUS_COLOR in m.keys()]
+
+
+def clear_results() -> None:
+    """Remove every result: change objects and their meshes, the ``Changes`` collections,
+    and the result attributes of the scan meshes (restoring their active colour)."""
+    for coll in _owned_collections():
+        for obj in list(coll.objects):
+            if CHANGE_ID_PROP in obj.keys():
+                mesh = obj.data
+                bpy.data.objects.remove(obj, do_unlink=True)
+                if mesh is not None and mesh.users == 0:
+                    bpy.data.meshes.remove(mesh)
+    for coll in _owned_collections():
+        bpy.data.collections.remove(coll)
+    for mesh in result_meshes():
+        for name in (CHANGE_ID, CHANGE_SCORE, COLOR_ATTRIBUTE):
+            attr = mesh.attributes.get(name)
+            if attr is not None:
+                mesh.attributes.remove(attr)
+        previous = str(mesh[PREVIOUS_COLOR])
+        if previous and mesh.color_attributes.get(previous) is not None:
+            mesh.color_attributes.active_color_name = previous
+        del mesh[PREVIOUS_COLOR]
+
+
+@contextlib.contextmanager
+def original_colors_active(obj):
+    """Within the block, ``obj``'s active colour attribute is the scan's own one again
+    (not ``Changes``), so readers such as ``scan_from_object`` see the scan's colours."""
+    mesh = obj.data
+    previous = str(mesh.get(PREVIOUS_COLOR, ""))
+    active = mesh.color_attributes.active_color_name
+    swap = bool(previous) and mesh.color_attributes.get(previous) is not None
+    if swap:
+        mesh.color_attributes.active_color_name = previous
+    try:
+        yield obj
+    finally:
+        if swap:
+            mesh.color_attributes.active_color_name = active
+
+
+def _check_scan_object(obj, name: str, n_labels: int):
+    if obj is None or obj.type != "MESH":
+        raise InputError(None, f"the {name} must be a mesh object, not {getattr(obj, 'name', obj)!r}")
+    n = len(obj.data.vertices)
+    if n != n_labels:
+        raise InputError(None, f"{obj.name!r} has {n} vertices but the {name} result labels "
+                               f"{n_labels}; was the mesh edited after detection?")
+
+
+def _positions(mesh) -> np.ndarray:
+    """(n, 3) float32 vertex positions exactly as stored."""
+    co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+def _base_colors(obj) -> np.ndarray:
+    """(n, 3) float32 sRGB colours of the scan's own active colour attribute."""
+    from .mesh import scan_from_object
+
+    return scan_from_object(obj, world=False).colors
+
+
+def _set_point_attribute(mesh, name: str, kind: str, values: np.ndarray):
+    attr = mesh.attributes.new(name, kind, "POINT")
+    attr.data.foreach_set("value", values.ravel())
+    return attr
+
+
+def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict) -> None:
+    mesh = obj.data
+    colors = _base_colors(obj)
+    active = mesh.color_attributes.active_color_name or ""
+    _set_point_attribute(mesh, CHANGE_ID, "INT", labels.astype(np.int32))
+    _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT", scores.astype(np.float32))
+    rgba = np.ones((len(labels), 4), dtype=np.float32)
+    rgba[:, :3] = change_colors(colors, labels, types)
+    attr = mesh.color_attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
+    # sRGB values, like the scans' colours (see mesh.py): Blender stores them linear.
+    attr.data.foreach_set("color_srgb", rgba.ravel())
+    mesh[PREVIOUS_COLOR] = active
+    mesh.color_attributes.active_color_name = COLOR_ATTRIBUTE
+
+
+def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str):
+    """A new mesh made of ``vertex_indices`` of ``source_mesh`` (sorted, unique).
+
+    Keeps the polygons whose corners all lie in the set; vertex ``i`` of the new mesh is
+    source vertex ``vertex_indices[i]`` (position copied bit for bit). Colour attributes
+    are copied (POINT or CORNER), the active one stays active. Returns the mesh.
+    """
+    idx = np.asarray(vertex_indices, dtype=np.int64)
+    n_src = len(source_mesh.vertices)
+    inside = np.zeros(n_src, dtype=bool)
+    inside[idx] = True
+    remap = np.full(n_src, -1, dtype=np.int64)
+    remap[idx] = np.arange(len(idx))
+
+    corner_vert = np.empty(len(source_mesh.loops), dtype=np.int32)
+    source_mesh.loops.foreach_get("vertex_index", corner_vert)
+    loop_start = np.empty(len(source_mesh.polygons), dtype=np.int32)
+    source_mesh.polygons.foreach_get("loop_start", loop_start)
+    sizes = np.diff(np.append(loop_start, len(corner_vert)))
+    if len(loop_start):
+        keep = np.minimum.reduceat(inside[corner_vert].astype(np.int8), loop_start) > 0
+    else:
+        keep = np.zeros(0, dtype=bool)
+    corner_keep = np.repeat(keep, sizes)
+
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(idx))
+    mesh.vertices.foreach_set("co", _positions(source_mesh)[idx].ravel())
+    new_corners = remap[corner_vert[corner_keep]].astype(np.int32)
+    mesh.loops.add(len(new_corners))
+    mesh.loops.foreach_set("vertex_index", new_corners)
+    mesh.polygons.add(int(keep.sum()))
+    starts = np.concatenate([[0], np.cumsum(sizes[keep])[:-1]]).astype(np.int32)
+    mesh.polygons.foreach_set("loop_start", starts[: int(keep.sum())])
+    mesh.update()
+
+    active = source_mesh.color_attributes.active_color_name
+    for src in source_mesh.color_attributes:
+        if src.name == COLOR_ATTRIBUTE and PREVIOUS_COLOR in source_mesh.keys():
+            continue  # the result's own colours are not part of the scan
+        values = np.empty(4 * len(src.data), dtype=np.float32)
+        src.data.foreach_get("color", values)
+        values = values.reshape(-1, 4)[idx if src.domain == "POINT" else corner_keep]
+        dst = mesh.color_attributes.new(src.name, src.data_type, src.domain)
+        dst.data.foreach_set("color", values.ravel())
+    previous = str(source_mesh.get(PREVIOUS_COLOR, "")) or active
+    if previous and mesh.color_attributes.get(previous) is not None:
+        mesh.color_attributes.active_color_name = previous
+        mesh.color_attributes.default_color_name = previous
+    return mesh
+
+
+def _ensure_collections(scene):
+    root = bpy.data.collections.new(COLLECTION)
+    root[OWNED] = "root"
+    scene.collection.children.link(root)
+    children = {}
+    for typ in TYPES:
+        child = bpy.data.collections.new(TYPE_COLLECTIONS[typ])
+        child[OWNED] = typ
+        root.children.link(child)
+        children[typ] = child
+    return root, children
+
+
+def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None) -> dict:
+    """Write ``result`` into Blender, replacing any earlier result.
+
+    Parameters
+    ----------
+    result : DetectionResult
+        Its labels index the vertices of the two objects' meshes (input vertex order).
+    reference_obj, rescan_obj : bpy.types.Object
+        The scan mesh objects the result was computed on.
+    scene : bpy.types.Scene, optional
+        Where the ``Changes`` collection is linked (context scene by default).
+
+    Returns
+    -------
+    dict change id -> bpy.types.Object (the change objects).
+    """
+    scene = scene or bpy.context.scene
+    objs = {"reference": reference_obj, "rescan": rescan_obj}
+    for name in SCANS:
+        _check_scan_object(objs[name], name, len(result.labels[name]))
+    if reference_obj == rescan_obj:
+        raise InputError(None, "the reference and the rescan must be two different objects")
+    for o in result.objects:
+        if o.scan not in objs or o.type not in TYPES:
+            raise InputError(None, f"change {o.id} has scan {o.scan!r} / type {o.type!r}")
+        if len(o.vertex_indices) and (np.min(o.vertex_indices) < 0 or
+                                      np.max(o.vertex_indices) >= len(result.labels[o.scan])):
+            raise InputError(None, f"change {o.id} indexes vertices outside the {o.scan}")
+
+    clear_results()
+    types = {o.id: o.type for o in result.objects}
+    for name in SCANS:
+        _write_scan_attributes(objs[name], np.asarray(result.labels[name]),
+                               np.asarray(result.scores[name]), types)
+    _, children = _ensure_collections(scene)
+
+    made = {}
+    for o in sorted(result.objects, key=lambda o: o.id):
+        source = objs[o.scan]
+        idx = np.unique(np.asarray(o.vertex_indices, dtype=np.int64))
+        name = f"{o.id:03d}_{o.type}"
+        mesh = cut_mesh(source.data, idx, name)
+        _set_point_attribute(mesh, CHANGE_ID, "INT", np.full(len(idx), o.id, dtype=np.int32))
+        _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT",
+                             np.asarray(result.scores[o.scan], dtype=np.float32)[idx])
+        _set_point_attribute(mesh, SCAN_INDEX, "INT", idx.astype(np.int32))
+        obj = bpy.data.objects.new(name, mesh)
+        # Same placement as its scan: the cut overlays the scan exactly.
+        obj.matrix_world = source.matrix_world.copy()
+        fields = o.to_json()
+        del fields["vertex_indices"]
+        fields[CHANGE_ID_PROP] = fields.pop("id")
+        fields["source"] = source.name
+        for key, value in fields.items():
+            obj[key] = value
+        obj.color = (*TYPE_COLORS[o.type], 1.0)  # the viewport's "Object" colour mode
+        children[o.type].objects.link(obj)
+        made[o.id] = obj
+    return made
+
+
+def _read_point_attribute(mesh, name: str, dtype) -> np.ndarray:
+    attr = mesh.attributes.get(name)
+    if attr is None or attr.domain != "POINT":
+        raise InputError(None, f"{mesh.name!r} has no {name} attribute; run Detect changes first")
+    out = np.empty(len(attr.data), dtype=dtype)
+    attr.data.foreach_get("value", out)
+    return out
+
+
+def result_from_scene(reference_obj, rescan_obj, scene=None) -> DetectionResult:
+    """The result shown in Blender, read back from the attributes and change objects.
+
+    The inverse of :func:`apply_result` (ids, types, vertex indices, scores, boxes, matches
+    and transforms; ``params`` and ``timings`` are not stored in the scene). The scan ids
+    are the objects' names.
+    """
+    objs = {"reference": reference_obj, "rescan": rescan_obj}
+    labels, scores = {}, {}
+    for name, obj in objs.items():
+        if obj is None or obj.type != "MESH":
+            raise InputError(None, f"the {name} must be a mesh object")
+        labels[name] = _read_point_attribute(obj.data, CHANGE_ID, np.int32)
+        scores[name] = _read_point_attribute(obj.data, CHANGE_SCORE, np.float32)
+    objects = []
+    for obj in change_objects(scene):
+        scan = str(obj["scan"])
+        if scan not in objs or obj.get("source") != objs[scan].name:
+            raise InputError(None, f"change object {obj.name!r} was cut from {obj.get('source')!r}, "
+                                   "not from the chosen scans; run Detect changes again")
+        idx = _read_point_attribute(obj.data, SCAN_INDEX, np.int32).astype(np.int64)
+        objects.append(ChangeObject(
+            id=int(obj[CHANGE_ID_PROP]), scan=scan, type=str(obj["type"]), vertex_indices=idx,
+            score=float(obj["score"]), bbox_min=np.array(obj["bbox_min"], dtype=np.float64),
+            bbox_max=np.array(obj["bbox_max"], dtype=np.float64),
+            centroid=np.array(obj["centroid"], dtype=np.float64),
+            match=int(obj["match"]) if "match" in obj.keys() else None,
+            transform=np.array(obj["transform"], dtype=np.float64).reshape(4, 4)
+            if "transform" in obj.keys() else None))
+    return DetectionResult(reference_obj.name, rescan_obj.name, objects, labels, scores)
+
+
+def save_results_blend(path, reference, rescan, result: DetectionResult) -> None:
+    """Write a .blend holding both scans (from :class:`Scan` arrays) with ``result`` applied.
+
+    For the headless CLI (``--save-blend``): the objects it creates are removed again
+    afterwards, so several pairs can be saved in one session.
+    """
+    from pathlib import Path
+
+    from .mesh import object_from_scan
+
+    scene = bpy.context.scene
+    coll = bpy.data.collections.new("Scans")
+    scene.collection.children.link(coll)
+    ref_obj = object_from_scan(reference, f"reference {reference.id}", coll)
+    res_obj = object_from_scan(rescan, f"rescan {rescan.id}", coll)
+    try:
+        apply_result(result, ref_obj, res_obj, scene)
+        path = Path(path).resolve()
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise InputError(path.parent, f"cannot create the folder ({e.strerror or e})") from None
+        bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
+    finally:
+        clear_results()
+        for obj in (ref_obj, res_obj):
+            mesh = obj.data
+            bpy.data.objects.remove(obj, do_unlink=True)
+            bpy.data.meshes.remove(mesh)
+        bpy.data.collections.remove(coll)

@@ -1,0 +1,22 @@
+"""Blender UI: scene settings, preferences, operators and the sidebar panel.
+
+``register`` registers the classes in dependency order (property groups before the
+pointer that uses them, parent panels before children); ``unregister`` reverses it.
+"""
+import bpy
+
+from . import operators, panels, preferences, properties
+
+_classes = (*properties.classes, *preferences.classes, *operators.classes, *panels.classes)
+
+
+def register():
+    for cls in _classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.scan_changes = bpy.props.PointerProperty(type=properties.ScanChangesSettings)
+
+
+def unregister():
+    del bpy.types.Scene.scan_changes
+    for cls in reversed(_classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,334 @@
+"""Operators: import a scan pair, detect changes, export change objects, render the report.
+
+Errors a user can fix arrive as :class:`~..core.errors.InputError` and go to
+``self.report({'ERROR'}, ...)`` as one line; anything else is an internal error, reported
+the same way with its traceback printed to the console.
+"""
+import time
+import traceback
+from pathlib import Path
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, StringProperty
+
+from ..core.errors import InputError
+
+
+def _report_failure(op, action: str, error: Exception) -> set:
+    if isinstance(error, InputError):
+        op.report({"ERROR"}, str(error))
+    else:
+        traceback.print_exc()
+        op.report({"ERROR"}, f"{action} failed: {type(error).__name__}: {error}")
+    return {"CANCELLED"}
+
+
+def select_change(context, item) -> None:
+    """Select the change object of a results-list ``item`` and frame it in every 3D view."""
+    obj = item.object
+    view_layer = context.view_layer
+    if obj is None or view_layer.objects.get(obj.name) is None:
+        return
+    for o in context.selected_objects:
+        o.select_set(False)
+    obj.select_set(True)
+    view_layer.objects.active = obj
+    screen = context.screen
+    if screen is None:  # background mode: nothing to frame
+        return
+    for area in screen.areas:
+        if area.type != "VIEW_3D":
+            continue
+        region = next((r for r in area.regions if r.type == "WINDOW"), None)
+        if region is not None:
+            with context.temp_override(area=area, region=region):
+                bpy.ops.view3d.view_selected()
+
+
+def _rescan_ids(self, context, edit_text):
+    """Search callback of the rescan id field: the ids listed in ROOT/3RScan.json."""
+    from ..core.io_3rscan import list_rescans
+
+    if not self.root:
+        return []
+    try:
+        ids = list_rescans(bpy.path.abspath(self.root))
+    except InputError:
+        return []
+    return [i for i in ids if edit_text.lower() in i.lower()]
+
+
+class SCANCHANGES_OT_import_pair(bpy.types.Operator):
+    """Import a reference scan and a rescan as aligned mesh objects (3RScan or two meshes)"""
+
+    bl_idname = "scan_changes.import_pair"
+    bl_label = "Import 3RScan pair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    source: EnumProperty(name="Source", items=[
+        ("3RSCAN", "3RScan folder", "A 3RScan root (with 3RScan.json) and a rescan id"),
+        ("MESHES", "Two meshes", "Two mesh files, an optional transform and frames.json"),
+    ])
+    root: StringProperty(name="3RScan root", subtype="DIR_PATH")
+    rescan_id: StringProperty(name="Rescan id", search=_rescan_ids)
+    reference_path: StringProperty(name="Reference mesh", subtype="FILE_PATH")
+    rescan_path: StringProperty(name="Rescan mesh", subtype="FILE_PATH")
+    transform_path: StringProperty(name="Transform", subtype="FILE_PATH",
+                                   description="Rescan-to-reference 4x4 (text or JSON); empty: identity")
+    frames_path: StringProperty(name="Frames", subtype="FILE_PATH",
+                                description="frames.json of the rescan (optional)")
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self, width=480)
+
+    def draw(self, context):
+        col = self.layout.column()
+        col.prop(self, "source", expand=True)
+        if self.source == "3RSCAN":
+            col.prop(self, "root")
+            col.prop(self, "rescan_id")
+        else:
+            for name in ("reference_path", "rescan_path", "transform_path", "frames_path"):
+                col.prop(self, name)
+
+    def _load(self):
+        from ..core import io_3rscan
+
+        path = bpy.path.abspath
+        if self.source == "3RSCAN":
+            if not self.root or not self.rescan_id:
+                raise InputError(None, "give the 3RScan root folder and a rescan id")
+            return io_3rscan.load_3rscan_pair(path(self.root), self.rescan_id.strip())
+        if not self.reference_path or not self.rescan_path:
+            raise InputError(None, "give both mesh files")
+        return io_3rscan.load_generic_pair(
+            path(self.reference_path), path(self.rescan_path),
+            path(self.transform_path) if self.transform_path else None,
+            path(self.frames_path) if self.frames_path else None)
+
+    def execute(self, context):
+        from ..blender.mesh import object_from_scan
+
+        try:
+            pair = self._load()
+        except Exception as e:  # noqa: BLE001 - every failure is reported to the user
+            return _report_failure(self, "Import", e)
+        coll = bpy.data.collections.new(f"Scans {pair.rescan.id}")
+        context.scene.collection.children.link(coll)
+        try:
+            ref = object_from_scan(pair.reference, f"reference {pair.reference.id}", coll)
+            res = object_from_scan(pair.rescan, f"rescan {pair.rescan.id}", coll)
+        except Exception as e:  # noqa: BLE001
+            for obj in list(coll.objects):  # leave no half-imported pair behind
+                mesh = obj.data
+                bpy.data.objects.remove(obj)
+                bpy.data.meshes.remove(mesh)
+            bpy.data.collections.remove(coll)
+            return _report_failure(self, "Import", e)
+        settings = context.scene.scan_changes
+        settings.reference, settings.rescan = ref, res
+        n_frames = 0 if pair.rescan.frames is None else len(pair.rescan.frames)
+        self.report({"INFO"}, f"Imported {ref.name} ({pair.reference.n_vertices} vertices) and "
+                              f"{res.name} ({pair.rescan.n_vertices} vertices, {n_frames} frames)")
+        return {"FINISHED"}
+
+
+class SCANCHANGES_OT_detect(bpy.types.Operator):
+    """Find added, removed and moved objects between the reference and the rescan"""
+
+    bl_idname = "scan_changes.detect"
+    bl_label = "Detect changes"
+    bl_options = {"REGISTER", "UNDO"}
+
+    _running = False  # one run at a time (class-wide)
+    TIME_SLICE = 0.1  # seconds of pipeline work per timer tick in the UI
+
+    @classmethod
+    def poll(cls, context):
+        s = getattr(context.scene, "scan_changes", None)
+        return not cls._running and s is not None and s.reference is not None and s.rescan is not None
+
+    def _start(self, context):
+        from .run import DetectionRun
+
+        self._run = DetectionRun(context)
+
+    def _finish(self, context) -> set:
+        run = self._run
+        try:
+            run.finish(context)
+        except Exception as e:  # noqa: BLE001
+            return _report_failure(self, "Detect changes", e)
+        for msg in run.messages:
+            self.report({"INFO"}, msg)
+        self.report({"INFO"}, f"Scan Changes: {run.summary()}")
+        return {"FINISHED"}
+
+    def execute(self, context):
+        """Blocking run (background mode, scripts): progress lines go to the console."""
+        try:
+            self._start(context)
+        except Exception as e:  # noqa: BLE001
+            return _report_failure(self, "Detect changes", e)
+        try:
+            last = None
+            while self._run.step():
+                if self._run.stage != last:
+                    last = self._run.stage
+                    print(f"Scan Changes: {last} ({self._run.progress:.0%})", flush=True)
+        except Exception as e:  # noqa: BLE001
+            self._run.cancel()  # let the pipeline's renderers remove their scenes now
+            return _report_failure(self, "Detect changes", e)
+        return self._finish(context)
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._start(context)
+        except Exception as e:  # noqa: BLE001
+            return _report_failure(self, "Detect changes", e)
+        self._begin_modal(context)
+        context.window_manager.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _begin_modal(self, context):
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.progress_begin(0, 100)
+        type(self)._running = True
+        self._status(context)
+
+    def _status(self, context):
+        run = self._run
+        context.workspace.status_text_set(
+            f"Scan Changes: {run.stage} {run.progress:.0%}   (Esc to cancel)")
+        context.window_manager.progress_update(int(100 * run.progress))
+
+    def _end_modal(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+        type(self)._running = False
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._run.cancel()
+            self._end_modal(context)
+            self.report({"WARNING"}, "Detect changes cancelled; nothing was changed")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}  # the viewport stays usable during a run
+        try:
+            t_end = time.perf_counter() + self.TIME_SLICE
+            more = True
+            while more and time.perf_counter() < t_end:
+                more = self._run.step()
+        except Exception as e:  # noqa: BLE001
+            self._run.cancel()
+            self._end_modal(context)
+            return _report_failure(self, "Detect changes", e)
+        if more:
+            self._status(context)
+            return {"RUNNING_MODAL"}
+        self._end_modal(context)
+        return self._finish(context)
+
+    def cancel(self, context):
+        """Blender ends the operator (file closed, add-on disabled): stop the pipeline."""
+        self._run.cancel()
+        self._end_modal(context)
+
+
+class SCANCHANGES_OT_clear(bpy.types.Operator):
+    """Remove the change objects and the result attributes (the scans stay as imported)"""
+
+    bl_idname = "scan_changes.clear"
+    bl_label = "Clear results"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from ..blender.results import clear_results
+
+        clear_results()
+        s = context.scene.scan_changes
+        s.results.clear()
+        s.results_index = -1
+        s.summary = ""
+        return {"FINISHED"}
+
+
+class SCANCHANGES_OT_export(bpy.types.Operator):
+    """Export the changed objects as glTF (one GLB per object, or one combined file)"""
+
+    bl_idname = "scan_changes.export"
+    bl_label = "Export changed objects (glTF)"
+
+    directory: StringProperty(name="Folder", subtype="DIR_PATH")
+    combined: BoolProperty(name="One combined file", default=False,
+                           description="changes.glb with every object instead of one file each")
+    filter_folder: BoolProperty(default=True, options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        from ..blender.results import change_objects
+
+        return bool(change_objects(context.scene))
+
+    def invoke(self, context, event):
+        self.combined = context.scene.scan_changes.export_mode == "COMBINED"
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from ..blender.export import export_changes
+        from ..blender.results import change_objects
+
+        try:
+            if not self.directory:
+                raise InputError(None, "choose a folder to export to")
+            paths = export_changes(change_objects(context.scene), self.directory,
+                                   combined=self.combined, context=context)
+        except Exception as e:  # noqa: BLE001
+            return _report_failure(self, "Export", e)
+        self.report({"INFO"}, f"Wrote {len(paths)} glTF file(s) to {Path(paths[0]).parent}")
+        return {"FINISHED"}
+
+
+class SCANCHANGES_OT_report(bpy.types.Operator):
+    """Render report.png: both scans from above, changes coloured by type"""
+
+    bl_idname = "scan_changes.report"
+    bl_label = "Render report picture"
+
+    filepath: StringProperty(name="File", subtype="FILE_PATH", default="report.png")
+    width: bpy.props.IntProperty(name="Width", default=1600, min=64, soft_max=4096, subtype="PIXEL")
+    filter_glob: StringProperty(default="*.png", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        from ..blender.results import change_objects
+
+        return bool(change_objects(context.scene))
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from ..blender.report import render_report
+        from ..blender.results import result_from_scene
+
+        s = context.scene.scan_changes
+        try:
+            result = result_from_scene(s.reference, s.rescan, context.scene)
+            render_report(self.filepath, s.reference, s.rescan, result, width=self.width)
+        except Exception as e:  # noqa: BLE001
+            return _report_failure(self, "Report", e)
+        self.report({"INFO"}, f"Wrote {bpy.path.abspath(self.filepath)}")
+        return {"FINISHED"}
+
+
+classes = (SCANCHANGES_OT_import_pair, SCANCHANGES_OT_detect, SCANCHANGES_OT_clear,
+           SCANCHANGES_OT_export, SCANCHANGES_OT_report)

@@ -1,0 +1,91 @@
+"""The "Scan Changes" tab of the 3D View sidebar: inputs, parameters, Detect, results."""
+import bpy
+
+from ..blender.mesh import FRAMES_PROPERTY
+from .preferences import get_preferences
+
+_TYPE_ICONS = {"added": "ADD", "removed": "REMOVE", "moved": "ARROW_LEFTRIGHT"}
+
+
+class SCANCHANGES_UL_results(bpy.types.UIList):
+    """Changed objects: id and type, size, score. Clicking one selects and frames it."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        row = layout.row(align=True)
+        row.label(text=f"{item.change_id}  {item.change_type}",
+                  icon=_TYPE_ICONS.get(item.change_type, "DOT"))
+        sx, sy, sz = item.size
+        row.label(text=f"{sx:.2f} x {sy:.2f} x {sz:.2f} m")
+        row.label(text=f"{item.score:.2f}")
+
+
+class _Panel:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Scan Changes"
+
+
+class SCANCHANGES_PT_main(_Panel, bpy.types.Panel):
+    bl_label = "Scan Changes"
+
+    def draw(self, context):
+        s = context.scene.scan_changes
+        layout = self.layout
+        layout.operator("scan_changes.import_pair", icon="IMPORT")
+
+        col = layout.column()
+        col.prop(s, "reference")
+        col.prop(s, "rescan")
+        col.prop(s, "pose_source")
+        if s.pose_source == "FILE":
+            col.prop(s, "frames_path")
+        elif s.pose_source in ("SCAN", "BOTH") and s.rescan is not None \
+                and FRAMES_PROPERTY not in s.rescan.keys():
+            col.label(text="The rescan has no frames: automatic viewpoints", icon="INFO")
+        col.prop(s, "method")
+        if s.method != "c2c":
+            col.prop(s, "segmenter")
+            if s.segmenter == "sam":
+                prefs = get_preferences(context)
+                if prefs is None or not (prefs.sam_encoder and prefs.sam_decoder):
+                    col.label(text="Set the SAM model files in the add-on preferences",
+                              icon="ERROR")
+            col.prop(s, "renderer")
+
+        layout.separator()
+        layout.operator("scan_changes.detect", icon="VIEWZOOM")
+        if s.summary:
+            layout.label(text=s.summary)
+
+
+class SCANCHANGES_PT_parameters(_Panel, bpy.types.Panel):
+    bl_label = "Parameters"
+    bl_parent_id = "SCANCHANGES_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        s = context.scene.scan_changes
+        col = self.layout.column()
+        col.use_property_split = True
+        for name in ("width", "max_views", "refine_alignment", "seed_threshold",
+                     "seed_view_share", "unary_seed", "lam", "voxel", "min_vertices"):
+            col.prop(s, name)
+
+
+class SCANCHANGES_PT_results(_Panel, bpy.types.Panel):
+    bl_label = "Changed objects"
+    bl_parent_id = "SCANCHANGES_PT_main"
+
+    def draw(self, context):
+        s = context.scene.scan_changes
+        layout = self.layout
+        layout.template_list("SCANCHANGES_UL_results", "", s, "results", s, "results_index", rows=4)
+        layout.prop(s, "export_mode", text="")
+        layout.operator("scan_changes.export", icon="EXPORT")
+        row = layout.row(align=True)
+        row.operator("scan_changes.report", icon="RENDER_STILL")
+        row.operator("scan_changes.clear", icon="TRASH")
+
+
+classes = (SCANCHANGES_UL_results, SCANCHANGES_PT_main, SCANCHANGES_PT_parameters,
+           SCANCHANGES_PT_results)

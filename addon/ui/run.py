@@ -1,0 +1,154 @@
+"""One Detect changes run inside Blender, independent of how it is driven.
+
+:class:`DetectionRun` reads the two scan objects, builds the pipeline's
+:class:`~..core.pipeline.Detection` and advances its ``steps()`` generator one yield at a
+time (:meth:`DetectionRun.step`). Nothing in the scene changes until :meth:`finish`
+writes the results; :meth:`cancel` closes the generator (the pipeline's renderers clean
+up their temporary scenes), leaving the file exactly as it was. The operator drives it
+blocking (background mode) or from a modal timer (UI).
+"""
+from __future__ import annotations
+
+import time
+
+import bpy
+import numpy as np
+
+from ..blender.mesh import scan_from_object
+from ..blender.results import apply_result, original_colors_active
+from ..core.errors import InputError
+from ..core.pipeline import DetectParams, Detection
+from .preferences import get_preferences
+from .properties import PARAM_FIELDS
+
+# The pipeline's stages in order, for one overall progress fraction.
+STAGES = ("poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
+          "objects", "done")
+_VIEWPOINTS = {"SCAN": "frames", "FILE": "frames", "AUTO": "auto", "BOTH": "both"}
+
+
+def params_from_settings(settings, prefs=None) -> DetectParams:
+    """DetectParams from the panel's settings and the add-on preferences."""
+    params = DetectParams(**{k: getattr(settings, k) for k in PARAM_FIELDS})
+    params.viewpoints = _VIEWPOINTS[settings.pose_source]
+    if prefs is not None:
+        params.cache_dir = bpy.path.abspath(prefs.cache_dir) if prefs.cache_dir else ""
+    if params.segmenter == "sam":
+        enc = bpy.path.abspath(prefs.sam_encoder) if prefs is not None and prefs.sam_encoder else ""
+        dec = bpy.path.abspath(prefs.sam_decoder) if prefs is not None and prefs.sam_decoder else ""
+        if not (enc and dec):
+            raise InputError(None, "the SAM segmenter needs its encoder and decoder ONNX files: "
+                                   "set them in Preferences > Add-ons > Scan Changes")
+        params.sam_encoder, params.sam_decoder = enc, dec
+    return params.validate()
+
+
+def _frames_from_file(path: str, rescan_obj):
+    """Frames of a frames.json (poses in the rescan mesh's own coordinates) in world space."""
+    from ..core.io_3rscan import read_frames_json
+
+    if not path:
+        raise InputError(None, "choose a frames.json file, or another pose source")
+    frames = read_frames_json(bpy.path.abspath(path))
+    return frames.transformed(np.array(rescan_obj.matrix_world, dtype=np.float64))
+
+
+class DetectionRun:
+    """A detection on the scene's reference and rescan objects.
+
+    Parameters
+    ----------
+    context : bpy.types.Context
+        Its scene's ``scan_changes`` settings name the objects and parameters.
+
+    Raises
+    ------
+    InputError
+        When the objects or the parameters are not usable (nothing has changed then).
+    """
+
+    def __init__(self, context):
+        settings = context.scene.scan_changes
+        ref_obj, res_obj = settings.reference, settings.rescan
+        if ref_obj is None or res_obj is None:
+            raise InputError(None, "choose a reference and a rescan mesh object first")
+        if ref_obj == res_obj:
+            raise InputError(None, "the reference and the rescan must be two different objects")
+        for name, obj in (("reference", ref_obj), ("rescan", res_obj)):
+            if obj.type != "MESH" or len(obj.data.vertices) == 0 or len(obj.data.polygons) == 0:
+                raise InputError(None, f"the {name} {obj.name!r} is not a mesh with faces")
+        self.params = params_from_settings(settings, get_preferences(context))
+        self.scene_name = context.scene.name
+        self.object_names = {"reference": ref_obj.name, "rescan": res_obj.name}
+        self.vertex_counts = {"reference": len(ref_obj.data.vertices),
+                              "rescan": len(res_obj.data.vertices)}
+        scans = {}
+        for name, obj in (("reference", ref_obj), ("rescan", res_obj)):
+            # Read the scan's own colours even while an earlier result's colours show.
+            with original_colors_active(obj):
+                scans[name] = scan_from_object(obj, scan_id=obj.name, world=True)
+        if settings.pose_source == "FILE":
+            scans["rescan"].frames = _frames_from_file(settings.frames_path, res_obj)
+        self.messages: list = []
+        if settings.pose_source in ("SCAN", "BOTH") and scans["rescan"].frames is None:
+            self.messages.append(f"{res_obj.name!r} has no frames: using automatic viewpoints")
+        self.detection = Detection(scans["reference"], scans["rescan"], self.params,
+                                   log=self.messages.append)
+        self._steps = self.detection.steps()
+        self.stage, self.fraction = "start", 0.0
+        self.started = time.perf_counter()
+        self.done = False
+
+    @property
+    def progress(self) -> float:
+        """Overall progress in [0, 1] (stage index plus the fraction within it)."""
+        if self.done:
+            return 1.0
+        k = STAGES.index(self.stage) if self.stage in STAGES else 0
+        return min(1.0, (k + float(self.fraction)) / len(STAGES))
+
+    def step(self) -> bool:
+        """Advance the pipeline by one yield; False once it has finished."""
+        if self.done:
+            return False
+        try:
+            self.stage, self.fraction = next(self._steps)
+        except StopIteration:
+            self.done = True
+        return not self.done
+
+    def cancel(self) -> None:
+        """Stop the pipeline (its generator runs its cleanup); the scene stays as it was."""
+        self._steps.close()
+        self.done = True
+
+    def finish(self, context) -> dict:
+        """Write the results into the scene and the results list; returns id -> object."""
+        if self.detection.result is None:
+            raise RuntimeError("the detection has not finished")
+        scene = bpy.data.scenes.get(self.scene_name) or context.scene
+        objs = {}
+        for name, obj_name in self.object_names.items():
+            obj = bpy.data.objects.get(obj_name)
+            if obj is None or obj.type != "MESH" or len(obj.data.vertices) != self.vertex_counts[name]:
+                raise InputError(None, f"the {name} {obj_name!r} was deleted or edited during the run")
+            objs[name] = obj
+        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene)
+        settings = scene.scan_changes
+        settings.results.clear()
+        for o in sorted(self.detection.result.objects, key=lambda o: o.id):
+            item = settings.results.add()
+            item.change_id, item.change_type, item.scan = o.id, o.type, o.scan
+            item.n_vertices = len(o.vertex_indices)
+            item.size = tuple(np.asarray(o.bbox_max) - np.asarray(o.bbox_min))
+            item.score = float(o.score)
+            item.object = made[o.id]
+        settings.results_index = -1
+        settings.summary = self.summary()
+        return made
+
+    def summary(self) -> str:
+        objects = self.detection.result.objects if self.detection.result else []
+        counts = {t: sum(o.type == t for o in objects) for t in ("added", "removed", "moved")}
+        return (f"{len(objects)} changes ({counts['added']} added, {counts['removed']} removed, "
+                f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
