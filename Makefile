@@ -39,7 +39,7 @@ bench: setup
 
 # The Blender extension zip(s) in dist/.
 extension: setup
-	$(PY) headless/build_extension.py --out dist
+	$(PY) headless/build_extension.py --output-dir dist
 
 clean:
 	rm -rf $(VENV) out dist
