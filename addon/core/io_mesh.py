@@ -159,18 +159,23 @@ def write_ply(path, vertices, faces=None, colors=None, vertex_properties=None) -
             fh.write(fdata.tobytes())
 
 
-def write_obj(path, vertices, faces, colors=None) -> None:
+def write_obj(path, vertices, faces, colors=None, decimals=None) -> None:
     """Write a Wavefront OBJ with optional ``v x y z r g b`` vertex colours.
 
     Parameters
     ----------
     path : str or os.PathLike
     vertices : (n, 3) float
-        Written with 17 significant digits, so float64 positions round-trip exactly.
+        Written with 17 significant digits, so float64 positions round-trip exactly
+        (unless ``decimals`` is given).
     faces : (m, k) int
         0-based polygons (written 1-based).
     colors : (n, 3) float in [0, 1] or None
+    decimals : int or None
+        Write positions with this many decimals (e.g. 5 = 10 µm) for a file about half
+        the size; colours then get 4 decimals.
     """
+    xyz, rgb = ("%.17g", "%.9g") if decimals is None else (f"%.{int(decimals)}f", "%.4f")
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     faces = _face_array(faces)
     if colors is not None:
@@ -178,9 +183,9 @@ def write_obj(path, vertices, faces, colors=None) -> None:
         if len(colors) != len(vertices):
             raise ValueError(f"colors has {len(colors)} rows for {len(vertices)} vertices")
         vblock = np.hstack([vertices, colors])
-        vline = "v %.17g %.17g %.17g %.9g %.9g %.9g\n"
+        vline = "v " + " ".join([xyz] * 3 + [rgb] * 3) + "\n"
     else:
-        vblock, vline = vertices, "v %.17g %.17g %.17g\n"
+        vblock, vline = vertices, "v " + " ".join([xyz] * 3) + "\n"
     # One %-format over a repeated template runs in C: ~10x faster than np.savetxt.
     with open(path, "w", encoding="ascii") as fh:
         fh.write("# written by Scan Changes\n")

@@ -65,6 +65,7 @@ class DetectParams:
     min_vertices: int = 80          # smallest object kept
     pair_moves: bool = True         # pair old and new places into "moved" objects
     cache_dir: str = ""             # mask cache ("" = no cache)
+    max_vertices: int = 3_000_000   # larger scans are refused (decimate them first)
 
     def validate(self) -> "DetectParams":
         """Check choices and ranges; raises InputError naming the parameter."""
@@ -170,8 +171,6 @@ class Detection:
         else:
             self._frame_index = np.zeros(0, dtype=int)
         if p.viewpoints in ("auto", "both") or not poses:
-            if p.viewpoints == "frames":
-                self.log("the rescan has no frames: using coverage viewpoints")
             if intr is None:
                 intr = default_intrinsics(p.width, int(round(p.width * 0.75)))
             ref, res = self.reference, self.rescan
@@ -219,6 +218,17 @@ class Detection:
         ``self.results``; ``self.result`` is the first method's.
         """
         p = self.params
+        t0 = time.perf_counter()
+        yield "check", 0.0
+        from .sanity import check_pair
+
+        # Wrong units, no overlap, degenerate faces, too big: explained before any work.
+        report = check_pair(self.reference, self.rescan, max_vertices=p.max_vertices, log=self.log)
+        self.reference, self.rescan = report.cleaned(self.reference, self.rescan)
+        self.info["input_notes"] = list(report.notes)
+        self.info["overlap"] = float(report.overlap)
+        self._timed("check", t0)
+
         t0 = time.perf_counter()
         yield "poses", 0.0
         intr, poses = self._poses()

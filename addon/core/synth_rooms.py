@@ -1486,7 +1486,7 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
 
     folder.mkdir(parents=True, exist_ok=True)
     v = transform_points(to_stored, vertices)
-    write_obj(folder / "mesh.refined.v2.obj", v, faces, colors)
+    write_obj(folder / "mesh.refined.v2.obj", v, faces, colors, decimals=5)  # 10 µm
     lut = np.zeros(max(room.things) + 1, np.uint8)
     for tid, t in room.things.items():
         lut[tid] = t.nyu40
