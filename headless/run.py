@@ -124,6 +124,15 @@ def _reset_blender():
         bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
+def _report_writer():
+    """Blender's rendered report.png where bpy imports, else the plain top-view drawing."""
+    try:
+        from addon.blender.report import write_report
+    except ImportError:
+        return None
+    return write_report
+
+
 def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") -> dict:
     """Run one pair and write its outputs; returns a summary dict."""
     import numpy as np
@@ -141,7 +150,8 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") 
     result = run.result
     to_own = np.linalg.inv(run.alignment_correction @ pair.transform)
     t1 = time.perf_counter()
-    write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own)
+    write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own,
+                  report_writer=_report_writer())
     result.timings["write"] = time.perf_counter() - t1
     if save_blend:
         from addon.blender.results import save_results_blend

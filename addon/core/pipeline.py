@@ -59,6 +59,8 @@ class DetectParams:
     sv_seed: float = 0.10           # VCCS seed resolution
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
     lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
+    mask_weight: str = "any"        # any (paper: shared in >= 1 image) | fraction of views
+    min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
     voxel: float = 0.10             # object grid (connected components)
@@ -70,6 +72,7 @@ class DetectParams:
     def validate(self) -> "DetectParams":
         """Check choices and ranges; raises InputError naming the parameter."""
         for name, allowed in (("method", METHODS), ("renderer", RENDERERS),
+                              ("mask_weight", ("any", "fraction")),
                               ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS)):
             if getattr(self, name) not in allowed:
                 raise InputError(None, f"--{name} must be one of {', '.join(allowed)}, "
@@ -252,6 +255,7 @@ class Detection:
             yield from self._seeds(*sides, intr, poses)
 
         self._mask_labels = {}  # kind -> per side: list of (S,) mask labels per image
+        self._mask_seconds = {}  # kind -> seconds its segmentation took
         for method in self.methods:
             timings = dict(self.timings)
             if method == "c2c":
@@ -308,19 +312,26 @@ class Detection:
                 if kind not in self._mask_labels:
                     t1 = time.perf_counter()
                     self._mask_labels[kind] = yield from self._masks(kind, sides, intr, poses)
-                    timings["masks_" + kind] = time.perf_counter() - t1
-                    t0 += time.perf_counter() - t1
-            from .graph import same_mask_edges
+                    self._mask_seconds[kind] = time.perf_counter() - t1
+                    t0 += self._mask_seconds[kind]
+                # Every method that uses a mask kind is charged for it, computed or shared.
+                timings["masks_" + kind] = self._mask_seconds[kind]
+            from .graph import mask_agreement
 
             weights = []
             for k, s in enumerate(sides):
                 per_image = [lab for kind in kinds for lab in self._mask_labels[kind][k]]
-                weights.append(same_mask_edges(s.sv.edges, per_image).astype(float))
+                same, both = mask_agreement(s.sv.edges, per_image)
+                if p.mask_weight == "any":  # the paper: a shared mask in one image suffices
+                    weights.append((same > 0).astype(float))
+                else:  # the share of the images seeing both ends that put them in one mask
+                    weights.append(same / np.maximum(both, 1))
         yield "optimise", 0.0
         for k, s in enumerate(sides):
             opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
                                    node_weights=s.sv.sizes.astype(float), lam=p.lam,
-                                   unary=(p.unary_seed, 1 - p.unary_seed))
+                                   unary=(p.unary_seed, 1 - p.unary_seed),
+                                   min_seed_share=p.min_seed_share)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
             yield "optimise", (k + 1) / 2

@@ -1,0 +1,90 @@
+"""Parameter sweeps on a benchmark set, computing the shared stages only once per pair.
+
+``python headless/tune.py --root out/bench0 --methods sam-color,sam-depth \\
+    --grid lam=0.05,0.15,0.3 min_seed_share=0.1,0.2``
+
+Renders, seeds, supervoxels and masks do not depend on the swept parameters (those of the
+optimisation and the objects), so each pair runs them once; every grid point then re-runs
+only the optimisation and object extraction, and is evaluated with the benchmark's
+evaluator. Tune on one seed (0) and report on another (1): see ``headless/benchmark.py``.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from addon.core.pipeline import DetectParams, Detection  # noqa: E402
+
+SWEEPABLE = ("lam", "min_seed_share", "mask_weight", "unary_seed", "voxel", "min_vertices",
+             "photo_gamma", "pair_moves")
+
+
+def parse_grid(items):
+    grid = {}
+    defaults = DetectParams()
+    for item in items:
+        name, _, values = item.partition("=")
+        if name not in SWEEPABLE:
+            raise SystemExit(f"{name} cannot be swept (only {', '.join(SWEEPABLE)})")
+        cast = type(getattr(defaults, name))
+        grid[name] = [cast(v) if cast is not bool else v.lower() in ("1", "true") for v in values.split(",")]
+    return grid
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--root", required=True)
+    ap.add_argument("--methods", default="sam-color,sam-depth")
+    ap.add_argument("--grid", nargs="*", default=[])
+    ap.add_argument("--renderer", default="embree")
+    args = ap.parse_args(argv)
+
+    from addon.core.evaluate import evaluate_root
+    from addon.core.io_3rscan import list_rescans, load_3rscan_pair
+    from addon.core.outputs import write_json_atomic
+
+    methods = args.methods.split(",")
+    grid = parse_grid(args.grid)
+    runs = {}
+    for rid in list_rescans(args.root):
+        pair = load_3rscan_pair(args.root, rid)
+        run = Detection(pair.reference, pair.rescan, DetectParams(renderer=args.renderer),
+                        methods=methods)
+        for _ in run.steps():
+            pass
+        runs[rid] = run
+        print(f"prepared {rid}", file=sys.stderr, flush=True)
+    names = list(grid)
+    print("| " + " | ".join(names + ["method", "R@0.25", "R@0.50", "AP@0.25", "R@0.25 vox"]) + " |")
+    for values in itertools.product(*(grid[n] for n in names)):
+        with tempfile.TemporaryDirectory() as tmp:
+            for rid, run in runs.items():
+                for n, v in zip(names, values):
+                    setattr(run.params, n, v)
+                for m in methods:
+                    timings = {}
+                    for _ in run._changed(m, run.sides, None, None, timings):
+                        pass
+                    res = run._objects(run.sides)
+                    d = Path(tmp) / m / rid
+                    d.mkdir(parents=True)
+                    write_json_atomic(d / "changes.json", res.to_json())
+            for m in methods:
+                s = evaluate_root(args.root, Path(tmp) / m)
+                print("| " + " | ".join([str(v) for v in values] + [m] + [
+                    f"{s[k]:.1f}" for k in ("recall_vertex@0.25", "recall_vertex@0.50",
+                                            "ap_vertex@0.25", "recall_voxel@0.25")]) + " |",
+                      flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
