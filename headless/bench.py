@@ -3,11 +3,17 @@
 Usage::
 
     python headless/bench.py render [--triangles 200000] [--poses 20]
+    python headless/bench.py batch [--pairs 4] [--renderer cycles] [--root 3RSCAN_ROOT]
 
 ``render``: builds a deterministic room-like mesh in memory (a box room with furniture,
 about ``--triangles`` triangles), renders ``--poses`` poses at 320x240 and 640x480 with
 every available backend and prints a markdown table of the first-frame time and the
 median time per pose after the first.
+
+``batch``: writes ``--pairs`` synthetic pairs (``addon/core/synth_rooms.py``, seed 0) or
+uses ``--root``, runs them through ``headless/batch.py`` serially and with
+``--workers 2`` (each in a fresh output folder, with ``--renderer`` and otherwise the
+default parameters) and prints a markdown table of pairs per hour.
 """
 from __future__ import annotations
 
@@ -161,6 +167,115 @@ def bench_render(args) -> int:
     return 0
 
 
+def bench_batch(args) -> int:
+    """Pairs per hour of ``headless/batch.py`` on this machine: serial and 2 local workers."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from addon.core.io_3rscan import list_rescans
+    from addon.core.pipeline import DetectParams
+    from headless.batch import run_batch
+
+    def log(line):
+        print(line, file=sys.stderr, flush=True)
+
+    with tempfile.TemporaryDirectory(prefix="bench-batch-") as tmp:
+        if args.root:
+            root = Path(args.root)
+        else:
+            from addon.core.synth_rooms import generate_benchmark
+
+            root = Path(tmp) / "synth"
+            t0 = time.perf_counter()
+            generate_benchmark(root, pairs=args.pairs, seed=0, jobs=2)
+            log(f"generated {args.pairs} synthetic pairs in {time.perf_counter() - t0:.0f} s")
+        ids = list_rescans(root)[:args.pairs]
+        params = DetectParams(renderer=args.renderer)
+        rows, objects = [], []
+        for workers in (1, 2):
+            out = Path(tmp) / f"out-{workers}"
+            t0 = time.perf_counter()
+            summary = run_batch(root, ids, params, out, workers=workers, progress=log)
+            wall = time.perf_counter() - t0
+            t = summary.totals
+            rows.append((f"--workers {workers}" if workers > 1 else "serial", t["done"], t["failed"], wall,
+                         t["pair_seconds"] / max(t["done"], 1), 3600.0 * t["done"] / wall))
+            objects.append({i: json.loads((out / i / "changes.json").read_text())["objects"]
+                            for i in ids if (out / i / "changes.json").exists()})
+    print(f"{len(ids)} pairs, renderer {args.renderer}, method {params.method}, "
+          f"{os.cpu_count()} cores; both runs found the same objects: "
+          f"{'yes' if objects[0] == objects[1] else 'NO'}")
+    print("| run | pairs done | failed | wall (s) | mean s per pair (in its worker) | pairs per hour |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, done, failed, wall, per_pair, per_hour in rows:
+        print(f"| {name} | {done} | {failed} | {wall:.0f} | {per_pair:.1f} | {per_hour:.0f} |")
+    return 0
+
+
+def bench_pair(n_triangles: int, n_views: int):
+    """A reference room and a rescan where the box moved 0.8 m, with frames (metres)."""
+    from addon.core.scan import Frames, Intrinsics
+
+    ref = room_scan(n_triangles)
+    res_vertices = ref.vertices.copy()
+    _, lo, hi, _ = FURNITURE[6]
+    inside = np.all((ref.vertices >= np.subtract(lo, 1e-6)) & (ref.vertices <= np.add(hi, 1e-6)), axis=1)
+    inside &= ref.vertices[:, 2] > 1e-3  # not the floor under it
+    res_vertices[inside] += (0.0, 0.8, 0.0)
+    intr = Intrinsics(256.0, 256.0, 159.5, 119.5, 320, 240)
+    rescan = Scan(id="rescan", vertices=res_vertices, faces=ref.faces, colors=ref.colors,
+                  frames=Frames(intr, room_poses(n_views)))
+    return ref, rescan
+
+
+def _detect_worker(cfg_json: str) -> int:
+    """One detection in this fresh process; prints stage seconds and peak memory as JSON."""
+    import json
+    import resource
+
+    from addon.core.pipeline import DetectParams, Detection
+
+    cfg = json.loads(cfg_json)
+    ref, rescan = bench_pair(cfg["triangles"], cfg["views"])
+    params = DetectParams(renderer=cfg["renderer"], method=cfg["method"], max_views=cfg["views"])
+    t0 = time.perf_counter()
+    run = Detection(ref, rescan, params)
+    for _ in run.steps():
+        pass
+    print(json.dumps({"timings": run.result.timings, "total": time.perf_counter() - t0,
+                      "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                      "vertices": [ref.n_vertices, rescan.n_vertices],
+                      "objects": len(run.result.objects)}))
+    return 0
+
+
+def bench_detect(args) -> int:
+    """Seconds per stage and peak memory of one detection per renderer (fresh processes)."""
+    import json
+    import subprocess
+
+    rows = []
+    for renderer in args.renderers.split(","):
+        cfg = json.dumps({"triangles": args.triangles, "views": args.views,
+                          "renderer": renderer, "method": args.method})
+        out = subprocess.run([sys.executable, __file__, "_detect_worker", cfg],
+                             capture_output=True, text=True, check=True)
+        rows.append((renderer, json.loads(out.stdout.strip().splitlines()[-1])))
+    stages = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth",
+              "masks_color", "optimise", "objects"]
+    n = rows[0][1]["vertices"]
+    print(f"\n{args.method}, {n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, "
+          f"default segmenter:\n")
+    print("| renderer | " + " | ".join(stages) + " | total s | peak MB |")
+    print("|---" * (len(stages) + 3) + "|")
+    for renderer, r in rows:
+        t = r["timings"]
+        print(f"| {renderer} | " + " | ".join(f"{t.get(s, 0):.1f}" for s in stages) +
+              f" | {r['total']:.1f} | {r['peak_mb']:.0f} |")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -168,8 +283,23 @@ def main(argv=None) -> int:
     p.add_argument("--triangles", type=int, default=200_000, help="mesh size (default 200000)")
     p.add_argument("--poses", type=int, default=20, help="poses per resolution (default 20)")
     p.set_defaults(run=bench_render)
+    b = sub.add_parser("batch", help="pairs per hour, serially and with 2 local workers")
+    b.add_argument("--pairs", type=int, default=4, help="pairs to run (default 4)")
+    b.add_argument("--renderer", choices=("cycles", "embree"), default="cycles")
+    b.add_argument("--root", default="", help="an existing 3RScan folder (default: generate one)")
+    b.set_defaults(run=bench_batch)
+    d = sub.add_parser("detect", help="seconds per stage and peak memory of one detection")
+    d.add_argument("--triangles", type=int, default=400_000, help="mesh size (~200k vertices)")
+    d.add_argument("--views", type=int, default=30)
+    d.add_argument("--method", default="sam-depth")
+    d.add_argument("--renderers", default="embree,cycles")
+    d.set_defaults(run=bench_detect)
+    if argv is None and sys.argv[1:2] == ["_detect_worker"]:  # internal: one fresh process
+        return _detect_worker(sys.argv[2])
     args = parser.parse_args(argv)
-    if getattr(args, "triangles", 1) < 12 or getattr(args, "poses", 1) < 1:
+    if args.command == "batch" and args.pairs < 1:
+        parser.error("--pairs must be >= 1")
+    if args.command == "render" and (args.triangles < 12 or args.poses < 1):
         parser.error("--triangles must be >= 12 and --poses >= 1")
     return args.run(args)
 

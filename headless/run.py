@@ -76,6 +76,9 @@ def build_parser():
     det.add_argument("--save-blend", default="", help="also save a .blend with the results")
     det.add_argument("--no-refine-alignment", action="store_true",
                      help="trust the given alignment (skip ICP refinement)")
+    from headless.batch import add_batch_arguments
+
+    add_batch_arguments(det)
     for f in dataclasses.fields(DetectParams):
         if f.name in ("method", "segmenter", "sam_encoder", "sam_decoder", "renderer",
                       "viewpoints", "refine_alignment"):
@@ -166,28 +169,26 @@ def cmd_detect(args) -> int:
     params = DetectParams(**{k: v for k, v in vars(args).items() if k in fields})
     params.refine_alignment = not args.no_refine_alignment
     params.validate()
+    if args.all or args.workers > 1 or args.scheduler or args.resume:
+        # Many pairs: local worker processes or a Dask cluster, resumable (headless/batch.py).
+        if not args.root or not args.all:
+            raise InputError(None, "--workers, --scheduler and --resume go with --3rscan ROOT --all")
+        from addon.core.io_3rscan import list_rescans
+        from headless.batch import run_batch
+
+        summary = run_batch(args.root, list_rescans(args.root), params, Path(args.out),
+                            workers=args.workers, scheduler=args.scheduler, resume=args.resume)
+        return summary.exit_code
     if params.renderer == "cycles" or args.save_blend:
         _reset_blender()
     pairs = load_pairs(args)
+    (name, load), = pairs
     out = Path(args.out)
-    failures = 0
-    for k, (name, load) in enumerate(pairs):
-        target = out / name if len(pairs) > 1 or getattr(args, "all", False) else out
-        print(f"[{k + 1}/{len(pairs)}] {name} -> {target}", flush=True)
-        try:
-            summary = detect_one(load(), params, target, args.save_blend)
-        except InputError as e:
-            if len(pairs) == 1:
-                raise
-            failures += 1
-            print(f"  failed: {e}", file=sys.stderr, flush=True)
-            continue
-        print(f"  {summary['objects']} changed objects ({summary['added']} added, "
-              f"{summary['removed']} removed, {summary['moved']} moved) in "
-              f"{summary['seconds']:.1f} s -> {target / 'changes.json'}", flush=True)
-    if failures:
-        print(f"{failures} of {len(pairs)} pairs failed", file=sys.stderr)
-        return 2
+    print(f"{name} -> {out}", flush=True)
+    summary = detect_one(load(), params, out, args.save_blend)
+    print(f"  {summary['objects']} changed objects ({summary['added']} added, "
+          f"{summary['removed']} removed, {summary['moved']} moved) in "
+          f"{summary['seconds']:.1f} s -> {out / 'changes.json'}", flush=True)
     return 0
 
 

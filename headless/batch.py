@@ -1,0 +1,536 @@
+"""Many scan pairs in one run: local worker processes, a Dask cluster, resumable, fault-tolerant.
+
+Called by ``headless/run.py detect --3rscan ROOT --all --out OUT`` with::
+
+    --workers N                  N local worker processes
+    --scheduler tcp://HOST:PORT  the tasks go to an existing Dask distributed cluster
+    --resume                     skip pairs whose outputs are complete and valid
+
+Each task is one pair, a pure function of ``(root, rescan_id, params dict, out)``
+(:func:`run_pair`): load the pair, run ``detect_one`` into ``OUT/<rescan_id>/`` (written
+atomically by ``addon/core/outputs.py``), return the pair's record. It runs anywhere the
+repo, the venv, ROOT and OUT are reachable under the same paths.
+
+How the pairs are run
+---------------------
+* ``workers == 1`` and no scheduler: in this process, one pair after the other.
+* ``workers > 1``: a Dask ``LocalCluster(n_workers=N, processes=True,
+  threads_per_worker=1)`` on loopback: N spawned processes (each imports bpy itself when
+  it needs it) under nannies that restart a worker that dies. Dask rather than a
+  ``ProcessPoolExecutor`` because its scheduler knows which task a dead worker held and
+  reruns only that one (a broken process pool fails every task in flight), and because
+  local and cluster runs then share one code path.
+* ``scheduler``: the same tasks submitted to ``distributed.Client(address)``. Start the
+  workers with the repo importable and one thread each, e.g.
+  ``PYTHONPATH=/path/to/repo dask worker tcp://HOST:PORT --nthreads 1`` (a worker process
+  runs one pair at a time anyway: bpy and the silenced stdout are per process).
+  Every progress line comes from this process; the workers' stdout is silenced per pair.
+
+Faults
+------
+* A worker killed mid-pair: Dask reschedules its task on another worker (the
+  scheduler's ``allowed-failures``, default 3 deaths, then ``KilledWorker`` marks the pair
+  failed). An internal exception is retried once (``retries=1`` on submit); bad input
+  (:class:`InputError`) is not retried. A killed worker can leave its temporary folder
+  ``OUT/.<id>.tmp-*`` behind: the batch removes those at its start and end, and puts back
+  ``OUT/.<id>.old-*`` (a previous result moved aside) when the kill fell between the two
+  renames of the atomic swap. Run one batch per OUT at a time.
+* SIGINT or SIGTERM: the local workers are shut down, leftovers swept, the summary
+  written with ``"interrupted": true`` and the not-yet-run pairs ``pending``;
+  ``KeyboardInterrupt`` is re-raised (run.py exits 130). A pair whose worker finished
+  its atomic write before it stopped stays ``pending`` in the summary with a complete
+  folder (``--resume`` skips it). Tasks already running on an external cluster may still
+  finish; their writes are atomic.
+* The output folder cannot be written (read-only, not a folder, disk full): the batch
+  stops and raises one :class:`InputError` line (exit 2).
+
+``OUT/batch_summary.json`` (rewritten atomically after every pair) holds every pair's
+record (``status`` done / skipped / failed / pending, ``reason`` and ``error`` = input /
+output / internal for failures, ``seconds``, ``objects`` and counts by type, ``worker``)
+and totals. Exit status (:attr:`BatchSummary.exit_code`): 0 when every pair is done or
+skipped, 1 when any failed with an internal error, else 2 when any failed on bad input.
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import errno
+import glob
+import json
+import os
+import shutil
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+import traceback
+import uuid
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from addon.core.errors import InputError  # noqa: E402
+from addon.core.outputs import write_json_atomic  # noqa: E402
+from addon.core.pipeline import DetectParams  # noqa: E402
+
+SUMMARY_NAME = "batch_summary.json"
+# Reruns of a task that raised an internal exception (worker deaths are counted apart,
+# by the scheduler's allowed-failures).
+RETRIES = 1
+TYPES = ("added", "removed", "moved")
+# errno values that mean "this folder cannot take our files", whatever the path.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS}
+
+# One pair at a time per process: bpy's scene and the redirected stdout are process-wide,
+# so a worker started with several threads must not run two pairs at once.
+_PAIR_LOCK = threading.Lock()
+
+
+def print_line(line: str) -> None:
+    """The default progress sink: one line on stdout, flushed (logs see it at once)."""
+    print(line, flush=True)
+
+
+def add_batch_arguments(parser) -> None:
+    """Add ``--workers N``, ``--scheduler tcp://HOST:PORT`` and ``--resume`` to ``parser``."""
+    g = parser.add_argument_group("batch (with --all)")
+    g.add_argument("--workers", type=int, default=1,
+                   help="local worker processes (a Dask LocalCluster when > 1; default 1 = this process)")
+    g.add_argument("--scheduler", default=None,
+                   help="address of a running Dask scheduler (tcp://HOST:PORT) to send the pairs to")
+    g.add_argument("--resume", action="store_true",
+                   help="skip pairs whose output folder is complete and valid")
+
+
+# --------------------------------------------------------------------------- one pair
+
+def run_pair(root: str, rescan_id: str, params: dict, out: str) -> dict:
+    """Detect the changes of one pair into ``OUT/<rescan_id>/``; the unit of work of a batch.
+
+    Parameters
+    ----------
+    root : str, the 3RScan folder
+    rescan_id : str
+    params : dict, ``dataclasses.asdict(DetectParams)``
+    out : str, the batch's output folder
+
+    Returns
+    -------
+    dict
+        ``rescan``, ``status`` ("done" or "failed"), ``seconds``, ``worker``
+        ("host:pid"); when done ``objects`` and the counts ``added``/``removed``/``moved``;
+        when failed ``error`` ("input", or "output" when OUT cannot be written) and
+        ``reason`` (the one-line message). Internal errors are raised, so that the
+        cluster can retry them.
+    """
+    _drop_inherited_blender_paths()
+    from addon.core.io_3rscan import load_3rscan_pair
+    from headless.run import _reset_blender, detect_one
+
+    record = {"rescan": rescan_id, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    target = Path(out) / rescan_id
+    t0 = time.perf_counter()
+    with _PAIR_LOCK, _silenced_stdout():
+        try:
+            p = DetectParams(**params).validate()
+            # Once an earlier pair loaded bpy (Cycles, the rendered report), start this
+            # one from an empty Blender file, as a fresh process would.
+            _reset_blender()
+            summary = detect_one(load_3rscan_pair(root, rescan_id), p, target)
+        except InputError as e:
+            # atomic_dir names OUT itself when it cannot make its temporary folder there.
+            where = None if e.path is None else os.path.abspath(e.path)
+            kind = "output" if where in (os.path.abspath(out), os.path.abspath(target)) else "input"
+            record.update(status="failed", error=kind, reason=str(e), objects=None)
+        except OSError as e:
+            if not _is_write_failure(e, Path(out)):
+                raise
+            record.update(status="failed", error="output", objects=None,
+                          reason=f"{target}: cannot write the outputs ({e.strerror or e})")
+        else:
+            record.update(status="done", objects=int(summary["objects"]),
+                          **{t: int(summary[t]) for t in TYPES})
+    record["seconds"] = round(time.perf_counter() - t0, 3)
+    return record
+
+
+@contextlib.contextmanager
+def _silenced_stdout():
+    """Send this process's stdout to the null device: Python's and the C level's.
+
+    detect_one prints a line per stage and Blender prints "Saved: ..." from C for every
+    rendered report; across workers those would interleave with the batch's one line per
+    pair. (Dask workers log on stderr, which stays.)
+    """
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _drop_inherited_blender_paths() -> None:
+    """Remove Blender's script folders from ``sys.path`` in a process that has no bpy yet.
+
+    A spawned worker starts with its parent's ``sys.path``; once the parent imported the
+    bpy wheel, that holds ``.../site-packages/bpy/<version>/scripts/modules`` (and
+    siblings), whose ``bpy`` package shadows the wheel's and fails with "No module named
+    '_bpy'". Importing the wheel here puts them back.
+    """
+    if "bpy" in sys.modules:
+        return
+
+    def blender_scripts(p: str) -> bool:
+        parts = Path(p).parts
+        return any(a == "bpy" and c == "scripts" for a, c in zip(parts, parts[2:]))
+
+    sys.path[:] = [p for p in sys.path if not blender_scripts(p)]
+
+
+def _is_write_failure(e: OSError, out: Path) -> bool:
+    """True when ``e`` says the output folder cannot take files (full, read-only, denied)."""
+    if e.errno in _WRITE_ERRNOS:
+        return True
+    if e.errno in (errno.EACCES, errno.EPERM) and e.filename:
+        return Path(os.path.abspath(e.filename)).is_relative_to(os.path.abspath(out))
+    return False
+
+
+def _internal_record(rescan_id: str, exc: BaseException, tb) -> dict:
+    """The record of a pair that failed with an internal error (exception type and message)."""
+    return {"rescan": rescan_id, "status": "failed", "error": "internal",
+            "reason": f"{type(exc).__name__}: {exc}", "objects": None, "seconds": None,
+            "traceback": "".join(traceback.format_tb(tb)) if tb is not None else ""}
+
+
+# --------------------------------------------------------------------------- outputs on disk
+
+def output_problem(folder, rescan_id: str) -> "str | None":
+    """Why ``folder`` is not a complete, valid result of ``rescan_id`` (None when it is).
+
+    Complete means: ``changes.json`` parses, is version 1 and names ``rescan_id``, and
+    ``reference_labels.ply``, ``rescan_labels.ply``, ``report.png`` and every object's
+    ``objects/<id>_<type>.glb`` exist and are not empty.
+    """
+    folder = Path(folder)
+    try:
+        data = json.loads((folder / "changes.json").read_text())
+    except FileNotFoundError:
+        return "no changes.json"
+    except (OSError, ValueError) as e:
+        return f"changes.json is unreadable ({e})"
+    if not isinstance(data, dict) or data.get("version") != 1:
+        return "changes.json is not a version 1 result"
+    if data.get("rescan") != rescan_id:
+        return f"changes.json is the result of rescan {data.get('rescan')!r}"
+    objects = data.get("objects")
+    if not isinstance(objects, list) or not all(isinstance(o, dict) and "id" in o and "type" in o
+                                                for o in objects):
+        return "changes.json has no valid objects list"
+    needed = ["reference_labels.ply", "rescan_labels.ply", "report.png"]
+    needed += [f"objects/{o['id']}_{o['type']}.glb" for o in objects]
+    for name in needed:
+        path = folder / name
+        if not path.is_file() or path.stat().st_size == 0:
+            return f"{name} is missing or empty"
+    return None
+
+
+def _skipped_record(folder: Path, rescan_id: str) -> dict:
+    """The record of a complete pair that is not run again (counts from its changes.json)."""
+    objects = json.loads((folder / "changes.json").read_text())["objects"]
+    return {"rescan": rescan_id, "status": "skipped", "seconds": 0.0, "objects": len(objects),
+            **{t: sum(o["type"] == t for o in objects) for t in TYPES}}
+
+
+def _sweep(out: Path, ids) -> None:
+    """Remove what killed workers left in ``out``: temporary folders and summary files.
+
+    ``.<id>.old-*`` is a previous complete result that ``atomic_dir`` moved aside just
+    before renaming the new one in; when the new one never arrived it is put back.
+    """
+    for rid in ids:
+        stem = glob.escape(str(out / f".{rid}"))
+        for tmp in glob.glob(stem + ".tmp-*"):
+            shutil.rmtree(tmp, ignore_errors=True)
+        for old in glob.glob(stem + ".old-*"):
+            if (out / rid).exists():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(old, out / rid)
+    for tmp in glob.glob(glob.escape(str(out / f".{SUMMARY_NAME}.")) + "*"):
+        os.unlink(tmp)
+
+
+def _prepare_out(out: Path) -> None:
+    """Create ``out`` and prove a file can be written in it; InputError (one line) if not."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputError(out, f"cannot write the output folder ({e.strerror or e})") from None
+
+
+def _check_ids(rescan_ids) -> list:
+    """The rescan ids, duplicates dropped (one folder per pair); each must be a folder name."""
+    ids = []
+    for rid in rescan_ids:
+        if (not isinstance(rid, str) or not rid or Path(rid).name != rid or rid in (".", "..")
+                or rid == SUMMARY_NAME):
+            raise InputError(None, f"rescan id {rid!r} cannot name an output folder")
+        if rid not in ids:
+            ids.append(rid)
+    return ids
+
+
+# --------------------------------------------------------------------------- the batch
+
+@dataclass
+class BatchSummary:
+    """Every pair's record and the totals of one batch (``OUT/batch_summary.json``).
+
+    Attributes
+    ----------
+    out : Path, the output folder
+    records : dict rescan id -> record dict, in the order the pairs were given
+    params : dict, the DetectParams of every pair
+    runner : str, where the pairs ran ("this process", "2 local workers", a scheduler address)
+    seconds : float, wall time of the batch
+    interrupted : bool, the batch was stopped by SIGINT/SIGTERM or an unwritable OUT
+    """
+
+    out: Path
+    records: dict
+    params: dict
+    runner: str
+    root: str = ""
+    seconds: float = 0.0
+    interrupted: bool = False
+    started: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+
+    @property
+    def pairs(self) -> list:
+        return list(self.records.values())
+
+    @property
+    def totals(self) -> dict:
+        """Counts by status, failures by kind ("failed_input" includes an unwritable OUT:
+        both are the user's to fix, exit 2), changed objects of done and skipped pairs,
+        and the seconds the done pairs took in their workers."""
+        recs = self.pairs
+        status = Counter(r["status"] for r in recs)
+        errors = Counter(r["error"] for r in recs if r["status"] == "failed")
+        return {"pairs": len(recs), **{s: status[s] for s in ("done", "skipped", "failed", "pending")},
+                "failed_input": errors["input"] + errors["output"], "failed_internal": errors["internal"],
+                "objects": sum(r["objects"] for r in recs if r["status"] in ("done", "skipped")),
+                "pair_seconds": round(sum(r["seconds"] for r in recs if r["status"] == "done"), 3)}
+
+    @property
+    def exit_code(self) -> int:
+        """0 when every pair is done or skipped, 1 on any internal error, else 2 on bad input."""
+        t = self.totals
+        if t["failed_internal"]:
+            return 1
+        return 2 if t["failed_input"] else 0
+
+    def to_json(self) -> dict:
+        return {"version": 1, "root": self.root, "out": str(self.out), "runner": self.runner,
+                "started": self.started, "seconds": round(self.seconds, 3),
+                "interrupted": self.interrupted, "params": self.params,
+                "totals": self.totals, "pairs": self.pairs}
+
+    def write(self) -> None:
+        path = self.out / SUMMARY_NAME
+        try:
+            write_json_atomic(path, self.to_json())
+        except OSError as e:
+            raise InputError(path, f"cannot write the batch summary ({e.strerror or e})") from None
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+class _Progress:
+    """One line per finished pair: how many of the total, and the time left at this pace."""
+
+    def __init__(self, summary: BatchSummary, n_run: int, sink):
+        self.summary, self.n_run, self.sink = summary, n_run, sink
+        self.ran = 0
+        self.t0 = time.perf_counter()
+
+    def finished(self, record: dict) -> None:
+        self.summary.records[record["rescan"]] = record
+        self.ran += 1
+        t = self.summary.totals
+        if record["status"] == "done":
+            what = f"done, {record['objects']} objects in {record['seconds']:.1f} s"
+        else:
+            what = f"FAILED ({record['error']}): {record['reason']}"
+        left = self.n_run - self.ran
+        eta = (time.perf_counter() - self.t0) / self.ran * left
+        tail = f"{left} left, about {_duration(eta)} to go" if left else "all pairs finished"
+        self.sink(f"[{t['done'] + t['skipped'] + t['failed']}/{t['pairs']}] {record['rescan']}: {what}; {tail}")
+        self.summary.write()
+        if record.get("error") == "output":
+            # Every later pair would fail the same way: stop with the one line.
+            raise InputError(None, f"{record['reason']} (batch stopped)")
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt in the main thread, like Ctrl-C, while the batch runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run_serial(root, todo, pdict, out, progress: _Progress) -> None:
+    for rid in todo:
+        try:
+            record = run_pair(str(root), rid, pdict, str(out))
+        except Exception as e:  # an internal error fails this pair only
+            record = _internal_record(rid, e, e.__traceback__)
+        progress.finished(record)
+
+
+def _run_dask(client, root, todo, pdict, out, progress: _Progress) -> None:
+    from distributed import as_completed
+
+    batch = uuid.uuid4().hex[:8]
+    futures = {client.submit(run_pair, str(root), rid, pdict, str(out), key=f"scan-changes-{rid}-{batch}",
+                             retries=RETRIES, pure=False): rid for rid in todo}
+    try:
+        for fut in as_completed(futures):
+            rid = futures[fut]
+            if fut.status == "finished":
+                record = fut.result()
+            elif fut.status == "cancelled":
+                record = _internal_record(rid, RuntimeError("the cluster cancelled the task"), None)
+            else:  # "error": the task raised after its retries, or KilledWorker
+                record = _internal_record(rid, fut.exception(), fut.traceback())
+            progress.finished(record)
+    finally:
+        client.cancel(list(futures))
+
+
+def _connect(scheduler: str):
+    """A Client of the scheduler; gives up after Dask's ``distributed.comm.timeouts.connect``."""
+    from distributed import Client
+
+    try:
+        return Client(scheduler)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise InputError(None, f"--scheduler {scheduler}: cannot reach the Dask scheduler ({e})") from None
+
+
+def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, scheduler=None,
+              resume: bool = False, progress=print_line) -> BatchSummary:
+    """Run every pair of ``rescan_ids`` into ``OUT/<rescan_id>/``; see the module docstring.
+
+    Parameters
+    ----------
+    root : path, the 3RScan folder
+    rescan_ids : iterable of str
+    params : DetectParams, the same for every pair
+    out : path, the batch's output folder (created)
+    workers : int >= 1, local worker processes (ignored with ``scheduler``)
+    scheduler : str or None, a Dask scheduler address (tcp://HOST:PORT)
+    resume : bool, skip pairs whose folder passes :func:`output_problem`
+    progress : callable(str), receives one line per finished pair (and a first line)
+
+    Returns
+    -------
+    BatchSummary, also written to ``OUT/batch_summary.json``; ``exit_code`` is the CLI's.
+
+    Raises
+    ------
+    InputError : bad arguments, an unreachable scheduler, or OUT cannot be written.
+    KeyboardInterrupt : on SIGINT/SIGTERM, after the summary was written.
+    """
+    out, root = Path(out), Path(root)
+    ids = _check_ids(rescan_ids)
+    if not isinstance(workers, int) or workers < 1:
+        raise InputError(None, f"--workers must be a whole number >= 1, not {workers!r}")
+    if scheduler and workers > 1:
+        raise InputError(None, "give --workers N or --scheduler ADDRESS, not both")
+    params.validate()
+    pdict = dataclasses.asdict(params)
+    _prepare_out(out)
+    t0 = time.perf_counter()
+    runner = scheduler or (f"{workers} local workers" if workers > 1 else "this process")
+    summary = BatchSummary(out=out, records={}, params=pdict, runner=runner, root=str(root))
+    with _sigterm_as_interrupt():
+        try:
+            _sweep(out, ids)
+            todo = []
+            for rid in ids:
+                if resume and output_problem(out / rid, rid) is None:
+                    summary.records[rid] = _skipped_record(out / rid, rid)
+                else:
+                    summary.records[rid] = {"rescan": rid, "status": "pending", "objects": None, "seconds": None}
+                    todo.append(rid)
+            progress(f"{len(ids)} pairs: {len(ids) - len(todo)} complete already (skipped), "
+                     f"{len(todo)} to run in {runner} -> {out}")
+            summary.write()
+            tracker = _Progress(summary, len(todo), progress)
+            if todo and scheduler:
+                with _connect(scheduler) as client:
+                    _run_dask(client, root, todo, pdict, out, tracker)
+            elif todo and workers > 1:
+                from distributed import Client, LocalCluster
+
+                # Loopback only, and the scheduler's HTTP server on a free port rather
+                # than 8787 (which another cluster may hold); no dashboard.
+                with LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
+                                  host="127.0.0.1", dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, \
+                        Client(cluster) as client:
+                    _run_dask(client, root, todo, pdict, out, tracker)
+            elif todo:
+                _run_serial(root, todo, pdict, out, tracker)
+        except BaseException as e:
+            # The workers are gone (the cluster's context closed them): sweep, then record
+            # what was finished. The original error is what the caller sees.
+            summary.interrupted = True
+            _sweep(out, ids)
+            summary.seconds = time.perf_counter() - t0
+            try:
+                summary.write()
+            except InputError as werr:
+                if not isinstance(e, InputError):
+                    progress(f"warning: {werr}")
+            raise
+        _sweep(out, ids)
+        summary.seconds = time.perf_counter() - t0
+        summary.write()
+    t = summary.totals
+    progress(f"batch finished in {_duration(summary.seconds)}: {t['done']} done, {t['skipped']} skipped, "
+             f"{t['failed']} failed, {t['objects']} changed objects -> {out / SUMMARY_NAME}")
+    return summary
