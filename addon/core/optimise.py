@@ -56,6 +56,17 @@ decision uses the exact seed share, so nothing else moves). With unequal node we
 3 default k-means++ draws still often all miss the seeds and the component is never split
 (on 300 random 7-node graphs, 15 ended > 10 % above the exhaustive l0 optimum); 10 draws
 leave 1 of 300 (289 exactly optimal).
+
+Rare seeds: on a real room the first split problem is the whole floor-and-walls region
+with a few per cent of seeded supervoxels, and the draws behave like uniform picks of the
+initial centres: on a 1862-supervoxel region with 2.5 % seeds, 10 draws never split the
+seeds off (even at lam = 0.001: the object was lost), 30 did. Raising the draws until a
+miss is unlikely costs seconds on big scans (3000 draws x 20k supervoxels), so instead the
+split problems are capped at ``_MAX_SPLIT_SIZE`` supervoxels (``max_split_size``): seeds
+cluster in space, so the chunk holding an object's seeds has a far higher seed share, and
+100 draws per chunk cost about as much as 100 draws over the region once. The artificial
+cuts between chunks are undone by cut pursuit's merge step (measured on that region: the
+same partition as with 30+ whole-region draws; chunks of 1000 failed again).
 """
 from __future__ import annotations
 
@@ -78,10 +89,10 @@ DEFAULT_MIN_SEED_SHARE = 0.2
 MAX_COMPONENT_SIZE = 65534
 #: Offset of the unseeded row away from the exact 0.5 tie (see the module docstring).
 _TIE_BREAK = 1e-6
-#: k-means++ draws per split: at least this many (library default 3, see the module
-#: docstring), more where seeds are rare (:func:`_kmpp_inits`).
-_KMPP_INITS = 10
-_KMPP_MAX_INITS = 3000
+#: k-means++ draws per split problem (library default 3) and the largest split problem
+#: (library default: the whole component). See "Rare seeds" in the module docstring.
+_KMPP_INITS = 100
+_MAX_SPLIT_SIZE = 256
 
 
 @dataclass(frozen=True)
@@ -179,25 +190,6 @@ def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: f
     return OptimisationResult(changed, value, component.astype(np.int64), share)
 
 
-def _kmpp_inits(seed_fraction: float, miss_probability: float = 1e-4) -> int:
-    """k-means++ draws so that a split's initialisation holds a seed with high probability.
-
-    Measured on a room's floor-and-walls component with 2.5 % seeded supervoxels:
-    cp_d0_dist's draws behave like uniform picks of the two initial centres (10 draws
-    never split the seeds off, even at lam = 0.001; 30 did), so the chance that one draw
-    holds a seed is ``q = 1 - (1 - f)^2`` for a seed fraction ``f``. We draw until a miss
-    on every draw is less likely than ``miss_probability``. Each draw costs a few k-means
-    passes over the component (about 1 ms per 1000 draws per 1000 supervoxels).
-    """
-    if seed_fraction <= 0:
-        return _KMPP_INITS
-    q = 1.0 - (1.0 - min(seed_fraction, 1.0)) ** 2
-    if q >= 1.0:
-        return _KMPP_INITS
-    n = int(np.ceil(np.log(miss_probability) / np.log1p(-q)))
-    return int(np.clip(n, _KMPP_INITS, _KMPP_MAX_INITS))
-
-
 def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
                      node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
                      unary: Sequence[float] = (0.8, 0.2),
@@ -286,7 +278,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
             vert_weights=np.ascontiguousarray(node_w[lo:hi]), verbose=False,
             # One thread and no balanced split: the same partition on any machine.
             max_num_threads=1, balance_parallel_split=False,
-            kmpp_init_num=_kmpp_inits(seeds_in_block / (hi - lo)))
+            kmpp_init_num=_KMPP_INITS, max_split_size=_MAX_SPLIT_SIZE)
         comp_new[lo:hi] = comp.astype(np.int64) + next_id
         next_id += int(comp.max()) + 1
     component[perm] = comp_new
