@@ -1485,8 +1485,10 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
     from .io_mesh import write_obj, write_ply
 
     folder.mkdir(parents=True, exist_ok=True)
-    v = transform_points(to_stored, vertices)
-    write_obj(folder / "mesh.refined.v2.obj", v, faces, colors, decimals=5)  # 10 µm
+    # Positions rounded to 10 µm (far below the scan noise) so the OBJ stays small and the
+    # label PLY holds exactly the same coordinates.
+    v = np.round(transform_points(to_stored, vertices), 5)
+    write_obj(folder / "mesh.refined.v2.obj", v, faces, colors, decimals=5)
     lut = np.zeros(max(room.things) + 1, np.uint8)
     for tid, t in room.things.items():
         lut[tid] = t.nyu40
