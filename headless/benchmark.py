@@ -36,7 +36,7 @@ def generate(root: Path, pairs: int, seed: int) -> None:
         if truth.get("seed") == seed and truth.get("pairs") == pairs:
             return
     cmd = [sys.executable, str(ROOT / "headless" / "synth.py"), "--out", str(root),
-           "--pairs", str(pairs), "--seed", str(seed)]
+           "--pairs", str(pairs), "--seed", str(seed), "--jobs", "2"]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     print(f"generated {pairs} pairs (seed {seed}) in {time.perf_counter() - t0:.0f} s", flush=True)
