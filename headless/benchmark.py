@@ -83,6 +83,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="1 = report seed; 0 = tuning seed")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--renderer", default="embree", choices=("embree", "cycles"))
+    ap.add_argument("--viewpoints", default="frames", choices=("frames", "auto", "both"))
     ap.add_argument("--readme", default="", help="README.md to update with the table")
     args = ap.parse_args(argv)
 
@@ -91,7 +92,7 @@ def main(argv=None) -> int:
     root, out = Path(args.root), Path(args.out)
     generate(root, args.pairs, args.seed)
     methods = [m for m in args.methods.split(",") if m]
-    params = DetectParams(method=methods[0], renderer=args.renderer)
+    params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints)
     seconds = run_methods(root, out, methods, params)
     scores = {m: evaluate_root(root, out / m) for m in methods}
     (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds}, indent=1))

@@ -471,3 +471,79 @@ def format_report(m: dict, per_object: bool = False) -> str:
             lines.append(f"{o['rescan']:37s} {o['scan']:10s} {o['instance']:8d}  {o['type']:10s} "
                          f"{o['n_vertices']:8d}  {o['iou_vertex']:10.3f} {o['iou_voxel']:10.3f}")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- change types
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def moves_report(root, pred_dir, iou: float = AP_THRESHOLD) -> dict:
+    """How well detected objects are typed, and how well paired moves recover the motion.
+
+    Every ground-truth object whose best prediction (vertex IoU) reaches ``iou`` counts
+    for the type accuracy: the prediction's ``type`` must be ``moved`` for either place of a
+    moved object, else ``added`` / ``removed``. A ground-truth move is *correctly paired*
+    when the predictions matched to its old and new places name each other in ``match``;
+    its errors are then the distance between where the predicted and the true motion take
+    the old place's centroid (cm) and the angle of R_pred^T R_true (degrees). The true
+    motion is the ``rigid`` record's ``transform`` (column-major; old -> new in the
+    reference frame, as ``headless/synth.py`` writes it).
+
+    Returns
+    -------
+    dict with ``type_accuracy`` (percent), ``n_typed``, ``confusion`` {gt type: {pred type:
+    n}}, ``n_moves``, ``moves_paired`` (correctly paired count), ``translation_cm`` and
+    ``rotation_deg`` (lists over the correctly paired moves).
+    """
+    import json
+
+    from .io_3rscan import column_major_transform, read_3rscan_index
+
+    root, pred_dir = Path(root), Path(pred_dir)
+    m = evaluate_root(root, pred_dir)
+    preds = {}
+    for rid in {o["rescan"] for o in m["objects"]}:
+        path = pred_dir / rid / "changes.json"
+        if path.is_file():
+            preds[rid] = {o["id"]: o for o in json.loads(path.read_text()).get("objects", [])}
+    confusion, typed, correct = {}, 0, 0
+    best = {}
+    for o in m["objects"]:
+        pid = o["best_vertex"]
+        if pid is None or o["iou_vertex"] < iou:
+            continue
+        p = preds.get(o["rescan"], {}).get(pid)
+        if p is None:
+            continue
+        want = "moved" if o["type"].startswith("moved") else o["type"]
+        confusion.setdefault(o["type"], {}).setdefault(p["type"], 0)
+        confusion[o["type"]][p["type"]] += 1
+        typed += 1
+        correct += p["type"] == want
+        best[(o["rescan"], o["scan"], o["instance"])] = p
+    n_moves, paired, t_err, r_err = 0, 0, [], []
+    for entry in read_3rscan_index(root):
+        for rec in entry.get("scans", []):
+            rid = rec["reference"]
+            if rid not in preds:
+                continue
+            ref_pts, ref_ids = _read_labels(root / entry["reference"])
+            for r in rec.get("rigid") or []:
+                n_moves += 1
+                old = best.get((rid, "reference", r.get("instance_reference")))
+                new = best.get((rid, "rescan", r.get("instance_rescan")))
+                if not (old and new and old.get("match") == new["id"] and new.get("match") == old["id"]
+                        and old.get("transform")):
+                    continue
+                paired += 1
+                T_true = column_major_transform(r["transform"])
+                T_pred = np.asarray(old["transform"], float).reshape(4, 4)
+                c = ref_pts[ref_ids == r["instance_reference"]].mean(axis=0)
+                t_err.append(100 * float(np.linalg.norm((T_pred[:3, :3] @ c + T_pred[:3, 3]) -
+                                                        (T_true[:3, :3] @ c + T_true[:3, 3]))))
+                r_err.append(_rotation_deg(T_pred[:3, :3].T @ T_true[:3, :3]))
+    return {"type_accuracy": _pct(correct / typed) if typed else None, "n_typed": typed,
+            "confusion": confusion, "n_moves": n_moves, "moves_paired": paired,
+            "translation_cm": t_err, "rotation_deg": r_err}

@@ -90,16 +90,17 @@ def test_object_score_terms():
     rng = np.random.default_rng(5)
     one_voxel = blob(rng, [0.01, 0.01, 0.01], size=0.05, n=100)
     all_seeded = np.ones(100, bool)
-    assert object_score(one_voxel, all_seeded) == pytest.approx(1 / 9)
-    # 20k points filling a 40 cm cube: 64 voxels -> size term 64 / 72.
+    assert object_score(one_voxel, all_seeded) == pytest.approx(1 / 9 * 100 / 600)
+    # 20k points filling a 40 cm cube: 64 voxels -> size term 64 / 72, point term 20k / 20.5k.
+    pt = 20_000 / 20_500
     cube = blob(rng, [0.0, 0.0, 0.0], size=0.4, n=20_000)
     n_vox = len(np.unique(np.floor((cube - cube.min(0)) / 0.1).astype(int), axis=0))
     assert n_vox == 64
-    assert object_score(cube, np.ones(20_000, bool)) == pytest.approx(64 / 72)
+    assert object_score(cube, np.ones(20_000, bool)) == pytest.approx(64 / 72 * pt)
     # Seed term: linear up to half seeded, then 1.
     quarter = np.arange(20_000) < 5_000
-    assert object_score(cube, quarter) == pytest.approx(64 / 72 * 0.5)
-    assert object_score(cube, np.arange(20_000) < 12_000) == pytest.approx(64 / 72)
+    assert object_score(cube, quarter) == pytest.approx(64 / 72 * 0.5 * pt)
+    assert object_score(cube, np.arange(20_000) < 12_000) == pytest.approx(64 / 72 * pt)
     assert object_score(cube, np.zeros(20_000, bool)) == 0.0
     # Bigger and better seeded objects rank higher, always within [0, 1].
     scores = [object_score(blob(rng, [0, 0, 0], size=s, n=5000), np.ones(5000, bool))
