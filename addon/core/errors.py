@@ -25,7 +25,9 @@ class InputError(Exception):
     def __init__(self, path: "str | os.PathLike | None", problem: str):
         self.path = None if path is None else os.fspath(path)
         self.problem = problem
-        super().__init__(f"{self.path}: {problem}" if self.path else problem)
+        message = f"{self.path}: {problem}" if self.path else problem
+        # One line, whatever a file name or a file's contents hold.
+        super().__init__(message.replace("\r", "\\r").replace("\n", "\\n"))
 
 
 class Cancelled(Exception):

@@ -547,3 +547,16 @@ def _flat_numbers(obj) -> "np.ndarray | None":
     if not isinstance(obj, list) or not all(_is_number(x) for x in obj):
         return None
     return np.asarray(obj, dtype=np.float64)
+
+
+# The readers' boundary (see io_guard): any input loads as a valid value or raises InputError.
+from .io_guard import check_frames, check_index, check_pair, check_transform, guarded  # noqa: E402
+
+read_3rscan_index = guarded(lambda v, root: check_index(v, Path(root) / "3RScan.json"))(read_3rscan_index)
+list_rescans = guarded()(list_rescans)
+find_rescan = guarded()(find_rescan)
+load_frames = guarded(check_frames)(load_frames)
+load_3rscan_pair = guarded(check_pair)(load_3rscan_pair)
+read_transform_file = guarded(check_transform)(read_transform_file)
+read_frames_json = guarded(check_frames)(read_frames_json)
+load_generic_pair = guarded(check_pair)(load_generic_pair)

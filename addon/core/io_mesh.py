@@ -394,6 +394,8 @@ def _parse_ply_header(path, data: bytes):
         elif words[0] == "element":
             if len(words) != 3 or not words[2].isdigit():
                 raise InputError(path, bad)
+            if any(e[0] == words[1] for e in elements):
+                raise InputError(path, bad + f" (element '{words[1]}' declared twice)")
             elements.append((words[1], int(words[2]), []))
         elif words[0] == "property":
             if not elements:
@@ -460,6 +462,11 @@ def _ply_binary_element(path, name, data, offset, count, props, endian):
     if count == 0:
         return {p.name: (np.zeros(0, p.dtype), np.zeros(0, np.int64)) if p.is_list
                 else np.zeros(0, p.dtype) for p in props}, offset
+    # A header may claim any count: each element needs at least this many bytes, so a
+    # count the file cannot hold fails here instead of allocating gigabytes.
+    min_record = sum(dt(p.count_dtype if p.is_list else p.dtype).itemsize for p in props)
+    if count * min_record > len(data) - offset:
+        raise truncated()
     # Fast path: every list has the length it has in the first element (triangle
     # meshes), so the whole element is one fixed-size structured record.
     lengths, pos = [], offset
@@ -923,3 +930,10 @@ def _gltf_vertex_colors(mesh):
         if vis.uv is not None:
             return np.asarray(vis.to_color().vertex_colors, np.float32)[:, :3] / 255.0
     return None
+
+
+# The readers' boundary (see io_guard): any input loads as a valid value or raises InputError.
+from .io_guard import check_ply_properties, check_scan, guarded  # noqa: E402
+
+read_mesh = guarded(check_scan)(read_mesh)
+read_ply_properties = guarded(check_ply_properties)(read_ply_properties)
