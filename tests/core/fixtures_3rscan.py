@@ -26,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from scenes import quad  # noqa: E402  (tests/ is on sys.path: tests/conftest.py)
+
 from addon.core.geometry import look_at, pixel_rays, transform_points
 from addon.core.io_mesh import write_ply
 from addon.core.scan import Intrinsics
@@ -57,19 +59,6 @@ def true_transform() -> np.ndarray:
     return T
 
 
-def _grid(origin, u, v, step):
-    """A plane patch origin + s*u + t*v (s, t in [0, 1]) as a grid of about ``step`` m."""
-    origin, u, v = (np.asarray(x, float) for x in (origin, u, v))
-    nu = max(1, int(round(np.linalg.norm(u) / step)))
-    nv = max(1, int(round(np.linalg.norm(v) / step)))
-    s, t = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="ij")
-    verts = origin + s.reshape(-1, 1) * u + t.reshape(-1, 1) * v
-    idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
-    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    return verts, faces
-
-
 def _box_surfaces(lo, hi):
     """Five faces of an axis-aligned box standing on the floor (no bottom): (o, u, v)."""
     (x0, y0, z0), (x1, y1, z1) = lo, hi
@@ -93,7 +82,7 @@ def build_room(boxes: dict, step: float):
         surfaces += [(oid, o, u, v) for o, u, v in _box_surfaces(lo, hi)]
     verts, faces, ids, offset = [], [], [], 0
     for oid, o, u, v in surfaces:
-        gv, gf = _grid(o, u, v, step if oid <= 6 else step / 2)
+        gv, gf = quad(o, u, v, step if oid <= 6 else step / 2)
         verts.append(gv)
         faces.append(gf + offset)
         ids.append(np.full(len(gv), oid, np.uint16))
