@@ -10,6 +10,14 @@ from __future__ import annotations
 import os
 
 
+def _shorten(text: str, limit: int) -> str:
+    """``text`` cut in the middle to at most ``limit`` characters."""
+    if len(text) <= limit:
+        return text
+    half = (limit - 3) // 2
+    return text[:half] + "..." + text[-half:]
+
+
 class InputError(Exception):
     """Bad input, explained in one line.
 
@@ -25,9 +33,9 @@ class InputError(Exception):
     def __init__(self, path: "str | os.PathLike | None", problem: str):
         self.path = None if path is None else os.fspath(path)
         self.problem = problem
-        message = f"{self.path}: {problem}" if self.path else problem
-        # One line, whatever a file name or a file's contents hold.
-        super().__init__(message.replace("\r", "\\r").replace("\n", "\\n"))
+        message = f"{_shorten(self.path, 200)}: {problem}" if self.path else problem
+        # One readable line, whatever a file name or a file's contents hold.
+        super().__init__(_shorten(message.replace("\r", "\\r").replace("\n", "\\n"), 600))
 
 
 class Cancelled(Exception):
