@@ -239,11 +239,13 @@ def check_pair(pair) -> None:
 
 
 def check_message(error: InputError) -> None:
-    """An InputError names a file and is one readable line."""
+    """An InputError names a file and is one readable line: its problem part stays short
+    (the file's name is whatever the user gave, however long)."""
     text = str(error)
     expect(bool(error.path), "inputerror.path", f"no file named: {text[:120]!r}")
     expect("\n" not in text and "\r" not in text, "inputerror.one-line", f"multi-line message {text[:200]!r}")
-    expect(len(text) <= MAX_MESSAGE, "inputerror.length", f"a {len(text)}-character message")
+    expect(len(error.problem) <= MAX_MESSAGE, "inputerror.length",
+           f"a {len(error.problem)}-character problem: {error.problem[:120]!r}")
 
 
 # =========================================================================== trees and cases

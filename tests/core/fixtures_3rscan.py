@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scenes import quad  # noqa: E402  (tests/ is on sys.path: tests/conftest.py)
+from tests.scenes import quad  # noqa: E402
 
 from addon.core.geometry import look_at, pixel_rays, transform_points
 from addon.core.io_mesh import write_ply

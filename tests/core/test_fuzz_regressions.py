@@ -9,6 +9,9 @@ import pytest
 
 from headless import fuzz
 
+# Some cases reach an InputError through numpy casts of NaN or overflowing numbers.
+pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
+
 CASES = [(name, path) for name in sorted(fuzz.TARGETS) if (fuzz.CORPUS / name).is_dir()
          for path in sorted((fuzz.CORPUS / name).iterdir()) if not path.name.startswith(".")]
 
