@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from scenes import merge
 from addon.core.errors import InputError
 from addon.core.normals import vertex_normals
 from addon.core.supervoxels import Supervoxels, _Flow, scan_resolution, vccs
@@ -20,17 +21,6 @@ def sheet(origin, u, v, nu, nv, step):
     idx = i * nv + j
     a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
     return p, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-
-
-def merge(parts):
-    """Concatenate (vertices, faces) pairs; also returns the part index of each vertex."""
-    vs, fs, part, off = [], [], [], 0
-    for k, (p, f) in enumerate(parts):
-        vs.append(p)
-        fs.append(f + off)
-        part.append(np.full(len(p), k))
-        off += len(p)
-    return np.vstack(vs), np.vstack(fs), np.concatenate(part)
 
 
 def box_on_floor(step=0.01):
