@@ -30,7 +30,7 @@ test-fast: setup
 
 # The benchmark: synthetic changing rooms with exact ground truth, every method, a table in README.md.
 benchmark: setup
-	$(PY) headless/benchmark.py --root out/bench_data --out out/bench --readme README.md
+	$(PY) headless/run_benchmark.py --root out/bench_data --out out/bench --readme README.md
 
 # Speed and memory of the stages (results go into README by hand).
 bench: setup

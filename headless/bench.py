@@ -10,7 +10,7 @@ about ``--triangles`` triangles), renders ``--poses`` poses at 320x240 and 640x4
 every available backend and prints a markdown table of the first-frame time and the
 median time per pose after the first.
 
-``batch``: writes ``--pairs`` synthetic pairs (``addon/core/synth_rooms.py``, seed 0) or
+``batch``: writes ``--pairs`` synthetic pairs (``headless/benchmark/rooms.py``, seed 0) or
 uses ``--root``, runs them through ``headless/batch.py`` serially and with
 ``--workers 2`` (each in a fresh output folder, with ``--renderer`` and otherwise the
 default parameters) and prints a markdown table of pairs per hour.
@@ -29,6 +29,7 @@ if __package__ in (None, ""):  # run as a script: make the repo root importable
 
 from addon.core.errors import InputError  # noqa: E402
 from addon.core.geometry import look_at  # noqa: E402
+from addon.blender import register_renderers  # noqa: E402
 from addon.core.rendering import BACKENDS, make_renderer  # noqa: E402
 from addon.core.scan import Intrinsics, Scan  # noqa: E402
 
@@ -184,7 +185,7 @@ def bench_batch(args) -> int:
         if args.root:
             root = Path(args.root)
         else:
-            from addon.core.synth_rooms import generate_benchmark
+            from headless.benchmark.rooms import generate_benchmark
 
             root = Path(tmp) / "synth"
             t0 = time.perf_counter()
@@ -277,6 +278,7 @@ def bench_detect(args) -> int:
 
 
 def main(argv=None) -> int:
+    register_renderers()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("render", help="time the depth/colour renderers")

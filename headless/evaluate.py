@@ -5,7 +5,7 @@
 
 Reads ``OUT/<rescan_id>/changes.json`` for every rescan in ``ROOT/3RScan.json`` and prints
 Recall@0.20/0.25/0.50 and AP@0.25 with IoU on vertex sets and on a 10 cm voxel grid,
-per change type, and the predecessor's per-scan mean (see ``addon/core/evaluate.py``).
+per change type, and the predecessor's per-scan mean (see ``headless/benchmark/evaluate.py``).
 ``--json`` prints every number as one JSON object instead. Exit 0 on success, 2 on bad
 input, 1 on an internal error.
 """
@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     p.add_argument("--rescan", action="append", default=None, help="only this rescan (repeatable)")
     p.add_argument("--objects", action="store_true", help="also list every ground-truth object")
     a = p.parse_args(argv)
-    from addon.core.evaluate import evaluate_root, format_report
+    from headless.benchmark.evaluate import evaluate_root, format_report
 
     try:
         m = evaluate_root(a.root, a.pred, split=a.split, rescans=a.rescan)

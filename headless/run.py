@@ -140,8 +140,11 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") 
     """Run one pair and write its outputs; returns a summary dict."""
     import numpy as np
 
+    from addon.blender import register_renderers
     from addon.core.outputs import write_outputs
     from addon.core.pipeline import Detection
+
+    register_renderers()
 
     run = Detection(pair.reference, pair.rescan, params, log=lambda m: print(f"  {m}", flush=True))
     t0 = time.perf_counter()
@@ -196,7 +199,10 @@ def cmd_render(args) -> int:
     import cv2
     import numpy as np
 
+    from addon.blender import register_renderers
     from addon.core.rendering import make_renderer
+
+    register_renderers()
     from addon.core.viewpoints import coverage_poses, default_intrinsics
 
     if args.renderer == "cycles":

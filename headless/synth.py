@@ -3,7 +3,7 @@
     python headless/synth.py --out ROOT [--pairs 12] [--seed 0] [--rescans-per-room 2] [--jobs 1]
 
 Writes ``ROOT/3RScan.json``, one folder per scan (mesh, instance labels, semseg, frame
-sequence) and ``ROOT/benchmark_truth.json`` (see ``addon/core/synth_rooms.py``). The
+sequence) and ``ROOT/benchmark_truth.json`` (see ``headless/benchmark/rooms.py``). The
 files depend only on ``--pairs``, ``--seed`` and ``--rescans-per-room``. Exit 0 on
 success, 2 on bad arguments, 1 on an internal error.
 """
@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--rescans-per-room", type=int, default=2)
     p.add_argument("--jobs", type=int, default=1, help="rooms generated in parallel processes")
     a = p.parse_args(argv)
-    from addon.core.synth_rooms import generate_benchmark
+    from headless.benchmark.rooms import generate_benchmark
 
     t0 = time.perf_counter()
 

@@ -6,7 +6,7 @@
 Renders, seeds, supervoxels and masks do not depend on the swept parameters (those of the
 optimisation and the objects), so each pair runs them once; every grid point then re-runs
 only the optimisation and object extraction, and is evaluated with the benchmark's
-evaluator. Tune on one seed (0) and report on another (1): see ``headless/benchmark.py``.
+evaluator. Tune on one seed (0) and report on another (1): see ``headless/run_benchmark.py``.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from addon.blender import register_renderers  # noqa: E402
 from addon.core.pipeline import DetectParams, Detection  # noqa: E402
 
 SWEEPABLE = ("lam", "min_seed_share", "mask_weight", "unary_seed", "voxel", "min_vertices",
@@ -40,6 +41,7 @@ def parse_grid(items):
 
 
 def main(argv=None) -> int:
+    register_renderers()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--root", required=True)
     ap.add_argument("--methods", default="sam-color,sam-depth")
@@ -47,7 +49,7 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="embree")
     args = ap.parse_args(argv)
 
-    from addon.core.evaluate import evaluate_root
+    from headless.benchmark.evaluate import evaluate_root
     from addon.core.io_3rscan import list_rescans, load_3rscan_pair
     from addon.core.outputs import write_json_atomic
 

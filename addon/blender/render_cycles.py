@@ -38,7 +38,7 @@ from mathutils import Matrix
 
 from ..core.errors import InputError
 from ..core.rendering import (RenderedView, Renderer, check_intrinsics, check_pose, check_scan,
-                              colors_to_uint8)
+                              colors_to_uint8, register_backend)
 from ..core.scan import Intrinsics, Scan
 from .exr import read_exr
 from .mesh import linear_to_srgb, object_from_scan
@@ -234,3 +234,7 @@ class CyclesRenderer(Renderer):
         self._scene = self._camera = self._camera_data = None
         self._mesh_obj = self._mesh = self._material = None
         shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+
+# The core knows renderers only by name; this bridge module provides "cycles".
+register_backend("cycles", CyclesRenderer)

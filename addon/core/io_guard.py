@@ -1,6 +1,6 @@
 """The readers' boundary: every input either loads as a valid value or raises InputError.
 
-Fuzzing the readers (``headless/fuzz.py``) found inputs that slipped past the parsers'
+Fuzzing the readers (``tests/fuzz.py``) found inputs that slipped past the parsers'
 own checks: numbers that overflow, truncated zip members, recursive JSON, directories
 where files belong, NaN colours, zero depth shifts, long multi-line messages. Rather than
 trusting every code path of every parser, each public reader is wrapped by

@@ -5,7 +5,9 @@ Two backends share one interface:
 * ``"embree"`` (:class:`addon.core.raycast.EmbreeRenderer`): ray casting with the
   ``embreex`` package; no Blender needed, and it returns the hit triangle per pixel.
 * ``"cycles"`` (:class:`addon.blender.render_cycles.CyclesRenderer`): Blender's Cycles
-  on the CPU through ``bpy``.
+  on the CPU through ``bpy``. The core never imports the Blender bridge: importing
+  :mod:`addon.blender.render_cycles` registers the backend with :func:`register_backend`
+  (the add-on, ``headless/`` and the tests do so where ``bpy`` exists).
 
 Both follow the conventions of :mod:`addon.core.scan`: OpenCV camera-to-world poses,
 integer pixel coordinates at pixel centres, depth = camera-space z in metres with NaN
@@ -19,7 +21,7 @@ structure is the expensive part) and then renders every pose of a run::
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Protocol
+from typing import Callable, Optional, Protocol
 
 import numpy as np
 
@@ -28,6 +30,16 @@ from .geometry import is_rigid
 from .scan import Intrinsics, Scan
 
 BACKENDS = ("embree", "cycles")
+
+# Backends provided from outside the core (by the Blender bridge), by name.
+_REGISTERED: dict[str, Callable[..., "Renderer"]] = {}
+
+
+def register_backend(name: str, factory: Callable[..., "Renderer"]) -> None:
+    """Make ``make_renderer(name, scan, intrinsics)`` call ``factory(scan, intrinsics)``."""
+    if name not in BACKENDS:
+        raise ValueError(f"unknown renderer backend {name!r}")
+    _REGISTERED[name] = factory
 
 
 @dataclass
@@ -126,7 +138,8 @@ def make_renderer(backend: str, scan: Scan, intrinsics: Intrinsics) -> Renderer:
     """Build the renderer called ``backend`` (one of :data:`BACKENDS`) for ``scan``.
 
     Raises :class:`InputError` for an unknown backend, or when the package the backend
-    needs (``embreex`` or ``bpy``) is not installed.
+    needs (``embreex``, or ``bpy`` for a backend that the Blender bridge registers) is
+    not installed.
     """
     if backend == "embree":
         try:
@@ -137,13 +150,9 @@ def make_renderer(backend: str, scan: Scan, intrinsics: Intrinsics) -> Renderer:
             raise InputError(None, "the embree renderer needs the 'embreex' package "
                                    "(pip install --no-deps embreex)") from e
         return EmbreeRenderer(scan, intrinsics)
+    if backend in _REGISTERED:
+        return _REGISTERED[backend](scan, intrinsics)
     if backend == "cycles":
-        try:
-            from ..blender.render_cycles import CyclesRenderer
-        except ImportError as e:
-            if e.name is None or not e.name.startswith("bpy"):
-                raise
-            raise InputError(None, "the cycles renderer needs Blender's 'bpy' module "
-                                   "(run inside Blender or pip install bpy)") from e
-        return CyclesRenderer(scan, intrinsics)
+        raise InputError(None, "the cycles renderer needs Blender's 'bpy' module "
+                               "(run inside Blender or pip install bpy)")
     raise InputError(None, f"unknown renderer {backend!r} (choose from {', '.join(BACKENDS)})")

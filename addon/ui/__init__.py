@@ -5,6 +5,7 @@ pointer that uses them, parent panels before children); ``unregister`` reverses 
 """
 import bpy
 
+from ..blender import register_renderers
 from . import operators, panels, preferences, properties
 
 _classes = (*properties.classes, *preferences.classes, *operators.classes, *panels.classes)
@@ -15,6 +16,7 @@ def _import_menu_entry(self, context):
 
 
 def register():
+    register_renderers()
     for cls in _classes:
         bpy.utils.register_class(cls)
     bpy.types.Scene.scan_changes = bpy.props.PointerProperty(type=properties.ScanChangesSettings)

@@ -48,6 +48,9 @@ def test_zip_holds_exactly_the_package(built):
                  if p.is_file() and "__pycache__" not in p.parts and not p.name.endswith(".pyc")}
     assert names == expected
     assert not any(n.startswith(("tests/", "headless/", "assets/", "wheels/")) for n in names)
+    # Benchmark-only code (generator, evaluator, tuning, fuzzing) never ships.
+    assert not [n for n in names if any(w in n for w in ("synth", "rooms", "evaluat", "fuzz",
+                                                         "tune", "benchmark"))]
     B.run_tool("validate", built)  # raises BuildError when Blender's tool rejects it
 
 

@@ -16,7 +16,10 @@ pytest.importorskip("embreex")
 from addon.blender.exr import read_exr  # noqa: E402
 from addon.blender.render_cycles import CyclesRenderer, camera_settings  # noqa: E402
 from addon.core.errors import InputError  # noqa: E402
+from addon.blender import register_renderers  # noqa: E402
 from addon.core.rendering import make_renderer  # noqa: E402
+
+register_renderers()
 from addon.core.scan import Intrinsics  # noqa: E402
 from headless.bench import room_poses, room_scan  # noqa: E402
 from tests.core.test_raycast import (INTRINSICS, POSES, analytic_scan,  # noqa: E402

@@ -6,7 +6,7 @@ import pytest
 
 from addon.core.c2c import TAU, detect_c2c, voxel_components
 from addon.core.errors import InputError
-from addon.core.evaluate import PairTruth, Prediction, evaluate, ground_truth
+from headless.benchmark.evaluate import PairTruth, Prediction, evaluate, ground_truth
 from addon.core.scan import Scan
 
 

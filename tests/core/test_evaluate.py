@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from addon.core.errors import InputError
-from addon.core.evaluate import (PairTruth, Prediction, average_precision, evaluate, evaluate_root,
+from headless.benchmark.evaluate import (PairTruth, Prediction, average_precision, evaluate, evaluate_root,
                                  format_report, ground_truth, greedy_match, voxel_keys)
 from addon.core.io_mesh import write_ply
 from addon.core.result import ChangeObject, DetectionResult

@@ -1,6 +1,6 @@
 """Property tests of the input readers: for ANY bytes a reader returns a valid value or
 raises InputError -- never another exception, never more than 5 s, never a huge
-allocation. The inputs, checks and limits live in ``headless/fuzz.py`` (shared with the
+allocation. The inputs, checks and limits live in ``tests/fuzz.py`` (shared with the
 long runs); here each reader gets a few hundred deterministic examples, and the harness
 itself is tested, so a toothless check would show.
 """
@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from addon.core.errors import InputError
 from addon.core.io_mesh import read_mesh
 from addon.core.scan import Frames, Intrinsics, Scan
-from headless import fuzz
+from tests import fuzz
 
 # Readers cast NaN or overflowing numbers on the way to an InputError or a valid value;
 # numpy's RuntimeWarnings about those casts are expected here.

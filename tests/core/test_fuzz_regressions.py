@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from headless import fuzz
+from tests import fuzz
 
 # Some cases reach an InputError through numpy casts of NaN or overflowing numbers.
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -44,7 +44,7 @@ def test_every_reader_has_valid_and_broken_seeds_and_the_corpus_is_small():
 
 
 def test_seed_cases_on_disk_are_current():
-    """The seeds on disk are what ``python headless/fuzz.py --write-seeds`` writes."""
+    """The seeds on disk are what ``python tests/fuzz.py --write-seeds`` writes."""
     for reader, cases in fuzz.seed_cases().items():
         target = fuzz.TARGETS[reader]
         on_disk = {p.name.split(".")[0]: target.load_case(p) for p in (fuzz.CORPUS / reader).iterdir()

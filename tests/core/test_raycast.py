@@ -378,7 +378,13 @@ def test_bad_input_raises_input_error():
     ("cycles", "bpy", "addon.blender.render_cycles"),
 ])
 def test_missing_package_is_named(monkeypatch, backend, package, module):
+    from addon import blender
+    from addon.core import rendering
+
     monkeypatch.setitem(sys.modules, package, None)  # makes `import package` fail
     monkeypatch.delitem(sys.modules, module, raising=False)
+    monkeypatch.setattr(rendering, "_REGISTERED", {})  # as in a process that never had bpy
+    if backend == "cycles":
+        assert blender.register_renderers() is False  # the bridge cannot provide Cycles
     with pytest.raises(InputError, match=f"'{package}'"):
         make_renderer(backend, analytic_scan(), INTRINSICS["square-pixels"])

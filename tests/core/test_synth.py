@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from addon.core import synth_rooms as S
+from headless.benchmark import rooms as S
 from addon.core.c2c import detect_c2c
-from addon.core.evaluate import evaluate_root
+from headless.benchmark.evaluate import evaluate_root
 from addon.core.geometry import backproject, is_rigid, transform_points
 from addon.core.io_3rscan import load_3rscan_pair
 from addon.core.io_mesh import read_mesh, read_ply_properties

@@ -17,9 +17,9 @@ and this long run share everything here.
 
 Usage::
 
-    python headless/fuzz.py --reader ply --minutes 10      # or --examples 100000
-    python headless/fuzz.py --replay                      # replay the whole corpus
-    python headless/fuzz.py --write-seeds                 # rewrite the seed corpus
+    python tests/fuzz.py --reader ply --minutes 10      # or --examples 100000
+    python tests/fuzz.py --replay                      # replay the whole corpus
+    python tests/fuzz.py --write-seeds                 # rewrite the seed corpus
 
 Each new failure (a signature not seen before: kind, exception type and the reader
 function it came from) is shrunk by Hypothesis and saved as a regression case under

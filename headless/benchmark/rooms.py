@@ -57,9 +57,9 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import look_at, pixel_rays, transform_points
-from .scan import Intrinsics
+from addon.core.errors import InputError
+from addon.core.geometry import look_at, pixel_rays, transform_points
+from addon.core.scan import Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -1482,7 +1482,7 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
     """
     import cv2
 
-    from .io_mesh import write_obj, write_ply
+    from addon.core.io_mesh import write_obj, write_ply
 
     folder.mkdir(parents=True, exist_ok=True)
     # Positions rounded to 10 µm (far below the scan noise) so the OBJ stays small and the

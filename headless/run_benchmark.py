@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from addon.blender import register_renderers  # noqa: E402
 from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
 
 START, END = "<!-- benchmark:start -->", "<!-- benchmark:end -->"
@@ -76,6 +77,7 @@ def table(scores: dict, seconds: dict) -> str:
 
 
 def main(argv=None) -> int:
+    register_renderers()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--root", default="out/bench_data")
     ap.add_argument("--out", default="out/bench")
@@ -87,7 +89,7 @@ def main(argv=None) -> int:
     ap.add_argument("--readme", default="", help="README.md to update with the table")
     args = ap.parse_args(argv)
 
-    from addon.core.evaluate import evaluate_root
+    from headless.benchmark.evaluate import evaluate_root
 
     root, out = Path(args.root), Path(args.out)
     generate(root, args.pairs, args.seed)

@@ -64,8 +64,8 @@ from typing import Optional
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import is_rigid, transform_points
+from addon.core.errors import InputError
+from addon.core.geometry import is_rigid, transform_points
 
 THRESHOLDS = (0.20, 0.25, 0.50)
 AP_THRESHOLD = 0.25
@@ -175,7 +175,7 @@ def _to_reference(T: np.ndarray, rescan_points: np.ndarray, reference_points: np
 
 def _read_labels(folder: Path):
     """(points (n, 3), objectId (n,)) of a scan folder's instance labels."""
-    from .io_mesh import read_ply_properties
+    from addon.core.io_mesh import read_ply_properties
 
     path = folder / LABELS_FILE
     if not path.is_file():
@@ -399,7 +399,7 @@ def evaluate_root(root, pred_dir, split: Optional[str] = None, rescans: Optional
     -------
     dict (see the module docstring)
     """
-    from .io_3rscan import column_major_transform, read_3rscan_index
+    from addon.core.io_3rscan import column_major_transform, read_3rscan_index
 
     root, pred_dir = Path(root), Path(pred_dir)
     if not pred_dir.is_dir():
@@ -499,7 +499,7 @@ def moves_report(root, pred_dir, iou: float = AP_THRESHOLD) -> dict:
     """
     import json
 
-    from .io_3rscan import column_major_transform, read_3rscan_index
+    from addon.core.io_3rscan import column_major_transform, read_3rscan_index
 
     root, pred_dir = Path(root), Path(pred_dir)
     m = evaluate_root(root, pred_dir)
