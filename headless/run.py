@@ -1,4 +1,4 @@
-"""Scan Changes from the command line (the binding CLI of ARCHITECTURE §3).
+"""Scan Changes from the command line (the binding CLI of DESIGN.md §3).
 
 Runs as ``python headless/run.py SUBCOMMAND ...`` (with the ``bpy`` wheel) and as
 ``blender -b --python-exit-code 1 -P headless/run.py -- SUBCOMMAND ...``.

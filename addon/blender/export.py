@@ -28,7 +28,7 @@ COMBINED_NAME = "changes.glb"
 
 
 def object_file_name(obj) -> str:
-    """``<id>_<type>.glb`` as in the output contract (ARCHITECTURE §3)."""
+    """``<id>_<type>.glb`` as in the output contract (DESIGN.md §3)."""
     return f"{int(obj[CHANGE_ID_PROP])}_{obj['type']}.glb"
 
 

@@ -62,7 +62,7 @@ def _intrinsics_from(d, where: str) -> Intrinsics:
 def frames_to_json(frames: Frames) -> str:
     """``frames`` as a JSON string.
 
-    The layout extends the ``frames.json`` input contract (ARCHITECTURE.md §2):
+    The layout extends the ``frames.json`` input contract (DESIGN.md §2):
     ``{"intrinsics": {fx, fy, cx, cy, width, height}, "frames": [{"pose": 16 floats
     row-major camera-to-world OpenCV, "color": path?, "depth": path?, "name": str}],
     "depth_intrinsics": {...}?, "depth_shift": float}``.

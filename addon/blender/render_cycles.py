@@ -2,7 +2,7 @@
 
 :class:`CyclesRenderer` builds its own scene once (the scan's mesh with an unlit
 emission material fed by the vertex colours, and one camera) and, per pose, only moves
-the camera. Measured on this machine (ARCHITECTURE.md §6): the first frame syncs the
+the camera. Measured on this machine (DESIGN.md §6): the first frame syncs the
 whole mesh (~1.5 s for 200k triangles); with persistent data and the camera assigned
 once, later frames cost tens of milliseconds.
 

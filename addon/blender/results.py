@@ -1,4 +1,4 @@
-"""A detection result inside Blender (ARCHITECTURE §3, "In Blender").
+"""A detection result inside Blender (DESIGN.md §3, "In Blender").
 
 * On each scan mesh: the POINT attributes ``_change_id`` (INT, -1 = unchanged) and
   ``_change_score`` (FLOAT), and a FLOAT_COLOR POINT attribute ``Changes`` (the type colour

@@ -1,7 +1,7 @@
 """Refine the published rescan->reference alignment on the scans themselves.
 
 Published alignments are off by centimetres, and a few centimetres shift every
-silhouette in the depth render-and-compare (ARCHITECTURE §7). This module runs a robust
+silhouette in the depth render-and-compare (DESIGN.md §7). This module runs a robust
 trimmed point-to-plane ICP of the (already roughly aligned) rescan onto the reference:
 
 * **Robust to changes**: correspondences farther than the current search radius are

@@ -27,6 +27,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES
 from .result import ChangeObject, DetectionResult
 from .scan import Scan
 
@@ -80,8 +81,8 @@ def voxel_components(points: np.ndarray, voxel: float) -> np.ndarray:
     return lab[tuple(ijk.T)].astype(np.int64) - 1
 
 
-def detect_c2c(reference: Scan, rescan: Scan, tau: float = TAU, voxel: float = 0.10,
-               min_vertices: int = 50, crop: bool = True) -> DetectionResult:
+def detect_c2c(reference: Scan, rescan: Scan, tau: float = TAU, voxel: float = DEFAULT_VOXEL,
+               min_vertices: int = MIN_OBJECT_VERTICES, crop: bool = True) -> DetectionResult:
     """Cloud-to-cloud change detection (see the module docstring).
 
     Parameters

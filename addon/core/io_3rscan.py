@@ -1,6 +1,6 @@
 """Scan pairs: the 3RScan layout and generic mesh pairs.
 
-3RScan (``ROOT/3RScan.json`` and ``ROOT/<scan_id>/``, see ARCHITECTURE.md section 2):
+3RScan (``ROOT/3RScan.json`` and ``ROOT/<scan_id>/``, see DESIGN.md §2):
 each reference entry of ``3RScan.json`` lists its rescans with the rescan->reference
 ``transform`` as 16 floats in **column-major** order. A scan folder holds
 ``mesh.refined.v2.obj`` (+ mtl and texture) and ``sequence/`` or ``sequence.zip`` with

@@ -9,7 +9,7 @@ Two estimators, one entry point (:func:`vertex_normals`):
   the winding is.
 * **No faces, or a vertex no (non-degenerate) face touches** -- the eigenvector of the
   smallest eigenvalue of the covariance of its neighbours (at most ``max_nn`` of them,
-  within ``radius``; Open3D's "hybrid" search, the parameters of ARCHITECTURE section 4).
+  within ``radius``; Open3D's "hybrid" search, the parameters of DESIGN.md §4).
 
 A PCA normal has no sign of its own. Inside a mesh it takes the sign of the face normals
 of its neighbours; in a bare point cloud (no viewpoints known) it is flipped towards the

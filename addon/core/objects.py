@@ -18,9 +18,10 @@ from scipy.sparse.csgraph import connected_components
 
 #: Grid step of the connected-component analysis (metres), as in the paper.
 DEFAULT_VOXEL = 0.10
-#: Objects with fewer points are dropped: at ~2500 vertices per m^2 (3RScan meshes are of
-#: that order) 100 points is a 20 x 20 cm patch; smaller leftovers are mostly seed noise.
-DEFAULT_MIN_POINTS = 100
+#: The smallest object kept, in vertices, for every method (the c2c baseline too): at
+#: ~2500 vertices per m^2 (3RScan meshes are of that order) 80 points is an 18 x 18 cm
+#: patch; smaller leftovers are mostly seed noise (chosen on the tuning seed, README).
+MIN_OBJECT_VERTICES = 80
 #: Size (occupied voxels) at which the size term of :func:`object_score` is one half.
 SCORE_HALF_VOXELS = 8.0
 #: Seeded share of an object's points at which the seed term of :func:`object_score` is 1.
@@ -47,7 +48,7 @@ def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
-                      min_points: int = DEFAULT_MIN_POINTS) -> List[np.ndarray]:
+                      min_points: int = MIN_OBJECT_VERTICES) -> List[np.ndarray]:
     """Group points into objects by 26-connectivity of their occupied voxels.
 
     Parameters

@@ -13,7 +13,7 @@ the supervoxels into components; with KL fidelity each component's value is the
 node-weighted mean of its members' ``y``, i.e. ``0.5 + 0.3 * share`` where ``share`` is
 the component's node-weighted share of seeded supervoxels.
 
-How "changed" is decided (ARCHITECTURE §7): a component is changed when its seed share is
+How "changed" is decided (DESIGN.md §7): a component is changed when its seed share is
 at least ``min_seed_share`` (default 0.2). The plain rule ``value > 0.5`` is wrong twice
 over: the big background component keeps a handful of seeds the solver did not split off
 (value 0.504 .. 0.508) and would be all "changed"; and one noisy seed that the solver

@@ -1,4 +1,4 @@
-"""Writing a run's results to disk (ARCHITECTURE §3), atomically.
+"""Writing a run's results to disk (DESIGN.md §3), atomically.
 
 Everything goes into a temporary sibling folder first; only when every file is complete is
 it renamed onto ``out_dir``. A crash or Ctrl-C leaves either the previous results or

@@ -63,6 +63,7 @@ from trimesh.registration import procrustes
 from .errors import InputError
 from .geometry import transform_points
 from .normals import vertex_normals
+from .objects import MIN_OBJECT_VERTICES
 from .result import ChangeObject
 from .scan import Scan
 
@@ -169,7 +170,7 @@ class PairingParams:
     n_refine: int = 4
     voxel: float = 0.02
     max_points: int = 2000
-    min_vertices: int = 50
+    min_vertices: int = MIN_OBJECT_VERTICES
     seed: int = 0
 
     def __post_init__(self):

@@ -6,7 +6,7 @@ cancel (closing the generator stops the run; nothing is written by this module),
 headless CLI can print progress. When the generator is exhausted ``Detection.result``
 holds the :class:`~addon.core.result.DetectionResult`.
 
-Stages (ARCHITECTURE §1), per scan of the pair:
+Stages (DESIGN.md §1), per scan of the pair:
 
 1. poses: the rescan's frames (already in the reference frame) or coverage viewpoints;
 2. align: refine the rescan→reference alignment on the scans themselves (trimmed ICP);
@@ -25,9 +25,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .c2c import TAU as C2C_TAU
 from .errors import InputError
+from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
+from .seeds import SEED_MIN_DIFF
 
 METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
 RENDERERS = ("cycles", "embree")
@@ -40,7 +43,7 @@ class DetectParams:
     """Every parameter of a run, with the paper's defaults (JSON-ready via ``asdict``).
 
     The method's parameters follow the paper and its predecessor's public code
-    (ARCHITECTURE §4); the ones the paper leaves open were chosen on the benchmark's
+    (DESIGN.md §4); the ones the paper leaves open were chosen on the benchmark's
     tuning seed (see README, "Parameters").
     """
 
@@ -53,7 +56,7 @@ class DetectParams:
     width: int = 320                # render width, pixels (height keeps the frames' aspect)
     max_views: int = 40             # poses used, evenly spaced along the sequence
     refine_alignment: bool = True
-    seed_threshold: float = 0.10    # metres of depth difference (predecessor: 0.10)
+    seed_threshold: float = SEED_MIN_DIFF  # metres of depth difference (predecessor: 0.10)
     seed_view_share: float = 0.3    # a vertex is a seed when seeded in this share of its views
     sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
     sv_seed: float = 0.10           # VCCS seed resolution
@@ -62,9 +65,9 @@ class DetectParams:
     mask_weight: str = "any"        # any (paper: shared in >= 1 image) | fraction of views
     min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
-    c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
-    voxel: float = 0.10             # object grid (connected components)
-    min_vertices: int = 80          # smallest object kept
+    c2c_tau: float = C2C_TAU        # c2c baseline's distance threshold, metres
+    voxel: float = DEFAULT_VOXEL    # object grid (connected components)
+    min_vertices: int = MIN_OBJECT_VERTICES  # smallest object kept
     pair_moves: bool = True         # pair old and new places into "moved" objects
     cache_dir: str = ""             # mask cache ("" = no cache)
     max_vertices: int = 3_000_000   # larger scans are refused (decimate them first)
@@ -350,7 +353,7 @@ class Detection:
         return res
 
     def _refine_alignment(self):
-        """Trimmed point-to-plane ICP of the rescan onto the reference (ARCHITECTURE §7)."""
+        """Trimmed point-to-plane ICP of the rescan onto the reference (DESIGN.md §7)."""
         from .align import refine_alignment
         from .normals import vertex_normals
 
@@ -419,7 +422,7 @@ class Detection:
             for i in range(n):
                 if kind == "depth":
                     image = s.depth[i]
-                else:  # the rescan's own photos where it has them (ARCHITECTURE §1)
+                else:  # the rescan's own photos where it has them (DESIGN.md §1)
                     image = self._captured_color(i, intr) if s.name == "rescan" else None
                     image = s.color[i] if image is None else image
                 per_image.append(mask_labels_per_supervoxel(

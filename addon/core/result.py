@@ -1,7 +1,7 @@
 """What a detection run returns: changed objects and per-vertex labels of both scans.
 
 :meth:`DetectionResult.to_json` produces the binding ``changes.json`` contract
-(ARCHITECTURE §3).
+(DESIGN.md §3).
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ Both scans are rendered from the same poses (in the reference frame). Per pixel,
 Only pixels *comparable* in a view count: both renders hit something (a pixel valid in
 one render only, e.g. outside the rescan's partial coverage, says nothing), and neither
 render has a depth discontinuity within ``edge_px`` pixels (silhouettes shift with any
-residual misalignment and are mostly noise there, ARCHITECTURE §7).
+residual misalignment and are mostly noise there, DESIGN.md §7).
 
 The threshold rule (one global threshold, both directions)::
 
@@ -42,6 +42,10 @@ from scipy.ndimage import binary_dilation
 
 from .errors import InputError
 from .ght import ght
+
+#: Depth differences below this many metres are never seeds (the predecessor's 0.10 m floor
+#: under the GHT threshold).
+SEED_MIN_DIFF = 0.10
 
 #: GHT histogram units per metre; the predecessor's tau=300 is read in these units.
 GHT_UNITS_PER_M = 1000.0
@@ -155,7 +159,7 @@ def _mark(pix: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
 
 def compute_seeds(depth_ref: Sequence[np.ndarray], depth_rescan: Sequence[np.ndarray],
                   pix_ref: Sequence[np.ndarray], pix_rescan: Sequence[np.ndarray],
-                  n_ref: int, n_rescan: int, min_diff: float = 0.10,
+                  n_ref: int, n_rescan: int, min_diff: float = SEED_MIN_DIFF,
                   ght_params: dict | None = None, edge_px: int = 2,
                   edge_jump: float = 0.05, min_view_share: float = 0.3,
                   min_votes: int = 1) -> SeedResult:

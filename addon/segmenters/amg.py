@@ -1,7 +1,7 @@
 """SAM's automatic mask generator, in numpy, for any promptable predictor.
 
 The algorithm and its defaults are segment-anything's ``SamAutomaticMaskGenerator``
-with the settings the paper uses (ARCHITECTURE §4): a 32x32 point grid on the whole
+with the settings the paper uses (DESIGN.md §4): a 32x32 point grid on the whole
 image, ``crop_n_layers=2`` (2x2 and 4x4 overlapping crops, overlap 512/1500 of the
 short side in the first layer) prompted with 16x16 and 8x8 grids
 (``crop_n_points_downscale_factor=2``), points run in batches, masks kept when the

@@ -11,7 +11,7 @@ Colour (``(H, W, 3) uint8`` RGB)
     3. Adjacent regions whose mean CIE-Lab colours differ by less than ``merge_delta_e``
        are merged, in rounds of *mutually closest* pairs with means updated after each
        round, so a chain of gradually changing regions does not collapse into one (the
-       floor must not swallow a similar-looking object, ARCHITECTURE §7). This removes
+       floor must not swallow a similar-looking object, DESIGN.md §7). This removes
        the thin strips Felzenszwalb leaves along edges and splits of texture.
     4. The boundary snapping of step 2 once more.
 

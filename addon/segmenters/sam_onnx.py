@@ -1,6 +1,6 @@
 """SAM and SAM2 through onnxruntime, with the paper's automatic mask generator.
 
-Supported model pairs (told apart by the decoder's tensor names, ARCHITECTURE §4):
+Supported model pairs (told apart by the decoder's tensor names, DESIGN.md §4):
 
 **SAM** (segment-anything ``scripts/export_onnx_model.py``; samexporter)
     decoder inputs ``image_embeddings [1,256,64,64]``, ``point_coords [1,N,2]``,

@@ -12,7 +12,7 @@ Ground truth, per rescan listed in ``3RScan.json`` (from the two scans'
 ``nonrigid`` changes (doors, curtains) are not scored. A ground-truth object is the set
 of its vertices on that scan; one without vertices there cannot be found and is skipped.
 
-Predictions are the ``objects`` of ``changes.json`` (ARCHITECTURE §3): ``scan``,
+Predictions are the ``objects`` of ``changes.json`` (DESIGN.md §3): ``scan``,
 ``vertex_indices`` into that scan's vertex order, ``score``. Matching ignores the
 predicted type (class-agnostic object discovery, as in the paper) but never crosses
 scans: a prediction on the reference cannot match a ground-truth object on the rescan.

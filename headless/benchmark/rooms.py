@@ -5,7 +5,7 @@ a window and a curtain, furniture built from parts, small objects standing on ot
 changes each room for every rescan (2-5 objects added, removed or moved, a third of the
 moves small; a door opened or a curtain drawn as changes that are *not* objects), scans
 each state the way a hand-held sensor does, and writes everything as 3RScan does
-(ARCHITECTURE §2). ``headless/synth.py`` is its command line. No bpy.
+(DESIGN.md §2). ``headless/synth.py`` is its command line. No bpy.
 
 How a scan is simulated
 -----------------------
