@@ -110,7 +110,7 @@ def add_batch_arguments(parser) -> None:
 
 # --------------------------------------------------------------------------- one pair
 
-def run_pair(root: str, rescan_id: str, params: dict, out: str) -> dict:
+def run_pair(root: str, rescan_id: str, params: dict, out: str, force: bool = False) -> dict:
     """Detect the changes of one pair into ``OUT/<rescan_id>/``; the unit of work of a batch.
 
     Parameters
@@ -119,6 +119,8 @@ def run_pair(root: str, rescan_id: str, params: dict, out: str) -> dict:
     rescan_id : str
     params : dict, ``dataclasses.asdict(DetectParams)``
     out : str, the batch's output folder
+    force : bool, write ``OUT/<rescan_id>/`` even when it holds files this tool did not
+        write (they are kept; see ``addon.core.outputs``)
 
     Returns
     -------
@@ -142,7 +144,7 @@ def run_pair(root: str, rescan_id: str, params: dict, out: str) -> dict:
             # Once an earlier pair loaded bpy (Cycles, the rendered report), start this
             # one from an empty Blender file, as a fresh process would.
             _reset_blender()
-            summary = detect_one(load_3rscan_pair(root, rescan_id), p, target)
+            summary = detect_one(load_3rscan_pair(root, rescan_id), p, target, force=force)
         except InputError as e:
             # atomic_dir names OUT itself when it cannot make its temporary folder there.
             where = None if e.path is None else os.path.abspath(e.path)
@@ -272,8 +274,31 @@ def _sweep(out: Path, ids) -> None:
         os.unlink(tmp)
 
 
-def _prepare_out(out: Path) -> None:
-    """Create ``out`` and prove a file can be written in it; InputError (one line) if not."""
+def _batch_leftover(name: str) -> bool:
+    """A hidden entry a batch (or a killed worker) leaves in OUT: temporary and aside folders."""
+    return name.startswith(".") and any(m in name for m in (".tmp-", ".old-", f"{SUMMARY_NAME}.",
+                                                             "write-test-"))
+
+
+def _prepare_out(out: Path, force: bool = False) -> None:
+    """Create ``out`` and prove a file can be written in it; InputError (one line) if not.
+
+    An existing OUT must be empty or hold only what batches write (the summary, pair
+    folders the tool wrote, leftovers of killed workers); anything else is refused unless
+    ``force`` (then nothing of it is deleted: see ``addon.core.outputs``).
+    """
+    from addon.core.outputs import check_output_dir, folder_state
+
+    if out.exists() and out.is_dir() and not force:
+        for entry in sorted(os.listdir(out)):
+            if entry == SUMMARY_NAME or _batch_leftover(entry):
+                continue
+            if (out / entry).is_dir() and folder_state(out / entry, "detect") in ("previous", "empty"):
+                continue
+            raise InputError(out, f"holds {entry!r}, which this tool did not write; name a new "
+                                  f"or empty batch folder (or add --force to write next to it; "
+                                  f"nothing of yours is deleted)")
+    check_output_dir(out, "batch", force=True)  # a file is refused, even with --force
     try:
         out.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".write-test-", dir=out)
@@ -411,20 +436,20 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
-def _run_serial(root, todo, pdict, out, progress: _Progress) -> None:
+def _run_serial(root, todo, pdict, out, progress: _Progress, force: bool = False) -> None:
     for rid in todo:
         try:
-            record = run_pair(str(root), rid, pdict, str(out))
+            record = run_pair(str(root), rid, pdict, str(out), force)
         except Exception as e:  # an internal error fails this pair only
             record = _internal_record(rid, e, e.__traceback__)
         progress.finished(record)
 
 
-def _run_dask(client, root, todo, pdict, out, progress: _Progress) -> None:
+def _run_dask(client, root, todo, pdict, out, progress: _Progress, force: bool = False) -> None:
     from distributed import as_completed
 
     batch = uuid.uuid4().hex[:8]
-    futures = {client.submit(run_pair, str(root), rid, pdict, str(out), key=f"scan-changes-{rid}-{batch}",
+    futures = {client.submit(run_pair, str(root), rid, pdict, str(out), force, key=f"scan-changes-{rid}-{batch}",
                              retries=RETRIES, pure=False): rid for rid in todo}
     try:
         for fut in as_completed(futures):
@@ -451,7 +476,7 @@ def _connect(scheduler: str):
 
 
 def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, scheduler=None,
-              resume: bool = False, progress=print_line) -> BatchSummary:
+              resume: bool = False, progress=print_line, force: bool = False) -> BatchSummary:
     """Run every pair of ``rescan_ids`` into ``OUT/<rescan_id>/``; see the module docstring.
 
     Parameters
@@ -464,6 +489,8 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
     scheduler : str or None, a Dask scheduler address (tcp://HOST:PORT)
     resume : bool, skip pairs whose folder passes :func:`output_problem`
     progress : callable(str), receives one line per finished pair (and a first line)
+    force : bool, accept an OUT (and pair folders) holding files the tool did not write;
+        they are kept
 
     Returns
     -------
@@ -482,7 +509,7 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
         raise InputError(None, "give --workers N or --scheduler ADDRESS, not both")
     params.validate()
     pdict = dataclasses.asdict(params)
-    _prepare_out(out)
+    _prepare_out(out, force)
     t0 = time.perf_counter()
     runner = scheduler or (f"{workers} local workers" if workers > 1 else "this process")
     summary = BatchSummary(out=out, records={}, params=pdict, runner=runner, root=str(root))
@@ -502,7 +529,7 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
             tracker = _Progress(summary, len(todo), progress)
             if todo and scheduler:
                 with _connect(scheduler) as client:
-                    _run_dask(client, root, todo, pdict, out, tracker)
+                    _run_dask(client, root, todo, pdict, out, tracker, force)
             elif todo and workers > 1:
                 from distributed import Client, LocalCluster
 
@@ -512,9 +539,9 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
                                   host="127.0.0.1", dashboard_address=None,
                                   scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as cluster, \
                         Client(cluster) as client:
-                    _run_dask(client, root, todo, pdict, out, tracker)
+                    _run_dask(client, root, todo, pdict, out, tracker, force)
             elif todo:
-                _run_serial(root, todo, pdict, out, tracker)
+                _run_serial(root, todo, pdict, out, tracker, force)
         except BaseException as e:
             # The workers are gone (the cluster's context closed them): sweep, then record
             # what was finished. The original error is what the caller sees.

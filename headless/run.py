@@ -59,6 +59,12 @@ def _add_pair_args(p):
     g.add_argument("--frames", help="frames.json with the rescan's poses")
 
 
+def _add_force_arg(p):
+    p.add_argument("--force", action="store_true",
+                   help="write into an existing folder that holds files this tool did not "
+                        "write (they are kept; a file of an output's name is still refused)")
+
+
 def build_parser():
     parser = _Parser(prog="run.py", description="Scan Changes: find what changed between two scans.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -74,21 +80,27 @@ def build_parser():
     det.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
     det.add_argument("--viewpoints", choices=VIEWPOINTS, default=defaults.viewpoints)
     det.add_argument("--save-blend", default="", help="also save a .blend with the results")
-    det.add_argument("--no-refine-alignment", action="store_true",
-                     help="trust the given alignment (skip ICP refinement)")
+    _add_force_arg(det)
     from headless.batch import add_batch_arguments
 
     add_batch_arguments(det)
     for f in dataclasses.fields(DetectParams):
         if f.name in ("method", "segmenter", "sam_encoder", "sam_decoder", "renderer",
-                      "viewpoints", "refine_alignment"):
+                      "viewpoints"):
             continue
-        det.add_argument("--" + f.name.replace("_", "-"), type=type(f.default),
-                         default=getattr(defaults, f.name), help=f"default {f.default!r}")
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(f.default, bool):
+            # --pair-moves / --no-pair-moves: type=bool would read "False" as True.
+            det.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                             help=f"default {'on' if f.default else 'off'}")
+        else:
+            det.add_argument(flag, type=type(f.default), default=getattr(defaults, f.name),
+                             help=f"default {f.default!r}")
 
     ren = sub.add_parser("render", help="render both scans from the rescan's poses")
     _add_pair_args(ren)
     ren.add_argument("--out", required=True)
+    _add_force_arg(ren)
     ren.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
     ren.add_argument("--width", type=int, default=defaults.width)
     ren.add_argument("--max-views", type=int, default=8)
@@ -96,6 +108,7 @@ def build_parser():
     demo = sub.add_parser("demo", help="detect changes on the bundled demo pair")
     demo.add_argument("--out", default="out/demo")
     demo.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
+    _add_force_arg(demo)
     return parser
 
 
@@ -136,8 +149,9 @@ def _report_writer():
     return write_report
 
 
-def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") -> dict:
-    """Run one pair and write its outputs; returns a summary dict."""
+def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
+               force: bool = False) -> dict:
+    """Run one pair and write its outputs (``force``: see ``write_outputs``); returns a summary dict."""
     import numpy as np
 
     from addon.blender import register_renderers
@@ -157,7 +171,7 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") 
     to_own = np.linalg.inv(run.alignment_correction @ pair.transform)
     t1 = time.perf_counter()
     write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own,
-                  report_writer=_report_writer())
+                  report_writer=_report_writer(), force=force)
     result.timings["write"] = time.perf_counter() - t1
     if save_blend:
         from addon.blender.results import save_results_blend
@@ -170,8 +184,11 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") 
 def cmd_detect(args) -> int:
     fields = {f.name for f in dataclasses.fields(DetectParams)}
     params = DetectParams(**{k: v for k, v in vars(args).items() if k in fields})
-    params.refine_alignment = not args.no_refine_alignment
     params.validate()
+    # Everything is checked before any work: the output folder too (refused in one line).
+    from addon.core.outputs import check_output_dir
+
+    out = Path(args.out)
     if args.all or args.workers > 1 or args.scheduler or args.resume:
         # Many pairs: local worker processes or a Dask cluster, resumable (headless/batch.py).
         if not args.root or not args.all:
@@ -179,16 +196,17 @@ def cmd_detect(args) -> int:
         from addon.core.io_3rscan import list_rescans
         from headless.batch import run_batch
 
-        summary = run_batch(args.root, list_rescans(args.root), params, Path(args.out),
-                            workers=args.workers, scheduler=args.scheduler, resume=args.resume)
+        summary = run_batch(args.root, list_rescans(args.root), params, out,
+                            workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                            force=args.force)
         return summary.exit_code
+    check_output_dir(out, "detect", args.force)
     if params.renderer == "cycles" or args.save_blend:
         _reset_blender()
     pairs = load_pairs(args)
     (name, load), = pairs
-    out = Path(args.out)
     print(f"{name} -> {out}", flush=True)
-    summary = detect_one(load(), params, out, args.save_blend)
+    summary = detect_one(load(), params, out, args.save_blend, force=args.force)
     print(f"  {summary['objects']} changed objects ({summary['added']} added, "
           f"{summary['removed']} removed, {summary['moved']} moved) in "
           f"{summary['seconds']:.1f} s -> {out / 'changes.json'}", flush=True)
@@ -203,8 +221,14 @@ def cmd_render(args) -> int:
     from addon.core.rendering import make_renderer
 
     register_renderers()
+    from addon.core.outputs import atomic_dir, check_output_dir
     from addon.core.viewpoints import coverage_poses, default_intrinsics
 
+    if args.width < 16 or args.max_views < 1:
+        raise InputError(None, f"--width must be >= 16 pixels and --max-views >= 1, not "
+                               f"{args.width} and {args.max_views}")
+    out = Path(args.out)
+    check_output_dir(out, "render", args.force)
     if args.renderer == "cycles":
         _reset_blender()
     pairs = load_pairs(args)
@@ -222,21 +246,20 @@ def cmd_render(args) -> int:
         ref, res = pair.reference, pair.rescan
         poses = coverage_poses(ref.vertices, ref.faces, rescan_vertices=res.vertices,
                                rescan_faces=res.faces, intrinsics=intr, max_views=args.max_views)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, scan in (("reference", pair.reference), ("rescan", pair.rescan)):
-        with make_renderer(args.renderer, scan, intr) as r:
-            views = [r.render(p) for p in poses]
-        depth = np.stack([v.depth for v in views])
-        color = np.stack([v.color for v in views])
-        np.save(out / f"{name}_depth.npy", depth)
-        np.save(out / f"{name}_color.npy", color)
-        finite = depth[np.isfinite(depth)]
-        hi = float(np.percentile(finite, 99)) if finite.size else 1.0
-        for i in range(len(views)):
-            d = np.nan_to_num(depth[i] / hi, nan=0.0)
-            cv2.imwrite(str(out / f"{name}_{i:03d}_depth.png"), (np.clip(d, 0, 1) * 255).astype(np.uint8))
-            cv2.imwrite(str(out / f"{name}_{i:03d}_color.png"), color[i][:, :, ::-1])
+    with atomic_dir(out, "render", args.force) as tmp:
+        for name, scan in (("reference", pair.reference), ("rescan", pair.rescan)):
+            with make_renderer(args.renderer, scan, intr) as r:
+                views = [r.render(p) for p in poses]
+            depth = np.stack([v.depth for v in views])
+            color = np.stack([v.color for v in views])
+            np.save(tmp / f"{name}_depth.npy", depth)
+            np.save(tmp / f"{name}_color.npy", color)
+            finite = depth[np.isfinite(depth)]
+            hi = float(np.percentile(finite, 99)) if finite.size else 1.0
+            for i in range(len(views)):
+                d = np.nan_to_num(depth[i] / hi, nan=0.0)
+                cv2.imwrite(str(tmp / f"{name}_{i:03d}_depth.png"), (np.clip(d, 0, 1) * 255).astype(np.uint8))
+                cv2.imwrite(str(tmp / f"{name}_{i:03d}_color.png"), color[i][:, :, ::-1])
     print(f"{len(poses)} views of both scans at {intr.width}x{intr.height} -> {out}")
     return 0
 
@@ -248,7 +271,8 @@ def cmd_demo(args) -> int:
 
     rescan = list_rescans(DEMO_ROOT)[0]
     ns = build_parser().parse_args(["detect", "--3rscan", str(DEMO_ROOT), "--rescan", rescan,
-                                    "--out", args.out, "--renderer", args.renderer])
+                                    "--out", args.out, "--renderer", args.renderer]
+                                   + (["--force"] if args.force else []))
     code = cmd_detect(ns)
     if code == 0:
         print(f"demo done: open {Path(args.out) / 'report.png'} to see what changed")

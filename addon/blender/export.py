@@ -16,6 +16,7 @@ from pathlib import Path
 import bpy
 
 from ..core.errors import InputError
+from ..core.outputs import atomic_dir
 from .results import CHANGE_ID_PROP
 
 GLTF_OPTIONS = dict(
@@ -54,7 +55,8 @@ def _export_selected(context, objects, filepath: Path) -> None:
         raise RuntimeError(f"the glTF exporter did not write {filepath}")
 
 
-def export_changes(objects, directory, combined: bool = False, context=None) -> list:
+def export_changes(objects, directory, combined: bool = False, context=None,
+                   force: bool = False) -> list:
     """Write change objects as GLB files.
 
     Parameters
@@ -62,7 +64,8 @@ def export_changes(objects, directory, combined: bool = False, context=None) -> 
     objects : list of bpy.types.Object
         Change objects (from :func:`~.results.change_objects`).
     directory : path
-        Created if missing.
+        Missing, empty or a previous export (replaced atomically); a folder holding other
+        files is refused unless ``force`` (the rules of ``addon.core.outputs.atomic_dir``).
     combined : bool
         One file ``changes.glb`` holding every object, instead of one ``<id>_<type>.glb``
         per object.
@@ -81,28 +84,20 @@ def export_changes(objects, directory, combined: bool = False, context=None) -> 
     if not_changes:
         raise InputError(None, f"not change objects: {', '.join(not_changes)}")
     directory = Path(bpy.path.abspath(str(directory))).resolve()
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(directory, f"cannot create the export folder ({e.strerror or e})") from None
     _ensure_exporter()
 
     view_layer = context.view_layer
     selected = {o.name for o in view_layer.objects if o.select_get()}
     active = view_layer.objects.active
-    written = []
+    names = [COMBINED_NAME] if combined else [object_file_name(o) for o in objects]
     try:
-        if combined:
-            path = directory / COMBINED_NAME
-            _export_selected(context, objects, path)
-            written.append(path)
-        else:
-            for o in objects:
-                path = directory / object_file_name(o)
-                _export_selected(context, [o], path)
-                written.append(path)
+        # Written into a temporary folder that then becomes ``directory`` (same rules as
+        # the CLI's output folders: nothing the tool did not write is deleted).
+        with atomic_dir(directory, "export", force) as tmp:
+            for name, group in zip(names, [objects] if combined else [[o] for o in objects]):
+                _export_selected(context, group, tmp / name)
     finally:
         for o in view_layer.objects:
             o.select_set(o.name in selected)
         view_layer.objects.active = active
-    return written
+    return [directory / name for name in names]

@@ -1,14 +1,33 @@
-"""Writing a run's results to disk (ARCHITECTURE §3), atomically.
+"""Writing a run's results to disk (ARCHITECTURE §3), atomically, into folders the tool owns.
 
 Everything goes into a temporary sibling folder first; only when every file is complete is
 it renamed onto ``out_dir``. A crash or Ctrl-C leaves either the previous results or
 nothing, never a half-written folder.
+
+Output folders hold only what the tool writes. Each one carries a manifest
+(:data:`MANIFEST`, JSON) listing the files the tool put there and which kind of output
+(``detect``, ``render``, ``export``, ...) each belongs to. When ``out_dir`` exists:
+
+* a *previous result* of the same kind (every entry of the folder is in its manifest under
+  that kind; or, for ``detect``, a folder of nothing but the detect outputs' names, as
+  written before manifests existed) is replaced atomically;
+* an empty folder is replaced atomically;
+* any other folder is refused (:class:`InputError`, one line), unless ``force``: then the
+  new files are moved in one by one next to what is there, files the tool wrote before
+  for the same kind and does not write again are removed, and nothing else is touched; a
+  new output whose name is taken by a file the tool did not write is refused even then;
+* a file (or anything but a folder) is refused.
+
+Files are created 0666 and folders 0777 less the user's umask (0644 / 0755 under the usual
+022), not the 0600 / 0700 of the temporary-file functions: colleagues and web servers read
+results.
 """
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -26,15 +45,157 @@ TYPE_COLORS = {
     "moved": (0.15, 0.45, 0.95),
 }
 
+#: The manifest of an output folder: {"tool": TOOL, "files": {relative posix path: kind}}.
+MANIFEST = ".scan-changes.json"
+TOOL = "scan-changes"
+#: What ``detect`` writes (before manifests existed, these names alone marked its folders).
+_DETECT_NAMES = re.compile(r"(changes\.json|reference_labels\.ply|rescan_labels\.ply|"
+                           r"report\.png|objects|objects/\d+_(added|removed|moved)\.glb)")
 
-@contextlib.contextmanager
-def atomic_dir(out_dir):
-    """Yield a temporary folder that replaces ``out_dir`` when the block succeeds.
 
-    On any exception (including KeyboardInterrupt) the temporary folder is removed and
-    ``out_dir`` is left as it was.
+def _umask() -> int:
+    """The process umask, read without changing it where the OS allows (threads)."""
+    with contextlib.suppress(OSError, ValueError):
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _open_modes(root: Path) -> None:
+    """Give everything under ``root`` (and ``root``) the modes a plain ``open``/``mkdir`` would."""
+    mask = _umask()
+    os.chmod(root, 0o777 & ~mask)
+    for dirpath, dirnames, filenames in os.walk(root):
+        for d in dirnames:
+            os.chmod(os.path.join(dirpath, d), 0o777 & ~mask)
+        for f in filenames:
+            os.chmod(os.path.join(dirpath, f), 0o666 & ~mask)
+
+
+def _entries(folder: Path) -> set:
+    """Relative posix paths of everything under ``folder`` (files and folders), no manifest."""
+    out = set()
+    for dirpath, dirnames, filenames in os.walk(folder):
+        rel = Path(dirpath).relative_to(folder)
+        for name in dirnames + filenames:
+            out.add((rel / name).as_posix())
+    out.discard(MANIFEST)
+    return out
+
+
+def _read_manifest(folder: Path) -> dict:
+    """{relative path: kind} of the files the tool wrote into ``folder`` ({} if none)."""
+    try:
+        data = json.loads((folder / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return {}
+    files = data.get("files") if isinstance(data, dict) and data.get("tool") == TOOL else None
+    if not isinstance(files, dict):
+        return {}
+    return {str(k): str(v) for k, v in files.items()}
+
+
+def _with_parents(paths) -> set:
+    """``paths`` and every folder above them (relative posix paths)."""
+    out = set()
+    for p in paths:
+        parts = p.split("/")
+        out.update("/".join(parts[:i]) for i in range(1, len(parts) + 1))
+    return out
+
+
+def folder_state(out_dir, kind: str) -> str:
+    """What ``out_dir`` is to an output of ``kind``.
+
+    Returns
+    -------
+    "missing", "empty", "previous" (a result of ``kind`` the tool wrote, nothing else in
+    it), "foreign" (a folder holding anything else) or "not-a-folder".
     """
     out_dir = Path(out_dir)
+    if not out_dir.exists() and not out_dir.is_symlink():
+        return "missing"
+    if not out_dir.is_dir():
+        return "not-a-folder"
+    entries = _entries(out_dir)
+    manifest = _read_manifest(out_dir)
+    if not entries and not (out_dir / MANIFEST).exists():
+        return "empty"
+    if manifest:
+        ours = _with_parents(p for p, k in manifest.items() if k == kind)
+        if entries <= ours and all(k == kind for k in manifest.values()):
+            return "previous"
+        return "foreign"
+    if kind == "detect" and "changes.json" in entries and not (out_dir / MANIFEST).exists() \
+            and all(_DETECT_NAMES.fullmatch(e) for e in entries):
+        return "previous"
+    return "foreign"
+
+
+def check_output_dir(out_dir, kind: str = "detect", force: bool = False,
+                     new_files=()) -> str:
+    """Refuse ``out_dir`` early (before any work) when an output of ``kind`` may not go there.
+
+    Parameters
+    ----------
+    out_dir : path
+    kind : str, the kind of output (recorded in the folder's manifest)
+    force : bool, accept a folder holding files the tool did not write (they are kept)
+    new_files : iterable of relative paths the output will write, when known; with
+        ``force`` a name taken by a file the tool did not write is refused
+
+    Returns
+    -------
+    The :func:`folder_state`.
+
+    Raises
+    ------
+    InputError : one line naming the folder and what to do.
+    """
+    out_dir = Path(out_dir)
+    state = folder_state(out_dir, kind)
+    if state == "not-a-folder":
+        raise InputError(out_dir, "exists and is not a folder; name a new or empty output folder")
+    if state == "foreign":
+        if not force:
+            raise InputError(out_dir, "is a folder holding files this tool did not write; name "
+                                      "a new or empty output folder (or add --force to write "
+                                      "next to them; nothing of yours is deleted)")
+        _refuse_collisions(out_dir, kind, new_files)
+    return state
+
+
+def _refuse_collisions(out_dir: Path, kind: str, new_files) -> None:
+    manifest = _read_manifest(out_dir)
+    for rel in sorted(new_files):
+        target = out_dir / rel
+        if rel in manifest or not (target.exists() or target.is_symlink()):
+            continue
+        if target.is_dir() and not target.is_symlink() and rel in _with_parents(
+                p for p in new_files if p != rel):
+            continue  # a folder the new files go into (its own files are checked)
+        raise InputError(target, "exists and was not written by this tool; it is not "
+                                 "replaced even with --force: move it away or pick another folder")
+
+
+@contextlib.contextmanager
+def atomic_dir(out_dir, kind: str = "detect", force: bool = False):
+    """Yield a temporary folder whose contents become ``out_dir`` when the block succeeds.
+
+    ``out_dir`` may be missing, empty or a previous result of ``kind`` (replaced in one
+    rename), or, with ``force``, a folder holding other files (see the module docstring).
+    On any exception (including KeyboardInterrupt) the temporary folder is removed and
+    ``out_dir`` is left as it was.
+
+    Raises
+    ------
+    InputError : ``out_dir`` is refused (before the block runs) or cannot be written.
+    """
+    out_dir = Path(out_dir)
+    check_output_dir(out_dir, kind, force)
     parent = out_dir.parent
     try:
         parent.mkdir(parents=True, exist_ok=True)
@@ -43,25 +204,63 @@ def atomic_dir(out_dir):
         raise InputError(parent, f"cannot write the output folder ({e.strerror or e})") from None
     try:
         yield tmp
-        old = None
-        if out_dir.exists():
-            old = parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
+        new = {}
+        for dirpath, _, filenames in os.walk(tmp):
+            rel = Path(dirpath).relative_to(tmp)
+            new.update({(rel / f).as_posix(): kind for f in filenames})
+        new.pop(MANIFEST, None)
+        # Checked again: the folder may have changed while the run worked.
+        state = check_output_dir(out_dir, kind, force, new_files=new)
+        if state == "foreign":
+            _merge(tmp, out_dir, kind, new)
+        else:
+            _write_manifest(tmp, new)
+            _open_modes(tmp)
+            old = None
+            if state != "missing":
+                old = parent / f".{out_dir.name}.old-{os.getpid()}"
+                os.replace(out_dir, old)
+            os.replace(tmp, out_dir)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+    finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise
+
+
+def _write_manifest(folder: Path, files: dict) -> None:
+    write_json_atomic(folder / MANIFEST, {"tool": TOOL, "files": dict(sorted(files.items()))})
+
+
+def _merge(tmp: Path, out_dir: Path, kind: str, new: dict) -> None:
+    """``--force`` into a folder with files of others: move the new files in one by one.
+
+    Files this tool wrote earlier for ``kind`` and does not write now are removed (they
+    would disagree with the new result); nothing the manifest does not list is touched.
+    """
+    old = _read_manifest(out_dir)
+    mask = _umask()
+    for rel, k in old.items():
+        if k == kind and rel not in new:
+            with contextlib.suppress(FileNotFoundError):
+                (out_dir / rel).unlink()
+    for rel in sorted(new):
+        target = out_dir / rel
+        target.parent.mkdir(mode=0o777 & ~mask, parents=True, exist_ok=True)
+        os.chmod(tmp / rel, 0o666 & ~mask)
+        os.replace(tmp / rel, target)
+    files = {p: k for p, k in old.items() if k != kind and (out_dir / p).exists()}
+    files.update(new)
+    _write_manifest(out_dir, files)
 
 
 def write_json_atomic(path, data) -> None:
-    """Write ``data`` as JSON to ``path`` through a temp file and ``os.replace``."""
+    """Write ``data`` as JSON to ``path`` through a temp file and ``os.replace`` (mode 0666 & ~umask)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=1)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -90,13 +289,14 @@ def change_colors(base_colors: np.ndarray, labels: np.ndarray, types: dict) -> n
 
 
 def write_outputs(out_dir, reference: Scan, rescan: Scan, result: DetectionResult,
-                  rescan_to_own=None, report_writer=None) -> Path:
+                  rescan_to_own=None, report_writer=None, force: bool = False) -> Path:
     """Write changes.json, the labelled PLYs, one GLB per object and report.png.
 
     Parameters
     ----------
     out_dir : path
-        Final folder; replaced atomically.
+        Final folder: missing, empty or a previous result (replaced atomically); a folder
+        holding other files only with ``force`` (see :func:`atomic_dir`).
     reference, rescan : Scan
         The scans the result indexes, both in the reference frame.
     result : DetectionResult
@@ -105,12 +305,14 @@ def write_outputs(out_dir, reference: Scan, rescan: Scan, result: DetectionResul
         so that file overlays the user's rescan mesh.
     report_writer : callable(path, reference, rescan, result) or None
         Draws ``report.png``; the default is the bpy-free top-view drawing.
+    force : bool
+        Write into a folder that holds files the tool did not write (they are kept).
     """
     from .io_mesh import write_ply
     from .report import draw_report
 
     types = {o.id: o.type for o in result.objects}
-    with atomic_dir(out_dir) as tmp:
+    with atomic_dir(out_dir, "detect", force) as tmp:
         write_json_atomic(tmp / "changes.json", result.to_json())
         for name, scan in (("reference", reference), ("rescan", rescan)):
             verts = scan.vertices
