@@ -181,10 +181,14 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
     return {"objects": len(result.objects), **counts, "seconds": time.perf_counter() - t0}
 
 
-def cmd_detect(args) -> int:
+def params_from_args(args) -> DetectParams:
+    """The validated DetectParams of parsed ``detect`` arguments (one flag per field)."""
     fields = {f.name for f in dataclasses.fields(DetectParams)}
-    params = DetectParams(**{k: v for k, v in vars(args).items() if k in fields})
-    params.validate()
+    return DetectParams(**{k: v for k, v in vars(args).items() if k in fields}).validate()
+
+
+def cmd_detect(args) -> int:
+    params = params_from_args(args)
     # Everything is checked before any work: the output folder too (refused in one line).
     from addon.core.outputs import check_output_dir
 

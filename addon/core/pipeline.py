@@ -75,19 +75,43 @@ class DetectParams:
                               ("mask_weight", ("any", "fraction")),
                               ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS)):
             if getattr(self, name) not in allowed:
-                raise InputError(None, f"--{name} must be one of {', '.join(allowed)}, "
+                raise InputError(None, f"{_flag(name)} must be one of {', '.join(allowed)}, "
                                        f"not {getattr(self, name)!r}")
-        for name in ("seed_threshold", "sv_voxel", "sv_seed", "voxel", "lam"):
+        for f in dataclasses.fields(self):  # the CLI and the UI hand in any type
+            v = getattr(self, f.name)
+            want = type(f.default)
+            ok = isinstance(v, want) and (want is bool or not isinstance(v, bool))
+            if want is float and isinstance(v, int) and not isinstance(v, bool):
+                ok = True
+            if not ok:
+                raise InputError(None, f"{_flag(f.name)} must be {want.__name__}, not {v!r}")
+        # Every number is checked here, before any work: the solver would refuse lam = 0
+        # only after rendering, seeds and masks.
+        for name in ("seed_threshold", "sv_voxel", "sv_seed", "voxel", "lam", "photo_gamma",
+                     "c2c_tau"):
             v = getattr(self, name)
-            if not np.isfinite(v) or v < 0 or (v == 0 and name != "lam"):
-                raise InputError(None, f"{name} must be a positive number, not {v!r}")
+            if not (np.isfinite(v) and v > 0):
+                raise InputError(None, f"{_flag(name)} must be a positive number, not {v!r}")
+        for name in ("seed_view_share", "min_seed_share"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0 < v <= 1):
+                raise InputError(None, f"{_flag(name)} must lie in (0, 1], not {v!r}")
         if not 0.5 < self.unary_seed < 1.0:
-            raise InputError(None, f"unary_seed must lie in (0.5, 1), not {self.unary_seed!r}")
+            raise InputError(None, f"--unary-seed must lie in (0.5, 1), not {self.unary_seed!r}")
         if self.width < 16 or self.max_views < 1:
-            raise InputError(None, "width must be >= 16 pixels and max_views >= 1")
+            raise InputError(None, f"--width must be >= 16 pixels and --max-views >= 1, not "
+                                   f"{self.width} and {self.max_views}")
+        if self.min_vertices < 1 or self.max_vertices < 3:
+            raise InputError(None, f"--min-vertices must be >= 1 and --max-vertices >= 3, not "
+                                   f"{self.min_vertices} and {self.max_vertices}")
         if self.segmenter == "sam" and not (self.sam_encoder and self.sam_decoder):
             raise InputError(None, "the SAM segmenter needs --sam-encoder and --sam-decoder ONNX files")
         return self
+
+
+def _flag(name: str) -> str:
+    """The CLI flag of a DetectParams field (the add-on shows the same words)."""
+    return "--" + name.replace("_", "-")
 
 
 def _json_ready(value):
@@ -178,7 +202,8 @@ class Detection:
                 intr = default_intrinsics(p.width, int(round(p.width * 0.75)))
             ref, res = self.reference, self.rescan
             poses.append(coverage_poses(ref.vertices, ref.faces, rescan_vertices=res.vertices,
-                                        rescan_faces=res.faces, intrinsics=intr))
+                                        rescan_faces=res.faces, intrinsics=intr,
+                                        max_views=p.max_views))
         return intr, np.concatenate(poses)
 
     def _captured_color(self, view: int, intr: Intrinsics):
@@ -304,7 +329,7 @@ class Detection:
             from .graph import photo_weights
 
             weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) / p.lam
-                       if p.lam > 0 else np.zeros(len(s.sv.edges)) for s in sides]
+                       for s in sides]
         else:
             kinds = {"sam-color": ("color",), "sam-depth": ("depth",),
                      "sam-both": ("color", "depth")}[method]
@@ -359,8 +384,12 @@ class Detection:
                                     self.rescan.vertices)
         self.alignment_correction = T
         self.info["alignment"] = _json_ready(stats)
-        self.log(f"alignment refined: {stats.get('translation_m', 0) * 100:.1f} cm, "
-                 f"{stats.get('rotation_deg', 0):.2f} deg")
+        if stats.get("accepted"):
+            self.log(f"alignment refined: {stats.get('translation_m', 0) * 100:.1f} cm, "
+                     f"{stats.get('rotation_deg', 0):.2f} deg")
+        else:  # identity: the given alignment is kept
+            self.log(f"alignment kept as given (refinement rejected: "
+                     f"{stats.get('reason') or 'no reason given'})")
         self.rescan = self.rescan.transformed(T)
 
     def _render(self, sides, intr, poses):
