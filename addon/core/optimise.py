@@ -48,7 +48,8 @@ resolution (0.1 m).
 tests): Y is D x V, Fortran order; the graph is a forward star listing each undirected
 edge once (listing both directions doubles its weight); component ids are uint16 and the
 library calls ``exit()`` past 65535 components, so one connected component may hold at
-most 65534 supervoxels; its k-means initialisation compares cross-entropies with the
+most 65534 supervoxels (a larger one -- about 650 m² of floor and walls in one same-mask
+region -- is cut into pieces along a breadth-first order, see :func:`_split_large`); its k-means initialisation compares cross-entropies with the
 centroid first, which ties exactly on the uniform (0.5, 0.5) row and then lets a seed
 centroid swallow every unseeded supervoxel (a chain of 10 with one seed in the middle was
 never split, even at lam = 0.001): unseeded rows are offset by 1e-6 to break that tie (the
@@ -70,6 +71,7 @@ same partition as with 30+ whole-region draws; chunks of 1000 failed again).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Optional, Sequence, Tuple
 
@@ -111,12 +113,16 @@ class OptimisationResult:
         components of their own.
     seed_share : (S,) float64 in [0, 1]
         Node-weighted share of seeded supervoxels in the supervoxel's component.
+    split_regions : tuple of int
+        Sizes (supervoxels) of the connected regions too large for the solver that were
+        cut into pieces of at most ``MAX_COMPONENT_SIZE`` (empty when none was).
     """
 
     changed: np.ndarray
     value: np.ndarray
     component: np.ndarray
     seed_share: np.ndarray
+    split_regions: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -177,8 +183,43 @@ def _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
     return _Problem(seeded, e[first], w[first], node_w, p)
 
 
-def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: float
-                        ) -> OptimisationResult:
+def _split_large(graph, cc: np.ndarray, limit: int):
+    """Cut every connected component larger than ``limit`` into pieces of at most ``limit``.
+
+    A piece is a run of a breadth-first order started at a pseudo-peripheral node (the
+    last node of a first breadth-first pass), so pieces are bands of the region, cut
+    across it on the shortest boundary a level structure offers; the edges between
+    pieces are dropped, i.e. the pieces' boundaries become component boundaries (a change
+    straddling one is decided on each side by its own seed share). A band may fall apart
+    into several connected parts; those are components of their own.
+
+    Returns
+    -------
+    (graph, cc, sizes of the regions that were cut); graph and cc unchanged when none was.
+    """
+    from scipy.sparse.csgraph import breadth_first_order
+
+    sizes = np.bincount(cc)
+    big = np.flatnonzero(sizes > limit)
+    if not len(big):
+        return graph, cc, ()
+    piece = np.zeros(len(cc), dtype=np.int64)      # (S,) piece id inside its region
+    csr = graph.tocsr()
+    for b in big:
+        start = int(np.flatnonzero(cc == b)[0])
+        far = int(breadth_first_order(csr, start, directed=False, return_predecessors=False)[-1])
+        order = breadth_first_order(csr, far, directed=False, return_predecessors=False)
+        n_pieces = -(-len(order) // limit)
+        piece[order] = np.arange(len(order)) * n_pieces // len(order) + 1
+    coo = graph.tocoo()
+    keep = piece[coo.row] == piece[coo.col]
+    graph = coo_matrix((coo.data[keep], (coo.row[keep], coo.col[keep])), shape=graph.shape)
+    _, cc = connected_components(graph, directed=False)
+    return graph, cc, tuple(int(sizes[b]) for b in big)
+
+
+def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: float,
+                        split_regions: tuple = ()) -> OptimisationResult:
     n = int(component.max()) + 1 if len(component) else 0
     mass = np.bincount(component, weights=prob.node_w, minlength=n)
     seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
@@ -187,14 +228,15 @@ def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: f
     # either side by rounding of the weight sums.
     changed = share >= min_seed_share - 1e-12
     value = 0.5 + (prob.p - 0.5) * share
-    return OptimisationResult(changed, value, component.astype(np.int64), share)
+    return OptimisationResult(changed, value, component.astype(np.int64), share, split_regions)
 
 
 def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
                      node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
                      unary: Sequence[float] = (0.8, 0.2),
                      smoothing: float = DEFAULT_SMOOTHING,
-                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE) -> OptimisationResult:
+                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
+                     log=None) -> OptimisationResult:
     """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
 
     Parameters
@@ -220,6 +262,8 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     min_seed_share : float in (0, 1]
         Decision rule: a component is changed when at least this node-weighted share of it
         is seeded. A seed-free component is never changed.
+    log : callable(str), optional
+        Told when a connected region is too large for the solver and is cut into pieces.
 
     Returns
     -------
@@ -237,12 +281,18 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
 
     graph = coo_matrix((np.ones(len(prob.edges)), (prob.edges[:, 0], prob.edges[:, 1])),
                        shape=(S, S))
-    n_cc, cc = connected_components(graph, directed=False)
+    _, cc = connected_components(graph, directed=False)
+    graph, cc, split = _split_large(graph, cc, MAX_COMPONENT_SIZE)
+    if split:
+        # Only the edges inside pieces are left for the solver.
+        inside = cc[prob.edges[:, 0]] == cc[prob.edges[:, 1]]
+        prob = dataclasses.replace(prob, edges=prob.edges[inside], weights=prob.weights[inside])
+        if log is not None:
+            log(f"optimise: {len(split)} same-mask region(s) of {', '.join(map(str, split))} "
+                f"supervoxels exceed the solver's {MAX_COMPONENT_SIZE}; cut into pieces "
+                f"of at most {MAX_COMPONENT_SIZE}")
+    n_cc = int(cc.max()) + 1
     sizes = np.bincount(cc, minlength=n_cc)
-    if sizes.max() > MAX_COMPONENT_SIZE:
-        raise InputError(None, f"{sizes.max()} supervoxels form one connected same-mask "
-                               f"region; the cut-pursuit solver handles at most "
-                               f"{MAX_COMPONENT_SIZE}: use a coarser supervoxel resolution")
 
     # Renumber supervoxels so that each connected component is a contiguous block; then
     # every block's forward star is a slice of one global forward star.
@@ -282,7 +332,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         comp_new[lo:hi] = comp.astype(np.int64) + next_id
         next_id += int(comp.max()) + 1
     component[perm] = comp_new
-    return _components_summary(component, prob, min_seed_share)
+    return _components_summary(component, prob, min_seed_share, split)
 
 
 def _changed_reference(p: float, smoothing: float, min_seed_share: float) -> float:

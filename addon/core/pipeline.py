@@ -356,7 +356,10 @@ class Detection:
             opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
                                    node_weights=s.sv.sizes.astype(float), lam=p.lam,
                                    unary=(p.unary_seed, 1 - p.unary_seed),
-                                   min_seed_share=p.min_seed_share)
+                                   min_seed_share=p.min_seed_share,
+                                   log=lambda m, n=s.name: self.log(f"{n}: {m}"))
+            if opt.split_regions:
+                self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
             yield "optimise", (k + 1) / 2

@@ -354,15 +354,56 @@ def test_bad_inputs():
         optimise_changes(s, e + 1, w)
 
 
-def test_too_big_a_connected_region_is_refused_before_the_solver_exits(monkeypatch):
+def test_too_big_a_connected_region_is_split_not_refused(monkeypatch):
     s = np.zeros(20, bool)
     s[[3, 4, 5, 12]] = True
     w = np.ones(19)
     w[9] = 0                                                # two regions of 10
     expected = optimise_changes(s, chain(20), w)
     monkeypatch.setattr(opt, "MAX_COMPONENT_SIZE", 10)
-    with pytest.raises(InputError, match="coarser"):
-        optimise_changes(s, chain(20), np.ones(19))
     got = optimise_changes(s, chain(20), w)                 # regions of 10 are fine
+    assert got.split_regions == ()
     assert np.array_equal(got.changed, expected.changed)
     assert np.flatnonzero(got.changed).tolist() == [3, 4, 5]
+    lines = []
+    cut = optimise_changes(s, chain(20), np.ones(19), log=lines.append)  # one region of 20
+    assert cut.split_regions == (20,) and len(lines) == 1 and "20 supervoxels" in lines[0]
+    # Pieces of at most 10: the chain cut once in the middle, as the zero weight did.
+    assert np.array_equal(cut.component[:10] == cut.component[0], np.ones(10, bool)) or \
+        len(np.unique(cut.component)) >= 2
+    assert np.bincount(cut.component).max() <= 10
+    assert np.flatnonzero(cut.changed).tolist() == [3, 4, 5]
+
+
+def test_region_of_70000_supervoxels_is_solved():
+    """About 700 m² of one same-mask region: past the solver's uint16 limit (issue 13).
+
+    Three 8 x 8 objects in masks of their own (every tenth edge to the floor bleeds, so
+    the whole room is one connected region), half of each seeded, one in the middle of
+    the room where the cut between the solver's pieces runs, and 60 lone noisy seeds on
+    the floor. The cut changes nothing a whole-region solve would decide: the seeded
+    halves are found (as on a 10,000-supervoxel room solved whole), noise is not.
+    """
+    nx, ny = 350, 200                                       # 70,000 supervoxels
+    e = grid(nx, ny)
+    ij = np.arange(nx * ny)
+    x, y = ij // ny, ij % ny
+    seeded = np.zeros(nx * ny, bool)
+    objects = []
+    for px, py in [(20, 30), (172, 95), (300, 150)]:
+        inside = (x >= px) & (x < px + 8) & (y >= py) & (y < py + 8)
+        objects.append(inside)
+        seeded |= inside & (x < px + 4)
+    obj = np.any(objects, axis=0)
+    w = np.ones(len(e))
+    cross = np.flatnonzero(obj[e[:, 0]] != obj[e[:, 1]])
+    w[cross] = 0
+    w[cross[::10]] = 1
+    noise = np.random.default_rng(0).choice(np.flatnonzero(~obj), 60, replace=False)
+    lines = []
+    r = optimise_changes(seeded | np.isin(ij, noise), e, w, log=lines.append)
+    assert r.split_regions == (70000,) and "70000 supervoxels" in lines[0]
+    assert np.bincount(r.component).max() <= opt.MAX_COMPONENT_SIZE
+    for inside in objects:
+        assert r.changed[inside & seeded].mean() >= 0.9
+    assert not r.changed[noise].any() and not r.changed[~obj].any()
