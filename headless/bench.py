@@ -4,6 +4,8 @@ Usage::
 
     python headless/bench.py render [--triangles 200000] [--poses 20]
     python headless/bench.py batch [--pairs 4] [--renderer cycles] [--root 3RSCAN_ROOT]
+    python headless/bench.py pairing [--objects 20 50 200] [--candidates 2]
+    python headless/bench.py large [--vertices 1000000] [--views 40] [--renderers embree]
 
 ``render``: builds a deterministic room-like mesh in memory (a box room with furniture,
 about ``--triangles`` triangles), renders ``--poses`` poses at 320x240 and 640x480 with
@@ -14,6 +16,13 @@ median time per pose after the first.
 uses ``--root``, runs them through ``headless/batch.py`` serially and with
 ``--workers 2`` (each in a fresh output folder, with ``--renderer`` and otherwise the
 default parameters) and prints a markdown table of pairs per hour.
+
+``pairing``: moved-object pairing on N x N synthetic objects (:func:`pairing_scene`):
+seconds, pairs fitted, and how many of the true moves it pairs.
+
+``large``: one end-to-end detection (check to written outputs) on a pair of about
+``--vertices`` vertices per scan with ``--views`` views: seconds per stage and peak memory
+per renderer, each in a fresh process (``--readme`` rewrites README's bench-large section).
 """
 from __future__ import annotations
 
@@ -277,6 +286,116 @@ def bench_detect(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- pairing
+
+def pairing_scene(n_objects: int, seed: int = 0, moved_share: float = 0.5, spacing: float = 0.03):
+    """``n_objects`` detections on each scan, ``moved_share`` of them one object moved.
+
+    Random textured boxes (0.25-1.2 m, six base colours with random colour waves) on a
+    grid of 2 m cells (a 200-object floor is 28 x 28 m). A moved object turns by a random
+    yaw and travels 0.5-4 m; the others are removed (reference) or added (rescan) boxes of
+    their own. The rescan is sampled 25 % coarser with 2 mm noise, as a second capture.
+
+    Returns
+    -------
+    reference, rescan : Scan (reference frame); objects : list of ChangeObject;
+    truth : set of (reference id, rescan id) of the moved objects.
+    """
+    import trimesh
+    from trimesh.remesh import subdivide_to_size
+
+    from addon.core.result import ChangeObject
+
+    rng = np.random.default_rng(seed)
+    palette = np.array([(0.55, 0.35, 0.2), (0.5, 0.5, 0.5), (0.2, 0.3, 0.6),
+                        (0.7, 0.2, 0.2), (0.3, 0.55, 0.3), (0.8, 0.8, 0.75)])
+    side = int(np.ceil(np.sqrt(n_objects)))
+
+    def random_box():
+        ext = rng.uniform(0.25, 1.2, 3)
+        colour = (palette[rng.integers(len(palette))], rng.uniform(0, 2 * np.pi, 3),
+                  rng.uniform(0.15, 0.4, 3))
+        return ext, colour
+
+    def pose(cell, yaw):
+        T = np.eye(4)
+        c, s = np.cos(yaw), np.sin(yaw)
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[:2, 3] = 2.0 * np.array([cell % side, cell // side]) + rng.uniform(-0.3, 0.3, 2)
+        return T
+
+    parts = {"reference": [], "rescan": []}
+    objects, truth = [], set()
+
+    def place(scan, box, T):
+        ext, (base, phase, period) = box
+        mesh = trimesh.creation.box(extents=ext)
+        mesh.apply_translation([0, 0, ext[2] / 2])
+        edge = spacing if scan == "reference" else 1.25 * spacing
+        v, f = subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge)
+        col = np.clip(base + 0.2 * np.sin(2 * np.pi * v / period + phase), 0, 1)
+        world = v @ T[:3, :3].T + T[:3, 3]
+        if scan == "rescan":
+            world = world + rng.normal(0, 0.002, world.shape)
+        start = sum(len(p[0]) for p in parts[scan])
+        parts[scan].append((world, f + start, col))
+        obj = ChangeObject(id=len(objects) + 1, scan=scan,
+                           type="removed" if scan == "reference" else "added",
+                           vertex_indices=np.arange(start, start + len(v)), score=0.5,
+                           bbox_min=world.min(0), bbox_max=world.max(0), centroid=world.mean(0))
+        objects.append(obj)
+        return obj
+
+    cells = rng.permutation(side * side)[:n_objects]
+    n_moved = int(round(moved_share * n_objects))
+    for k, cell in enumerate(cells):
+        box = random_box()
+        T_old = pose(cell, rng.uniform(0, 2 * np.pi))
+        a = place("reference", box, T_old)
+        if k < n_moved:
+            T_new = T_old.copy()
+            yaw = rng.uniform(0, 2 * np.pi)
+            R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+            T_new[:2, :2] = R @ T_old[:2, :2]
+            T_new[:2, 3] += rng.uniform(0.5, 4.0) * np.array([np.cos(yaw * 3), np.sin(yaw * 3)])
+            truth.add((a.id, place("rescan", box, T_new).id))
+    for cell in rng.permutation(side * side)[:n_objects - n_moved]:
+        place("rescan", random_box(), pose(cell, rng.uniform(0, 2 * np.pi)))
+    scans = [Scan(id=s, vertices=np.concatenate([p[0] for p in parts[s]]),
+                  faces=np.concatenate([p[1] for p in parts[s]]),
+                  colors=np.concatenate([p[2] for p in parts[s]]).astype(np.float32))
+             for s in ("reference", "rescan")]
+    return scans[0], scans[1], objects, truth
+
+
+def bench_pairing(args) -> int:
+    """Seconds of ``pair_objects`` on N x N synthetic objects, and how many it pairs right."""
+    from addon.core.pairing import pair_objects
+
+    rows = []
+    for n in args.objects:
+        t0 = time.perf_counter()
+        ref, res, objects, truth = pairing_scene(n, seed=args.seed)
+        print(f"{n} x {n}: scene of {ref.n_vertices:,} + {res.n_vertices:,} vertices in "
+              f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        for k in ([args.candidates, 0] if n <= args.all_pairs_up_to else [args.candidates]):
+            fits = {}
+            t0 = time.perf_counter()
+            out = pair_objects(ref, res, objects, fits=fits, max_candidates=k)
+            seconds = time.perf_counter() - t0
+            got = {(o.id, o.match) for o in out if o.scan == "reference" and o.type == "moved"}
+            fitted = sum(f.transform is not None for f in fits.values())
+            gated = fitted + sum("most similar" in f.reason for f in fits.values())
+            rows.append((n, k or "all", gated, fitted, seconds, len(got & truth), len(truth),
+                         len(got - truth)))
+            print(f"{n} x {n}, candidates {k or 'all'}: {seconds:.1f} s", file=sys.stderr, flush=True)
+    print("| objects per scan | candidates per object | pairs passing the gates | pairs fitted "
+          "| seconds | moves paired right | wrong pairs |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for n, k, gated, fitted, seconds, right, total, wrong in rows:
+        print(f"| {n} | {k} | {gated} | {fitted} | {seconds:.1f} | {right} / {total} | {wrong} |")
+    return 0
+
 def main(argv=None) -> int:
     register_renderers()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -296,6 +415,14 @@ def main(argv=None) -> int:
     d.add_argument("--method", default="sam-depth")
     d.add_argument("--renderers", default="embree,cycles")
     d.set_defaults(run=bench_detect)
+    pr = sub.add_parser("pairing", help="moved-object pairing time at N x N objects")
+    pr.add_argument("--objects", type=int, nargs="+", default=[20, 50, 200],
+                    help="objects per scan, one run each (default 20 50 200)")
+    pr.add_argument("--candidates", type=int, default=2, help="max_candidates (default 2)")
+    pr.add_argument("--all-pairs-up-to", type=int, default=20,
+                    help="also fit every gated pair (the old way) up to this many objects")
+    pr.add_argument("--seed", type=int, default=0)
+    pr.set_defaults(run=bench_pairing)
     if argv is None and sys.argv[1:2] == ["_detect_worker"]:  # internal: one fresh process
         return _detect_worker(sys.argv[2])
     args = parser.parse_args(argv)

@@ -14,7 +14,11 @@ module decides which of them are the same object and how it moved:
    extent ratio ``>= min_size_ratio`` (a tall thin lamp is not a wide low box), a
    brightness ratio ``<= max_brightness_ratio`` (a white box is not a black one) and
    histograms with a Bhattacharyya coefficient ``>= min_color_similarity`` (a red box is
-   not a blue one). The search and ICP below use the normalised colours.
+   not a blue one), and centroids at most ``max_move`` apart. Of the pairs that pass, only
+   those among the ``max_candidates`` most similar partners (``size_ratio * colour
+   similarity``) of either object are fitted: a fit costs about 0.3 s, and a room of
+   look-alikes would otherwise cost one fit per pair. The search and ICP below use the
+   normalised colours.
 2. **Rotation search about +Z.** Objects in rooms mostly turn about the vertical axis:
    ``n_yaw`` yaw hypotheses turn the smaller object (less surface: the likely partial
    view) about its centroid and put that centroid over the other's, at three heights
@@ -154,6 +158,13 @@ class PairingParams:
         At most this many of those per object (random, reproducible with ``seed``).
     min_vertices : int
         Objects with fewer vertices are never paired.
+    max_move : float
+        Objects whose centroids are farther apart than this (metres) are not one object
+        moved (a room is smaller; on a building-sized scan this bounds the search).
+    max_candidates : int
+        Only the pairs among the ``max_candidates`` most similar partners of either of
+        their two objects (by the cheap descriptors, see :func:`_candidates`) are fitted;
+        0 fits every pair that passes the gates.
     seed : int
     """
 
@@ -170,6 +181,8 @@ class PairingParams:
     voxel: float = 0.02
     max_points: int = 2000
     min_vertices: int = 50
+    max_move: float = 10.0
+    max_candidates: int = 2
     seed: int = 0
 
     def __post_init__(self):
@@ -177,12 +190,13 @@ class PairingParams:
                                                        self.voxel, self.max_color_diff) > 0
                 and self.color_weight >= 0 and self.max_brightness_ratio >= 1
                 and self.n_yaw >= 1 and self.n_refine >= 1
-                and self.max_points >= _MIN_PAIRS and self.min_vertices >= 3):
+                and self.max_points >= _MIN_PAIRS and self.min_vertices >= 3
+                and self.max_move > 0 and self.max_candidates >= 0):
             raise InputError(None, f"pairing needs 0 < min_overlap <= 1; max_rmse, "
                                    f"inlier_dist, voxel and max_color_diff > 0; "
                                    f"color_weight >= 0; max_brightness_ratio >= 1; n_yaw and "
                                    f"n_refine >= 1; max_points >= {_MIN_PAIRS}; "
-                                   f"min_vertices >= 3")
+                                   f"min_vertices >= 3; max_move > 0; max_candidates >= 0")
 
 
 @dataclass
@@ -214,16 +228,40 @@ class _Cloud:
     color_weight: float
 
 
-def _cloud(scan: Scan, obj: ChangeObject, p: PairingParams, rng) -> _Cloud:
+def _vertex_faces(scan: Scan):
+    """The faces around each vertex of ``scan`` as CSR: ((n + 1,) offsets, (3m,) face ids)."""
+    flat = np.asarray(scan.faces, dtype=np.int64).reshape(-1)
+    order = np.argsort(flat, kind="stable")
+    return np.searchsorted(flat[order], np.arange(scan.n_vertices + 1)), order // 3
+
+
+def _faces_inside(scan: Scan, idx: np.ndarray, incidence) -> np.ndarray:
+    """(f, 3) faces of ``scan`` whose three corners are all in ``idx``, re-indexed into it.
+
+    Only the faces around the object's own vertices are looked at (not the whole scan:
+    hundreds of objects on a million-face scan would be quadratic); in scan order.
+    """
+    offsets, face_of = incidence
+    start, count = offsets[idx], offsets[idx + 1] - offsets[idx]
+    gather = np.repeat(start - np.r_[0, np.cumsum(count)[:-1]], count) + np.arange(count.sum())
+    cand = np.unique(face_of[gather])
+    order = np.argsort(idx, kind="stable")
+    sorted_idx = idx[order]
+    corners = scan.faces[cand]
+    pos = np.minimum(np.searchsorted(sorted_idx, corners), len(idx) - 1)
+    keep = (sorted_idx[pos] == corners).all(1)
+    return order[pos[keep]]
+
+
+def _cloud(scan: Scan, obj: ChangeObject, p: PairingParams, rng, incidence=None) -> _Cloud:
+    """``incidence``: :func:`_vertex_faces` of ``scan`` (computed here when None)."""
     idx = np.asarray(obj.vertex_indices, dtype=np.int64)
     pts = scan.vertices[idx]
     # Normals from the faces lying wholly inside the object (exact on its planes and
     # oriented by the winding); vertices no such face touches get local PCA normals.
-    inside = np.zeros(scan.n_vertices, dtype=bool)
-    inside[idx] = True
-    local = np.full(scan.n_vertices, -1, dtype=np.int64)
-    local[idx] = np.arange(len(idx))
-    faces = local[scan.faces[inside[scan.faces].all(1)]] if len(scan.faces) else None
+    faces = None
+    if len(scan.faces):
+        faces = _faces_inside(scan, idx, incidence or _vertex_faces(scan))
     nrm = vertex_normals(pts, faces)
     cols = np.clip(scan.colors[idx].astype(np.float64), 0.0, 1.0)
 
@@ -377,22 +415,33 @@ def fit_pair(reference: Scan, rescan: Scan, old: ChangeObject, new: ChangeObject
     return _fit(_cloud(reference, old, params, rng), _cloud(rescan, new, params, rng), params)
 
 
-def _fit(a: _Cloud, b: _Cloud, p: PairingParams) -> PairFit:
-    """:func:`fit_pair` on the clouds of the reference-side ``a`` and rescan-side ``b``."""
+def _gates(a: _Cloud, b: _Cloud, p: PairingParams):
+    """The cheap gates of :func:`_fit`: (descriptor fields of a PairFit, rejection reason or '')."""
     # Ratios of extents padded by inlier_dist: flat objects' tiny heights stay comparable.
     ea, eb = a.extents + p.inlier_dist, b.extents + p.inlier_dist
     size_ratio = float((np.minimum(ea, eb) / np.maximum(ea, eb)).min())
     colour_sim = float(np.sqrt(a.hist * b.hist).sum())
     bright = max(a.brightness, b.brightness) / max(min(a.brightness, b.brightness), _DARK)
     base = dict(size_ratio=size_ratio, color_similarity=colour_sim, brightness_ratio=bright)
+    moved = float(np.linalg.norm(a.centroid - b.centroid))
     if size_ratio < p.min_size_ratio:
-        return PairFit(False, f"sizes differ (extent ratio {size_ratio:.2f})", **base)
+        return base, f"sizes differ (extent ratio {size_ratio:.2f})"
     if bright > p.max_brightness_ratio:
-        return PairFit(False, f"brightness differs (ratio {bright:.2f})", **base)
+        return base, f"brightness differs (ratio {bright:.2f})"
     if colour_sim < p.min_color_similarity:
-        return PairFit(False, f"colours differ (histogram similarity {colour_sim:.2f})", **base)
+        return base, f"colours differ (histogram similarity {colour_sim:.2f})"
+    if moved > p.max_move:
+        return base, f"too far apart ({moved:.1f} m > {p.max_move} m)"
     if min(len(a.points), len(b.points)) < _MIN_PAIRS:
-        return PairFit(False, f"fewer than {_MIN_PAIRS} points after thinning", **base)
+        return base, f"fewer than {_MIN_PAIRS} points after thinning"
+    return base, ""
+
+
+def _fit(a: _Cloud, b: _Cloud, p: PairingParams) -> PairFit:
+    """:func:`fit_pair` on the clouds of the reference-side ``a`` and rescan-side ``b``."""
+    base, reason = _gates(a, b, p)
+    if reason:
+        return PairFit(False, reason, **base)
 
     # Move the object with less surface (the likely partial view) onto the other one.
     a_moves = len(a.points) <= len(b.points)
@@ -439,6 +488,49 @@ def _check_objects(reference: Scan, rescan: Scan, objects) -> None:
                                         f"[0, {scan.n_vertices}) of the {o.scan} scan")
 
 
+def _candidates(A: list, B: list, p: PairingParams) -> np.ndarray:
+    """Which (reference, rescan) object pairs are worth a fit: (len(A), len(B)) bool.
+
+    The gates of :func:`_gates` for every pair at once (extent ratios, brightness ratio,
+    histogram similarity, distance, points), then, unless ``max_candidates`` is 0, only
+    the pairs among the ``max_candidates`` best partners of their reference object or of
+    their rescan object, ranked by ``size_ratio * color_similarity`` (nearer first on
+    ties). A fit costs about 0.3 s; gating alone leaves a room of look-alike objects
+    (same size class, same palette) quadratic, the candidate lists bound it by
+    ``max_candidates * (len(A) + len(B))`` fits.
+    """
+    ea = np.array([a.extents for a in A]) + p.inlier_dist          # (n, 3)
+    eb = np.array([b.extents for b in B]) + p.inlier_dist          # (m, 3)
+    size = (np.minimum(ea[:, None], eb[None]) / np.maximum(ea[:, None], eb[None])).min(2)
+    colour = np.sqrt(np.array([a.hist for a in A])) @ np.sqrt(np.array([b.hist for b in B])).T
+    ba, bb = np.array([a.brightness for a in A]), np.array([b.brightness for b in B])
+    bright = np.maximum(ba[:, None], bb[None]) / np.maximum(np.minimum(ba[:, None], bb[None]), _DARK)
+    dist = np.linalg.norm(np.array([a.centroid for a in A])[:, None]
+                          - np.array([b.centroid for b in B])[None], axis=2)
+    na, nb = np.array([len(a.points) for a in A]), np.array([len(b.points) for b in B])
+    ok = ((size >= p.min_size_ratio) & (bright <= p.max_brightness_ratio)
+          & (colour >= p.min_color_similarity) & (dist <= p.max_move)
+          & (np.minimum(na[:, None], nb[None]) >= _MIN_PAIRS))
+    if p.max_candidates == 0:
+        return ok
+    # Similarity in [0, 1]; the distance (well under 1e-3 per metre) only breaks ties.
+    score = np.where(ok, size * colour - 1e-4 * dist / p.max_move, -np.inf)
+    k = p.max_candidates
+    chosen = np.zeros_like(ok)
+    for axis in (0, 1):
+        n = score.shape[axis]
+        if n == 0:
+            continue
+        top = np.argsort(-score, axis=axis, kind="stable").take(np.arange(min(k, n)), axis=axis)
+        if axis == 1:
+            rows = np.repeat(np.arange(score.shape[0])[:, None], top.shape[1], 1)
+            chosen[rows, top] = True
+        else:
+            cols = np.repeat(np.arange(score.shape[1])[None], top.shape[0], 0)
+            chosen[top, cols] = True
+    return chosen & ok
+
+
 def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
                  fits: Optional[dict] = None, **params) -> list:
     """Pair reference-side and rescan-side objects that are one object moved.
@@ -451,7 +543,9 @@ def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
         Detections on both scans; an object's side is its ``scan`` field (its incoming
         ``type`` is not used).
     fits : dict or None
-        When given, filled with ``(old_id, new_id) -> PairFit`` for every candidate pair.
+        When given, filled with ``(old_id, new_id) -> PairFit`` for every pair of a
+        reference-side and a rescan-side object (pairs that were not fitted carry the
+        gate, or "not among the ... most similar partners", as their reason).
     **params
         Any field of :class:`PairingParams` (``max_rmse=0.02``, ``min_overlap=0.6``,
         ``inlier_dist=0.04``, ...).
@@ -481,21 +575,31 @@ def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
     if not old or not new:
         return out
     rng = np.random.default_rng(p.seed)
-    clouds = {i: _cloud(reference if out[i].scan == "reference" else rescan, out[i], p, rng)
-              for i in old + new}
+    incidence = {"reference": _vertex_faces(reference) if len(reference.faces) else None,
+                 "rescan": _vertex_faces(rescan) if len(rescan.faces) else None}
+    clouds = {i: _cloud(reference if out[i].scan == "reference" else rescan, out[i], p, rng,
+                        incidence[out[i].scan]) for i in old + new}
+    A, B = [clouds[i] for i in old], [clouds[j] for j in new]
+    chosen = _candidates(A, B, p)
     cost = np.full((len(old), len(new)), _REJECTED_COST)
     results = {}
-    for r, i in enumerate(old):
-        for c, j in enumerate(new):
-            fit = _fit(clouds[i], clouds[j], p)
-            results[r, c] = fit
-            if fits is not None:
+    for r, c in zip(*np.nonzero(chosen)):
+        fit = _fit(A[r], B[c], p)
+        results[r, c] = fit
+        if fit.accepted:
+            cost[r, c] = 1.0 - fit.quality
+    if fits is not None:
+        for r, i in enumerate(old):
+            for c, j in enumerate(new):
+                fit = results.get((r, c))
+                if fit is None:
+                    base, reason = _gates(A[r], B[c], p)
+                    fit = PairFit(False, reason or f"not among the {p.max_candidates} most "
+                                                   f"similar partners of either object", **base)
                 fits[out[i].id, out[j].id] = fit
-            if fit.accepted:
-                cost[r, c] = 1.0 - fit.quality
     for r, c in zip(*linear_sum_assignment(cost)):
-        fit = results[r, c]
-        if not fit.accepted:
+        fit = results.get((r, c))
+        if fit is None or not fit.accepted:
             continue
         a, b = out[old[r]], out[new[c]]
         for o, other in ((a, b), (b, a)):

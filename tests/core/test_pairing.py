@@ -336,3 +336,50 @@ def test_bad_objects_raise_input_error():
         pair_objects(ref, res, [a, b])
     with pytest.raises(InputError, match="min_overlap"):
         pair_objects(ref, res, [a], min_overlap=0.0)
+
+
+def test_faces_inside_an_object_found_from_its_own_vertices():
+    from addon.core.pairing import _faces_inside, _vertex_faces
+
+    rng = np.random.default_rng(0)
+    room = Room()
+    room.place("reference", chair(), wood, yaw_move([0, 0, 0], 0))
+    ref, _ = room.scans()
+    inc = _vertex_faces(ref)
+    for size in (3, 200, ref.n_vertices // 3):
+        idx = rng.choice(ref.n_vertices, size, replace=False)   # unsorted, as objects may be
+        inside = np.zeros(ref.n_vertices, bool)
+        inside[idx] = True
+        local = np.full(ref.n_vertices, -1)
+        local[idx] = np.arange(size)
+        want = local[ref.faces[inside[ref.faces].all(1)]]
+        np.testing.assert_array_equal(_faces_inside(ref, idx, inc), want)
+
+
+def test_candidates_bound_the_fits_and_keep_the_true_partner():
+    """Eight look-alike boxes moved among eight more: every pair passes the cheap gates,
+    but only the few most similar partners of each object are fitted."""
+    room = Room(seed=3)
+    rng = np.random.default_rng(3)
+    truth = []
+    for k in range(8):
+        ext = [0.5 + 0.03 * k, 0.4, 0.45 + 0.02 * (k % 3)]
+        mesh = box(ext, [0, 0, ext[2] / 2])
+        colour = pattern(phase=0.7 * k)
+        old = yaw_move([-2.5 + 0.7 * k, -2.0, 0], 30 * k)
+        a, b = room.move(mesh, colour, old, about(old[:3, 3], [0.3, 3.0, 0], 25 * k))
+        truth.append((a.id, b.id))
+    ref, res = room.scans()
+    fits_all, fits_few = {}, {}
+    everything = pair_objects(ref, res, room.objects, fits=fits_all, max_candidates=0)
+    few = pair_objects(ref, res, room.objects, fits=fits_few, max_candidates=1)
+    fitted = lambda fits: sum(f.transform is not None for f in fits.values())  # noqa: E731
+    assert len(fits_few) == len(fits_all) == 64
+    assert fitted(fits_all) >= 30 and fitted(fits_few) <= 2 * 8
+    for out in (everything, few):
+        assert {(o.id, o.match) for o in out if o.scan == "reference"} == set(truth)
+    skipped = [f for f in fits_few.values() if f.transform is None and "most similar" in f.reason]
+    assert skipped and all(not f.accepted for f in skipped)
+    # The distance gate: nothing travels farther than max_move.
+    far = pair_objects(ref, res, room.objects, max_move=1.0)
+    assert all(o.type != "moved" for o in far)
