@@ -250,13 +250,23 @@ def _detect_worker(cfg_json: str) -> int:
     ref, rescan = bench_pair(cfg["triangles"], cfg["views"])
     params = DetectParams(renderer=cfg["renderer"], method=cfg["method"], max_views=cfg["views"])
     t0 = time.perf_counter()
-    run = Detection(ref, rescan, params)
+    run = Detection(ref, rescan, params, log=lambda m: print(m, file=sys.stderr, flush=True))
     for _ in run.steps():
         pass
+    if cfg.get("write"):  # end to end: the outputs on disk too (the bpy-free report)
+        import tempfile
+
+        from addon.core.outputs import write_outputs
+
+        t1 = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
+            write_outputs(os.path.join(tmp, "out"), run.reference, run.rescan, run.result)
+        run.result.timings["write"] = time.perf_counter() - t1
     print(json.dumps({"timings": run.result.timings, "total": time.perf_counter() - t0,
                       "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                       "vertices": [ref.n_vertices, rescan.n_vertices],
-                      "objects": len(run.result.objects)}))
+                      "objects": len(run.result.objects),
+                      "types": sorted(o.type for o in run.result.objects)}))
     return 0
 
 
@@ -396,6 +406,68 @@ def bench_pairing(args) -> int:
         print(f"| {n} | {k} | {gated} | {fitted} | {seconds:.1f} | {right} / {total} | {wrong} |")
     return 0
 
+
+# --------------------------------------------------------------------------- large pair
+
+LARGE_STAGES = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth",
+                "optimise", "objects", "write"]
+LARGE_MARKERS = ("<!-- bench-large:start -->", "<!-- bench-large:end -->")
+
+
+def bench_large(args) -> int:
+    """One real-sized pair end to end (about 1M vertices per scan, 40 views), per renderer.
+
+    The room of :func:`room_scan` at ``2 * vertices`` triangles (each grid part has its
+    own vertices, so about one vertex per two triangles), the box moved 0.8 m; default
+    parameters and segmenter, ``sam-depth``; every renderer in a fresh process, whose
+    peak resident memory is the figure reported.
+    """
+    import json
+    import subprocess
+
+    rows = []
+    for renderer in args.renderers.split(","):
+        cfg = json.dumps({"triangles": 2 * args.vertices, "views": args.views,
+                          "renderer": renderer, "method": "sam-depth", "write": True})
+        t0 = time.perf_counter()
+        done = subprocess.run([sys.executable, __file__, "_detect_worker", cfg],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"{renderer}: the detection failed:\n{done.stderr[-2000:]}")
+        r = json.loads(done.stdout.strip().splitlines()[-1])
+        print(f"{renderer}: {time.perf_counter() - t0:.0f} s wall", file=sys.stderr, flush=True)
+        rows.append((renderer, r))
+    n = rows[0][1]["vertices"]
+    lines = [f"`headless/bench.py large --vertices {args.vertices} --views {args.views}`: "
+             f"{n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, sam-depth with "
+             f"the default segmenter, outputs written; seconds per stage, peak resident "
+             f"memory of the run's process. Found: {', '.join(rows[0][1]['types']) or 'nothing'}.",
+             "",
+             "| renderer | " + " | ".join(LARGE_STAGES) + " | total s | peak MB |",
+             "|---" + "|---:" * (len(LARGE_STAGES) + 2) + "|"]
+    for renderer, r in rows:
+        t = r["timings"]
+        lines.append(f"| {renderer} | " + " | ".join(f"{t.get(s, 0):.1f}" for s in LARGE_STAGES)
+                     + f" | {r['total']:.1f} | {r['peak_mb']:.0f} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.readme:
+        _replace_between(args.readme, LARGE_MARKERS, text)
+    return 0
+
+
+def _replace_between(path, markers, text: str) -> None:
+    """Rewrite the part of ``path`` between the two marker lines with ``text``."""
+    start, end = markers
+    doc = open(path).read()
+    if start not in doc or end not in doc:
+        raise SystemExit(f"{path}: no {start} ... {end} section to rewrite")
+    head, rest = doc.split(start, 1)
+    _, tail = rest.split(end, 1)
+    with open(path, "w") as f:
+        f.write(f"{head}{start}\n{text}\n{end}{tail}")
+
+
 def main(argv=None) -> int:
     register_renderers()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -423,6 +495,12 @@ def main(argv=None) -> int:
                     help="also fit every gated pair (the old way) up to this many objects")
     pr.add_argument("--seed", type=int, default=0)
     pr.set_defaults(run=bench_pairing)
+    lg = sub.add_parser("large", help="a real-sized pair end to end: stages and peak memory")
+    lg.add_argument("--vertices", type=int, default=1_000_000, help="per scan (default 1000000)")
+    lg.add_argument("--views", type=int, default=40)
+    lg.add_argument("--renderers", default="embree", help="comma-separated (default embree)")
+    lg.add_argument("--readme", default="", help="rewrite this file's bench-large section")
+    lg.set_defaults(run=bench_large)
     if argv is None and sys.argv[1:2] == ["_detect_worker"]:  # internal: one fresh process
         return _detect_worker(sys.argv[2])
     args = parser.parse_args(argv)
