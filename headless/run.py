@@ -205,6 +205,8 @@ def cmd_detect(args) -> int:
                             force=args.force)
         return summary.exit_code
     check_output_dir(out, "detect", args.force)
+    if args.save_blend and (not args.save_blend.endswith(".blend") or Path(args.save_blend).is_dir()):
+        raise InputError(args.save_blend, "--save-blend needs a file name ending in .blend")
     if params.renderer == "cycles" or args.save_blend:
         _reset_blender()
     pairs = load_pairs(args)

@@ -161,3 +161,24 @@ def test_rejected_alignment_is_not_reported_as_refined(monkeypatch):
     run._refine_alignment()
     assert not any("refined" in line for line in lines)
     assert any("alignment kept as given" in line and "too few points" in line for line in lines)
+
+
+def test_render_out_follows_the_folder_rules(generic_pair, tmp_path):  # noqa: F811
+    d, _, _ = generic_pair
+    base = ["render", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
+            "--transform", str(d / "T.txt"), "--renderer", "embree", "--max-views", "2",
+            "--width", "64"]
+    out = tmp_path / "renders"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    r = run_cli(*base, "--out", str(out))
+    assert r.returncode == 2 and "--force" in r.stderr and os.listdir(out) == ["notes.txt"]
+    r = run_cli(*base, "--max-views", "0", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "--max-views" in r.stderr
+    fresh = tmp_path / "fresh"
+    for _ in range(2):  # the second run replaces the first
+        r = run_cli(*base, "--out", str(fresh))
+        assert r.returncode == 0, r.stderr
+    names = sorted(os.listdir(fresh))
+    assert ".scan-changes.json" in names and "reference_000_depth.png" in names
+    assert "rescan_001_color.png" in names and "rescan_002_color.png" not in names
