@@ -399,12 +399,19 @@ def bench_pairing(args) -> int:
             rows.append((n, k or "all", gated, fitted, seconds, len(got & truth), len(truth),
                          len(got - truth)))
             print(f"{n} x {n}, candidates {k or 'all'}: {seconds:.1f} s", file=sys.stderr, flush=True)
-    print("| objects per scan | candidates per object | pairs passing the gates | pairs fitted "
-          "| seconds | moves paired right | wrong pairs |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    lines = ["| objects per scan | candidates per object | pairs passing the gates | pairs fitted "
+             "| seconds | moves paired right | wrong pairs |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
     for n, k, gated, fitted, seconds, right, total, wrong in rows:
-        print(f"| {n} | {k} | {gated} | {fitted} | {seconds:.1f} | {right} / {total} | {wrong} |")
+        lines.append(f"| {n} | {k} | {gated} | {fitted} | {seconds:.1f} | {right} / {total} "
+                     f"| {wrong} |")
+    print("\n".join(lines))
+    if args.readme:
+        _replace_between(args.readme, PAIRING_MARKERS, "\n".join(lines))
     return 0
+
+
+PAIRING_MARKERS = ("<!-- bench-pairing:start -->", "<!-- bench-pairing:end -->")
 
 
 # --------------------------------------------------------------------------- large pair
@@ -494,6 +501,7 @@ def main(argv=None) -> int:
     pr.add_argument("--all-pairs-up-to", type=int, default=20,
                     help="also fit every gated pair (the old way) up to this many objects")
     pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--readme", default="", help="rewrite this file's bench-pairing section")
     pr.set_defaults(run=bench_pairing)
     lg = sub.add_parser("large", help="a real-sized pair end to end: stages and peak memory")
     lg.add_argument("--vertices", type=int, default=1_000_000, help="per scan (default 1000000)")

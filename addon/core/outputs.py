@@ -45,12 +45,13 @@ TYPE_COLORS = {
     "moved": (0.15, 0.45, 0.95),
 }
 
-#: The manifest of an output folder: {"tool": TOOL, "files": {relative posix path: kind}}.
+#: The manifest of an output folder: {"tool": TOOL, "files": {relative posix path: kind}};
+#: folders end in "/" (an empty ``objects/`` is the tool's too).
 MANIFEST = ".scan-changes.json"
 TOOL = "scan-changes"
 #: What ``detect`` writes (before manifests existed, these names alone marked its folders).
 _DETECT_NAMES = re.compile(r"(changes\.json|reference_labels\.ply|rescan_labels\.ply|"
-                           r"report\.png|objects|objects/\d+_(added|removed|moved)\.glb)")
+                           r"report\.png|objects/|objects/\d+_(added|removed|moved)\.glb)")
 
 
 def _umask() -> int:
@@ -76,12 +77,12 @@ def _open_modes(root: Path) -> None:
 
 
 def _entries(folder: Path) -> set:
-    """Relative posix paths of everything under ``folder`` (files and folders), no manifest."""
+    """Relative posix paths of everything under ``folder``, folders ending in "/", no manifest."""
     out = set()
     for dirpath, dirnames, filenames in os.walk(folder):
         rel = Path(dirpath).relative_to(folder)
-        for name in dirnames + filenames:
-            out.add((rel / name).as_posix())
+        out.update((rel / name).as_posix() + "/" for name in dirnames)
+        out.update((rel / name).as_posix() for name in filenames)
     out.discard(MANIFEST)
     return out
 
@@ -99,11 +100,12 @@ def _read_manifest(folder: Path) -> dict:
 
 
 def _with_parents(paths) -> set:
-    """``paths`` and every folder above them (relative posix paths)."""
+    """``paths`` and every folder above them (relative posix paths, folders ending in "/")."""
     out = set()
     for p in paths:
-        parts = p.split("/")
-        out.update("/".join(parts[:i]) for i in range(1, len(parts) + 1))
+        out.add(p)
+        parts = p.rstrip("/").split("/")
+        out.update("/".join(parts[:i]) + "/" for i in range(1, len(parts)))
     return out
 
 
@@ -174,8 +176,7 @@ def _refuse_collisions(out_dir: Path, kind: str, new_files) -> None:
         target = out_dir / rel
         if rel in manifest or not (target.exists() or target.is_symlink()):
             continue
-        if target.is_dir() and not target.is_symlink() and rel in _with_parents(
-                p for p in new_files if p != rel):
+        if rel.endswith("/") and target.is_dir() and not target.is_symlink():
             continue  # a folder the new files go into (its own files are checked)
         raise InputError(target, "exists and was not written by this tool; it is not "
                                  "replaced even with --force: move it away or pick another folder")
@@ -204,11 +205,7 @@ def atomic_dir(out_dir, kind: str = "detect", force: bool = False):
         raise InputError(parent, f"cannot write the output folder ({e.strerror or e})") from None
     try:
         yield tmp
-        new = {}
-        for dirpath, _, filenames in os.walk(tmp):
-            rel = Path(dirpath).relative_to(tmp)
-            new.update({(rel / f).as_posix(): kind for f in filenames})
-        new.pop(MANIFEST, None)
+        new = dict.fromkeys(_entries(tmp), kind)
         # Checked again: the folder may have changed while the run worked.
         state = check_output_dir(out_dir, kind, force, new_files=new)
         if state == "foreign":
@@ -239,13 +236,16 @@ def _merge(tmp: Path, out_dir: Path, kind: str, new: dict) -> None:
     """
     old = _read_manifest(out_dir)
     mask = _umask()
-    for rel, k in old.items():
-        if k == kind and rel not in new:
-            with contextlib.suppress(FileNotFoundError):
-                (out_dir / rel).unlink()
-    for rel in sorted(new):
+    for rel in sorted(old, reverse=True):  # files before the folders holding them
+        if old[rel] == kind and rel not in new:
+            with contextlib.suppress(OSError):  # a folder still holding others' files stays
+                (out_dir / rel).rmdir() if rel.endswith("/") else (out_dir / rel).unlink()
+    for rel in sorted(new):                # folders before their files
         target = out_dir / rel
-        target.parent.mkdir(mode=0o777 & ~mask, parents=True, exist_ok=True)
+        if rel.endswith("/"):
+            if not target.is_dir():
+                target.mkdir(mode=0o777 & ~mask)
+            continue
         os.chmod(tmp / rel, 0o666 & ~mask)
         os.replace(tmp / rel, target)
     files = {p: k for p, k in old.items() if k != kind and (out_dir / p).exists()}

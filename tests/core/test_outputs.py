@@ -29,7 +29,12 @@ def test_new_folder_then_previous_result_replaced(tmp_path):
     assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*")) == [
         MANIFEST, "changes.json", "objects", "objects/2_removed.glb"]
     assert json.loads((out / MANIFEST).read_text())["files"] == {
-        "changes.json": "detect", "objects/2_removed.glb": "detect"}
+        "changes.json": "detect", "objects/": "detect", "objects/2_removed.glb": "detect"}
+    # An empty folder the tool wrote (no changed objects) is its own too.
+    write_result(out, names=("changes.json",))
+    with atomic_dir(out) as t:
+        (t / "objects").mkdir()
+    assert folder_state(out, "detect") == "previous" and (out / "objects").is_dir()
     assert [p.name for p in tmp_path.iterdir()] == ["out"]
 
 

@@ -172,10 +172,10 @@ def test_internal_error_fails_one_pair_exit_1(batch_root, tmp_path, monkeypatch)
     root, ids = batch_root
     real = run_mod.detect_one
 
-    def flaky(pair, params, out_dir, save_blend=""):
+    def flaky(pair, params, out_dir, save_blend="", force=False):
         if pair.rescan.id == ids[1]:
             raise RuntimeError("solver exploded")
-        return real(pair, params, out_dir, save_blend)
+        return real(pair, params, out_dir, save_blend, force)
 
     monkeypatch.setattr(run_mod, "detect_one", flaky)
     summary = run_batch(root, ids[:2], PARAMS, tmp_path / "out", progress=lambda line: None)
