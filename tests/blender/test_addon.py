@@ -351,7 +351,8 @@ def test_export_and_report_operators(scene_with_room, tmp_path):
         (tri,) = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
         assert (np.asarray(tri.vertex_attributes["_CHANGE_ID"]) == obj["change_id"]).all()
     assert bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True) == {"FINISHED"}
-    assert [f.name for f in (tmp_path / "one").iterdir()] == ["changes.glb"]
+    # The GLB and the list of what the tool wrote there (addon.core.outputs.MANIFEST).
+    assert sorted(f.name for f in (tmp_path / "one").iterdir()) == [".scan-changes.json", "changes.glb"]
 
     png = tmp_path / "report.png"
     assert bpy.ops.scan_changes.report(filepath=str(png), width=240) == {"FINISHED"}
