@@ -383,6 +383,9 @@ def test_missing_package_is_named(monkeypatch, backend, package, module):
 
     monkeypatch.setitem(sys.modules, package, None)  # makes `import package` fail
     monkeypatch.delitem(sys.modules, module, raising=False)
+    # `from . import render_cycles` takes the package's attribute when an earlier test
+    # imported the module: drop it too, so the import really runs.
+    monkeypatch.delattr(blender, module.rsplit(".", 1)[1], raising=False)
     monkeypatch.setattr(rendering, "_REGISTERED", {})  # as in a process that never had bpy
     if backend == "cycles":
         assert blender.register_renderers() is False  # the bridge cannot provide Cycles
