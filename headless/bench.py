@@ -4,6 +4,8 @@ Usage::
 
     python headless/bench.py render [--triangles 200000] [--poses 20]
     python headless/bench.py batch [--pairs 4] [--renderer cycles] [--root 3RSCAN_ROOT]
+    python headless/bench.py pairing [--objects 20 50 200] [--candidates 2]
+    python headless/bench.py large [--vertices 1000000] [--views 40] [--renderers embree]
 
 ``render``: builds a deterministic room-like mesh in memory (a box room with furniture,
 about ``--triangles`` triangles), renders ``--poses`` poses at 320x240 and 640x480 with
@@ -14,6 +16,13 @@ median time per pose after the first.
 uses ``--root``, runs them through ``headless/batch.py`` serially and with
 ``--workers 2`` (each in a fresh output folder, with ``--renderer`` and otherwise the
 default parameters) and prints a markdown table of pairs per hour.
+
+``pairing``: moved-object pairing on N x N synthetic objects (:func:`pairing_scene`):
+seconds, pairs fitted, and how many of the true moves it pairs.
+
+``large``: one end-to-end detection (check to written outputs) on a pair of about
+``--vertices`` vertices per scan with ``--views`` views: seconds per stage and peak memory
+per renderer, each in a fresh process (``--readme`` rewrites README's bench-large section).
 """
 from __future__ import annotations
 
@@ -241,13 +250,23 @@ def _detect_worker(cfg_json: str) -> int:
     ref, rescan = bench_pair(cfg["triangles"], cfg["views"])
     params = DetectParams(renderer=cfg["renderer"], method=cfg["method"], max_views=cfg["views"])
     t0 = time.perf_counter()
-    run = Detection(ref, rescan, params)
+    run = Detection(ref, rescan, params, log=lambda m: print(m, file=sys.stderr, flush=True))
     for _ in run.steps():
         pass
+    if cfg.get("write"):  # end to end: the outputs on disk too (the bpy-free report)
+        import tempfile
+
+        from addon.core.outputs import write_outputs
+
+        t1 = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:
+            write_outputs(os.path.join(tmp, "out"), run.reference, run.rescan, run.result)
+        run.result.timings["write"] = time.perf_counter() - t1
     print(json.dumps({"timings": run.result.timings, "total": time.perf_counter() - t0,
                       "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                       "vertices": [ref.n_vertices, rescan.n_vertices],
-                      "objects": len(run.result.objects)}))
+                      "objects": len(run.result.objects),
+                      "types": sorted(o.type for o in run.result.objects)}))
     return 0
 
 
@@ -277,6 +296,185 @@ def bench_detect(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- pairing
+
+def pairing_scene(n_objects: int, seed: int = 0, moved_share: float = 0.5, spacing: float = 0.03):
+    """``n_objects`` detections on each scan, ``moved_share`` of them one object moved.
+
+    Random textured boxes (0.25-1.2 m, six base colours with random colour waves) on a
+    grid of 2 m cells (a 200-object floor is 28 x 28 m). A moved object turns by a random
+    yaw and travels 0.5-4 m; the others are removed (reference) or added (rescan) boxes of
+    their own. The rescan is sampled 25 % coarser with 2 mm noise, as a second capture.
+
+    Returns
+    -------
+    reference, rescan : Scan (reference frame); objects : list of ChangeObject;
+    truth : set of (reference id, rescan id) of the moved objects.
+    """
+    import trimesh
+    from trimesh.remesh import subdivide_to_size
+
+    from addon.core.result import ChangeObject
+
+    rng = np.random.default_rng(seed)
+    palette = np.array([(0.55, 0.35, 0.2), (0.5, 0.5, 0.5), (0.2, 0.3, 0.6),
+                        (0.7, 0.2, 0.2), (0.3, 0.55, 0.3), (0.8, 0.8, 0.75)])
+    side = int(np.ceil(np.sqrt(n_objects)))
+
+    def random_box():
+        ext = rng.uniform(0.25, 1.2, 3)
+        colour = (palette[rng.integers(len(palette))], rng.uniform(0, 2 * np.pi, 3),
+                  rng.uniform(0.15, 0.4, 3))
+        return ext, colour
+
+    def pose(cell, yaw):
+        T = np.eye(4)
+        c, s = np.cos(yaw), np.sin(yaw)
+        T[:2, :2] = [[c, -s], [s, c]]
+        T[:2, 3] = 2.0 * np.array([cell % side, cell // side]) + rng.uniform(-0.3, 0.3, 2)
+        return T
+
+    parts = {"reference": [], "rescan": []}
+    objects, truth = [], set()
+
+    def place(scan, box, T):
+        ext, (base, phase, period) = box
+        mesh = trimesh.creation.box(extents=ext)
+        mesh.apply_translation([0, 0, ext[2] / 2])
+        edge = spacing if scan == "reference" else 1.25 * spacing
+        v, f = subdivide_to_size(mesh.vertices, mesh.faces, max_edge=edge)
+        col = np.clip(base + 0.2 * np.sin(2 * np.pi * v / period + phase), 0, 1)
+        world = v @ T[:3, :3].T + T[:3, 3]
+        if scan == "rescan":
+            world = world + rng.normal(0, 0.002, world.shape)
+        start = sum(len(p[0]) for p in parts[scan])
+        parts[scan].append((world, f + start, col))
+        obj = ChangeObject(id=len(objects) + 1, scan=scan,
+                           type="removed" if scan == "reference" else "added",
+                           vertex_indices=np.arange(start, start + len(v)), score=0.5,
+                           bbox_min=world.min(0), bbox_max=world.max(0), centroid=world.mean(0))
+        objects.append(obj)
+        return obj
+
+    cells = rng.permutation(side * side)[:n_objects]
+    n_moved = int(round(moved_share * n_objects))
+    for k, cell in enumerate(cells):
+        box = random_box()
+        T_old = pose(cell, rng.uniform(0, 2 * np.pi))
+        a = place("reference", box, T_old)
+        if k < n_moved:
+            T_new = T_old.copy()
+            yaw = rng.uniform(0, 2 * np.pi)
+            R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+            T_new[:2, :2] = R @ T_old[:2, :2]
+            T_new[:2, 3] += rng.uniform(0.5, 4.0) * np.array([np.cos(yaw * 3), np.sin(yaw * 3)])
+            truth.add((a.id, place("rescan", box, T_new).id))
+    for cell in rng.permutation(side * side)[:n_objects - n_moved]:
+        place("rescan", random_box(), pose(cell, rng.uniform(0, 2 * np.pi)))
+    scans = [Scan(id=s, vertices=np.concatenate([p[0] for p in parts[s]]),
+                  faces=np.concatenate([p[1] for p in parts[s]]),
+                  colors=np.concatenate([p[2] for p in parts[s]]).astype(np.float32))
+             for s in ("reference", "rescan")]
+    return scans[0], scans[1], objects, truth
+
+
+def bench_pairing(args) -> int:
+    """Seconds of ``pair_objects`` on N x N synthetic objects, and how many it pairs right."""
+    from addon.core.pairing import pair_objects
+
+    rows = []
+    for n in args.objects:
+        t0 = time.perf_counter()
+        ref, res, objects, truth = pairing_scene(n, seed=args.seed)
+        print(f"{n} x {n}: scene of {ref.n_vertices:,} + {res.n_vertices:,} vertices in "
+              f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+        for k in ([args.candidates, 0] if n <= args.all_pairs_up_to else [args.candidates]):
+            fits = {}
+            t0 = time.perf_counter()
+            out = pair_objects(ref, res, objects, fits=fits, max_candidates=k)
+            seconds = time.perf_counter() - t0
+            got = {(o.id, o.match) for o in out if o.scan == "reference" and o.type == "moved"}
+            fitted = sum(f.transform is not None for f in fits.values())
+            gated = fitted + sum("most similar" in f.reason for f in fits.values())
+            rows.append((n, k or "all", gated, fitted, seconds, len(got & truth), len(truth),
+                         len(got - truth)))
+            print(f"{n} x {n}, candidates {k or 'all'}: {seconds:.1f} s", file=sys.stderr, flush=True)
+    lines = ["| objects per scan | candidates per object | pairs passing the gates | pairs fitted "
+             "| seconds | moves paired right | wrong pairs |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
+    for n, k, gated, fitted, seconds, right, total, wrong in rows:
+        lines.append(f"| {n} | {k} | {gated} | {fitted} | {seconds:.1f} | {right} / {total} "
+                     f"| {wrong} |")
+    print("\n".join(lines))
+    if args.readme:
+        _replace_between(args.readme, PAIRING_MARKERS, "\n".join(lines))
+    return 0
+
+
+PAIRING_MARKERS = ("<!-- bench-pairing:start -->", "<!-- bench-pairing:end -->")
+
+
+# --------------------------------------------------------------------------- large pair
+
+LARGE_STAGES = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth",
+                "optimise", "objects", "write"]
+LARGE_MARKERS = ("<!-- bench-large:start -->", "<!-- bench-large:end -->")
+
+
+def bench_large(args) -> int:
+    """One real-sized pair end to end (about 1M vertices per scan, 40 views), per renderer.
+
+    The room of :func:`room_scan` at ``2 * vertices`` triangles (each grid part has its
+    own vertices, so about one vertex per two triangles), the box moved 0.8 m; default
+    parameters and segmenter, ``sam-depth``; every renderer in a fresh process, whose
+    peak resident memory is the figure reported.
+    """
+    import json
+    import subprocess
+
+    rows = []
+    for renderer in args.renderers.split(","):
+        cfg = json.dumps({"triangles": 2 * args.vertices, "views": args.views,
+                          "renderer": renderer, "method": "sam-depth", "write": True})
+        t0 = time.perf_counter()
+        done = subprocess.run([sys.executable, __file__, "_detect_worker", cfg],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"{renderer}: the detection failed:\n{done.stderr[-2000:]}")
+        r = json.loads(done.stdout.strip().splitlines()[-1])
+        print(f"{renderer}: {time.perf_counter() - t0:.0f} s wall", file=sys.stderr, flush=True)
+        rows.append((renderer, r))
+    n = rows[0][1]["vertices"]
+    lines = [f"`headless/bench.py large --vertices {args.vertices} --views {args.views}`: "
+             f"{n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, sam-depth with "
+             f"the default segmenter, outputs written; seconds per stage, peak resident "
+             f"memory of the run's process. Found: {', '.join(rows[0][1]['types']) or 'nothing'}.",
+             "",
+             "| renderer | " + " | ".join(LARGE_STAGES) + " | total s | peak MB |",
+             "|---" + "|---:" * (len(LARGE_STAGES) + 2) + "|"]
+    for renderer, r in rows:
+        t = r["timings"]
+        lines.append(f"| {renderer} | " + " | ".join(f"{t.get(s, 0):.1f}" for s in LARGE_STAGES)
+                     + f" | {r['total']:.1f} | {r['peak_mb']:.0f} |")
+    text = "\n".join(lines)
+    print(text)
+    if args.readme:
+        _replace_between(args.readme, LARGE_MARKERS, text)
+    return 0
+
+
+def _replace_between(path, markers, text: str) -> None:
+    """Rewrite the part of ``path`` between the two marker lines with ``text``."""
+    start, end = markers
+    doc = open(path).read()
+    if start not in doc or end not in doc:
+        raise SystemExit(f"{path}: no {start} ... {end} section to rewrite")
+    head, rest = doc.split(start, 1)
+    _, tail = rest.split(end, 1)
+    with open(path, "w") as f:
+        f.write(f"{head}{start}\n{text}\n{end}{tail}")
+
+
 def main(argv=None) -> int:
     register_renderers()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -296,6 +494,21 @@ def main(argv=None) -> int:
     d.add_argument("--method", default="sam-depth")
     d.add_argument("--renderers", default="embree,cycles")
     d.set_defaults(run=bench_detect)
+    pr = sub.add_parser("pairing", help="moved-object pairing time at N x N objects")
+    pr.add_argument("--objects", type=int, nargs="+", default=[20, 50, 200],
+                    help="objects per scan, one run each (default 20 50 200)")
+    pr.add_argument("--candidates", type=int, default=2, help="max_candidates (default 2)")
+    pr.add_argument("--all-pairs-up-to", type=int, default=20,
+                    help="also fit every gated pair (the old way) up to this many objects")
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--readme", default="", help="rewrite this file's bench-pairing section")
+    pr.set_defaults(run=bench_pairing)
+    lg = sub.add_parser("large", help="a real-sized pair end to end: stages and peak memory")
+    lg.add_argument("--vertices", type=int, default=1_000_000, help="per scan (default 1000000)")
+    lg.add_argument("--views", type=int, default=40)
+    lg.add_argument("--renderers", default="embree", help="comma-separated (default embree)")
+    lg.add_argument("--readme", default="", help="rewrite this file's bench-large section")
+    lg.set_defaults(run=bench_large)
     if argv is None and sys.argv[1:2] == ["_detect_worker"]:  # internal: one fresh process
         return _detect_worker(sys.argv[2])
     args = parser.parse_args(argv)
