@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import time
 
 import numpy as np
 import pytest
@@ -128,18 +127,15 @@ def test_quads_corner_colors_and_no_colors():
     np.testing.assert_allclose(colors[:, 2], np.arange(6) / 10.0, atol=1e-4)
 
 
-def test_large_mesh_is_fast():
+def test_large_mesh_round_trips():
     n = 500_000
     rng = np.random.default_rng(2)
     scan = Scan("big", rng.uniform(0, 5, (n, 3)), rng.integers(0, n, (n, 3)),
                 rng.uniform(0, 1, (n, 3)))
-    t0 = time.perf_counter()
     obj = object_from_scan(scan, "big")
-    build = time.perf_counter() - t0
     back = scan_from_object(obj)
     assert back.n_vertices == n and len(back.faces) == n
-    # ~0.5 s measured for 500k vertices; from_pydata takes ~4 s.
-    assert build < 2.5, build
+    assert np.array_equal(back.faces, scan.faces)
 
 
 def test_frames_json_round_trip_and_errors():

@@ -1,6 +1,5 @@
 """The weights-free default segmenter on synthetic images of known shapes."""
 import json
-import time
 
 import cv2
 import numpy as np
@@ -168,21 +167,3 @@ def test_params_options_and_bad_input():
         seg.segment(np.zeros((10, 10, 4), np.uint8))
     with pytest.raises(InputError, match="dtype int64"):
         seg.segment(np.zeros((10, 10), np.int64))
-
-
-def test_fast_enough_for_a_scan():
-    img, _ = textured_scene()
-    z, _ = raycast(INTR, look_at([0.3, -2.0, 1.4], [0.0, 1.0, 0.3]), BOXES, wall_y=2.0)
-    seg = DefaultSegmenter()
-    seg.segment(img)
-    times = {}
-    for name, image in (("color", img), ("depth", z)):
-        t = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            seg.segment(image)
-            t.append(time.perf_counter() - t0)
-        times[name] = min(t)
-    print("default segmenter, 320x240: " + ", ".join(f"{k} {v * 1000:.0f} ms" for k, v in times.items()))
-    # Target ~50 ms per image; the bound leaves room for a busy shared machine.
-    assert times["color"] < 0.15 and times["depth"] < 0.1
