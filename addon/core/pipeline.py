@@ -33,6 +33,7 @@ METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
 RENDERERS = ("cycles", "embree")
 SEGMENTERS = ("default", "sam")
 VIEWPOINTS = ("frames", "auto", "both")
+SAM_MODES = ("amg", "seeds")
 
 
 @dataclass
@@ -66,6 +67,8 @@ class DetectParams:
     voxel: float = 0.10             # object grid (connected components)
     min_vertices: int = 80          # smallest object kept
     pair_moves: bool = True         # pair old and new places into "moved" objects
+    sam_mode: str = "amg"           # amg (paper: automatic mask generator) | seeds (prompts at the seeds)
+    sam_threads: int = 0            # onnxruntime intra-op threads for SAM (0 = its default)
     cache_dir: str = ""             # mask cache ("" = no cache)
     max_vertices: int = 3_000_000   # larger scans are refused (decimate them first)
 
@@ -73,7 +76,8 @@ class DetectParams:
         """Check choices and ranges; raises InputError naming the parameter."""
         for name, allowed in (("method", METHODS), ("renderer", RENDERERS),
                               ("mask_weight", ("any", "fraction")),
-                              ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS)):
+                              ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS),
+                              ("sam_mode", SAM_MODES)):
             if getattr(self, name) not in allowed:
                 raise InputError(None, f"--{name} must be one of {', '.join(allowed)}, "
                                        f"not {getattr(self, name)!r}")
@@ -83,6 +87,8 @@ class DetectParams:
                 raise InputError(None, f"{name} must be a positive number, not {v!r}")
         if not 0.5 < self.unary_seed < 1.0:
             raise InputError(None, f"unary_seed must lie in (0.5, 1), not {self.unary_seed!r}")
+        if self.sam_threads < 0:
+            raise InputError(None, f"--sam-threads must be >= 0 (0 = onnxruntime's default), not {self.sam_threads}")
         if self.width < 16 or self.max_views < 1:
             raise InputError(None, "width must be >= 16 pixels and max_views >= 1")
         if self.segmenter == "sam" and not (self.sam_encoder and self.sam_decoder):
@@ -201,7 +207,8 @@ class Detection:
 
             p = self.params
             if p.segmenter == "sam":
-                opts = {"encoder": p.sam_encoder, "decoder": p.sam_decoder}
+                opts = {"encoder": p.sam_encoder, "decoder": p.sam_decoder, "mode": p.sam_mode,
+                        "threads": p.sam_threads}
             else:  # the depth crease test needs the renders' focal length
                 opts = {"depth": {"focal_px": float(intr.fx)}}
             self.segmenter = make_segmenter(p.segmenter, **opts)
@@ -209,8 +216,9 @@ class Detection:
             from ..segmenters.cache import MaskCache
 
             cache = MaskCache(self.params.cache_dir)
-            return lambda img: cache.get(self.segmenter, img)
-        return self.segmenter.segment
+            return lambda img, seeds=None: cache.get(self.segmenter, img, seeds)
+        return lambda img, seeds=None: (self.segmenter.segment(img) if seeds is None
+                                        else self.segmenter.segment(img, seeds))
 
     # -- the run ---------------------------------------------------------------------
     def steps(self):
@@ -412,6 +420,8 @@ class Detection:
         from .graph import mask_labels_per_supervoxel
 
         segment = self._make_segmenter(intr)
+        # Seed-prompted SAM prompts each view at its seed pixels (the seeds are known here).
+        with_seeds = getattr(self.segmenter, "wants_seeds", False)
         n = len(poses)
         out = []
         for k, s in enumerate(sides):
@@ -422,12 +432,17 @@ class Detection:
                 else:  # the rescan's own photos where it has them (ARCHITECTURE §1)
                     image = self._captured_color(i, intr) if s.name == "rescan" else None
                     image = s.color[i] if image is None else image
+                seeds = None
+                if with_seeds:
+                    pv = s.pixel_vertex[i]
+                    seeds = (pv >= 0) & s.seed[np.maximum(pv, 0)]
                 per_image.append(mask_labels_per_supervoxel(
-                    s.sv.labels, s.pixel_vertex[i], segment(image), s.sv.n))
+                    s.sv.labels, s.pixel_vertex[i], segment(image, seeds), s.sv.n))
                 if i % 4 == 3:
                     yield "masks", (k * n + i + 1) / (2 * n)
             out.append(per_image)
-        self.info["segmenter"] = {"name": self.segmenter.name, "params": self.segmenter.params}
+        self.info["segmenter"] = {"name": self.segmenter.name, "params": self.segmenter.params,
+                                  **({"runtime": self.segmenter.runtime} if hasattr(self.segmenter, "runtime") else {})}
         return out
 
     def _objects(self, sides) -> DetectionResult:

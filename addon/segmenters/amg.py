@@ -26,13 +26,27 @@ The predictor is anything with
 * ``predict(points) -> (low_res, iou)``: points ``(B, 2)`` float pixel ``(x, y)`` in
   that image; ``low_res`` ``(B, C, mh, mw)`` float32 mask logits in the model's own
   frame (the C multimask outputs, threshold 0); ``iou`` ``(B, C)`` predicted IoU;
-* ``to_image(low_res) -> logits``: ``(N, mh, mw)`` -> ``(N, h, w)`` float32 logits at
-  the image's resolution. Split from ``predict`` so that only masks passing the IoU
-  threshold (a small share: most grid points fall on nothing) are upsampled.
+* ``low_res_extent(mh, mw) -> (rows, cols)``: the image occupies ``low_res[:rows, :cols]``
+  (floats; the rest is the model's padding) and goes back to its ``(h, w)`` pixels by
+  bilinear resampling with the half-pixel rule (SAM's upscale-crop-resize geometry in
+  one step).
+
+**Where the work is done.** SAM filters full-resolution masks. Here the predicted-IoU
+test, the stability score, the mask boxes, the crop-edge test and the box NMS run on
+the decoder's low-resolution logits (256 x 256, over the image's part of them), for a
+whole batch at once; only the masks surviving the NMS of their crop are resampled to
+pixels, inside their box. A box from the low-resolution mask is placed half a low-res
+pixel beyond its outermost cells (where a sharp edge's logits cross 0); after
+resampling, the exact box of the pixel mask replaces it (the box the crop NMS and the
+result use). At 320 x 240 one low-res cell is 1.25 px of the whole image (less in
+crops), so the low-res tests can differ from SAM's only for masks at a threshold's
+margin; on the tiny test models the label maps are identical to the full-resolution
+generator's (tests/core/test_sam_onnx.py).
 """
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, field
 from itertools import product
 
@@ -184,22 +198,26 @@ def near_crop_edge(boxes: np.ndarray, crop: list, image_box: list, atol: float) 
 
 @dataclass
 class MaskSet:
-    """The generator's masks, stored at the resolution and place of the crop they came from.
+    """The generator's masks, each stored inside its own box.
 
     Attributes
     ----------
-    masks : list of (h_i, w_i) bool
-        Mask i inside its crop ``crop_boxes[i]``.
+    masks : list of (y1 - y0 + 1, x1 - x0 + 1) bool
+        Mask i inside its box ``boxes[i]``.
     crop_boxes : (N, 4) int64
-        ``[x0, y0, x1, y1]`` (exclusive) of each mask's crop in the image.
+        ``[x0, y0, x1, y1]`` (exclusive) of the crop each mask came from.
     boxes : (N, 4) int64
         ``[x0, y0, x1, y1]`` (inclusive) of each mask in image pixels.
     iou_preds, stability : (N,) float64
+        Predicted IoU; stability score (on the low-resolution logits).
     points : (N, 2) float64
         The prompt point ``(x, y)`` in image pixels.
     image_shape : (H, W)
     stats : dict
         Counts along the way (see :func:`generate_masks`).
+    seconds : dict
+        Wall time of ``encode`` (``set_image``), ``decode`` (``predict``) and the
+        generator's own work (``filter``: tests, boxes, NMS, resampling).
     """
 
     masks: list
@@ -210,6 +228,7 @@ class MaskSet:
     points: np.ndarray
     image_shape: tuple
     stats: dict = field(default_factory=dict)
+    seconds: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.masks)
@@ -221,8 +240,8 @@ class MaskSet:
     def full_mask(self, i: int) -> np.ndarray:
         """Mask ``i`` as an (H, W) bool image."""
         out = np.zeros(self.image_shape, dtype=bool)
-        x0, y0, x1, y1 = self.crop_boxes[i]
-        out[y0:y1, x0:x1] = self.masks[i]
+        x0, y0, x1, y1 = self.boxes[i]
+        out[y0:y1 + 1, x0:x1 + 1] = self.masks[i]
         return out
 
     def label_map(self) -> np.ndarray:
@@ -230,82 +249,180 @@ class MaskSet:
         out = np.full(self.image_shape, -1, dtype=np.int32)
         order = np.lexsort((self.iou_preds, -self.areas()))
         for k, i in enumerate(order):
-            x0, y0, x1, y1 = self.crop_boxes[i]
-            out[y0:y1, x0:x1][self.masks[i]] = k
+            x0, y0, x1, y1 = self.boxes[i]
+            out[y0:y1 + 1, x0:x1 + 1][self.masks[i]] = k
         return relabel_consecutive(out)
 
 
-def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()) -> MaskSet:
+def low_res_boxes(masks: np.ndarray, scale_x: float, scale_y: float, width: int, height: int) -> np.ndarray:
+    """(N, 4) int64 inclusive pixel boxes of (N, mh, mw) low-resolution bool masks.
+
+    One low-res cell is ``scale_x`` x ``scale_y`` pixels of a ``width`` x ``height``
+    image (half-pixel rule). A mask edge is put half a cell beyond its outermost cells,
+    where the logits of a sharp edge cross the threshold. Empty masks get ``[0, 0, 0, 0]``.
+    """
+    cells = mask_boxes(masks).astype(np.float64)
+    out = np.empty(cells.shape, dtype=np.int64)
+    out[:, 0] = np.ceil(cells[:, 0] * scale_x - 0.5)
+    out[:, 1] = np.ceil(cells[:, 1] * scale_y - 0.5)
+    out[:, 2] = np.floor((cells[:, 2] + 1) * scale_x - 0.5)
+    out[:, 3] = np.floor((cells[:, 3] + 1) * scale_y - 0.5)
+    out[:, [0, 2]] = np.clip(out[:, [0, 2]], 0, width - 1)
+    out[:, [1, 3]] = np.clip(out[:, [1, 3]], 0, height - 1)
+    out[:, 2] = np.maximum(out[:, 2], out[:, 0])
+    out[:, 3] = np.maximum(out[:, 3], out[:, 1])
+    out[~masks.any(axis=(1, 2))] = 0
+    return out
+
+
+def _taps(pixels: np.ndarray, scale: float, size: int):
+    """Bilinear taps along one axis: for pixel indices, the two source cells (clamped to
+    ``[0, size)``, i.e. edge replication) and the weight of the second."""
+    u = (pixels + 0.5) / scale - 0.5
+    i0 = np.floor(u)
+    frac = (u - i0).astype(np.float32)
+    i0 = i0.astype(np.int64)
+    return np.clip(i0, 0, size - 1), np.clip(i0 + 1, 0, size - 1), frac
+
+
+@dataclass
+class _Candidate:
+    """A mask that passed the low-resolution tests: its logits around its box."""
+
+    logits: np.ndarray   # (rows, cols) float32, the low-res cells the resampling reads
+    origin: tuple        # (row, col) of logits[0, 0] in the low-res frame
+    region: tuple        # (x0, y0, x1, y1) inclusive crop pixels to resample
+
+
+def _candidate(low: np.ndarray, box: np.ndarray, scale_x: float, scale_y: float, width: int,
+               height: int) -> _Candidate:
+    """Keep the part of one (mh, mw) low-res mask needed to resample it around ``box``."""
+    # The threshold crossing lies within one cell of the outermost cells: pad by a cell.
+    px, py = int(math.ceil(scale_x)) + 1, int(math.ceil(scale_y)) + 1
+    x0, y0 = max(int(box[0]) - px, 0), max(int(box[1]) - py, 0)
+    x1, y1 = min(int(box[2]) + px, width - 1), min(int(box[3]) + py, height - 1)
+    mh, mw = low.shape
+    c0 = _taps(np.array([x0]), scale_x, mw)[0][0]
+    c1 = _taps(np.array([x1]), scale_x, mw)[1][0]
+    r0 = _taps(np.array([y0]), scale_y, mh)[0][0]
+    r1 = _taps(np.array([y1]), scale_y, mh)[1][0]
+    return _Candidate(low[r0:r1 + 1, c0:c1 + 1].copy(), (int(r0), int(c0)), (x0, y0, x1, y1))
+
+
+def _resample(c: _Candidate, scale_x: float, scale_y: float, shape: tuple) -> np.ndarray:
+    """Bilinear (half-pixel rule) logits of a candidate over its pixel region, (ny, nx) float32."""
+    mh, mw = shape
+    x0, y0, x1, y1 = c.region
+    r_a, r_b, fy = _taps(np.arange(y0, y1 + 1), scale_y, mh)
+    c_a, c_b, fx = _taps(np.arange(x0, x1 + 1), scale_x, mw)
+    r_a, r_b = r_a - c.origin[0], r_b - c.origin[0]
+    c_a, c_b = c_a - c.origin[1], c_b - c.origin[1]
+    rows = c.logits[r_a] * (1 - fy)[:, None] + c.logits[r_b] * fy[:, None]
+    return rows[:, c_a] * (1 - fx)[None] + rows[:, c_b] * fx[None]
+
+
+def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams(),
+                   points: "np.ndarray | None" = None) -> MaskSet:
     """Run the automatic mask generator on an ``(H, W, 3) uint8`` RGB image.
 
-    ``stats`` of the result counts: ``crops``, ``points``, ``batches`` (predict calls),
-    ``predicted`` (masks out of the predictor), ``after_iou``, ``after_stability``,
-    ``after_edge``, ``after_box_nms`` (summed over crops) and ``after_crop_nms``.
+    ``points`` (K, 2) pixel ``(x, y)``: prompt only these, on the whole image (no crops,
+    no grids); the filters are the same. ``stats`` of the result counts: ``crops``,
+    ``points``, ``batches`` (predict calls), ``predicted`` (masks out of the predictor),
+    ``after_iou``, ``after_stability``, ``after_edge``, ``after_box_nms`` (summed over
+    crops), ``resampled`` (masks brought to pixels) and ``after_crop_nms``.
     """
     H, W = image.shape[:2]
     p = params
-    grids = layer_point_grids(p.points_per_side, p.crop_n_layers, p.crop_n_points_downscale_factor)
-    crops, layers = crop_boxes(H, W, p.crop_n_layers, p.crop_overlap_ratio)
+    if points is None:
+        grids = layer_point_grids(p.points_per_side, p.crop_n_layers, p.crop_n_points_downscale_factor)
+        crops, layers = crop_boxes(H, W, p.crop_n_layers, p.crop_overlap_ratio)
+    else:
+        crops, layers = [[0, 0, W, H]], [0]
     stats = dict.fromkeys(("crops", "points", "batches", "predicted", "after_iou", "after_stability",
-                           "after_edge", "after_box_nms", "after_crop_nms"), 0)
+                           "after_edge", "after_box_nms", "resampled", "after_crop_nms"), 0)
     stats["crops"] = len(crops)
-    masks, cboxes, boxes, ious, stabs, points = [], [], [], [], [], []
+    t_start = time.perf_counter()
+    seconds = {"encode": 0.0, "decode": 0.0}
+    masks, cboxes, boxes, ious, stabs, pts_out = [], [], [], [], [], []
     for crop, layer in zip(crops, layers):
         x0, y0, x1, y1 = crop
-        predictor.set_image(np.ascontiguousarray(image[y0:y1, x0:x1]))
-        pts = grids[layer] * np.array([x1 - x0, y1 - y0], dtype=np.float64)
+        cw, ch = x1 - x0, y1 - y0
+        if points is None:
+            pts = grids[layer] * np.array([cw, ch], dtype=np.float64)
+        else:
+            pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         stats["points"] += len(pts)
-        c_masks, c_boxes, c_iou, c_stab, c_pts = [], [], [], [], []
+        if not len(pts):
+            continue
+        t0 = time.perf_counter()
+        predictor.set_image(np.ascontiguousarray(image[y0:y1, x0:x1]))
+        seconds["encode"] += time.perf_counter() - t0
+        cands, c_boxes, c_iou, c_stab, c_pts = [], [], [], [], []
         for s in range(0, len(pts), p.points_per_batch):
             batch = pts[s:s + p.points_per_batch]
+            t0 = time.perf_counter()
             low_res, iou = predictor.predict(batch)
+            seconds["decode"] += time.perf_counter() - t0
             stats["batches"] += 1
-            B, C = iou.shape
-            low_res = low_res.reshape(B * C, *low_res.shape[2:])
+            B, Cm = iou.shape
+            shape = low_res.shape[2:]
+            rows, cols = predictor.low_res_extent(*shape)
+            R, C = int(math.ceil(rows - 1e-9)), int(math.ceil(cols - 1e-9))
+            sx, sy = cw / cols, ch / rows  # crop pixels per low-res cell
+            low_res = low_res.reshape(B * Cm, *shape)
             iou = iou.reshape(-1).astype(np.float64)
-            bpts = np.repeat(batch, C, axis=0)
+            bpts = np.repeat(batch, Cm, axis=0)
             stats["predicted"] += len(iou)
-            keep = iou > p.pred_iou_thresh
-            iou, bpts = iou[keep], bpts[keep]
-            stats["after_iou"] += len(iou)
-            if not len(iou):
+            keep = np.flatnonzero(iou > p.pred_iou_thresh)
+            stats["after_iou"] += len(keep)
+            if not len(keep):
                 continue
-            logits = predictor.to_image(low_res[keep])
-            stab = stability_score(logits, p.mask_threshold, p.stability_score_offset)
-            keep = stab >= p.stability_score_thresh
-            logits, iou, bpts, stab = logits[keep], iou[keep], bpts[keep], stab[keep]
-            stats["after_stability"] += len(iou)
-            m = logits > p.mask_threshold
-            b = mask_boxes(m) + np.array([x0, y0, x0, y0])
-            keep = ~near_crop_edge(b, crop, [0, 0, W, H], p.edge_tolerance_px)
-            stats["after_edge"] += int(keep.sum())
-            c_masks.extend(m[keep])
-            c_boxes.append(b[keep])
+            region = low_res[keep, :R, :C]
+            stab = stability_score(region, p.mask_threshold, p.stability_score_offset)
+            ok = stab >= p.stability_score_thresh
+            keep, region, stab = keep[ok], region[ok], stab[ok]
+            stats["after_stability"] += len(keep)
+            b = low_res_boxes(region > p.mask_threshold, sx, sy, cw, ch)
+            ok = ~near_crop_edge(b + np.array([x0, y0, x0, y0]), crop, [0, 0, W, H], p.edge_tolerance_px)
+            keep, b, stab = keep[ok], b[ok], stab[ok]
+            stats["after_edge"] += len(keep)
+            cands.extend(_candidate(low_res[k], b[j], sx, sy, cw, ch) for j, k in enumerate(keep))
+            c_boxes.append(b)
             c_iou.append(iou[keep])
-            c_stab.append(stab[keep])
-            c_pts.append(bpts[keep] + np.array([x0, y0]))
-        if not c_masks:
+            c_stab.append(stab)
+            c_pts.append(bpts[keep])
+        if not cands:
             continue
         c_boxes, c_iou = np.concatenate(c_boxes), np.concatenate(c_iou)
         c_stab, c_pts = np.concatenate(c_stab), np.concatenate(c_pts)
-        keep = nms(c_boxes, c_iou, p.box_nms_thresh)
-        stats["after_box_nms"] += len(keep)
-        masks.extend(c_masks[i] for i in keep)
-        cboxes.append(np.repeat(np.array([crop], dtype=np.int64), len(keep), axis=0))
-        boxes.append(c_boxes[keep])
-        ious.append(c_iou[keep])
-        stabs.append(c_stab[keep])
-        points.append(c_pts[keep])
+        kept = nms(c_boxes, c_iou, p.box_nms_thresh)
+        stats["after_box_nms"] += len(kept)
+        for i in kept:  # only these are brought to pixels
+            cand = cands[i]
+            m = _resample(cand, sx, sy, shape) > p.mask_threshold
+            stats["resampled"] += 1
+            if not m.any():
+                continue
+            bx = mask_boxes(m[None])[0]
+            ox, oy = cand.region[0] + x0, cand.region[1] + y0
+            masks.append(m[bx[1]:bx[3] + 1, bx[0]:bx[2] + 1])
+            boxes.append(bx + np.array([ox, oy, ox, oy]))
+            cboxes.append(crop)
+            ious.append(c_iou[i])
+            stabs.append(c_stab[i])
+            pts_out.append(c_pts[i] + np.array([x0, y0]))
     if not masks:
         empty4 = np.zeros((0, 4), dtype=np.int64)
-        return MaskSet([], empty4, empty4, np.zeros(0), np.zeros(0), np.zeros((0, 2)), (H, W), stats)
-    cboxes, boxes = np.concatenate(cboxes), np.concatenate(boxes)
-    ious, stabs, points = np.concatenate(ious), np.concatenate(stabs), np.concatenate(points)
+        seconds["filter"] = time.perf_counter() - t_start - seconds["encode"] - seconds["decode"]
+        return MaskSet([], empty4, empty4, np.zeros(0), np.zeros(0), np.zeros((0, 2)), (H, W), stats, seconds)
+    cboxes, boxes = np.array(cboxes, dtype=np.int64), np.array(boxes, dtype=np.int64)
+    ious, stabs, pts_out = np.array(ious), np.array(stabs), np.array(pts_out, dtype=np.float64)
     if len(crops) > 1:
         # Prefer masks from smaller crops: they saw the object at a higher resolution.
         crop_area = (cboxes[:, 2] - cboxes[:, 0]) * (cboxes[:, 3] - cboxes[:, 1])
         keep = nms(boxes, 1.0 / crop_area, p.crop_nms_thresh)
         masks = [masks[i] for i in keep]
-        cboxes, boxes, ious, stabs, points = cboxes[keep], boxes[keep], ious[keep], stabs[keep], points[keep]
+        cboxes, boxes, ious, stabs, pts_out = cboxes[keep], boxes[keep], ious[keep], stabs[keep], pts_out[keep]
     stats["after_crop_nms"] = len(masks)
-    return MaskSet(masks, cboxes, boxes, ious, stabs, points, (H, W), stats)
+    seconds["filter"] = time.perf_counter() - t_start - seconds["encode"] - seconds["decode"]
+    return MaskSet(masks, cboxes, boxes, ious, stabs, pts_out, (H, W), stats, seconds)

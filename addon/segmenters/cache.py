@@ -38,27 +38,32 @@ class MaskCache:
         self.misses = 0
 
     @staticmethod
-    def key(segmenter, image: np.ndarray) -> str:
-        """40 hex digits naming the label map of ``image`` under ``segmenter``."""
+    def key(segmenter, image: np.ndarray, seeds: "np.ndarray | None" = None) -> str:
+        """40 hex digits naming the label map of ``image`` under ``segmenter`` (and, for a
+        seed-prompted segmenter, the (H, W) bool ``seeds`` it was prompted at)."""
         image = np.ascontiguousarray(image)
         meta = {"segmenter": segmenter.name, "params": segmenter.params,
                 "shape": list(image.shape), "dtype": image.dtype.str}
         h = hashlib.sha1(json.dumps(meta, sort_keys=True).encode())
         h.update(memoryview(image).cast("B"))
+        if seeds is not None:
+            h.update(b"seeds")
+            h.update(np.packbits(np.asarray(seeds, dtype=bool)).tobytes())
         return h.hexdigest()
 
     def path(self, key: str) -> Path:
         return self.folder / f"{key}.npz"
 
-    def get(self, segmenter, image: np.ndarray) -> np.ndarray:
-        """(H, W) int32 label map of ``image``; computed and stored on a miss."""
-        path = self.path(self.key(segmenter, image))
+    def get(self, segmenter, image: np.ndarray, seeds: "np.ndarray | None" = None) -> np.ndarray:
+        """(H, W) int32 label map of ``image``; computed and stored on a miss. ``seeds`` goes
+        to segmenters that take them (``wants_seeds``) and into the key."""
+        path = self.path(self.key(segmenter, image, seeds))
         labels = self._load(path, image.shape[:2])
         if labels is not None:
             self.hits += 1
             return labels
         self.misses += 1
-        labels = segmenter.segment(image)
+        labels = segmenter.segment(image, seeds) if seeds is not None else segmenter.segment(image)
         self._store(path, labels)
         return labels
 

@@ -33,6 +33,14 @@ same geometry with one interpolation instead of two). Resizing the image to the 
 uses OpenCV bilinear (``INTER_AREA`` when shrinking, as anti-aliasing), where SAM uses
 PIL bilinear.
 
+**Modes.** ``amg`` is the paper's automatic mask generator; ``seeds`` encodes each
+image once and prompts the decoder only around the render-and-compare seeds
+(:func:`seed_prompts`), the same filters and label-map rule applied to those prompts.
+
+**Where it runs.** Sessions ask for the first GPU execution provider onnxruntime
+offers (CUDA, DirectML, Core ML: :func:`pick_providers`), then the CPU; ``threads``
+sets onnxruntime's intra-op threads. The provider really used is ``provider``.
+
 onnxruntime is imported only when a SAM segmenter is built; without it the error says
 which package to install, and the default segmenter keeps working.
 """
@@ -45,7 +53,7 @@ import cv2
 import numpy as np
 
 from ..core.errors import InputError
-from .amg import AmgParams, MaskSet, generate_masks
+from .amg import AmgParams, MaskSet, generate_masks, point_grid
 from .base import COLOR, Segmenter, depth_to_rgb8, image_kind
 
 SAM_DECODER_INPUTS = ("image_embeddings", "point_coords", "point_labels", "mask_input",
@@ -59,6 +67,11 @@ SAM2_ENCODER_OUTPUTS = ("image_embed", "high_res_feats_0", "high_res_feats_1")
 PIXEL_MEAN = np.array([123.675, 116.28, 103.53], dtype=np.float32)
 PIXEL_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 MODEL_SIZE = 1024
+# Execution providers tried before the CPU, in this order, when onnxruntime has them.
+GPU_PROVIDERS = ("CUDAExecutionProvider", "DmlExecutionProvider", "CoreMLExecutionProvider")
+PROVIDER_NAMES = {"CUDAExecutionProvider": "CUDA (NVIDIA GPU)", "DmlExecutionProvider": "DirectML (GPU)",
+                  "CoreMLExecutionProvider": "Core ML (Apple)", "CPUExecutionProvider": "the CPU"}
+MODES = ("amg", "seeds")
 _ORT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16,
               "tensor(double)": np.float64, "tensor(int64)": np.int64,
               "tensor(int32)": np.int32, "tensor(uint8)": np.uint8}
@@ -86,15 +99,37 @@ def model_fingerprint(path) -> str:
     return h.hexdigest()[:12]
 
 
-def _open_session(ort, path, role: str):
+def pick_providers(available) -> list:
+    """The execution providers to ask onnxruntime for, best first, from the ``available``
+    ones (``onnxruntime.get_available_providers()``): the first of
+    :data:`GPU_PROVIDERS` present, then the CPU (onnxruntime falls back to it when the
+    GPU provider cannot start, e.g. without the CUDA libraries)."""
+    gpu = [name for name in GPU_PROVIDERS if name in available]
+    return gpu[:1] + ["CPUExecutionProvider"]
+
+
+def describe_providers() -> str:
+    """One line for the user: which execution provider SAM would run on here."""
+    try:
+        ort = import_onnxruntime()
+    except InputError as e:
+        return str(e)
+    chosen = pick_providers(ort.get_available_providers())[0]
+    return f"SAM runs on {PROVIDER_NAMES.get(chosen, chosen)} (onnxruntime {ort.__version__})"
+
+
+def _open_session(ort, path, role: str, providers=None, threads: int = 0):
     if not path:
         raise InputError(None, f"no SAM {role} ONNX file given")
     if not os.path.isfile(path):
         raise InputError(path, f"SAM {role} model not found")
     options = ort.SessionOptions()
     options.log_severity_level = 3  # errors only: unused-initialiser warnings are noise here
+    if threads > 0:
+        options.intra_op_num_threads = int(threads)
+    providers = providers or pick_providers(ort.get_available_providers())
     try:
-        return ort.InferenceSession(os.fspath(path), options, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(os.fspath(path), options, providers=list(providers))
     except Exception as e:  # onnxruntime raises its own pybind exception types
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise InputError(path, f"cannot load the SAM {role} as an ONNX model ({first[:200]})") from None
@@ -118,15 +153,18 @@ class OnnxSamPredictor:
     """A promptable SAM / SAM2 predictor on an encoder and a decoder ONNX file.
 
     Implements the predictor interface of :mod:`.amg` (``set_image``, ``predict``,
-    ``to_image``). ``variant`` is ``"sam"`` or ``"sam2"``; ``decoder_runs`` counts
+    ``low_res_extent``; ``to_image`` resamples whole masks). ``variant`` is ``"sam"`` or ``"sam2"``; ``decoder_runs`` counts
     decoder calls.
     """
 
-    def __init__(self, encoder_path, decoder_path):
+    def __init__(self, encoder_path, decoder_path, providers=None, threads: int = 0):
         ort = import_onnxruntime()
         self.encoder_path, self.decoder_path = os.fspath(encoder_path), os.fspath(decoder_path)
-        self._enc = _open_session(ort, self.encoder_path, "encoder")
-        self._dec = _open_session(ort, self.decoder_path, "decoder")
+        self._enc = _open_session(ort, self.encoder_path, "encoder", providers, threads)
+        self._dec = _open_session(ort, self.decoder_path, "decoder", providers, threads)
+        #: The provider onnxruntime really runs the encoder on (after any fallback).
+        self.provider = self._enc.get_providers()[0]
+        self.threads = int(threads)
         self.variant = self._check_decoder()
         self._check_encoder()
         self.decoder_runs = 0
@@ -200,12 +238,16 @@ class OnnxSamPredictor:
         """Encode an ``(h, w, 3) uint8`` RGB image."""
         h, w = image.shape[:2]
         fh, fw = self._model_frame(h, w)
-        resized = _resize(image, fw, fh).astype(np.float32)
+        resized = _resize(image, fw, fh)
         if self._enc_layout == "hwc":
-            x = resized
+            x = resized.astype(np.float32)
         else:
             x = np.zeros((1, 3, self._size, self._size), dtype=np.float32)
-            x[0, :, :fh, :fw] = ((resized - PIXEL_MEAN) / PIXEL_STD).transpose(2, 0, 1)
+            for c in range(3):  # per channel, in place: 4x faster than one transposed expression
+                plane = x[0, c, :fh, :fw]
+                plane[...] = resized[:, :, c]
+                plane -= PIXEL_MEAN[c]
+                plane /= PIXEL_STD[c]
         out = self._enc.run(self._enc_outputs, {self._enc_input: x.astype(self._enc_type, copy=False)})
         # Cast once here, not on every decoder call (embeddings are megabytes).
         self._embedding = {k: v.astype(self._dec_types.get(k, v.dtype), copy=False)
@@ -261,14 +303,20 @@ class OnnxSamPredictor:
             raise InputError(self.decoder_path, f"decoder returns {C} masks per prompt; expected 1, 3 or 4")
         return masks.astype(np.float32, copy=False), iou.astype(np.float32, copy=False)
 
+    def low_res_extent(self, mh: int, mw: int):
+        """(rows, cols): the image's part of ``(mh, mw)`` low-resolution logits (floats)."""
+        h, w = self._image_shape
+        fh, fw = self._model_frame(h, w)
+        return fh * mh / self._size, fw * mw / self._size
+
     def to_image(self, low_res: np.ndarray) -> np.ndarray:
         """``(N, mh, mw)`` decoder logits -> ``(N, h, w)`` float32 logits on the image."""
         h, w = self._image_shape
         n, mh, mw = low_res.shape
         if (mh, mw) == (h, w):
             return low_res.astype(np.float32)
-        fh, fw = self._model_frame(h, w)
-        sx, sy = fw * mw / (self._size * w), fh * mh / (self._size * h)
+        rows, cols = self.low_res_extent(mh, mw)
+        sx, sy = cols / w, rows / h
         # dst pixel centre (x + 0.5) * s - 0.5 in source pixel coordinates (half-pixel rule).
         M = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
         out = np.empty((n, h, w), dtype=np.float32)
@@ -280,8 +328,46 @@ class OnnxSamPredictor:
         return out
 
 
+def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = 1) -> np.ndarray:
+    """Prompt points for seed-prompted masks: ``(K, 2)`` float pixel ``(x, y)``.
+
+    ``seeds`` (H, W) bool: pixels showing a seed vertex. The image is cut into the
+    ``n_per_side`` x ``n_per_side`` cells of the generator's grid; the points are
+
+    * the grid points of every cell within ``ring`` cells of a cell holding seeds (so the
+      surroundings of a change are prompted as the full grid would, and a mask reaching
+      beyond the seeds finds the rest of the object);
+    * the points of a twice finer grid lying on seed pixels (small changes get a prompt
+      even where no coarse grid point falls on them).
+
+    Points are in the generator's order (rows of the coarse grid, then the fine ones),
+    without duplicates.
+    """
+    seeds = np.asarray(seeds, dtype=bool)
+    H, W = seeds.shape
+    n = int(n_per_side)
+    if not seeds.any():
+        return np.zeros((0, 2))
+    ys, xs = np.nonzero(seeds)
+    cells = np.zeros((n, n), dtype=bool)
+    cells[(ys * n) // H, (xs * n) // W] = True
+    near = cells.copy()
+    for dy in range(-ring, ring + 1):
+        for dx in range(-ring, ring + 1):
+            shifted = np.zeros_like(cells)
+            shifted[max(dy, 0):n + min(dy, 0), max(dx, 0):n + min(dx, 0)] = \
+                cells[max(-dy, 0):n + min(-dy, 0), max(-dx, 0):n + min(-dx, 0)]
+            near |= shifted
+    coarse = point_grid(n).reshape(n, n, 2)[near] * np.array([W, H])
+    fine = point_grid(2 * n) * np.array([W, H])
+    fx = np.clip(fine[:, 0].astype(int), 0, W - 1)
+    fy = np.clip(fine[:, 1].astype(int), 0, H - 1)
+    fine = fine[seeds[fy, fx]]
+    return np.concatenate([coarse, fine])
+
+
 class SamSegmenter(Segmenter):
-    """SAM / SAM2 masks from the automatic mask generator.
+    """SAM / SAM2 masks from the automatic mask generator, or prompted at the seeds.
 
     Parameters
     ----------
@@ -290,6 +376,15 @@ class SamSegmenter(Segmenter):
     depth_low_pct, depth_high_pct : float
         Percentiles stretched to the 8-bit range when a depth image is segmented
         (:func:`.base.depth_to_rgb8`).
+    mode : "amg" | "seeds"
+        ``amg``: the paper's automatic mask generator (21 crops, 3072 prompts per image).
+        ``seeds``: each image is encoded once (no crops) and prompted only at its seed
+        pixels and the grid around them (:func:`seed_prompts`); ``segment`` then needs
+        the image's seed pixels. Same filters, same label-map rule.
+    threads : int
+        onnxruntime's intra-op threads (0: its default, one per physical core).
+    providers : list of str, optional
+        Execution providers to ask for (default: :func:`pick_providers`).
     **amg_options
         :class:`.amg.AmgParams` fields (defaults: the paper's settings).
     """
@@ -297,14 +392,19 @@ class SamSegmenter(Segmenter):
     name = "sam"
 
     def __init__(self, encoder, decoder, depth_low_pct: float = 1.0, depth_high_pct: float = 99.0,
-                 **amg_options):
+                 mode: str = "amg", threads: int = 0, providers=None, **amg_options):
         known = set(AmgParams.__dataclass_fields__)
         unknown = set(amg_options) - known
         if unknown:
             raise InputError(None, f"unknown SAM option(s): {', '.join(sorted(unknown))}; "
                                    f"known: {', '.join(sorted(known))}")
+        if mode not in MODES:
+            raise InputError(None, f"SAM mode must be one of {', '.join(MODES)}, not {mode!r}")
+        if int(threads) < 0:
+            raise InputError(None, f"SAM threads must be >= 0 (0 = onnxruntime's default), not {threads}")
         self.amg = AmgParams(**amg_options)
-        self.predictor = OnnxSamPredictor(encoder, decoder)
+        self.mode = mode
+        self.predictor = OnnxSamPredictor(encoder, decoder, providers=providers, threads=int(threads))
         self._depth = {"low_pct": float(depth_low_pct), "high_pct": float(depth_high_pct)}
         self._models = {
             "encoder": os.path.basename(self.predictor.encoder_path),
@@ -313,18 +413,38 @@ class SamSegmenter(Segmenter):
             "decoder_fingerprint": model_fingerprint(self.predictor.decoder_path),
         }
 
+    #: The pipeline hands ``segment`` each view's seed pixels when this is true.
+    @property
+    def wants_seeds(self) -> bool:
+        return self.mode == "seeds"
+
     @property
     def params(self) -> dict:
-        return {"variant": self.predictor.variant, **self._models, "amg": self.amg.to_json(),
-                "depth_to_rgb8": {**self._depth, "near": "bright", "no_depth": 0}}
+        # Provider and threads are left out: they change the speed, not the masks.
+        p = {"variant": self.predictor.variant, **self._models, "mode": self.mode, "amg": self.amg.to_json(),
+             "depth_to_rgb8": {**self._depth, "near": "bright", "no_depth": 0}}
+        if self.mode == "seeds":
+            p["seed_prompts"] = {"grid": self.amg.points_per_side, "ring": 1, "fine": 2}
+        return p
 
-    def masks(self, image: np.ndarray) -> MaskSet:
-        """All masks the generator keeps for ``image`` (colour or depth)."""
+    @property
+    def runtime(self) -> dict:
+        """How the models run (not part of ``params``): provider and threads."""
+        return {"provider": self.predictor.provider, "threads": self.predictor.threads}
+
+    def masks(self, image: np.ndarray, seeds: "np.ndarray | None" = None) -> MaskSet:
+        """All masks kept for ``image`` (colour or depth); ``seeds`` (H, W) bool in seeds mode."""
         if image_kind(image) == COLOR:
             rgb = image
         else:
             rgb = depth_to_rgb8(image, self._depth["low_pct"], self._depth["high_pct"])
-        return generate_masks(rgb, self.predictor, self.amg)
+        if self.mode == "amg":
+            return generate_masks(rgb, self.predictor, self.amg)
+        if seeds is None or np.shape(seeds) != rgb.shape[:2]:
+            raise InputError(None, "seed-prompted SAM needs the image's seed pixels: an (H, W) bool "
+                                   f"array for the {rgb.shape[1]}x{rgb.shape[0]} image")
+        points = seed_prompts(seeds, self.amg.points_per_side)
+        return generate_masks(rgb, self.predictor, self.amg, points=points)
 
-    def segment(self, image: np.ndarray) -> np.ndarray:
-        return self.masks(image).label_map()
+    def segment(self, image: np.ndarray, seeds: "np.ndarray | None" = None) -> np.ndarray:
+        return self.masks(image, seeds).label_map()

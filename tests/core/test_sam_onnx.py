@@ -103,15 +103,13 @@ def test_stability_score_boxes_and_nms_numbers():
 
 
 def test_label_map_paints_large_masks_first():
-    big = np.zeros((6, 6), dtype=bool)
-    big[:, :] = True
-    small = np.zeros((6, 6), dtype=bool)
-    small[1:4, 1:4] = True
-    twin_a = np.zeros((6, 6), dtype=bool)
-    twin_a[4:6, 4:6] = True
-    ms = MaskSet([small, big, twin_a, twin_a.copy()], np.array([[0, 0, 6, 6]] * 4),
-                 np.zeros((4, 4), dtype=np.int64), np.array([0.9, 0.9, 0.91, 0.95]),
-                 np.ones(4), np.zeros((4, 2)), (6, 6))
+    # Masks are stored inside their (inclusive) boxes.
+    big = np.ones((6, 6), dtype=bool)
+    small = np.ones((3, 3), dtype=bool)
+    twin = np.ones((2, 2), dtype=bool)
+    ms = MaskSet([small, big, twin, twin.copy()], np.array([[0, 0, 6, 6]] * 4),
+                 np.array([[1, 1, 3, 3], [0, 0, 5, 5], [4, 4, 5, 5], [4, 4, 5, 5]]),
+                 np.array([0.9, 0.9, 0.91, 0.95]), np.ones(4), np.zeros((4, 2)), (6, 6))
     lab = ms.label_map()
     # Order painted: big (area 36), small (9), then the twins (4; lower IoU first).
     assert lab[0, 0] == 0 and lab[1, 1] == 1 and lab[5, 5] == 2

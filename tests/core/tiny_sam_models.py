@@ -254,3 +254,15 @@ def draw(height: int, width: int, objects) -> np.ndarray:
     for y0, y1, x0, x1, r, gr, b in objects:
         img[y0:y1, x0:x1] = (r, gr, b)
     return np.round(img * 255).astype(np.uint8)
+
+
+def random_scene(seed: int, height: int, width: int, n: int) -> np.ndarray:
+    """A reproducible test image of ``n`` overlapping rectangles (full mask strength, good
+    quality, random ids), for comparing generator versions on more than a few objects."""
+    rng = np.random.default_rng(seed)
+    objects = []
+    for _ in range(n):
+        y0, x0 = int(rng.integers(0, height - 10)), int(rng.integers(0, width - 10))
+        objects.append((y0, y0 + int(rng.integers(6, height // 3)), x0, x0 + int(rng.integers(6, width // 3)),
+                        1.0, float(rng.uniform(0.9, 1)), float(rng.uniform(0.05, 1))))
+    return draw(height, width, objects)
