@@ -4,6 +4,7 @@ Usage::
 
     python headless/bench.py render [--triangles 200000] [--poses 20]
     python headless/bench.py batch [--pairs 4] [--renderer cycles] [--root 3RSCAN_ROOT]
+    python headless/bench.py sam [--models out/random_sam] [--threads N] [--views 40]
 
 ``render``: builds a deterministic room-like mesh in memory (a box room with furniture,
 about ``--triangles`` triangles), renders ``--poses`` poses at 320x240 and 640x480 with
@@ -14,6 +15,13 @@ median time per pose after the first.
 uses ``--root``, runs them through ``headless/batch.py`` serially and with
 ``--workers 2`` (each in a fresh output folder, with ``--renderer`` and otherwise the
 default parameters) and prints a markdown table of pairs per hour.
+
+``sam``: the SAM mask stage. The automatic mask generator before (the version at
+``AMG_BEFORE_COMMIT``, read from git) and after the low-resolution filters, on the
+tests' tiny models (ms per image for encoding, decoding and the generator's own work);
+one bench pair end to end with the tiny SAM2 pair (``--sam-mode seeds``, and ``amg``
+with ``--e2e-amg``); with ``--models``, seconds per image and per pair of the
+random-weight SAM ViT-B / MobileSAM / SAM2-tiny exports, AMG and seed-prompted.
 """
 from __future__ import annotations
 
@@ -277,6 +285,213 @@ def bench_detect(args) -> int:
     return 0
 
 
+
+# ----------------------------------------------------------------------------- sam
+#: The generator before the low-resolution filters (issue 14), for the before/after table.
+AMG_BEFORE_COMMIT = "b358441"
+RANDOM_SAM_PAIRS = (("SAM ViT-B", "sam_vit_b"), ("MobileSAM (TinyViT)", "mobile_sam"),
+                    ("SAM2-tiny (Hiera-T)", "sam2_t"))
+
+
+class _TimedPredictor:
+    """Wraps a predictor and adds up the seconds spent encoding and decoding."""
+
+    def __init__(self, predictor):
+        self.p, self.encode, self.decode = predictor, 0.0, 0.0
+
+    def set_image(self, image):
+        t0 = time.perf_counter()
+        self.p.set_image(image)
+        self.encode += time.perf_counter() - t0
+
+    def predict(self, points):
+        t0 = time.perf_counter()
+        out = self.p.predict(points)
+        self.decode += time.perf_counter() - t0
+        return out
+
+    def __getattr__(self, name):  # to_image, low_res_extent
+        return getattr(self.p, name)
+
+
+def _amg_before():
+    """The generator module as it was at AMG_BEFORE_COMMIT (read from git), or None."""
+    import subprocess
+    import types
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        src = subprocess.run(["git", "-C", root, "show", f"{AMG_BEFORE_COMMIT}:addon/segmenters/amg.py"],
+                             capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    mod = types.ModuleType("addon.segmenters._amg_before")
+    mod.__package__ = "addon.segmenters"
+    sys.modules[mod.__name__] = mod
+    exec(compile(src, f"amg.py@{AMG_BEFORE_COMMIT}", "exec"), mod.__dict__)
+    return mod
+
+
+def _tiny_models(folder):
+    """The tests' tiny SAM / SAM2 ONNX pairs, written into ``folder``."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "core"))
+    import tiny_sam_models as T
+
+    return T, {"tiny SAM2 (batched)": (T.build_sam2_encoder(os.path.join(folder, "e2.onnx")),
+                                       T.build_sam2_decoder(os.path.join(folder, "d2.onnx"))),
+               "tiny SAM (1 prompt per call)": (T.build_sam_encoder(os.path.join(folder, "e1.onnx")),
+                                                T.build_sam_decoder(os.path.join(folder, "d1.onnx"),
+                                                                    official_upscale=False))}
+
+
+def _timed_amg(generate, seg, image, **kw):
+    timed = _TimedPredictor(seg.predictor)
+    t0 = time.perf_counter()
+    ms = generate(image, timed, seg.amg, **kw)
+    total = time.perf_counter() - t0
+    return ms, {"encode": timed.encode, "decode": timed.decode,
+                "filter": total - timed.encode - timed.decode, "total": total}
+
+
+def _tiny_e2e(models, mode, views, threads):
+    """One bench pair end to end with a tiny SAM pair: seconds per stage, prompts per image."""
+    from addon.core.pipeline import DetectParams, Detection
+
+    ref, rescan = bench_pair(200_000, views)
+    enc, dec = models
+    params = DetectParams(renderer="embree", method="sam-color", segmenter="sam", sam_encoder=enc,
+                          sam_decoder=dec, sam_mode=mode, sam_threads=threads, max_views=views)
+    run = Detection(ref, rescan, params)
+    t0 = time.perf_counter()
+    run.run()
+    total = time.perf_counter() - t0
+    images = 2 * run.info["views"]
+    return {"total": total, "masks": run.result.timings.get("masks_color", 0.0), "images": images,
+            "vertices": ref.n_vertices, "decoder_runs": run.segmenter.predictor.decoder_runs,
+            "objects": len(run.result.objects)}
+
+
+def bench_sam(args) -> int:
+    """The SAM mask stage: generator before/after, real architectures, seed-prompted mode."""
+    import tempfile
+
+    from addon.segmenters.amg import generate_masks
+    from addon.segmenters.sam_onnx import SamSegmenter, pick_providers, import_onnxruntime
+
+    ort = import_onnxruntime()
+    log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
+    lines = [f"{os.cpu_count()} cores, onnxruntime {ort.__version__}, providers here: "
+             f"{', '.join(ort.get_available_providers())}; picked: {pick_providers(ort.get_available_providers())[0]}"
+             f"; --sam-threads {args.threads or 'default'}", ""]
+    before = _amg_before()
+    with tempfile.TemporaryDirectory(prefix="bench-sam-") as tmp:
+        T, tiny = _tiny_models(tmp)
+        image = T.random_scene(3, 240, 320, 25)  # the pipeline's render size
+        lines += ["AMG at the paper's settings (21 crops, 3072 prompts), one 320x240 image, tiny models "
+                  "(ms per image):", "",
+                  "| models | generator | encode | decode | generator's own work | total | masks | same label map |",
+                  "|---|---|---:|---:|---:|---:|---:|---|"]
+        for name, (enc, dec) in tiny.items():
+            seg = SamSegmenter(enc, dec, threads=args.threads)
+            ms_new, t_new = _timed_amg(generate_masks, seg, image)
+            runs = [("after", ms_new, t_new)]
+            if before is not None:
+                ms_old, t_old = _timed_amg(before.generate_masks, seg, image)
+                runs.insert(0, ("before", ms_old, t_old))
+            ref = runs[0][1].label_map()
+            for label, ms, t in runs:
+                lab = ms.label_map()
+                same = "yes" if np.array_equal(lab, ref) else f"{100 * _agreement(ref, lab):.2f}% of pixels"
+                lines.append(f"| {name} | {label} | {1e3 * t['encode']:.0f} | {1e3 * t['decode']:.0f} | "
+                             f"{1e3 * t['filter']:.0f} | {1e3 * t['total']:.0f} | {len(ms)} | {same} |")
+            log(f"{name}: done")
+        if not args.no_e2e:
+            lines += ["", f"One bench pair end to end (`bench_pair`: {args.views} views, embree, sam-color, "
+                          "tiny SAM2 pair):", "",
+                      "| --sam-mode | vertices per scan | images | decoder calls | mask stage (s) | whole run (s) |",
+                      "|---|---:|---:|---:|---:|---:|"]
+            e2e = {}
+            for mode in ("seeds", "amg"):
+                if mode == "amg" and args.views > 4 and not args.e2e_amg:
+                    continue
+                r = _tiny_e2e(tiny["tiny SAM2 (batched)"], mode, args.views, args.threads)
+                e2e[mode] = r
+                lines.append(f"| {mode} | {r['vertices']:,} | {r['images']} | {r['decoder_runs']} | "
+                             f"{r['masks']:.1f} | {r['total']:.1f} |")
+                log(f"e2e {mode}: {r['total']:.0f} s")
+            seeds_batches = e2e["seeds"]["decoder_runs"] / e2e["seeds"]["images"]
+        else:
+            seeds_batches = 1.0
+    if args.models:
+        lines += _bench_random_models(args, seeds_batches, log)
+    print("\n".join(lines))
+    return 0
+
+
+def _agreement(a, b) -> float:
+    """Share of pixels whose mask in ``b`` is, by majority, the same mask in ``a``."""
+    ok = 0
+    for v in np.unique(b):
+        _, counts = np.unique(a[b == v], return_counts=True)
+        ok += counts.max()
+    return ok / a.size
+
+
+def _bench_random_models(args, seeds_batches, log) -> list:
+    """Seconds per image and pair of the random-weight exports (real compute)."""
+    from addon.segmenters.sam_onnx import SamSegmenter
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+    views = 2 * args.pair_views
+    out = ["", f"Random-weight exports of the real architectures (headless/export_random_sam.py), one "
+               f"320x240 image; a pair = {views} images ({args.pair_views} views x 2 scans). AMG = 21 "
+               "encoder passes + 48 decoder calls of 64 prompts; seeds = 1 encoder pass + "
+               f"{seeds_batches:.1f} decoder calls (the mean of the tiny end-to-end run):", "",
+           "| model | encoder pass (s) | decoder, 64 prompts (s) | AMG s per image | AMG min per pair "
+           "| seeds s per image | seeds min per pair | AMG / seeds |",
+           "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for label, stem in RANDOM_SAM_PAIRS:
+        enc = os.path.join(args.models, f"{stem}_encoder.onnx")
+        dec = os.path.join(args.models, f"{stem}_decoder.onnx")
+        if not (os.path.isfile(enc) and os.path.isfile(dec)):
+            out.append(f"| {label} | not built | | | | | | |")
+            continue
+        seg = SamSegmenter(enc, dec, threads=args.threads)
+        pred = seg.predictor
+        enc_t, dec_t = [], []
+        for _ in range(2):  # the first pass includes onnxruntime's warm-up
+            t0 = time.perf_counter()
+            pred.set_image(image)
+            enc_t.append(time.perf_counter() - t0)
+        pts = np.stack(np.meshgrid(np.linspace(5, 315, 8), np.linspace(5, 235, 8)), -1).reshape(-1, 2)
+        for _ in range(3):
+            t0 = time.perf_counter()
+            pred.predict(pts)
+            dec_t.append(time.perf_counter() - t0)
+        e, d = min(enc_t[1:]), float(np.median(dec_t[1:]))
+        amg = 21 * e + 48 * d
+        seeds = e + seeds_batches * d
+        out.append(f"| {label} | {e:.2f} | {d:.2f} | {amg:.1f} | {amg * views / 60:.0f} | {seeds:.2f} | "
+                   f"{seeds * views / 60:.1f} | {amg / seeds:.0f}x |")
+        log(f"{label}: encoder {e:.2f} s, decoder {d:.2f} s")
+    out.append("\nCUDA execution provider: not measured (no GPU on this machine).")
+    return out
+
+
+def add_sam_parser(sub):
+    s = sub.add_parser("sam", help="the SAM mask stage: generator before/after, real architectures")
+    s.add_argument("--models", default="", help="folder of random-weight exports "
+                                                "(headless/export_random_sam.py); default: tiny models only")
+    s.add_argument("--threads", type=int, default=0, help="onnxruntime intra-op threads (0 = default)")
+    s.add_argument("--views", type=int, default=40, help="views of the end-to-end pair (default 40)")
+    s.add_argument("--pair-views", type=int, default=40, help="views per pair for the per-pair columns")
+    s.add_argument("--no-e2e", action="store_true", help="skip the end-to-end pair")
+    s.add_argument("--e2e-amg", action="store_true", help="also run the end-to-end pair with AMG "
+                                                          "(slow beyond 4 views)")
+    s.set_defaults(run=bench_sam)
+
+
 def main(argv=None) -> int:
     register_renderers()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -296,6 +511,7 @@ def main(argv=None) -> int:
     d.add_argument("--method", default="sam-depth")
     d.add_argument("--renderers", default="embree,cycles")
     d.set_defaults(run=bench_detect)
+    add_sam_parser(sub)
     if argv is None and sys.argv[1:2] == ["_detect_worker"]:  # internal: one fresh process
         return _detect_worker(sys.argv[2])
     args = parser.parse_args(argv)

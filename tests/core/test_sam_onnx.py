@@ -311,3 +311,158 @@ def test_without_onnxruntime_sam_fails_clearly_and_default_works(models, monkeyp
     assert str(e.value) == "SAM needs the onnxruntime package: pip install onnxruntime"
     lab = make_segmenter("default").segment(T.draw(40, 60, [(5, 30, 10, 40, 1.0, 0.2, 0.2)]))
     assert lab.shape == (40, 60) and len(np.unique(lab)) == 2
+
+
+# ------------------------------------------------- low-resolution filters (issue 14)
+def test_label_maps_identical_to_the_full_resolution_generator(models, image):
+    """tests/core/data/amg_reference.npz holds the label maps of the generator before it
+    filtered on low-resolution logits (commit b358441, full-resolution stability, boxes
+    and NMS): on the test scene they are identical, on random rectangle scenes (masks
+    overlapping, ids mixing at edges) all but a few border pixels agree."""
+    from pathlib import Path
+
+    ref = np.load(Path(__file__).parent / "data" / "amg_reference.npz")
+    sam2, sam = (models["sam2_enc"], models["sam2_dec"]), (models["sam_enc"], models["sam_dec_fast"])
+    assert np.array_equal(SamSegmenter(*sam2).segment(image), ref["test_sam2"])
+    assert np.array_equal(SamSegmenter(*sam, points_per_side=8).segment(image), ref["test_sam_8"])
+    for key, seg, img in (("random_sam2", SamSegmenter(*sam2), T.random_scene(1, 120, 160, 12)),
+                          ("random_sam_16", SamSegmenter(*sam, points_per_side=16), T.random_scene(2, 90, 120, 10))):
+        lab, want = seg.segment(img), ref[key]
+        assert len(np.unique(lab)) == len(np.unique(want))
+        agree = sum(np.unique(want[lab == v], return_counts=True)[1].max() for v in np.unique(lab)) / lab.size
+        assert agree > 0.995, (key, agree)
+
+
+def test_only_nms_survivors_are_resampled(sam2_paper_run):
+    _, ms = sam2_paper_run
+    st = ms.stats
+    # 9216 masks predicted, a few hundred pass the low-res tests, 5 are brought to pixels.
+    assert st["resampled"] == st["after_box_nms"] == 5 and st["after_edge"] > 20
+    assert set(ms.seconds) == {"encode", "decode", "filter"} and all(v >= 0 for v in ms.seconds.values())
+    # Masks are stored inside their boxes.
+    assert all(m.shape == (b[3] - b[1] + 1, b[2] - b[0] + 1) for m, b in zip(ms.masks, ms.boxes))
+
+
+# ----------------------------------------------------------- seed-prompted masks
+def test_seed_prompts_cover_the_seeds_and_their_neighbourhood():
+    from addon.segmenters.sam_onnx import seed_prompts
+
+    seeds = np.zeros((96, 128), dtype=bool)
+    assert seed_prompts(seeds).shape == (0, 2)
+    seeds[39:42, 60:64] = True  # in coarse cell (row 13, col 15) of 32 x 32 (3 x 4 px cells)
+    pts = seed_prompts(seeds, n_per_side=32, ring=1)
+    coarse, fine = pts[:9], pts[9:]
+    # 3 x 3 coarse cells around the seeds' cell, at the grid's points.
+    assert np.allclose(np.unique(coarse[:, 0]), (np.arange(14, 17) + 0.5) * 4)
+    assert np.allclose(np.unique(coarse[:, 1]), (np.arange(12, 15) + 0.5) * 3)
+    # The finer (64 x 64) grid's points on seed pixels.
+    assert len(fine) == 4 and seeds[fine[:, 1].astype(int), fine[:, 0].astype(int)].all()
+
+
+def test_seed_mode_gives_the_amg_masks_where_it_prompts(models, image, sam2_paper_run):
+    """Seeds on A only: one encoder pass, 65 prompts instead of 3072, and the mask of A
+    is pixel for pixel the full generator's; P and Q (far from the seeds) are not
+    prompted."""
+    _, amg = sam2_paper_run
+    seg = SamSegmenter(models["sam2_enc"], models["sam2_dec"], mode="seeds")
+    assert seg.wants_seeds and seg.params["mode"] == "seeds"
+    seeds = np.zeros((H, W), dtype=bool)
+    seeds[15:25, 20:30] = True  # inside A
+    ms = seg.masks(image, seeds)
+    # 6 x 5 coarse cells (the seeds' 4 x 3 and a ring) + 35 finer-grid points on the seeds.
+    assert ms.stats["crops"] == 1 and ms.stats["points"] == 65 and ms.stats["batches"] == 2
+    a_amg = amg.full_mask(amg.boxes.tolist().index(BOX["A"]))
+    assert [b for b in ms.boxes.tolist()] == [BOX["A"]]
+    assert np.array_equal(ms.full_mask(0), a_amg)
+    lab = seg.segment(image, seeds)
+    assert (lab[rect(A)] == 0).all() and (lab[~rect(A)] == -1).all()
+    # No seeds: nothing prompted, the encoder not even run.
+    runs = seg.predictor.decoder_runs
+    assert (seg.segment(image, np.zeros((H, W), bool)) == -1).all() and seg.predictor.decoder_runs == runs
+    with pytest.raises(InputError, match="needs the image's seed pixels"):
+        seg.segment(image)
+
+
+def test_seed_mode_cache_key_depends_on_the_seeds(models, image, tmp_path):
+    from addon.segmenters.cache import MaskCache
+
+    seg = SamSegmenter(models["sam2_enc"], models["sam2_dec"], mode="seeds", points_per_side=8)
+    cache = MaskCache(tmp_path)
+    s1 = np.zeros((H, W), dtype=bool)
+    s1[15:25, 20:30] = True
+    s2 = np.zeros((H, W), dtype=bool)
+    s2[60:70, 30:40] = True
+    first = cache.get(seg, image, s1)
+    runs = seg.predictor.decoder_runs
+    assert np.array_equal(cache.get(seg, image, s1), first) and seg.predictor.decoder_runs == runs
+    assert cache.hits == 1 and cache.misses == 1
+    other = cache.get(seg, image, s2)  # other seeds: computed, and another mask (P)
+    assert cache.misses == 2 and not np.array_equal(other, first)
+
+
+# ------------------------------------------------------ providers and threads
+def test_provider_choice_prefers_a_gpu_then_the_cpu():
+    from addon.segmenters.sam_onnx import pick_providers
+
+    assert pick_providers(["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert pick_providers(["AzureExecutionProvider", "CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert pick_providers(["CoreMLExecutionProvider", "CPUExecutionProvider"]) == \
+        ["CoreMLExecutionProvider", "CPUExecutionProvider"]
+    both = ["DmlExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert pick_providers(both) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert pick_providers(["TensorrtExecutionProvider", "DmlExecutionProvider", "CPUExecutionProvider"]) == \
+        ["DmlExecutionProvider", "CPUExecutionProvider"]
+
+
+def test_threads_and_the_provider_in_use_are_reported(models):
+    import onnxruntime as ort
+
+    seg = SamSegmenter(models["sam2_enc"], models["sam2_dec"], threads=1)
+    assert seg.runtime == {"provider": "CPUExecutionProvider", "threads": 1}
+    assert "CPUExecutionProvider" in ort.get_available_providers()
+    assert "threads" not in json_keys(seg.params) and "provider" not in json_keys(seg.params)
+    with pytest.raises(InputError, match="threads must be >= 0"):
+        SamSegmenter(models["sam2_enc"], models["sam2_dec"], threads=-1)
+    with pytest.raises(InputError, match="mode must be one of amg, seeds"):
+        SamSegmenter(models["sam2_enc"], models["sam2_dec"], mode="grid")
+
+
+def json_keys(d) -> set:
+    import json
+
+    return set(json.dumps(d).replace('"', " ").split())
+
+
+def test_pipeline_prompts_seed_mode_at_each_views_seed_pixels(models):
+    """DetectParams(sam_mode="seeds"): the pipeline hands every view its projected seed
+    pixels, and changes.json names the mode, the provider and the threads."""
+    from addon.core.pipeline import DetectParams, Detection
+    from scenes import changing_room
+
+    room = changing_room()
+    params = DetectParams(renderer="embree", refine_alignment=False, method="sam-color", segmenter="sam",
+                          sam_encoder=models["sam2_enc"], sam_decoder=models["sam2_dec"],
+                          sam_mode="seeds", sam_threads=1, max_views=3, width=96)
+    seen = []
+
+    class Recording(SamSegmenter):
+        def segment(self, image, seeds=None):
+            seen.append(seeds)
+            return super().segment(image, seeds)
+
+    seg = Recording(models["sam2_enc"], models["sam2_dec"], mode="seeds", threads=1)
+    run = Detection(room["reference"], room["rescan"], params, segmenter=seg)
+    result = run.run()
+    views = run.info["views"]
+    assert len(seen) == 2 * views and all(s is not None and s.dtype == bool for s in seen)
+    for k, side in enumerate(run.sides):  # the seeds given are the side's seed vertices in view
+        for i in range(views):
+            pv = side.pixel_vertex[i]
+            assert np.array_equal(seen[k * views + i], (pv >= 0) & side.seed[np.maximum(pv, 0)])
+    assert sum(int(s.sum()) for s in seen) > 0
+    info = result.params["segmenter"]
+    assert info["params"]["mode"] == "seeds" and info["runtime"] == {"provider": "CPUExecutionProvider",
+                                                                     "threads": 1}
+    assert result.params["sam_mode"] == "seeds" and result.params["sam_threads"] == 1
+    with pytest.raises(InputError, match="sam_mode must be one of amg, seeds"):
+        DetectParams(sam_mode="grid").validate()
