@@ -23,6 +23,14 @@ class ScanChangesPreferences(bpy.types.AddonPreferences):
         col.prop(self, "sam_encoder")
         col.prop(self, "sam_decoder")
         col.prop(self, "cache_dir")
+        draw_sam_provider(col)
+
+
+def draw_sam_provider(layout):
+    """One line: the execution provider SAM would run on (CUDA / DirectML / Core ML / CPU)."""
+    from ..segmenters.sam_onnx import describe_providers
+
+    layout.label(text=describe_providers(), icon="INFO")
 
 
 def get_preferences(context=None):

@@ -466,3 +466,16 @@ def test_pipeline_prompts_seed_mode_at_each_views_seed_pixels(models):
     assert result.params["sam_mode"] == "seeds" and result.params["sam_threads"] == 1
     with pytest.raises(InputError, match="sam_mode must be one of amg, seeds"):
         DetectParams(sam_mode="grid").validate()
+
+
+def test_provider_line_for_the_preferences(monkeypatch):
+    import onnxruntime as ort
+
+    from addon.segmenters.sam_onnx import describe_providers
+
+    assert describe_providers().startswith("SAM runs on the CPU (onnxruntime ")
+    # What the line says where onnxruntime-gpu offers CUDA (a fake list; nothing is run).
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert describe_providers().startswith("SAM runs on CUDA (NVIDIA GPU)")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    assert describe_providers() == "SAM needs the onnxruntime package: pip install onnxruntime"
