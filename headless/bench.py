@@ -4,7 +4,7 @@ Usage::
 
     python headless/bench.py render [--triangles 200000] [--poses 20]
     python headless/bench.py batch [--pairs 4] [--renderer cycles] [--root 3RSCAN_ROOT]
-    python headless/bench.py sam [--models out/random_sam] [--threads N] [--views 40]
+    python headless/bench.py sam [--models out/random_sam] [--threads N] [--views 40] [--amg-views 4]
 
 ``render``: builds a deterministic room-like mesh in memory (a box room with furniture,
 about ``--triangles`` triangles), renders ``--poses`` poses at 320x240 and 640x480 with
@@ -19,8 +19,8 @@ default parameters) and prints a markdown table of pairs per hour.
 ``sam``: the SAM mask stage. The automatic mask generator before (the version at
 ``AMG_BEFORE_COMMIT``, read from git) and after the low-resolution filters, on the
 tests' tiny models (ms per image for encoding, decoding and the generator's own work);
-one bench pair end to end with the tiny SAM2 pair (``--sam-mode seeds``, and ``amg``
-with ``--e2e-amg``); with ``--models``, seconds per image and per pair of the
+one bench pair end to end with the tiny SAM2 pair (``--sam-mode seeds`` with
+``--views``, ``amg`` with ``--amg-views``); with ``--models``, seconds per image and per pair of the
 random-weight SAM ViT-B / MobileSAM / SAM2-tiny exports, AMG and seed-prompted.
 """
 from __future__ import annotations
@@ -406,18 +406,16 @@ def bench_sam(args) -> int:
                              f"{1e3 * t['filter']:.0f} | {1e3 * t['total']:.0f} | {len(ms)} | {same} |")
             log(f"{name}: done")
         if not args.no_e2e:
-            lines += ["", f"One bench pair end to end (`bench_pair`: {args.views} views, embree, sam-color, "
-                          "tiny SAM2 pair):", "",
+            lines += ["", "One bench pair end to end (`bench_pair`: the bench room, its box moved; embree, "
+                          "sam-color, tiny SAM2 pair; images = 2 x views):", "",
                       "| --sam-mode | vertices per scan | images | decoder calls | mask stage (s) | whole run (s) |",
                       "|---|---:|---:|---:|---:|---:|"]
             e2e = {}
-            for mode in ("seeds", "amg"):
-                if mode == "amg" and args.views > 4 and not args.e2e_amg:
-                    continue
-                r = _tiny_e2e(tiny["tiny SAM2 (batched)"], mode, args.views, args.threads)
+            for mode, views in (("seeds", args.views), ("amg", min(args.views, args.amg_views))):
+                r = _tiny_e2e(tiny["tiny SAM2 (batched)"], mode, views, args.threads)
                 e2e[mode] = r
                 lines.append(f"| {mode} | {r['vertices']:,} | {r['images']} | {r['decoder_runs']} | "
-                             f"{r['masks']:.1f} | {r['total']:.1f} |")
+                             f"{r['masks']:.1f} ({r['masks'] / r['images']:.2f} per image) | {r['total']:.1f} |")
                 log(f"e2e {mode}: {r['total']:.0f} s")
             seeds_batches = e2e["seeds"]["decoder_runs"] / e2e["seeds"]["images"]
         else:
@@ -425,7 +423,25 @@ def bench_sam(args) -> int:
     if args.models:
         lines += _bench_random_models(args, seeds_batches, log)
     print("\n".join(lines))
+    if args.readme:
+        _write_between_markers(args.readme, "bench-sam", "\n".join(lines))
     return 0
+
+
+def _write_between_markers(path, name, text) -> None:
+    """Replace what lies between ``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` in
+    ``path`` (written to a temporary file and moved into place)."""
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    with open(path, encoding="utf-8") as f:
+        doc = f.read()
+    if start not in doc or end not in doc:
+        raise InputError(path, f"has no {start} ... {end} markers")
+    head, rest = doc.split(start, 1)
+    tail = rest.split(end, 1)[1]
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(f"{head}{start}\n{text}\n{end}{tail}")
+    os.replace(tmp, path)
 
 
 def _agreement(a, b) -> float:
@@ -487,8 +503,10 @@ def add_sam_parser(sub):
     s.add_argument("--views", type=int, default=40, help="views of the end-to-end pair (default 40)")
     s.add_argument("--pair-views", type=int, default=40, help="views per pair for the per-pair columns")
     s.add_argument("--no-e2e", action="store_true", help="skip the end-to-end pair")
-    s.add_argument("--e2e-amg", action="store_true", help="also run the end-to-end pair with AMG "
-                                                          "(slow beyond 4 views)")
+    s.add_argument("--readme", default="", help="also write the tables between the bench-sam markers "
+                                                "of this file (README.md)")
+    s.add_argument("--amg-views", type=int, default=4, help="views of the end-to-end pair with AMG "
+                                                            "(default 4: ~10 s per image with the tiny models)")
     s.set_defaults(run=bench_sam)
 
 

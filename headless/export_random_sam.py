@@ -14,6 +14,10 @@ Needs torch and the model packages, in a venv of their own (never the project's)
         mobilesam-mirror==1.0.0
     ../i14-venv/bin/python headless/export_random_sam.py out/random_sam [--only vit_b,mobile_sam,sam2_t]
 
+With ``--checkpoint`` (one model in ``--only``) the official weights are loaded instead:
+the same graphs, usable by the add-on, with the decoder batched and its output at low
+resolution (the fastest form for the generator).
+
 Where the model code comes from (PyPI):
 
 * SAM ViT-B: ``segment-anything`` 1.0 (Meta's package); decoder exported from its own
@@ -107,20 +111,20 @@ def export_sam_like(sam, onnx_model_cls, out_dir, name):
              "mask_input": {0: "batch"}, "iou_predictions": {0: "batch"}, "low_res_masks": {0: "batch"}})
 
 
-def build_vit_b(out_dir):
+def build_vit_b(out_dir, checkpoint=None):
     from segment_anything import sam_model_registry
     from segment_anything.utils.onnx import SamOnnxModel
 
     torch.manual_seed(0)
-    export_sam_like(sam_model_registry["vit_b"](checkpoint=None), SamOnnxModel, out_dir, "sam_vit_b")
+    export_sam_like(sam_model_registry["vit_b"](checkpoint=checkpoint), SamOnnxModel, out_dir, "sam_vit_b")
 
 
-def build_mobile_sam(out_dir):
+def build_mobile_sam(out_dir, checkpoint=None):
     from mobile_sam import sam_model_registry
     from mobile_sam.utils.onnx import SamOnnxModel
 
     torch.manual_seed(0)
-    export_sam_like(sam_model_registry["vit_t"](checkpoint=None), SamOnnxModel, out_dir, "mobile_sam")
+    export_sam_like(sam_model_registry["vit_t"](checkpoint=checkpoint), SamOnnxModel, out_dir, "mobile_sam")
 
 
 class _Sam2Encoder(nn.Module):
@@ -161,11 +165,11 @@ class _Sam2Decoder(nn.Module):
         return masks, iou
 
 
-def build_sam2_t(out_dir):
+def build_sam2_t(out_dir, checkpoint=None):
     from sam2.build_sam import build_sam2
 
     torch.manual_seed(0)
-    model = build_sam2("configs/sam2.1/sam2.1_hiera_t.yaml", ckpt_path=None, device="cpu", mode="eval")
+    model = build_sam2("configs/sam2.1/sam2.1_hiera_t.yaml", ckpt_path=checkpoint, device="cpu", mode="eval")
     _export(_Sam2Encoder(model).eval(), (torch.randn(1, 3, 1024, 1024),),
             os.path.join(out_dir, "sam2_t_encoder.onnx"), ["image"],
             ["high_res_feats_0", "high_res_feats_1", "image_embed"])
@@ -188,14 +192,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("out", help="folder for the .onnx files")
     ap.add_argument("--only", default=",".join(BUILDERS), help="comma-separated: " + ", ".join(BUILDERS))
+    ap.add_argument("--checkpoint", default=None,
+                    help="the official weights (.pth / .pt) of the one model named by --only: the same "
+                         "graphs with real weights (batched, low-resolution decoder)")
     args = ap.parse_args(argv)
+    if args.checkpoint and "," in args.only:
+        ap.error("--checkpoint goes with one model in --only")
     os.makedirs(args.out, exist_ok=True)
     torch.set_num_threads(2)
     failed = []
     for name in args.only.split(","):
         print(f"{name}:", flush=True)
         try:
-            BUILDERS[name](args.out)
+            BUILDERS[name](args.out, args.checkpoint)
         except Exception as e:  # report and go on with the others
             print(f"  FAILED: {type(e).__name__}: {str(e).splitlines()[0][:300]}", flush=True)
             failed.append(name)

@@ -72,6 +72,10 @@ GPU_PROVIDERS = ("CUDAExecutionProvider", "DmlExecutionProvider", "CoreMLExecuti
 PROVIDER_NAMES = {"CUDAExecutionProvider": "CUDA (NVIDIA GPU)", "DmlExecutionProvider": "DirectML (GPU)",
                   "CoreMLExecutionProvider": "Core ML (Apple)", "CPUExecutionProvider": "the CPU"}
 MODES = ("amg", "seeds")
+# Seed-prompted mode: coarse grid cells prompted around each cell holding seeds, and how
+# much finer the grid of points put on the seed pixels themselves is.
+SEED_RING = 1
+SEED_FINE = 2
 _ORT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16,
               "tensor(double)": np.float64, "tensor(int64)": np.int64,
               "tensor(int32)": np.int32, "tensor(uint8)": np.uint8}
@@ -328,7 +332,8 @@ class OnnxSamPredictor:
         return out
 
 
-def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = 1) -> np.ndarray:
+def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = SEED_RING,
+                 fine: int = SEED_FINE) -> np.ndarray:
     """Prompt points for seed-prompted masks: ``(K, 2)`` float pixel ``(x, y)``.
 
     ``seeds`` (H, W) bool: pixels showing a seed vertex. The image is cut into the
@@ -337,8 +342,8 @@ def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = 1) -> np.n
     * the grid points of every cell within ``ring`` cells of a cell holding seeds (so the
       surroundings of a change are prompted as the full grid would, and a mask reaching
       beyond the seeds finds the rest of the object);
-    * the points of a twice finer grid lying on seed pixels (small changes get a prompt
-      even where no coarse grid point falls on them).
+    * the points of a ``fine`` times finer grid lying on seed pixels (small changes get a
+      prompt even where no coarse grid point falls on them).
 
     Points are in the generator's order (rows of the coarse grid, then the fine ones),
     without duplicates.
@@ -359,11 +364,10 @@ def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = 1) -> np.n
                 cells[max(-dy, 0):n + min(-dy, 0), max(-dx, 0):n + min(-dx, 0)]
             near |= shifted
     coarse = point_grid(n).reshape(n, n, 2)[near] * np.array([W, H])
-    fine = point_grid(2 * n) * np.array([W, H])
-    fx = np.clip(fine[:, 0].astype(int), 0, W - 1)
-    fy = np.clip(fine[:, 1].astype(int), 0, H - 1)
-    fine = fine[seeds[fy, fx]]
-    return np.concatenate([coarse, fine])
+    on = point_grid(fine * n) * np.array([W, H])
+    fx = np.clip(on[:, 0].astype(int), 0, W - 1)
+    fy = np.clip(on[:, 1].astype(int), 0, H - 1)
+    return np.concatenate([coarse, on[seeds[fy, fx]]])
 
 
 class SamSegmenter(Segmenter):
@@ -424,7 +428,7 @@ class SamSegmenter(Segmenter):
         p = {"variant": self.predictor.variant, **self._models, "mode": self.mode, "amg": self.amg.to_json(),
              "depth_to_rgb8": {**self._depth, "near": "bright", "no_depth": 0}}
         if self.mode == "seeds":
-            p["seed_prompts"] = {"grid": self.amg.points_per_side, "ring": 1, "fine": 2}
+            p["seed_prompts"] = {"grid": self.amg.points_per_side, "ring": SEED_RING, "fine": SEED_FINE}
         return p
 
     @property
