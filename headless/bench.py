@@ -380,6 +380,7 @@ def bench_sam(args) -> int:
 
     ort = import_onnxruntime()
     log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
+    load0 = os.getloadavg()[0]
     lines = [f"{os.cpu_count()} cores, onnxruntime {ort.__version__}, providers here: "
              f"{', '.join(ort.get_available_providers())}; picked: {pick_providers(ort.get_available_providers())[0]}"
              f"; --sam-threads {args.threads or 'default'}", ""]
@@ -389,8 +390,9 @@ def bench_sam(args) -> int:
         image = T.random_scene(3, 240, 320, 25)  # the pipeline's render size
         lines += ["AMG at the paper's settings (21 crops, 3072 prompts), one 320x240 image, tiny models "
                   "(ms per image):", "",
-                  "| models | generator | encode | decode | generator's own work | total | masks | same label map |",
-                  "|---|---|---:|---:|---:|---:|---:|---|"]
+                  "| models | generator | encode | decode | generator's own work | total | pixels resampled "
+                  "| masks | same label map |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---|"]
         for name, (enc, dec) in tiny.items():
             seg = SamSegmenter(enc, dec, threads=args.threads)
             ms_new, t_new = _timed_amg(generate_masks, seg, image)
@@ -402,8 +404,11 @@ def bench_sam(args) -> int:
             for label, ms, t in runs:
                 lab = ms.label_map()
                 same = "yes" if np.array_equal(lab, ref) else f"{100 * _agreement(ref, lab):.2f}% of pixels"
+                # Before, every mask passing the IoU test was resampled over its whole crop.
+                px = ms_new.stats["resampled_px"] if label == "after" else ms_new.stats["crop_px"]
                 lines.append(f"| {name} | {label} | {1e3 * t['encode']:.0f} | {1e3 * t['decode']:.0f} | "
-                             f"{1e3 * t['filter']:.0f} | {1e3 * t['total']:.0f} | {len(ms)} | {same} |")
+                             f"{1e3 * t['filter']:.0f} | {1e3 * t['total']:.0f} | {px / 1e6:.1f} M | {len(ms)} "
+                             f"| {same} |")
             log(f"{name}: done")
         if not args.no_e2e:
             lines += ["", "One bench pair end to end (`bench_pair`: the bench room, its box moved; embree, "
@@ -422,6 +427,8 @@ def bench_sam(args) -> int:
             seeds_batches = 1.0
     if args.models:
         lines += _bench_random_models(args, seeds_batches, log)
+    lines.append(f"\nLoad average (1 min) on this machine: {load0:.1f} at the start, "
+                 f"{os.getloadavg()[0]:.1f} at the end (other jobs share it).")
     print("\n".join(lines))
     if args.readme:
         _write_between_markers(args.readme, "bench-sam", "\n".join(lines))

@@ -31,17 +31,15 @@ The predictor is anything with
   bilinear resampling with the half-pixel rule (SAM's upscale-crop-resize geometry in
   one step).
 
-**Where the work is done.** SAM filters full-resolution masks. Here the predicted-IoU
-test, the stability score, the mask boxes, the crop-edge test and the box NMS run on
-the decoder's low-resolution logits (256 x 256, over the image's part of them), for a
-whole batch at once; only the masks surviving the NMS of their crop are resampled to
-pixels, inside their box. A box from the low-resolution mask is placed half a low-res
-pixel beyond its outermost cells (where a sharp edge's logits cross 0); after
-resampling, the exact box of the pixel mask replaces it (the box the crop NMS and the
-result use). At 320 x 240 one low-res cell is 1.25 px of the whole image (less in
-crops), so the low-res tests can differ from SAM's only for masks at a threshold's
-margin; on the tiny test models the label maps are identical to the full-resolution
-generator's (tests/core/test_sam_onnx.py).
+**Where the work is done.** SAM resamples every mask of a batch to the crop's pixels
+before filtering. Here the predicted-IoU test runs first, on the decoder's scores, and a
+mask passing it is resampled only inside the window of the low-resolution cells above
+the stability score's low threshold (found for the whole batch at once): a bilinear
+value is a convex combination of 4 cells, so every pixel above a threshold lies in that
+window, and the stability score, the mask and its box are exactly those of resampling the
+whole crop (:class:`Resampler`). Masks are kept inside their boxes, not as crop-sized
+arrays. On a 320 x 240 image with thousands of masks passing the IoU test this resamples
+a few percent of the pixels SAM's order does (``stats["resampled_px"]``).
 """
 from __future__ import annotations
 
@@ -209,7 +207,7 @@ class MaskSet:
     boxes : (N, 4) int64
         ``[x0, y0, x1, y1]`` (inclusive) of each mask in image pixels.
     iou_preds, stability : (N,) float64
-        Predicted IoU; stability score (on the low-resolution logits).
+        Predicted IoU; stability score.
     points : (N, 2) float64
         The prompt point ``(x, y)`` in image pixels.
     image_shape : (H, W)
@@ -217,7 +215,7 @@ class MaskSet:
         Counts along the way (see :func:`generate_masks`).
     seconds : dict
         Wall time of ``encode`` (``set_image``), ``decode`` (``predict``) and the
-        generator's own work (``filter``: tests, boxes, NMS, resampling).
+        generator's own work (``filter``: resampling, tests, boxes, NMS).
     """
 
     masks: list
@@ -254,71 +252,59 @@ class MaskSet:
         return relabel_consecutive(out)
 
 
-def low_res_boxes(masks: np.ndarray, scale_x: float, scale_y: float, width: int, height: int) -> np.ndarray:
-    """(N, 4) int64 inclusive pixel boxes of (N, mh, mw) low-resolution bool masks.
+class Resampler:
+    """Bilinear resampling (half-pixel rule, edges replicated) of ``(mh, mw)`` low-res
+    logits onto an ``(h, w)`` image occupying ``low_res[:rows, :cols]``: the geometry of
+    SAM's upscale, crop and resize, in one step, over any pixel window.
 
-    One low-res cell is ``scale_x`` x ``scale_y`` pixels of a ``width`` x ``height``
-    image (half-pixel rule). A mask edge is put half a cell beyond its outermost cells,
-    where the logits of a sharp edge cross the threshold. Empty masks get ``[0, 0, 0, 0]``.
+    A resampled value is a convex combination of the 4 cells around the pixel, so the
+    pixels above a threshold all lie in the windows of the cells above it dilated by
+    one cell: :meth:`window` gives that window, and resampling only inside it gives the
+    same mask, area and box as resampling the whole image.
     """
-    cells = mask_boxes(masks).astype(np.float64)
-    out = np.empty(cells.shape, dtype=np.int64)
-    out[:, 0] = np.ceil(cells[:, 0] * scale_x - 0.5)
-    out[:, 1] = np.ceil(cells[:, 1] * scale_y - 0.5)
-    out[:, 2] = np.floor((cells[:, 2] + 1) * scale_x - 0.5)
-    out[:, 3] = np.floor((cells[:, 3] + 1) * scale_y - 0.5)
-    out[:, [0, 2]] = np.clip(out[:, [0, 2]], 0, width - 1)
-    out[:, [1, 3]] = np.clip(out[:, [1, 3]], 0, height - 1)
-    out[:, 2] = np.maximum(out[:, 2], out[:, 0])
-    out[:, 3] = np.maximum(out[:, 3], out[:, 1])
-    out[~masks.any(axis=(1, 2))] = 0
-    return out
 
+    def __init__(self, mh: int, mw: int, rows: float, cols: float, h: int, w: int):
+        self.shape = (mh, mw)
+        self.ya, self.yb, self.fy = self._taps(h, rows, mh)
+        self.xa, self.xb, self.fx = self._taps(w, cols, mw)
 
-def _taps(pixels: np.ndarray, scale: float, size: int):
-    """Bilinear taps along one axis: for pixel indices, the two source cells (clamped to
-    ``[0, size)``, i.e. edge replication) and the weight of the second."""
-    u = (pixels + 0.5) / scale - 0.5
-    i0 = np.floor(u)
-    frac = (u - i0).astype(np.float32)
-    i0 = i0.astype(np.int64)
-    return np.clip(i0, 0, size - 1), np.clip(i0 + 1, 0, size - 1), frac
+    @staticmethod
+    def _taps(n: int, extent: float, size: int):
+        u = (np.arange(n) + 0.5) * (extent / n) - 0.5
+        i0 = np.floor(u)
+        frac = (u - i0).astype(np.float32)
+        i0 = i0.astype(np.int64)
+        return np.clip(i0, 0, size - 1), np.clip(i0 + 1, 0, size - 1), frac
 
+    def window(self, cells: np.ndarray) -> np.ndarray:
+        """(N, 4) inclusive pixel windows ``[x0, y0, x1, y1]`` reading any cell of the
+        (N, 4) inclusive cell boxes ``[c0, r0, c1, r1]`` (a pixel reads cells a and b)."""
+        out = np.empty(cells.shape, dtype=np.int64)
+        out[:, 0] = np.searchsorted(self.xb, cells[:, 0], side="left")
+        out[:, 2] = np.searchsorted(self.xa, cells[:, 2], side="right") - 1
+        out[:, 1] = np.searchsorted(self.yb, cells[:, 1], side="left")
+        out[:, 3] = np.searchsorted(self.ya, cells[:, 3], side="right") - 1
+        return out
 
-@dataclass
-class _Candidate:
-    """A mask that passed the low-resolution tests: its logits around its box."""
-
-    logits: np.ndarray   # (rows, cols) float32, the low-res cells the resampling reads
-    origin: tuple        # (row, col) of logits[0, 0] in the low-res frame
-    region: tuple        # (x0, y0, x1, y1) inclusive crop pixels to resample
-
-
-def _candidate(low: np.ndarray, box: np.ndarray, scale_x: float, scale_y: float, width: int,
-               height: int) -> _Candidate:
-    """Keep the part of one (mh, mw) low-res mask needed to resample it around ``box``."""
-    # The threshold crossing lies within one cell of the outermost cells: pad by a cell.
-    px, py = int(math.ceil(scale_x)) + 1, int(math.ceil(scale_y)) + 1
-    x0, y0 = max(int(box[0]) - px, 0), max(int(box[1]) - py, 0)
-    x1, y1 = min(int(box[2]) + px, width - 1), min(int(box[3]) + py, height - 1)
-    mh, mw = low.shape
-    c0 = _taps(np.array([x0]), scale_x, mw)[0][0]
-    c1 = _taps(np.array([x1]), scale_x, mw)[1][0]
-    r0 = _taps(np.array([y0]), scale_y, mh)[0][0]
-    r1 = _taps(np.array([y1]), scale_y, mh)[1][0]
-    return _Candidate(low[r0:r1 + 1, c0:c1 + 1].copy(), (int(r0), int(c0)), (x0, y0, x1, y1))
-
-
-def _resample(c: _Candidate, scale_x: float, scale_y: float, shape: tuple) -> np.ndarray:
-    """Bilinear (half-pixel rule) logits of a candidate over its pixel region, (ny, nx) float32."""
-    mh, mw = shape
-    x0, y0, x1, y1 = c.region
-    r_a, r_b, fy = _taps(np.arange(y0, y1 + 1), scale_y, mh)
-    c_a, c_b, fx = _taps(np.arange(x0, x1 + 1), scale_x, mw)
-    r_a, r_b = r_a - c.origin[0], r_b - c.origin[0]
-    c_a, c_b = c_a - c.origin[1], c_b - c.origin[1]
-    rows = c.logits[r_a] * (1 - fy)[:, None] + c.logits[r_b] * fy[:, None]
-    return rows[:, c_a] * (1 - fx)[None] + rows[:, c_b] * fx[None]
+    def resample(self, low: np.ndarray, window=None) -> np.ndarray:
+        """(ny, nx) float32 logits of one (mh, mw) low-res map over ``window`` (inclusive
+        ``[x0, y0, x1, y1]``; default the whole image)."""
+        if window is None:
+            window = (0, 0, len(self.xa) - 1, len(self.ya) - 1)
+        x0, y0, x1, y1 = (int(v) for v in window)
+        xa, xb, fx = self.xa[x0:x1 + 1], self.xb[x0:x1 + 1], self.fx[x0:x1 + 1]
+        c0 = int(xa[0])
+        sub = low[:, c0:int(xb[-1]) + 1]  # only the columns the window reads
+        fy = self.fy[y0:y1 + 1, None]
+        a, b = sub[self.ya[y0:y1 + 1]], sub[self.yb[y0:y1 + 1]]
+        b -= a  # a + (b - a) * f: one product per value instead of two
+        b *= fy
+        a += b
+        left, right = a[:, xa - c0], a[:, xb - c0]
+        right -= left
+        right *= fx
+        left += right
+        return left
 
 
 def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams(),
@@ -329,7 +315,9 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
     no grids); the filters are the same. ``stats`` of the result counts: ``crops``,
     ``points``, ``batches`` (predict calls), ``predicted`` (masks out of the predictor),
     ``after_iou``, ``after_stability``, ``after_edge``, ``after_box_nms`` (summed over
-    crops), ``resampled`` (masks brought to pixels) and ``after_crop_nms``.
+    crops), ``resampled_px`` (pixels resampled), ``crop_px`` (what resampling every mask
+    passing the IoU test over its whole crop, SAM's order, would have been) and
+    ``after_crop_nms``.
     """
     H, W = image.shape[:2]
     p = params
@@ -339,11 +327,12 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
     else:
         crops, layers = [[0, 0, W, H]], [0]
     stats = dict.fromkeys(("crops", "points", "batches", "predicted", "after_iou", "after_stability",
-                           "after_edge", "after_box_nms", "resampled", "after_crop_nms"), 0)
+                           "after_edge", "after_box_nms", "resampled_px", "crop_px", "after_crop_nms"), 0)
     stats["crops"] = len(crops)
     t_start = time.perf_counter()
     seconds = {"encode": 0.0, "decode": 0.0}
     masks, cboxes, boxes, ious, stabs, pts_out = [], [], [], [], [], []
+    hi, lo = p.mask_threshold + p.stability_score_offset, p.mask_threshold - p.stability_score_offset
     for crop, layer in zip(crops, layers):
         x0, y0, x1, y1 = crop
         cw, ch = x1 - x0, y1 - y0
@@ -357,7 +346,8 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
         t0 = time.perf_counter()
         predictor.set_image(np.ascontiguousarray(image[y0:y1, x0:x1]))
         seconds["encode"] += time.perf_counter() - t0
-        cands, c_boxes, c_iou, c_stab, c_pts = [], [], [], [], []
+        c_masks, c_boxes, c_iou, c_stab, c_pts = [], [], [], [], []
+        rs = None
         for s in range(0, len(pts), p.points_per_batch):
             batch = pts[s:s + p.points_per_batch]
             t0 = time.perf_counter()
@@ -365,52 +355,66 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
             seconds["decode"] += time.perf_counter() - t0
             stats["batches"] += 1
             B, Cm = iou.shape
-            shape = low_res.shape[2:]
-            rows, cols = predictor.low_res_extent(*shape)
-            R, C = int(math.ceil(rows - 1e-9)), int(math.ceil(cols - 1e-9))
-            sx, sy = cw / cols, ch / rows  # crop pixels per low-res cell
-            low_res = low_res.reshape(B * Cm, *shape)
+            mh, mw = low_res.shape[2:]
+            if rs is None:
+                rs = Resampler(mh, mw, *predictor.low_res_extent(mh, mw), ch, cw)
+            low_res = low_res.reshape(B * Cm, mh, mw)
             iou = iou.reshape(-1).astype(np.float64)
-            bpts = np.repeat(batch, Cm, axis=0)
             stats["predicted"] += len(iou)
             keep = np.flatnonzero(iou > p.pred_iou_thresh)
             stats["after_iou"] += len(keep)
+            stats["crop_px"] += len(keep) * cw * ch
             if not len(keep):
                 continue
-            region = low_res[keep, :R, :C]
-            stab = stability_score(region, p.mask_threshold, p.stability_score_offset)
-            ok = stab >= p.stability_score_thresh
-            keep, region, stab = keep[ok], region[ok], stab[ok]
-            stats["after_stability"] += len(keep)
-            b = low_res_boxes(region > p.mask_threshold, sx, sy, cw, ch)
-            ok = ~near_crop_edge(b + np.array([x0, y0, x0, y0]), crop, [0, 0, W, H], p.edge_tolerance_px)
-            keep, b, stab = keep[ok], b[ok], stab[ok]
-            stats["after_edge"] += len(keep)
-            cands.extend(_candidate(low_res[k], b[j], sx, sy, cw, ch) for j, k in enumerate(keep))
-            c_boxes.append(b)
-            c_iou.append(iou[keep])
-            c_stab.append(stab)
-            c_pts.append(bpts[keep])
-        if not cands:
+            # Every pixel above the low stability threshold reads a cell above it: resample
+            # each mask only over the window of those cells, found for the whole batch at once.
+            loose = low_res[keep] > lo
+            windows = rs.window(mask_boxes(loose))
+            present = loose.any(axis=(1, 2))
+            b_pts = np.repeat(batch, Cm, axis=0)[keep]
+            for j, k in enumerate(keep):
+                if not present[j]:  # nothing above -1: stability 0, as SAM scores an empty union
+                    if p.stability_score_thresh <= 0:
+                        c_masks.append(np.zeros((1, 1), dtype=bool))
+                        c_boxes.append(np.zeros(4, dtype=np.int64))
+                        c_iou.append(iou[k]), c_stab.append(0.0), c_pts.append(b_pts[j])
+                    continue
+                win = windows[j]
+                logits = rs.resample(low_res[k], win)
+                stats["resampled_px"] += logits.size
+                union = np.count_nonzero(logits > lo)
+                stab = np.count_nonzero(logits > hi) / union if union else 0.0
+                if stab < p.stability_score_thresh:
+                    continue
+                m = logits > p.mask_threshold
+                if m.any():
+                    bx = mask_boxes(m[None])[0]
+                    c_masks.append(m[bx[1]:bx[3] + 1, bx[0]:bx[2] + 1])
+                    c_boxes.append(bx + np.array([win[0], win[1], win[0], win[1]]))
+                else:
+                    c_masks.append(np.zeros((1, 1), dtype=bool))
+                    c_boxes.append(np.zeros(4, dtype=np.int64))
+                c_iou.append(iou[k])
+                c_stab.append(stab)
+                c_pts.append(b_pts[j])
+        stats["after_stability"] += len(c_masks)
+        if not c_masks:
             continue
-        c_boxes, c_iou = np.concatenate(c_boxes), np.concatenate(c_iou)
-        c_stab, c_pts = np.concatenate(c_stab), np.concatenate(c_pts)
-        kept = nms(c_boxes, c_iou, p.box_nms_thresh)
+        c_boxes = np.array(c_boxes, dtype=np.int64) + np.array([x0, y0, x0, y0])
+        c_iou, c_stab, c_pts = np.array(c_iou), np.array(c_stab), np.array(c_pts) + np.array([x0, y0])
+        edge = np.flatnonzero(~near_crop_edge(c_boxes, crop, [0, 0, W, H], p.edge_tolerance_px))
+        stats["after_edge"] += len(edge)
+        if not len(edge):
+            continue
+        kept = edge[nms(c_boxes[edge], c_iou[edge], p.box_nms_thresh)]
         stats["after_box_nms"] += len(kept)
-        for i in kept:  # only these are brought to pixels
-            cand = cands[i]
-            m = _resample(cand, sx, sy, shape) > p.mask_threshold
-            stats["resampled"] += 1
-            if not m.any():
-                continue
-            bx = mask_boxes(m[None])[0]
-            ox, oy = cand.region[0] + x0, cand.region[1] + y0
-            masks.append(m[bx[1]:bx[3] + 1, bx[0]:bx[2] + 1])
-            boxes.append(bx + np.array([ox, oy, ox, oy]))
+        for i in kept:
+            masks.append(c_masks[i])
+            boxes.append(c_boxes[i])
             cboxes.append(crop)
             ious.append(c_iou[i])
             stabs.append(c_stab[i])
-            pts_out.append(c_pts[i] + np.array([x0, y0]))
+            pts_out.append(c_pts[i])
     if not masks:
         empty4 = np.zeros((0, 4), dtype=np.int64)
         seconds["filter"] = time.perf_counter() - t_start - seconds["encode"] - seconds["decode"]

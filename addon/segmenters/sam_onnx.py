@@ -53,7 +53,7 @@ import cv2
 import numpy as np
 
 from ..core.errors import InputError
-from .amg import AmgParams, MaskSet, generate_masks, point_grid
+from .amg import AmgParams, MaskSet, Resampler, generate_masks, point_grid
 from .base import COLOR, Segmenter, depth_to_rgb8, image_kind
 
 SAM_DECODER_INPUTS = ("image_embeddings", "point_coords", "point_labels", "mask_input",
@@ -172,6 +172,7 @@ class OnnxSamPredictor:
         self.variant = self._check_decoder()
         self._check_encoder()
         self.decoder_runs = 0
+        self._no_mask = None
         self._image_shape = None
         self._embedding = None
 
@@ -267,9 +268,11 @@ class OnnxSamPredictor:
         mw = _static(mask_dims[3]) or 4 * emb.shape[3]
         t = self._dec_types
         feeds = {k: v for k, v in self._embedding.items() if k in t}
+        if self._no_mask is None or self._no_mask.shape[0] != n:  # megabytes: made once per batch size
+            self._no_mask = np.zeros((n, 1, mh, mw), dtype=t["mask_input"])
         feeds.update(point_coords=coords.astype(t["point_coords"]),
                      point_labels=labels.astype(t["point_labels"]),
-                     mask_input=np.zeros((n, 1, mh, mw), dtype=t["mask_input"]),
+                     mask_input=self._no_mask,
                      # shape [1] broadcasts against any batch inside the exported graphs
                      has_mask_input=np.zeros(1, dtype=t["has_mask_input"]))
         if "orig_im_size" in t:
@@ -314,22 +317,11 @@ class OnnxSamPredictor:
         return fh * mh / self._size, fw * mw / self._size
 
     def to_image(self, low_res: np.ndarray) -> np.ndarray:
-        """``(N, mh, mw)`` decoder logits -> ``(N, h, w)`` float32 logits on the image."""
+        """``(N, mh, mw)`` decoder logits -> ``(N, h, w)`` float32 logits on the whole image."""
         h, w = self._image_shape
         n, mh, mw = low_res.shape
-        if (mh, mw) == (h, w):
-            return low_res.astype(np.float32)
-        rows, cols = self.low_res_extent(mh, mw)
-        sx, sy = cols / w, rows / h
-        # dst pixel centre (x + 0.5) * s - 0.5 in source pixel coordinates (half-pixel rule).
-        M = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5]])
-        out = np.empty((n, h, w), dtype=np.float32)
-        for s in range(0, n, 128):  # OpenCV resamples up to a few hundred channels at once
-            block = np.ascontiguousarray(low_res[s:s + 128].transpose(1, 2, 0), dtype=np.float32)
-            warped = cv2.warpAffine(block, M, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                    borderMode=cv2.BORDER_REPLICATE)
-            out[s:s + 128] = warped.reshape(h, w, -1).transpose(2, 0, 1)
-        return out
+        rs = Resampler(mh, mw, *self.low_res_extent(mh, mw), h, w)
+        return np.stack([rs.resample(m) for m in low_res]) if n else np.zeros((0, h, w), np.float32)
 
 
 def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = SEED_RING,

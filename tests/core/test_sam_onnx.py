@@ -316,9 +316,9 @@ def test_without_onnxruntime_sam_fails_clearly_and_default_works(models, monkeyp
 # ------------------------------------------------- low-resolution filters (issue 14)
 def test_label_maps_identical_to_the_full_resolution_generator(models, image):
     """tests/core/data/amg_reference.npz holds the label maps of the generator before it
-    filtered on low-resolution logits (commit b358441, full-resolution stability, boxes
-    and NMS): on the test scene they are identical, on random rectangle scenes (masks
-    overlapping, ids mixing at edges) all but a few border pixels agree."""
+    resampled masks inside windows (commit b358441: every mask passing the IoU test
+    resampled over its whole crop): identical on the test scene and on random scenes of
+    overlapping rectangles (ids mixing at edges, group masks)."""
     from pathlib import Path
 
     ref = np.load(Path(__file__).parent / "data" / "amg_reference.npz")
@@ -327,17 +327,14 @@ def test_label_maps_identical_to_the_full_resolution_generator(models, image):
     assert np.array_equal(SamSegmenter(*sam, points_per_side=8).segment(image), ref["test_sam_8"])
     for key, seg, img in (("random_sam2", SamSegmenter(*sam2), T.random_scene(1, 120, 160, 12)),
                           ("random_sam_16", SamSegmenter(*sam, points_per_side=16), T.random_scene(2, 90, 120, 10))):
-        lab, want = seg.segment(img), ref[key]
-        assert len(np.unique(lab)) == len(np.unique(want))
-        agree = sum(np.unique(want[lab == v], return_counts=True)[1].max() for v in np.unique(lab)) / lab.size
-        assert agree > 0.995, (key, agree)
+        assert np.array_equal(seg.segment(img), ref[key]), key
 
 
-def test_only_nms_survivors_are_resampled(sam2_paper_run):
+def test_masks_are_resampled_only_inside_their_window(sam2_paper_run):
     _, ms = sam2_paper_run
     st = ms.stats
-    # 9216 masks predicted, a few hundred pass the low-res tests, 5 are brought to pixels.
-    assert st["resampled"] == st["after_box_nms"] == 5 and st["after_edge"] > 20
+    # SAM's order resamples every mask passing the IoU test over its whole crop.
+    assert st["after_iou"] > 300 and st["resampled_px"] < 0.2 * st["crop_px"]
     assert set(ms.seconds) == {"encode", "decode", "filter"} and all(v >= 0 for v in ms.seconds.values())
     # Masks are stored inside their boxes.
     assert all(m.shape == (b[3] - b[1] + 1, b[2] - b[0] + 1) for m, b in zip(ms.masks, ms.boxes))
