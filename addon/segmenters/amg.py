@@ -31,15 +31,15 @@ The predictor is anything with
   bilinear resampling with the half-pixel rule (SAM's upscale-crop-resize geometry in
   one step).
 
-**Where the work is done.** SAM resamples every mask of a batch to the crop's pixels
-before filtering. Here the predicted-IoU test runs first, on the decoder's scores, and a
-mask passing it is resampled only inside the window of the low-resolution cells above
-the stability score's low threshold (found for the whole batch at once): a bilinear
+**Where the work is done.** SAM tests the predicted IoU and then resamples every
+surviving mask over its whole crop to score its stability. Here a mask passing the IoU
+test is resampled only inside the window of its low-resolution cells above the
+stability score's low threshold (windows found for the whole batch at once): a bilinear
 value is a convex combination of 4 cells, so every pixel above a threshold lies in that
-window, and the stability score, the mask and its box are exactly those of resampling the
-whole crop (:class:`Resampler`). Masks are kept inside their boxes, not as crop-sized
-arrays. On a 320 x 240 image with thousands of masks passing the IoU test this resamples
-a few percent of the pixels SAM's order does (``stats["resampled_px"]``).
+window, and the stability score, the mask and its box are exactly those of resampling
+the whole crop (:class:`Resampler`). Masks are kept inside their boxes, not as
+crop-sized arrays. How much is saved depends on the masks' sizes: ``stats`` counts the
+pixels resampled (``resampled_px``) against whole-crop resampling (``crop_px``).
 """
 from __future__ import annotations
 
