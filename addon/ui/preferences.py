@@ -28,8 +28,11 @@ class ScanChangesPreferences(bpy.types.AddonPreferences):
 
 def draw_sam_provider(layout):
     """One line: the execution provider SAM would run on (CUDA / DirectML / Core ML / CPU)."""
-    from ..segmenters.sam_onnx import describe_providers
-
+    try:
+        from ..segmenters.sam_onnx import describe_providers
+    except ImportError as e:  # a build without the bundled wheels (OpenCV)
+        layout.label(text=f"SAM cannot run here: {e}", icon="ERROR")
+        return
     layout.label(text=describe_providers(), icon="INFO")
 
 
