@@ -26,13 +26,25 @@ The predictor is anything with
 * ``predict(points) -> (low_res, iou)``: points ``(B, 2)`` float pixel ``(x, y)`` in
   that image; ``low_res`` ``(B, C, mh, mw)`` float32 mask logits in the model's own
   frame (the C multimask outputs, threshold 0); ``iou`` ``(B, C)`` predicted IoU;
-* ``to_image(low_res) -> logits``: ``(N, mh, mw)`` -> ``(N, h, w)`` float32 logits at
-  the image's resolution. Split from ``predict`` so that only masks passing the IoU
-  threshold (a small share: most grid points fall on nothing) are upsampled.
+* ``low_res_extent(mh, mw) -> (rows, cols)``: the image occupies ``low_res[:rows, :cols]``
+  (floats; the rest is the model's padding) and goes back to its ``(h, w)`` pixels by
+  bilinear resampling with the half-pixel rule (SAM's upscale-crop-resize geometry in
+  one step).
+
+**Where the work is done.** SAM tests the predicted IoU and then resamples every
+surviving mask over its whole crop to score its stability. Here a mask passing the IoU
+test is resampled only inside the window of its low-resolution cells above the
+stability score's low threshold (windows found for the whole batch at once): a bilinear
+value is a convex combination of 4 cells, so every pixel above a threshold lies in that
+window, and the stability score, the mask and its box are exactly those of resampling
+the whole crop (:class:`Resampler`). Masks are kept inside their boxes, not as
+crop-sized arrays. How much is saved depends on the masks' sizes: ``stats`` counts the
+pixels resampled (``resampled_px``) against whole-crop resampling (``crop_px``).
 """
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, field
 from itertools import product
 
@@ -184,22 +196,26 @@ def near_crop_edge(boxes: np.ndarray, crop: list, image_box: list, atol: float) 
 
 @dataclass
 class MaskSet:
-    """The generator's masks, stored at the resolution and place of the crop they came from.
+    """The generator's masks, each stored inside its own box.
 
     Attributes
     ----------
-    masks : list of (h_i, w_i) bool
-        Mask i inside its crop ``crop_boxes[i]``.
+    masks : list of (y1 - y0 + 1, x1 - x0 + 1) bool
+        Mask i inside its box ``boxes[i]``.
     crop_boxes : (N, 4) int64
-        ``[x0, y0, x1, y1]`` (exclusive) of each mask's crop in the image.
+        ``[x0, y0, x1, y1]`` (exclusive) of the crop each mask came from.
     boxes : (N, 4) int64
         ``[x0, y0, x1, y1]`` (inclusive) of each mask in image pixels.
     iou_preds, stability : (N,) float64
+        Predicted IoU; stability score.
     points : (N, 2) float64
         The prompt point ``(x, y)`` in image pixels.
     image_shape : (H, W)
     stats : dict
         Counts along the way (see :func:`generate_masks`).
+    seconds : dict
+        Wall time of ``encode`` (``set_image``), ``decode`` (``predict``) and the
+        generator's own work (``filter``: resampling, tests, boxes, NMS).
     """
 
     masks: list
@@ -210,6 +226,7 @@ class MaskSet:
     points: np.ndarray
     image_shape: tuple
     stats: dict = field(default_factory=dict)
+    seconds: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.masks)
@@ -221,8 +238,8 @@ class MaskSet:
     def full_mask(self, i: int) -> np.ndarray:
         """Mask ``i`` as an (H, W) bool image."""
         out = np.zeros(self.image_shape, dtype=bool)
-        x0, y0, x1, y1 = self.crop_boxes[i]
-        out[y0:y1, x0:x1] = self.masks[i]
+        x0, y0, x1, y1 = self.boxes[i]
+        out[y0:y1 + 1, x0:x1 + 1] = self.masks[i]
         return out
 
     def label_map(self) -> np.ndarray:
@@ -230,82 +247,186 @@ class MaskSet:
         out = np.full(self.image_shape, -1, dtype=np.int32)
         order = np.lexsort((self.iou_preds, -self.areas()))
         for k, i in enumerate(order):
-            x0, y0, x1, y1 = self.crop_boxes[i]
-            out[y0:y1, x0:x1][self.masks[i]] = k
+            x0, y0, x1, y1 = self.boxes[i]
+            out[y0:y1 + 1, x0:x1 + 1][self.masks[i]] = k
         return relabel_consecutive(out)
 
 
-def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()) -> MaskSet:
+class Resampler:
+    """Bilinear resampling (half-pixel rule, edges replicated) of ``(mh, mw)`` low-res
+    logits onto an ``(h, w)`` image occupying ``low_res[:rows, :cols]``: the geometry of
+    SAM's upscale, crop and resize, in one step, over any pixel window.
+
+    A resampled value is a convex combination of the 4 cells around the pixel, so the
+    pixels above a threshold all lie in the windows of the cells above it dilated by
+    one cell: :meth:`window` gives that window, and resampling only inside it gives the
+    same mask, area and box as resampling the whole image.
+    """
+
+    def __init__(self, mh: int, mw: int, rows: float, cols: float, h: int, w: int):
+        self.shape = (mh, mw)
+        self.ya, self.yb, self.fy = self._taps(h, rows, mh)
+        self.xa, self.xb, self.fx = self._taps(w, cols, mw)
+
+    @staticmethod
+    def _taps(n: int, extent: float, size: int):
+        u = (np.arange(n) + 0.5) * (extent / n) - 0.5
+        i0 = np.floor(u)
+        frac = (u - i0).astype(np.float32)
+        i0 = i0.astype(np.int64)
+        return np.clip(i0, 0, size - 1), np.clip(i0 + 1, 0, size - 1), frac
+
+    def window(self, cells: np.ndarray) -> np.ndarray:
+        """(N, 4) inclusive pixel windows ``[x0, y0, x1, y1]`` reading any cell of the
+        (N, 4) inclusive cell boxes ``[c0, r0, c1, r1]`` (a pixel reads cells a and b)."""
+        out = np.empty(cells.shape, dtype=np.int64)
+        out[:, 0] = np.searchsorted(self.xb, cells[:, 0], side="left")
+        out[:, 2] = np.searchsorted(self.xa, cells[:, 2], side="right") - 1
+        out[:, 1] = np.searchsorted(self.yb, cells[:, 1], side="left")
+        out[:, 3] = np.searchsorted(self.ya, cells[:, 3], side="right") - 1
+        return out
+
+    def resample(self, low: np.ndarray, window=None) -> np.ndarray:
+        """(ny, nx) float32 logits of one (mh, mw) low-res map over ``window`` (inclusive
+        ``[x0, y0, x1, y1]``; default the whole image)."""
+        if window is None:
+            window = (0, 0, len(self.xa) - 1, len(self.ya) - 1)
+        x0, y0, x1, y1 = (int(v) for v in window)
+        xa, xb, fx = self.xa[x0:x1 + 1], self.xb[x0:x1 + 1], self.fx[x0:x1 + 1]
+        c0 = int(xa[0])
+        sub = low[:, c0:int(xb[-1]) + 1]  # only the columns the window reads
+        fy = self.fy[y0:y1 + 1, None]
+        a, b = sub[self.ya[y0:y1 + 1]], sub[self.yb[y0:y1 + 1]]
+        b -= a  # a + (b - a) * f: one product per value instead of two
+        b *= fy
+        a += b
+        left, right = a[:, xa - c0], a[:, xb - c0]
+        right -= left
+        right *= fx
+        left += right
+        return left
+
+
+def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams(),
+                   points: "np.ndarray | None" = None) -> MaskSet:
     """Run the automatic mask generator on an ``(H, W, 3) uint8`` RGB image.
 
-    ``stats`` of the result counts: ``crops``, ``points``, ``batches`` (predict calls),
-    ``predicted`` (masks out of the predictor), ``after_iou``, ``after_stability``,
-    ``after_edge``, ``after_box_nms`` (summed over crops) and ``after_crop_nms``.
+    ``points`` (K, 2) pixel ``(x, y)``: prompt only these, on the whole image (no crops,
+    no grids); the filters are the same. ``stats`` of the result counts: ``crops``,
+    ``points``, ``batches`` (predict calls), ``predicted`` (masks out of the predictor),
+    ``after_iou``, ``after_stability``, ``after_edge``, ``after_box_nms`` (summed over
+    crops), ``resampled_px`` (pixels resampled), ``crop_px`` (what resampling every mask
+    passing the IoU test over its whole crop, SAM's order, would have been) and
+    ``after_crop_nms``.
     """
     H, W = image.shape[:2]
     p = params
-    grids = layer_point_grids(p.points_per_side, p.crop_n_layers, p.crop_n_points_downscale_factor)
-    crops, layers = crop_boxes(H, W, p.crop_n_layers, p.crop_overlap_ratio)
+    if points is None:
+        grids = layer_point_grids(p.points_per_side, p.crop_n_layers, p.crop_n_points_downscale_factor)
+        crops, layers = crop_boxes(H, W, p.crop_n_layers, p.crop_overlap_ratio)
+    else:
+        crops, layers = [[0, 0, W, H]], [0]
     stats = dict.fromkeys(("crops", "points", "batches", "predicted", "after_iou", "after_stability",
-                           "after_edge", "after_box_nms", "after_crop_nms"), 0)
+                           "after_edge", "after_box_nms", "resampled_px", "crop_px", "after_crop_nms"), 0)
     stats["crops"] = len(crops)
-    masks, cboxes, boxes, ious, stabs, points = [], [], [], [], [], []
+    t_start = time.perf_counter()
+    seconds = {"encode": 0.0, "decode": 0.0}
+    masks, cboxes, boxes, ious, stabs, pts_out = [], [], [], [], [], []
+    hi, lo = p.mask_threshold + p.stability_score_offset, p.mask_threshold - p.stability_score_offset
     for crop, layer in zip(crops, layers):
         x0, y0, x1, y1 = crop
-        predictor.set_image(np.ascontiguousarray(image[y0:y1, x0:x1]))
-        pts = grids[layer] * np.array([x1 - x0, y1 - y0], dtype=np.float64)
+        cw, ch = x1 - x0, y1 - y0
+        if points is None:
+            pts = grids[layer] * np.array([cw, ch], dtype=np.float64)
+        else:
+            pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         stats["points"] += len(pts)
+        if not len(pts):
+            continue
+        t0 = time.perf_counter()
+        predictor.set_image(np.ascontiguousarray(image[y0:y1, x0:x1]))
+        seconds["encode"] += time.perf_counter() - t0
         c_masks, c_boxes, c_iou, c_stab, c_pts = [], [], [], [], []
+        rs = None
         for s in range(0, len(pts), p.points_per_batch):
             batch = pts[s:s + p.points_per_batch]
+            t0 = time.perf_counter()
             low_res, iou = predictor.predict(batch)
+            seconds["decode"] += time.perf_counter() - t0
             stats["batches"] += 1
-            B, C = iou.shape
-            low_res = low_res.reshape(B * C, *low_res.shape[2:])
+            B, Cm = iou.shape
+            mh, mw = low_res.shape[2:]
+            if rs is None:
+                rs = Resampler(mh, mw, *predictor.low_res_extent(mh, mw), ch, cw)
+            low_res = low_res.reshape(B * Cm, mh, mw)
             iou = iou.reshape(-1).astype(np.float64)
-            bpts = np.repeat(batch, C, axis=0)
             stats["predicted"] += len(iou)
-            keep = iou > p.pred_iou_thresh
-            iou, bpts = iou[keep], bpts[keep]
-            stats["after_iou"] += len(iou)
-            if not len(iou):
+            keep = np.flatnonzero(iou > p.pred_iou_thresh)
+            stats["after_iou"] += len(keep)
+            stats["crop_px"] += len(keep) * cw * ch
+            if not len(keep):
                 continue
-            logits = predictor.to_image(low_res[keep])
-            stab = stability_score(logits, p.mask_threshold, p.stability_score_offset)
-            keep = stab >= p.stability_score_thresh
-            logits, iou, bpts, stab = logits[keep], iou[keep], bpts[keep], stab[keep]
-            stats["after_stability"] += len(iou)
-            m = logits > p.mask_threshold
-            b = mask_boxes(m) + np.array([x0, y0, x0, y0])
-            keep = ~near_crop_edge(b, crop, [0, 0, W, H], p.edge_tolerance_px)
-            stats["after_edge"] += int(keep.sum())
-            c_masks.extend(m[keep])
-            c_boxes.append(b[keep])
-            c_iou.append(iou[keep])
-            c_stab.append(stab[keep])
-            c_pts.append(bpts[keep] + np.array([x0, y0]))
+            # Every pixel above the low stability threshold reads a cell above it: resample
+            # each mask only over the window of those cells, found for the whole batch at once.
+            loose = low_res[keep] > lo
+            windows = rs.window(mask_boxes(loose))
+            present = loose.any(axis=(1, 2))
+            b_pts = np.repeat(batch, Cm, axis=0)[keep]
+            for j, k in enumerate(keep):
+                if not present[j]:  # nothing above -1: stability 0, as SAM scores an empty union
+                    if p.stability_score_thresh <= 0:
+                        c_masks.append(np.zeros((1, 1), dtype=bool))
+                        c_boxes.append(np.zeros(4, dtype=np.int64))
+                        c_iou.append(iou[k]), c_stab.append(0.0), c_pts.append(b_pts[j])
+                    continue
+                win = windows[j]
+                logits = rs.resample(low_res[k], win)
+                stats["resampled_px"] += logits.size
+                union = np.count_nonzero(logits > lo)
+                stab = np.count_nonzero(logits > hi) / union if union else 0.0
+                if stab < p.stability_score_thresh:
+                    continue
+                m = logits > p.mask_threshold
+                if m.any():
+                    bx = mask_boxes(m[None])[0]
+                    c_masks.append(m[bx[1]:bx[3] + 1, bx[0]:bx[2] + 1])
+                    c_boxes.append(bx + np.array([win[0], win[1], win[0], win[1]]))
+                else:
+                    c_masks.append(np.zeros((1, 1), dtype=bool))
+                    c_boxes.append(np.zeros(4, dtype=np.int64))
+                c_iou.append(iou[k])
+                c_stab.append(stab)
+                c_pts.append(b_pts[j])
+        stats["after_stability"] += len(c_masks)
         if not c_masks:
             continue
-        c_boxes, c_iou = np.concatenate(c_boxes), np.concatenate(c_iou)
-        c_stab, c_pts = np.concatenate(c_stab), np.concatenate(c_pts)
-        keep = nms(c_boxes, c_iou, p.box_nms_thresh)
-        stats["after_box_nms"] += len(keep)
-        masks.extend(c_masks[i] for i in keep)
-        cboxes.append(np.repeat(np.array([crop], dtype=np.int64), len(keep), axis=0))
-        boxes.append(c_boxes[keep])
-        ious.append(c_iou[keep])
-        stabs.append(c_stab[keep])
-        points.append(c_pts[keep])
+        c_boxes = np.array(c_boxes, dtype=np.int64) + np.array([x0, y0, x0, y0])
+        c_iou, c_stab, c_pts = np.array(c_iou), np.array(c_stab), np.array(c_pts) + np.array([x0, y0])
+        edge = np.flatnonzero(~near_crop_edge(c_boxes, crop, [0, 0, W, H], p.edge_tolerance_px))
+        stats["after_edge"] += len(edge)
+        if not len(edge):
+            continue
+        kept = edge[nms(c_boxes[edge], c_iou[edge], p.box_nms_thresh)]
+        stats["after_box_nms"] += len(kept)
+        for i in kept:
+            masks.append(c_masks[i])
+            boxes.append(c_boxes[i])
+            cboxes.append(crop)
+            ious.append(c_iou[i])
+            stabs.append(c_stab[i])
+            pts_out.append(c_pts[i])
     if not masks:
         empty4 = np.zeros((0, 4), dtype=np.int64)
-        return MaskSet([], empty4, empty4, np.zeros(0), np.zeros(0), np.zeros((0, 2)), (H, W), stats)
-    cboxes, boxes = np.concatenate(cboxes), np.concatenate(boxes)
-    ious, stabs, points = np.concatenate(ious), np.concatenate(stabs), np.concatenate(points)
+        seconds["filter"] = time.perf_counter() - t_start - seconds["encode"] - seconds["decode"]
+        return MaskSet([], empty4, empty4, np.zeros(0), np.zeros(0), np.zeros((0, 2)), (H, W), stats, seconds)
+    cboxes, boxes = np.array(cboxes, dtype=np.int64), np.array(boxes, dtype=np.int64)
+    ious, stabs, pts_out = np.array(ious), np.array(stabs), np.array(pts_out, dtype=np.float64)
     if len(crops) > 1:
         # Prefer masks from smaller crops: they saw the object at a higher resolution.
         crop_area = (cboxes[:, 2] - cboxes[:, 0]) * (cboxes[:, 3] - cboxes[:, 1])
         keep = nms(boxes, 1.0 / crop_area, p.crop_nms_thresh)
         masks = [masks[i] for i in keep]
-        cboxes, boxes, ious, stabs, points = cboxes[keep], boxes[keep], ious[keep], stabs[keep], points[keep]
+        cboxes, boxes, ious, stabs, pts_out = cboxes[keep], boxes[keep], ious[keep], stabs[keep], pts_out[keep]
     stats["after_crop_nms"] = len(masks)
-    return MaskSet(masks, cboxes, boxes, ious, stabs, points, (H, W), stats)
+    seconds["filter"] = time.perf_counter() - t_start - seconds["encode"] - seconds["decode"]
+    return MaskSet(masks, cboxes, boxes, ious, stabs, pts_out, (H, W), stats, seconds)

@@ -103,15 +103,13 @@ def test_stability_score_boxes_and_nms_numbers():
 
 
 def test_label_map_paints_large_masks_first():
-    big = np.zeros((6, 6), dtype=bool)
-    big[:, :] = True
-    small = np.zeros((6, 6), dtype=bool)
-    small[1:4, 1:4] = True
-    twin_a = np.zeros((6, 6), dtype=bool)
-    twin_a[4:6, 4:6] = True
-    ms = MaskSet([small, big, twin_a, twin_a.copy()], np.array([[0, 0, 6, 6]] * 4),
-                 np.zeros((4, 4), dtype=np.int64), np.array([0.9, 0.9, 0.91, 0.95]),
-                 np.ones(4), np.zeros((4, 2)), (6, 6))
+    # Masks are stored inside their (inclusive) boxes.
+    big = np.ones((6, 6), dtype=bool)
+    small = np.ones((3, 3), dtype=bool)
+    twin = np.ones((2, 2), dtype=bool)
+    ms = MaskSet([small, big, twin, twin.copy()], np.array([[0, 0, 6, 6]] * 4),
+                 np.array([[1, 1, 3, 3], [0, 0, 5, 5], [4, 4, 5, 5], [4, 4, 5, 5]]),
+                 np.array([0.9, 0.9, 0.91, 0.95]), np.ones(4), np.zeros((4, 2)), (6, 6))
     lab = ms.label_map()
     # Order painted: big (area 36), small (9), then the twins (4; lower IoU first).
     assert lab[0, 0] == 0 and lab[1, 1] == 1 and lab[5, 5] == 2
@@ -313,3 +311,168 @@ def test_without_onnxruntime_sam_fails_clearly_and_default_works(models, monkeyp
     assert str(e.value) == "SAM needs the onnxruntime package: pip install onnxruntime"
     lab = make_segmenter("default").segment(T.draw(40, 60, [(5, 30, 10, 40, 1.0, 0.2, 0.2)]))
     assert lab.shape == (40, 60) and len(np.unique(lab)) == 2
+
+
+# ------------------------------------------------- low-resolution filters (issue 14)
+def test_label_maps_identical_to_the_full_resolution_generator(models, image):
+    """tests/core/data/amg_reference.npz holds the label maps of the generator before it
+    resampled masks inside windows (commit b358441: every mask passing the IoU test
+    resampled over its whole crop): identical on the test scene and on random scenes of
+    overlapping rectangles (ids mixing at edges, group masks)."""
+    from pathlib import Path
+
+    ref = np.load(Path(__file__).parent / "data" / "amg_reference.npz")
+    sam2, sam = (models["sam2_enc"], models["sam2_dec"]), (models["sam_enc"], models["sam_dec_fast"])
+    assert np.array_equal(SamSegmenter(*sam2).segment(image), ref["test_sam2"])
+    assert np.array_equal(SamSegmenter(*sam, points_per_side=8).segment(image), ref["test_sam_8"])
+    for key, seg, img in (("random_sam2", SamSegmenter(*sam2), T.random_scene(1, 120, 160, 12)),
+                          ("random_sam_16", SamSegmenter(*sam, points_per_side=16), T.random_scene(2, 90, 120, 10))):
+        assert np.array_equal(seg.segment(img), ref[key]), key
+
+
+def test_masks_are_resampled_only_inside_their_window(sam2_paper_run):
+    _, ms = sam2_paper_run
+    st = ms.stats
+    # SAM's order resamples every mask passing the IoU test over its whole crop.
+    assert st["after_iou"] > 300 and st["resampled_px"] < 0.2 * st["crop_px"]
+    assert set(ms.seconds) == {"encode", "decode", "filter"} and all(v >= 0 for v in ms.seconds.values())
+    # Masks are stored inside their boxes.
+    assert all(m.shape == (b[3] - b[1] + 1, b[2] - b[0] + 1) for m, b in zip(ms.masks, ms.boxes))
+
+
+# ----------------------------------------------------------- seed-prompted masks
+def test_seed_prompts_cover_the_seeds_and_their_neighbourhood():
+    from addon.segmenters.sam_onnx import seed_prompts
+
+    seeds = np.zeros((96, 128), dtype=bool)
+    assert seed_prompts(seeds).shape == (0, 2)
+    seeds[39:42, 60:64] = True  # in coarse cell (row 13, col 15) of 32 x 32 (3 x 4 px cells)
+    pts = seed_prompts(seeds, n_per_side=32, ring=1)
+    coarse, fine = pts[:9], pts[9:]
+    # 3 x 3 coarse cells around the seeds' cell, at the grid's points.
+    assert np.allclose(np.unique(coarse[:, 0]), (np.arange(14, 17) + 0.5) * 4)
+    assert np.allclose(np.unique(coarse[:, 1]), (np.arange(12, 15) + 0.5) * 3)
+    # The finer (64 x 64) grid's points on seed pixels.
+    assert len(fine) == 4 and seeds[fine[:, 1].astype(int), fine[:, 0].astype(int)].all()
+
+
+def test_seed_mode_gives_the_amg_masks_where_it_prompts(models, image, sam2_paper_run):
+    """Seeds on A only: one encoder pass, 65 prompts instead of 3072, and the mask of A
+    is pixel for pixel the full generator's; P and Q (far from the seeds) are not
+    prompted."""
+    _, amg = sam2_paper_run
+    seg = SamSegmenter(models["sam2_enc"], models["sam2_dec"], mode="seeds")
+    assert seg.wants_seeds and seg.params["mode"] == "seeds"
+    seeds = np.zeros((H, W), dtype=bool)
+    seeds[15:25, 20:30] = True  # inside A
+    ms = seg.masks(image, seeds)
+    # 6 x 5 coarse cells (the seeds' 4 x 3 and a ring) + 35 finer-grid points on the seeds.
+    assert ms.stats["crops"] == 1 and ms.stats["points"] == 65 and ms.stats["batches"] == 2
+    a_amg = amg.full_mask(amg.boxes.tolist().index(BOX["A"]))
+    assert [b for b in ms.boxes.tolist()] == [BOX["A"]]
+    assert np.array_equal(ms.full_mask(0), a_amg)
+    lab = seg.segment(image, seeds)
+    assert (lab[rect(A)] == 0).all() and (lab[~rect(A)] == -1).all()
+    # No seeds: nothing prompted, the encoder not even run.
+    runs = seg.predictor.decoder_runs
+    assert (seg.segment(image, np.zeros((H, W), bool)) == -1).all() and seg.predictor.decoder_runs == runs
+    with pytest.raises(InputError, match="needs the image's seed pixels"):
+        seg.segment(image)
+
+
+def test_seed_mode_cache_key_depends_on_the_seeds(models, image, tmp_path):
+    from addon.segmenters.cache import MaskCache
+
+    seg = SamSegmenter(models["sam2_enc"], models["sam2_dec"], mode="seeds", points_per_side=8)
+    cache = MaskCache(tmp_path)
+    s1 = np.zeros((H, W), dtype=bool)
+    s1[15:25, 20:30] = True
+    s2 = np.zeros((H, W), dtype=bool)
+    s2[60:70, 30:40] = True
+    first = cache.get(seg, image, s1)
+    runs = seg.predictor.decoder_runs
+    assert np.array_equal(cache.get(seg, image, s1), first) and seg.predictor.decoder_runs == runs
+    assert cache.hits == 1 and cache.misses == 1
+    other = cache.get(seg, image, s2)  # other seeds: computed, and another mask (P)
+    assert cache.misses == 2 and not np.array_equal(other, first)
+
+
+# ------------------------------------------------------ providers and threads
+def test_provider_choice_prefers_a_gpu_then_the_cpu():
+    from addon.segmenters.sam_onnx import pick_providers
+
+    assert pick_providers(["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert pick_providers(["AzureExecutionProvider", "CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    assert pick_providers(["CoreMLExecutionProvider", "CPUExecutionProvider"]) == \
+        ["CoreMLExecutionProvider", "CPUExecutionProvider"]
+    both = ["DmlExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert pick_providers(both) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert pick_providers(["TensorrtExecutionProvider", "DmlExecutionProvider", "CPUExecutionProvider"]) == \
+        ["DmlExecutionProvider", "CPUExecutionProvider"]
+
+
+def test_threads_and_the_provider_in_use_are_reported(models):
+    import onnxruntime as ort
+
+    seg = SamSegmenter(models["sam2_enc"], models["sam2_dec"], threads=1)
+    assert seg.runtime == {"provider": "CPUExecutionProvider", "threads": 1}
+    assert "CPUExecutionProvider" in ort.get_available_providers()
+    assert "threads" not in json_keys(seg.params) and "provider" not in json_keys(seg.params)
+    with pytest.raises(InputError, match="threads must be >= 0"):
+        SamSegmenter(models["sam2_enc"], models["sam2_dec"], threads=-1)
+    with pytest.raises(InputError, match="mode must be one of amg, seeds"):
+        SamSegmenter(models["sam2_enc"], models["sam2_dec"], mode="grid")
+
+
+def json_keys(d) -> set:
+    import json
+
+    return set(json.dumps(d).replace('"', " ").split())
+
+
+def test_pipeline_prompts_seed_mode_at_each_views_seed_pixels(models):
+    """DetectParams(sam_mode="seeds"): the pipeline hands every view its projected seed
+    pixels, and changes.json names the mode, the provider and the threads."""
+    from addon.core.pipeline import DetectParams, Detection
+    from scenes import changing_room
+
+    room = changing_room()
+    params = DetectParams(renderer="embree", refine_alignment=False, method="sam-color", segmenter="sam",
+                          sam_encoder=models["sam2_enc"], sam_decoder=models["sam2_dec"],
+                          sam_mode="seeds", sam_threads=1, max_views=3, width=96)
+    seen = []
+
+    class Recording(SamSegmenter):
+        def segment(self, image, seeds=None):
+            seen.append(seeds)
+            return super().segment(image, seeds)
+
+    seg = Recording(models["sam2_enc"], models["sam2_dec"], mode="seeds", threads=1)
+    run = Detection(room["reference"], room["rescan"], params, segmenter=seg)
+    result = run.run()
+    views = run.info["views"]
+    assert len(seen) == 2 * views and all(s is not None and s.dtype == bool for s in seen)
+    for k, side in enumerate(run.sides):  # the seeds given are the side's seed vertices in view
+        for i in range(views):
+            pv = side.pixel_vertex[i]
+            assert np.array_equal(seen[k * views + i], (pv >= 0) & side.seed[np.maximum(pv, 0)])
+    assert sum(int(s.sum()) for s in seen) > 0
+    info = result.params["segmenter"]
+    assert info["params"]["mode"] == "seeds" and info["runtime"] == {"provider": "CPUExecutionProvider",
+                                                                     "threads": 1}
+    assert result.params["sam_mode"] == "seeds" and result.params["sam_threads"] == 1
+    with pytest.raises(InputError, match="sam_mode must be one of amg, seeds"):
+        DetectParams(sam_mode="grid").validate()
+
+
+def test_provider_line_for_the_preferences(monkeypatch):
+    import onnxruntime as ort
+
+    from addon.segmenters.sam_onnx import describe_providers
+
+    assert describe_providers().startswith("SAM runs on the CPU (onnxruntime ")
+    # What the line says where onnxruntime-gpu offers CUDA (a fake list; nothing is run).
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert describe_providers().startswith("SAM runs on CUDA (NVIDIA GPU)")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)
+    assert describe_providers() == "SAM needs the onnxruntime package: pip install onnxruntime"
