@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # What the add-on imports that Blender does not ship (distribution names).
 REQUIRED = ["scipy", "networkx", "trimesh", "opencv-python-headless", "onnxruntime",
-            "pycut-pursuit", "scikit-image"]
+            "pycut-pursuit", "scikit-image", "embreex"]
 # Shipped by Blender (numpy) or never needed inside it.
 NEVER_BUNDLE = {"numpy", "bpy"}
 

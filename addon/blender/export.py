@@ -1,29 +1,25 @@
-"""glTF export of change objects with Blender's own exporter (io_scene_gltf2).
+"""glTF export of change objects with the project's one GLB writer (:mod:`..core.gltf`).
 
-Each GLB keeps what a downstream tool needs to map the object back to its scan: the
-vertex colours (``COLOR_0``), the custom attributes ``_CHANGE_ID``, ``_CHANGE_SCORE`` and
-``_SCAN_INDEX`` (the exporter keeps attributes whose name starts with ``_`` and writes them
-upper-case) and the change's fields as node extras. Normals are not written, so the
-exporter keeps one glTF vertex per Blender vertex (flat normals would split them), and
-vertices that no triangle of the object uses go into a second, POINTS primitive, so every
-vertex of the change is in the file. glTF is +Y up: a vertex (x, y, z) is stored as
-(x, z, -y).
+The CLI writes ``objects/<id>_<type>.glb`` with the same writer, so both give the same
+file: Y-up, ``COLOR_0``, the per-vertex ``_CHANGE_ID``, ``_CHANGE_SCORE`` and
+``_SCAN_INDEX``, the change's fields as node extras, every vertex of the change (loose
+ones in a POINTS primitive). Positions are world space (the object's placement applied).
+
+The data is read straight from each object's mesh, so what is hidden, excluded from the
+view layer or unselectable does not matter, the selection is never touched, and Blender's
+glTF add-on (and so the user's add-on preferences) is not involved.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 from ..core.errors import InputError
-from .results import CHANGE_ID_PROP
+from ..core.gltf import GlbObject, change_extras, write_glb
+from .results import CHANGE_ID_PROP, CHANGE_SCORE, COLOR_ATTRIBUTE, SCAN_INDEX
 
-GLTF_OPTIONS = dict(
-    export_format="GLB", use_selection=True, export_vertex_color="ACTIVE",
-    export_attributes=True, export_extras=True, export_normals=False,
-    export_texcoords=False, export_materials="NONE", export_animations=False,
-    export_apply=False, export_yup=True, use_mesh_vertices=True,
-)
 COMBINED_NAME = "changes.glb"
 
 
@@ -32,26 +28,54 @@ def object_file_name(obj) -> str:
     return f"{int(obj[CHANGE_ID_PROP])}_{obj['type']}.glb"
 
 
-def _ensure_exporter():
-    """Enable Blender's bundled glTF add-on if a user switched it off."""
-    if "gltf" not in dir(bpy.ops.export_scene):  # hasattr() is always true on bpy.ops
-        import addon_utils
+def _point_values(mesh, name: str, dtype) -> np.ndarray:
+    attr = mesh.attributes.get(name)
+    if attr is None or attr.domain != "POINT" or len(attr.data) != len(mesh.vertices):
+        raise InputError(None, f"{mesh.name!r} has no {name} vertex attribute; run Detect changes again")
+    out = np.empty(len(mesh.vertices), dtype=dtype)
+    attr.data.foreach_get("value", out)
+    return out
 
-        addon_utils.enable("io_scene_gltf2", default_set=True)
-        if "gltf" not in dir(bpy.ops.export_scene):
-            raise InputError(None, "the glTF exporter (io_scene_gltf2) cannot be enabled")
 
+def glb_object(obj) -> GlbObject:
+    """A change object's mesh as a :class:`~..core.gltf.GlbObject` (world coordinates).
 
-def _export_selected(context, objects, filepath: Path) -> None:
-    view_layer = context.view_layer
-    for o in view_layer.objects:
-        o.select_set(False)
-    for o in objects:
-        o.select_set(True)
-    view_layer.objects.active = objects[0]
-    result = bpy.ops.export_scene.gltf(filepath=str(filepath), **GLTF_OPTIONS)
-    if "FINISHED" not in result or not filepath.is_file():
-        raise RuntimeError(f"the glTF exporter did not write {filepath}")
+    The colours are the mesh's colour attribute that is not ``Changes`` (linear).
+    """
+    mesh = obj.data
+    n = len(mesh.vertices)
+    co = np.empty(3 * n, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    world = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    sizes = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_total", sizes)
+    loops = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", loops)
+    # Polygons as triangle fans (scans are triangles already; a quad gives two).
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    n_tri = np.maximum(sizes - 2, 0)
+    first = np.repeat(starts, n_tri)
+    k = np.arange(int(n_tri.sum())) - np.repeat(np.cumsum(n_tri) - n_tri, n_tri) + 1
+    faces = loops[np.stack([first, first + k, first + k + 1], axis=1)].reshape(-1, 3)
+    colors = np.ones((n, 3), np.float32)
+    color = mesh.color_attributes.active_color
+    if color is None or color.name == COLOR_ATTRIBUTE:
+        color = next((a for a in mesh.color_attributes if a.name != COLOR_ATTRIBUTE), None)
+    if color is not None:
+        rgba = np.empty(4 * len(color.data), np.float32)
+        color.data.foreach_get("color", rgba)
+        rgba = rgba.reshape(-1, 4)[:, :3]
+        if color.domain == "POINT":
+            colors = rgba
+        else:  # corner colours: each vertex takes the colour of one of its corners
+            colors[loops] = rgba
+    fields = {k: (v.to_list() if hasattr(v, "to_list") else v) for k, v in obj.items()}
+    return GlbObject(name=f"{int(obj[CHANGE_ID_PROP]):03d}_{obj['type']}", vertices=world, faces=faces, colors=colors,
+                     change_id=int(obj[CHANGE_ID_PROP]),
+                     scores=_point_values(mesh, CHANGE_SCORE, np.float32),
+                     scan_index=_point_values(mesh, SCAN_INDEX, np.int32),
+                     extras=change_extras(fields))
 
 
 def export_changes(objects, directory, combined: bool = False, context=None) -> list:
@@ -71,9 +95,8 @@ def export_changes(objects, directory, combined: bool = False, context=None) -> 
     -------
     list of Path, the files written (in ``objects`` order).
 
-    The selection and the active object are restored afterwards.
+    Hidden or excluded objects are written like the others; the scene is not changed.
     """
-    context = context or bpy.context
     objects = [o for o in objects if o is not None]
     if not objects:
         raise InputError(None, "there are no change objects to export; run Detect changes first")
@@ -85,24 +108,14 @@ def export_changes(objects, directory, combined: bool = False, context=None) -> 
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(directory, f"cannot create the export folder ({e.strerror or e})") from None
-    _ensure_exporter()
-
-    view_layer = context.view_layer
-    selected = {o.name for o in view_layer.objects if o.select_get()}
-    active = view_layer.objects.active
+    items = [glb_object(o) for o in objects]  # read everything before writing anything
+    if combined:
+        path = directory / COMBINED_NAME
+        write_glb(path, items)
+        return [path]
     written = []
-    try:
-        if combined:
-            path = directory / COMBINED_NAME
-            _export_selected(context, objects, path)
-            written.append(path)
-        else:
-            for o in objects:
-                path = directory / object_file_name(o)
-                _export_selected(context, [o], path)
-                written.append(path)
-    finally:
-        for o in view_layer.objects:
-            o.select_set(o.name in selected)
-        view_layer.objects.active = active
+    for o, item in zip(objects, items):
+        path = directory / object_file_name(o)
+        write_glb(path, [item])
+        written.append(path)
     return written

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 
+from ..core.colors import linear_to_srgb, srgb_to_linear  # noqa: F401 (re-exported)
 from ..core.errors import InputError
 from ..core.geometry import is_rigid
 from ..core.scan import Frames, Intrinsics, Scan
@@ -32,18 +33,6 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
     import bpy
 
 FRAMES_PROPERTY = "scan_changes_frames"
-
-
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """The sRGB decoding function (IEC 61966-2-1) on values in [0, 1]; same shape."""
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """The sRGB encoding function (inverse of :func:`srgb_to_linear`); same shape."""
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
 
 
 def _intrinsics_dict(intr: Intrinsics) -> dict:

@@ -183,16 +183,20 @@ class CyclesRenderer(Renderer):
         layer.use_pass_z = True
         # Image format set once, before any render.
         image = render.image_settings
-        image.media_type = "MULTI_LAYER_IMAGE"
+        if hasattr(image, "media_type"):  # Blender 5.0+; before, the format alone says it
+            image.media_type = "MULTI_LAYER_IMAGE"
         image.file_format = "OPEN_EXR_MULTILAYER"
         image.color_depth = "32"
         image.exr_codec = "NONE"
-        image.use_exr_interleave = True  # one part: what read_exr reads
+        if hasattr(image, "use_exr_interleave"):  # 5.0+ can write parts; before, always one
+            image.use_exr_interleave = True  # one part: what read_exr reads
         render.use_file_extension = False
 
     @staticmethod
     def _emission_material():
         material = bpy.data.materials.new("ScanChanges Render Emission")
+        if material.node_tree is None:  # before Blender 5.0 node trees are opt-in
+            material.use_nodes = True
         nodes, links = material.node_tree.nodes, material.node_tree.links
         nodes.clear()
         attribute = nodes.new("ShaderNodeVertexColor")

@@ -272,7 +272,7 @@ def write_report(path, reference, rescan, result: DetectionResult, **kw) -> None
         apply_result(result, *made, scene=scene)
         render_report(path, *made, result, **kw)
     finally:
-        clear_results()
+        clear_results(scene)
         for obj in made:
             mesh = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)

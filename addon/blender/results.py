@@ -62,24 +62,41 @@ def change_objects(scene=None) -> list:
     return sorted(objs, key=lambda o: int(o[CHANGE_ID_PROP]))
 
 
-def result_meshes() -> list:
-    """Meshes that hold result attributes (marked by :data:`PREVIOUS_COLOR`)."""
-    return [m for m in bpy.data.meshes if PREVIOUS_COLOR in m.keys()]
+def _scene_collections(scene) -> list:
+    """The collections this module made that belong to ``scene``'s result."""
+    roots = [c for c in _owned_collections()
+             if c.get(OWNED) == "root" and c in scene.collection.children_recursive]
+    return [c for root in roots for c in (root, *root.children_recursive) if c.get(OWNED)]
 
 
-def clear_results() -> None:
-    """Remove every result: change objects and their meshes, the ``Changes`` collections,
-    and the result attributes of the scan meshes (restoring their active colour)."""
-    for coll in _owned_collections():
+def result_meshes(scene=None) -> list:
+    """Meshes that hold result attributes (marked by :data:`PREVIOUS_COLOR`): every such
+    mesh of the file, or those of ``scene``'s objects."""
+    if scene is None:
+        return [m for m in bpy.data.meshes if PREVIOUS_COLOR in m.keys()]
+    meshes = {o.data for o in scene.objects if o.type == "MESH"}
+    return [m for m in meshes if PREVIOUS_COLOR in m.keys()]
+
+
+def clear_results(scene=None) -> None:
+    """Remove ``scene``'s result (context scene): its change objects and their meshes, its
+    ``Changes`` collections, and the result attributes of its scan meshes (restoring their
+    active colour). Other scenes' results stay."""
+    scene = scene or bpy.context.scene
+    colls = _scene_collections(scene)
+    meshes = result_meshes(scene)
+    for coll in colls:
         for obj in list(coll.objects):
             if CHANGE_ID_PROP in obj.keys():
                 mesh = obj.data
                 bpy.data.objects.remove(obj, do_unlink=True)
                 if mesh is not None and mesh.users == 0:
                     bpy.data.meshes.remove(mesh)
-    for coll in _owned_collections():
+    for coll in colls:
         bpy.data.collections.remove(coll)
-    for mesh in result_meshes():
+    for mesh in meshes:
+        if mesh.name not in bpy.data.meshes or mesh.get(PREVIOUS_COLOR) is None:
+            continue
         for name in (CHANGE_ID, CHANGE_SCORE, COLOR_ATTRIBUTE):
             attr = mesh.attributes.get(name)
             if attr is not None:
@@ -245,7 +262,7 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
                                       np.max(o.vertex_indices) >= len(result.labels[o.scan])):
             raise InputError(None, f"change {o.id} indexes vertices outside the {o.scan}")
 
-    clear_results()
+    clear_results(scene)
     types = {o.id: o.type for o in result.objects}
     for name in SCANS:
         _write_scan_attributes(objs[name], np.asarray(result.labels[name]),
@@ -342,7 +359,7 @@ def save_results_blend(path, reference, rescan, result: DetectionResult) -> None
             raise InputError(path.parent, f"cannot create the folder ({e.strerror or e})") from None
         bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     finally:
-        clear_results()
+        clear_results(scene)
         for obj in (ref_obj, res_obj):
             mesh = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .result import DetectionResult
+from .result import ChangeObject, DetectionResult
 from .scan import Scan
 
 # Colours by change type (RGB in [0, 1]); unchanged vertices keep a dimmed grey of their own.
@@ -126,7 +126,7 @@ def write_outputs(out_dir, reference: Scan, rescan: Scan, result: DetectionResul
         by_scan = {"reference": reference, "rescan": rescan}
         for obj in result.objects:
             write_object_glb(tmp / "objects" / f"{obj.id}_{obj.type}.glb",
-                             by_scan[obj.scan], obj.vertex_indices, obj.id)
+                             by_scan[obj.scan], obj, result.scores[obj.scan])
         (report_writer or draw_report)(tmp / "report.png", reference, rescan, result)
     return Path(out_dir)
 
@@ -148,13 +148,22 @@ def cut_submesh(scan: Scan, vertex_indices: np.ndarray):
     return scan.vertices[idx], f, scan.colors[idx]
 
 
-def write_object_glb(path, scan: Scan, vertex_indices: np.ndarray, change_id: int) -> None:
-    """One changed object as a GLB with vertex colours and a ``_change_id`` attribute."""
-    import trimesh
+def object_glb(scan: Scan, change: ChangeObject, scores: np.ndarray) -> "GlbObject":
+    """The :class:`~.gltf.GlbObject` of ``change``, cut from ``scan`` (``scores``: the
+    scan's (n,) per-vertex scores)."""
+    from .colors import srgb_to_linear
+    from .gltf import GlbObject, change_extras
 
-    v, f, c = cut_submesh(scan, vertex_indices)
-    mesh = trimesh.Trimesh(vertices=v, faces=f, process=False)
-    rgba = np.concatenate([np.clip(c, 0, 1) * 255, np.full((len(c), 1), 255)], axis=1)
-    mesh.visual.vertex_colors = rgba.astype(np.uint8)
-    mesh.vertex_attributes["_change_id"] = np.full(len(v), change_id, dtype=np.float32)
-    Path(path).write_bytes(mesh.export(file_type="glb"))
+    idx = np.asarray(change.vertex_indices, dtype=np.int64)
+    v, f, c = cut_submesh(scan, idx)
+    return GlbObject(name=f"{change.id:03d}_{change.type}", vertices=v, faces=f,
+                     colors=srgb_to_linear(c), change_id=change.id,
+                     scores=np.asarray(scores)[idx], scan_index=idx,
+                     extras=change_extras(change.to_json()))
+
+
+def write_object_glb(path, scan: Scan, change: ChangeObject, scores: np.ndarray) -> None:
+    """One changed object as a GLB (the format of :mod:`.gltf`, as the add-on writes it)."""
+    from .gltf import write_glb
+
+    write_glb(path, [object_glb(scan, change, scores)])

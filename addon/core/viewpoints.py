@@ -30,7 +30,6 @@ import heapq
 from dataclasses import dataclass
 
 import numpy as np
-from embreex import mesh_construction, rtcore_scene
 from scipy import ndimage, sparse
 from scipy.spatial import cKDTree
 
@@ -405,6 +404,11 @@ def _visible_pairs(surf: _Surface, eyes, samples, normals, view_range, max_incid
     ok = (dist >= near) & (cos_inc >= np.cos(np.radians(max_incidence_deg)))
     eye_idx, smp_idx, ray, dist = eye_idx[ok], smp_idx[ok], ray[ok], dist[ok]
 
+    try:  # imported here: only automatic viewpoints need it, the scans' own frames do not
+        from embreex import mesh_construction, rtcore_scene
+    except ImportError as e:
+        raise InputError(None, "automatic viewpoints need the 'embreex' package (bundled "
+                               "with the extension; pip install --no-deps embreex)") from e
     verts, tris = surf.occluder
     offset = 0.5 * (verts.min(0) + verts.max(0))  # float32 precision where the scan is
     scene = rtcore_scene.EmbreeScene(robust=True)

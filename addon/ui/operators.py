@@ -251,7 +251,7 @@ class SCANCHANGES_OT_clear(bpy.types.Operator):
     def execute(self, context):
         from ..blender.results import clear_results
 
-        clear_results()
+        clear_results(context.scene)  # this scene's result only
         s = context.scene.scan_changes
         s.results.clear()
         s.results_index = -1

@@ -335,7 +335,7 @@ def test_detect_reports_bad_input(scene_with_room):
 # --------------------------------------------------------------------------- after a run
 
 def test_export_and_report_operators(scene_with_room, tmp_path):
-    import trimesh
+    from scan_changes.addon.core.gltf import read_glb
 
     assert bpy.ops.scan_changes.export.poll() is False  # nothing to export yet
     assert bpy.ops.scan_changes.detect() == {"FINISHED"}
@@ -344,12 +344,11 @@ def test_export_and_report_operators(scene_with_room, tmp_path):
     files = sorted((tmp_path / "per").glob("*.glb"))
     assert [f.name for f in files] == sorted(f"{o['change_id']}_{o['type']}.glb" for o in changes)
     for obj in changes:
-        geoms = list(trimesh.load(tmp_path / "per" / f"{obj['change_id']}_{obj['type']}.glb")
-                     .geometry.values())
-        # Triangles plus the loose vertices (points): every vertex of the object.
-        assert sum(len(g.vertices) for g in geoms) == len(obj.data.vertices)
-        (tri,) = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
-        assert (np.asarray(tri.vertex_attributes["_CHANGE_ID"]) == obj["change_id"]).all()
+        (node,) = read_glb(tmp_path / "per" / f"{obj['change_id']}_{obj['type']}.glb")
+        # Every vertex of the object (the loose ones in a POINTS primitive).
+        assert len(node["attributes"]["POSITION"]) == len(obj.data.vertices)
+        assert (node["attributes"]["_CHANGE_ID"] == obj["change_id"]).all()
+        assert len(node["triangles"]) == len(obj.data.polygons)
     assert bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True) == {"FINISHED"}
     assert [f.name for f in (tmp_path / "one").iterdir()] == ["changes.glb"]
 

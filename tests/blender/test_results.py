@@ -14,6 +14,8 @@ import pytest  # noqa: E402
 
 from addon.blender import export, results  # noqa: E402
 from addon.blender.mesh import object_from_scan  # noqa: E402
+from addon.core.colors import srgb_to_linear  # noqa: E402
+from addon.core.gltf import ATTRIBUTES, change_extras, read_glb  # noqa: E402
 from addon.core.errors import InputError  # noqa: E402
 from addon.core.outputs import TYPE_COLORS  # noqa: E402
 from addon.core.result import ChangeObject, DetectionResult  # noqa: E402
@@ -221,7 +223,12 @@ def _sorted_rows(a):
     return a[np.lexsort(a.T[::-1])]
 
 
-def test_export_one_glb_per_object_reads_back_in_trimesh(pair, tmp_path):
+def _world(obj, local):
+    m = np.array(obj.matrix_world)
+    return local @ m[:3, :3].T + m[:3, 3]
+
+
+def test_export_one_glb_per_object_reads_back(pair, tmp_path):
     import trimesh
 
     results.apply_result(pair["result"], pair["ref"], pair["res"])
@@ -229,42 +236,111 @@ def test_export_one_glb_per_object_reads_back_in_trimesh(pair, tmp_path):
     objs = results.change_objects()
     paths = export.export_changes(objs, tmp_path / "glb")
     assert [p.name for p in paths] == ["1_removed.glb", "2_moved.glb", "3_moved.glb", "4_added.glb"]
-    assert pair["ref"].select_get() and not objs[0].select_get()  # selection restored
+    assert pair["ref"].select_get() and not objs[0].select_get()  # selection untouched
+    by_id = {o.id: o for o in pair["result"].objects}
     for obj, path in zip(objs, paths):
-        scene = trimesh.load(path)
-        n = len(obj.data.vertices)
-        co = np.empty(3 * n, np.float32)
-        obj.data.vertices.foreach_get("co", co)
-        # Triangles as one primitive, loose vertices (no face inside the object) as points.
-        meshes = [g for g in scene.geometry.values() if isinstance(g, trimesh.Trimesh)]
-        points = [g for g in scene.geometry.values() if isinstance(g, trimesh.PointCloud)]
-        assert len(meshes) == 1 and len(points) == (1 if obj["change_id"] == 4 else 0)
-        everything = np.concatenate([g.vertices for g in meshes + points])
-        # The node carries the object's placement; the mesh holds its local vertices.
-        np.testing.assert_array_equal(_sorted_rows(everything), _sorted_rows(_yup(co.reshape(-1, 3))))
-        (geom,) = meshes
-        ids = np.asarray(geom.vertex_attributes["_CHANGE_ID"]).ravel()
-        assert len(ids) == len(geom.vertices) > 0 and (ids == obj["change_id"]).all()
-        # _SCAN_INDEX maps each glTF vertex back to its scan vertex.
-        sidx = np.asarray(geom.vertex_attributes["_SCAN_INDEX"]).ravel().astype(np.int64)
-        scan = pair["scans"][obj["scan"]]
-        np.testing.assert_allclose(geom.vertices, _yup(scan.vertices[sidx]), atol=1e-6)
-        assert geom.visual.kind == "vertex"  # COLOR_0 came along
+        (node,) = read_glb(path)
+        change = by_id[obj["change_id"]]
+        n = len(change.vertex_indices)
+        a = node["attributes"]
+        assert sorted(a) == ["COLOR_0", "POSITION", *sorted(ATTRIBUTES)]
+        assert all(len(v) == n for v in a.values())  # every vertex, in vertex_indices order
+        sidx = a["_SCAN_INDEX"].astype(np.int64)
+        np.testing.assert_array_equal(sidx, change.vertex_indices)
+        scan, src = pair["scans"][change.scan], pair[change.scan[:3]]
+        # World coordinates (the rescan object sits 1 cm up), read back in Z-up.
+        np.testing.assert_allclose(a["POSITION"], _world(src, scan.vertices[sidx]), atol=1e-6)
+        assert (a["_CHANGE_ID"] == change.id).all()
+        np.testing.assert_allclose(a["_CHANGE_SCORE"], change.score)
+        np.testing.assert_allclose(a["COLOR_0"][:, :3], srgb_to_linear(scan.colors[sidx]), atol=1e-5)
+        assert len(node["triangles"]) == len(obj.data.polygons) > 0
+        assert len(node["points"]) == (1 if change.id == 4 else 0)  # the loose floor vertex
+        assert node["extras"] == change_extras(change.to_json())
+        # Other readers agree: trimesh sees the triangles with Y-up positions.
+        geoms = list(trimesh.load(path).geometry.values())
+        tri = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
+        assert len(tri) == 1 and len(tri[0].faces) == len(node["triangles"])
+        assert tri[0].vertices[:, 1].max() == pytest.approx(a["POSITION"][:, 2].max(), abs=1e-6)
 
 
 def test_export_combined_and_errors(pair, tmp_path):
-    import trimesh
-
     results.apply_result(pair["result"], pair["ref"], pair["res"])
     (path,) = export.export_changes(results.change_objects(), tmp_path, combined=True)
     assert path.name == "changes.glb"
-    scene = trimesh.load(path)
+    nodes = read_glb(path)
+    assert [n["extras"]["change_id"] for n in nodes] == [1, 2, 3, 4]
     total = sum(len(o.vertex_indices) for o in pair["result"].objects)  # loose ones included
-    assert sum(len(g.vertices) for g in scene.geometry.values()) == total
+    assert sum(len(n["attributes"]["POSITION"]) for n in nodes) == total
     with pytest.raises(InputError, match="no change objects"):
         export.export_changes([], tmp_path)
     with pytest.raises(InputError, match="not change objects: reference"):
         export.export_changes([pair["ref"]], tmp_path)
+
+
+def test_export_with_hidden_and_excluded_collections(pair, tmp_path):
+    """Unticked (excluded) collections, hidden and unselectable objects export the same
+    bytes; the scene, the selection and the preferences are left alone."""
+    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    objs = results.change_objects()
+    before = {p.name: p.read_bytes() for p in export.export_changes(objs, tmp_path / "a")}
+    root = bpy.context.view_layer.layer_collection.children[results.COLLECTION]
+    root.children["Added"].exclude = True       # the user unticked a result collection
+    root.children["Removed"].hide_viewport = True
+    objs[1].hide_set(True)
+    objs[2].hide_select = True
+    assert objs[3].name not in bpy.context.view_layer.objects  # really out of the view layer
+    addons = sorted(bpy.context.preferences.addons.keys())
+    after = {p.name: p.read_bytes() for p in export.export_changes(objs, tmp_path / "b")}
+    assert after == before and len(after) == 4
+    assert sorted(bpy.context.preferences.addons.keys()) == addons
+    assert root.children["Added"].exclude and objs[1].hide_get()
+
+
+def test_cli_and_addon_write_the_same_glb(pair, tmp_path):
+    """The CLI's objects/<id>_<type>.glb and the add-on's export: one format, one content."""
+    from addon.core.outputs import write_object_glb
+
+    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    paths = export.export_changes(results.change_objects(), tmp_path / "addon")
+    (tmp_path / "cli").mkdir()
+    for change, path in zip(sorted(pair["result"].objects, key=lambda o: o.id), paths):
+        scan = pair["scans"][change.scan]
+        src = pair[change.scan[:3]]
+        world = Scan(scan.id, _world(src, scan.vertices), scan.faces, scan.colors)
+        cli = tmp_path / "cli" / path.name
+        write_object_glb(cli, world, change, pair["result"].scores[change.scan])
+        (a,), (b,) = read_glb(path), read_glb(cli)
+        assert a["name"] == b["name"] == f"{change.id:03d}_{change.type}"
+        assert a["extras"] == b["extras"]
+        np.testing.assert_array_equal(a["triangles"], b["triangles"])
+        np.testing.assert_array_equal(a["points"], b["points"])
+        assert a["attributes"].keys() == b["attributes"].keys()
+        for k in a["attributes"]:
+            np.testing.assert_allclose(a["attributes"][k], b["attributes"][k], atol=2e-6, err_msg=k)
+
+
+def test_two_scenes_keep_their_own_results(pair):
+    scene_a = bpy.context.scene
+    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
+    scene_b = bpy.data.scenes.new("Second")
+    coll = bpy.data.collections.new("Scans B")
+    scene_b.collection.children.link(coll)
+    scans = pair["scans"]
+    ref_b = object_from_scan(scans["reference"], "reference B", coll)
+    res_b = object_from_scan(scans["rescan"], "rescan B", coll)
+    results.apply_result(pair["result"], ref_b, res_b, scene_b)
+    assert len(results.change_objects(scene_a)) == len(results.change_objects(scene_b)) == 4
+    assert not set(results.change_objects(scene_a)) & set(results.change_objects(scene_b))
+    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)  # a re-run in A
+    assert len(results.change_objects(scene_b)) == 4
+    results.clear_results(scene_a)
+    assert results.change_objects(scene_a) == [] and results.results_collection(scene_a) is None
+    assert len(results.change_objects(scene_b)) == 4
+    assert results.CHANGE_ID in ref_b.data.attributes and results.CHANGE_ID not in pair["ref"].data.attributes
+    assert results.result_meshes(scene_b) and not results.result_meshes(scene_a)
+    results.clear_results(scene_b)
+    assert not results.result_meshes()
+    bpy.data.scenes.remove(scene_b)
 
 
 def test_save_results_blend(pair, tmp_path):
@@ -298,13 +374,3 @@ def test_result_read_back_from_scene(pair):
     results.clear_results()
     with pytest.raises(InputError, match="no _change_id attribute"):
         results.result_from_scene(pair["ref"], pair["res"])
-
-
-def test_export_enables_the_gltf_addon_when_off(pair, tmp_path):
-    import addon_utils
-
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    addon_utils.disable("io_scene_gltf2")
-    assert "gltf" not in dir(bpy.ops.export_scene)
-    (path,) = export.export_changes(results.change_objects()[:1], tmp_path)
-    assert path.is_file() and "gltf" in dir(bpy.ops.export_scene)
