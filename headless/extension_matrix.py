@@ -2,8 +2,9 @@
 
 For each Blender version of :data:`VERSIONS` (the ``bpy`` wheel from PyPI, Python 3.11):
 
-1. a clean venv ``out/matrix/bpy-<version>`` holding only that wheel (and what pip pulls in
-   for it), made once and reused (pip's cache keeps the downloads);
+1. a clean venv ``out/matrix/bpy-<version>`` holding only that wheel, what pip pulls in for
+   it, and the NumPy Blender bundles (:data:`BLENDER_NUMPY`); made once and reused (pip's
+   cache keeps the downloads);
 2. the real extension zip with its bundled wheels (``headless/build_extension.py``,
    linux-x64), built once from the development venv;
 3. a fresh Blender user folder (``BLENDER_USER_RESOURCES``), the zip installed with
@@ -41,6 +42,10 @@ sys.path.insert(0, str(ROOT))
 from headless import build_extension  # noqa: E402
 
 VERSIONS = ("4.2.23", "4.5.18", "5.0.1")  # the newest 4.2 LTS, 4.5 LTS and 5.0 on PyPI
+# The NumPy every Blender from 4.2 to 5.0 bundles (its build_environment/versions.cmake).
+# The bpy 4.2 wheels on PyPI leave numpy unpinned, so pip alone would bring NumPy 2, which
+# no Blender 4.2 has; 4.5 and 5.0 pin numpy<2 themselves.
+BLENDER_NUMPY = "1.26.4"
 WORK = ROOT / "out" / "matrix"
 PYTHON = os.environ.get("PYTHON", "python3.11")
 MARKERS = ("<!-- extension-matrix:start -->", "<!-- extension-matrix:end -->")
@@ -134,14 +139,15 @@ def clean_venv(version: str) -> Path:
     """``out/matrix/bpy-<version>`` with only the bpy wheel; made once, then reused."""
     venv = WORK / f"bpy-{version}"
     python = venv / "bin" / "python"
-    stamp = venv / ".installed"
+    stamp = venv / f".installed-numpy-{BLENDER_NUMPY}"
     if not stamp.is_file():
         log(f"creating {venv} (bpy=={version})")
-        subprocess.run([PYTHON, "-m", "venv", "--clear", str(venv)], check=True)
+        if not python.is_file():
+            subprocess.run([PYTHON, "-m", "venv", str(venv)], check=True)
         subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--upgrade", "pip"],
                        check=True)
-        subprocess.run([str(python), "-m", "pip", "install", "--quiet", f"bpy=={version}"],
-                       check=True)
+        subprocess.run([str(python), "-m", "pip", "install", "--quiet", f"bpy=={version}",
+                        f"numpy=={BLENDER_NUMPY}"], check=True)
         stamp.touch()
     return python
 

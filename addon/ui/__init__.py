@@ -15,8 +15,37 @@ def _import_menu_entry(self, context):
     self.layout.operator("scan_changes.import_pair", text="3RScan pair (Scan Changes)")
 
 
+@bpy.app.handlers.persistent
+def _cancel_on_undo(*_args):
+    from .run import cancel_active_run
+
+    cancel_active_run("cancelled by undo")
+
+
+@bpy.app.handlers.persistent
+def _cancel_on_redo(*_args):
+    from .run import cancel_active_run
+
+    cancel_active_run("cancelled by redo")
+
+
+@bpy.app.handlers.persistent
+def _cancel_on_load(*_args):
+    from .run import cancel_active_run
+
+    cancel_active_run("cancelled by loading a file")
+
+
+# Undo, redo and file loads free datablocks a running detection's renders use: a run in
+# progress is cancelled (its render scenes removed) before they happen.
+_HANDLERS = (("undo_pre", _cancel_on_undo), ("redo_pre", _cancel_on_redo),
+             ("load_pre", _cancel_on_load))
+
+
 def register():
     register_renderers()
+    for name, fn in _HANDLERS:
+        getattr(bpy.app.handlers, name).append(fn)
     for cls in _classes:
         bpy.utils.register_class(cls)
     bpy.types.Scene.scan_changes = bpy.props.PointerProperty(type=properties.ScanChangesSettings)
@@ -24,6 +53,13 @@ def register():
 
 
 def unregister():
+    from .run import cancel_active_run
+
+    cancel_active_run("stopped: the add-on was disabled")
+    for name, fn in _HANDLERS:
+        handlers = getattr(bpy.app.handlers, name)
+        if fn in handlers:
+            handlers.remove(fn)
     bpy.types.TOPBAR_MT_file_import.remove(_import_menu_entry)
     del bpy.types.Scene.scan_changes
     for cls in reversed(_classes):

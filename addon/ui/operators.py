@@ -141,12 +141,16 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     _running = False  # one run at a time (class-wide)
-    TIME_SLICE = 0.1  # seconds of pipeline work per timer tick in the UI
+    TIMER = 0.05  # seconds between the modal timer's polls
+    BUDGET = 0.05  # seconds of queued bpy work (renders) per poll
 
     @classmethod
     def poll(cls, context):
+        from .run import BackgroundRun
+
         s = getattr(context.scene, "scan_changes", None)
-        return not cls._running and s is not None and s.reference is not None and s.rescan is not None
+        return (not cls._running and not BackgroundRun.busy() and s is not None
+                and s.reference is not None and s.rescan is not None)
 
     def _start(self, context):
         from .run import DetectionRun
@@ -193,52 +197,64 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _begin_modal(self, context):
+        from .run import BackgroundRun
+
+        self._bg = BackgroundRun(self._run).start()
         wm = context.window_manager
-        self._timer = wm.event_timer_add(0.05, window=context.window)
+        self._timer = wm.event_timer_add(self.TIMER, window=context.window)
         wm.progress_begin(0, 100)
         type(self)._running = True
         self._status(context)
 
     def _status(self, context):
         run = self._run
-        context.workspace.status_text_set(
-            f"Scan Changes: {run.stage} {run.progress:.0%}   (Esc to cancel)")
+        if context.workspace is not None:
+            context.workspace.status_text_set(
+                f"Scan Changes: {run.stage} {run.progress:.0%}   (Esc to cancel)")
         context.window_manager.progress_update(int(100 * run.progress))
+        _redraw_panels(context)
 
     def _end_modal(self, context):
         wm = context.window_manager
-        wm.event_timer_remove(self._timer)
+        if getattr(self, "_timer", None) is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
         wm.progress_end()
-        context.workspace.status_text_set(None)
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
         type(self)._running = False
+        _redraw_panels(context)
 
     def modal(self, context, event):
-        if event.type == "ESC":
-            self._run.cancel()
-            self._end_modal(context)
-            self.report({"WARNING"}, "Detect changes cancelled; nothing was changed")
-            return {"CANCELLED"}
-        if event.type != "TIMER":
+        """Only polls: the pipeline runs on the worker thread (see ui/run.py)."""
+        bg = self._bg
+        if event.type == "ESC" and event.value == "PRESS":
+            bg.cancel("cancelled")
+        elif event.type != "TIMER" and not bg.cancelled:
             return {"PASS_THROUGH"}  # the viewport stays usable during a run
-        try:
-            t_end = time.perf_counter() + self.TIME_SLICE
-            more = True
-            while more and time.perf_counter() < t_end:
-                more = self._run.step()
-        except Exception as e:  # noqa: BLE001
-            self._run.cancel()
-            self._end_modal(context)
-            return _report_failure(self, "Detect changes", e)
-        if more:
+        state = bg.tick(self.BUDGET)
+        if state == "running":
             self._status(context)
             return {"RUNNING_MODAL"}
         self._end_modal(context)
+        if state == "cancelled":
+            self.report({"WARNING"}, f"Detect changes {bg.cancel_reason}; nothing was changed")
+            return {"CANCELLED"}
+        if state == "failed":
+            return _report_failure(self, "Detect changes", bg.error)
         return self._finish(context)
 
     def cancel(self, context):
         """Blender ends the operator (file closed, add-on disabled): stop the pipeline."""
-        self._run.cancel()
+        self._bg.cancel("stopped")
         self._end_modal(context)
+
+
+def _redraw_panels(context):
+    screen = context.screen
+    for area in (screen.areas if screen is not None else ()):
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
 
 
 class SCANCHANGES_OT_clear(bpy.types.Operator):

@@ -4,16 +4,23 @@
 :class:`~..core.pipeline.Detection` and advances its ``steps()`` generator one yield at a
 time (:meth:`DetectionRun.step`). Nothing in the scene changes until :meth:`finish`
 writes the results; :meth:`cancel` closes the generator (the pipeline's renderers clean
-up their temporary scenes), leaving the file exactly as it was. The operator drives it
-blocking (background mode) or from a modal timer (UI).
+up their temporary scenes), leaving the file exactly as it was.
+
+The operator drives it blocking on the main thread (background mode, scripts) or, in the
+UI, through :class:`BackgroundRun`: the pipeline runs on a worker thread, its few bpy
+steps (the Cycles renders) are handed to the main thread
+(:data:`~..blender.mainthread.CALLS`), and the modal timer only serves those, polls the
+progress and applies the result at the end (:meth:`BackgroundRun.tick`).
 """
 from __future__ import annotations
 
+import threading
 import time
 
 import bpy
 import numpy as np
 
+from ..blender.mainthread import CALLS, Cancelled
 from ..blender.mesh import scan_from_object
 from ..blender.results import apply_result, original_colors_active
 from ..core.errors import InputError
@@ -152,3 +159,83 @@ class DetectionRun:
         counts = {t: sum(o.type == t for o in objects) for t in ("added", "removed", "moved")}
         return (f"{len(objects)} changes ({counts['added']} added, {counts['removed']} removed, "
                 f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
+
+
+class BackgroundRun:
+    """A :class:`DetectionRun` whose pipeline runs on a worker thread.
+
+    The main thread calls :meth:`tick` from the modal timer; each call runs at most
+    ``budget`` seconds of queued bpy work (one Cycles render is 30-150 ms at 320x240) and
+    returns the state: ``"running"``, ``"done"`` (the result is ready for
+    :meth:`DetectionRun.finish`), ``"failed"`` (:attr:`error` says why) or
+    ``"cancelled"``. :meth:`cancel` returns at once: the worker's waiting bpy calls fail,
+    the render scenes are removed on the spot, and the worker stops at its next stage
+    boundary (a daemon thread; nothing it computes is applied).
+    """
+
+    active = None  # the run in progress in this Blender session (one at a time)
+
+    def __init__(self, run: DetectionRun):
+        self.run = run
+        self.error: BaseException | None = None
+        self.cancel_reason = ""
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._work, name="scan_changes detect",
+                                       daemon=True)
+
+    def start(self) -> "BackgroundRun":
+        CALLS.reset()
+        type(self).active = self
+        self.thread.start()
+        return self
+
+    def _work(self) -> None:
+        try:
+            while not self._stop.is_set() and self.run.step():
+                pass
+        except Cancelled:
+            pass
+        except BaseException as e:  # noqa: BLE001 - reported by the main thread
+            self.error = e
+        finally:
+            if self._stop.is_set() or self.error is not None:
+                self.run.cancel()  # the pipeline's cleanup, here on the worker
+
+    @property
+    def cancelled(self) -> bool:
+        return self._stop.is_set()
+
+    def tick(self, budget: float = 0.05) -> str:
+        if self._stop.is_set():
+            return "cancelled"
+        CALLS.serve(budget)
+        if self.thread.is_alive():
+            return "running"
+        self._release()
+        if self.error is not None:
+            return "failed"
+        return "done"
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        """Stop the run (main thread); the scene stays exactly as it was."""
+        if not self._stop.is_set():
+            self.cancel_reason = reason
+            self._stop.set()
+            CALLS.cancel()
+        self._release()
+
+    def _release(self) -> None:
+        if type(self).active is self:
+            type(self).active = None
+
+    @classmethod
+    def busy(cls) -> bool:
+        """A run is active, or a cancelled one's worker has not stopped yet."""
+        return any(t.name == "scan_changes detect" and t.is_alive()
+                   for t in threading.enumerate())
+
+
+def cancel_active_run(reason: str) -> None:
+    """Undo, redo or loading a file during a run: cancel it first (main thread)."""
+    if BackgroundRun.active is not None:
+        BackgroundRun.active.cancel(reason)

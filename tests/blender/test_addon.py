@@ -10,6 +10,7 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_changes_bl_"))
@@ -257,15 +258,16 @@ def test_cancelled_run_leaves_scene_unchanged(scene_with_room):
 
 class _ModalDriver:
     """Drives the operator's own modal code the way Blender's event loop would (a window
-    event loop cannot run in background mode): timer ticks, then Esc or the end."""
+    event loop cannot run in background mode): timer events every TIMER seconds, then
+    Esc or the end. Records how long each event kept the main thread."""
 
-    TIME_SLICE = 0.02
+    TIMER, BUDGET = DetectOp.TIMER, DetectOp.BUDGET
     _running = False
     _start, _begin_modal, modal = DetectOp._start, DetectOp._begin_modal, DetectOp.modal
     _status, _end_modal, _finish = DetectOp._status, DetectOp._end_modal, DetectOp._finish
 
     def __init__(self, context):
-        self.reports = []
+        self.reports, self.blocks = [], []
         self._start(context)
         self._begin_modal(context)
 
@@ -273,34 +275,89 @@ class _ModalDriver:
         self.reports.append((set(kind), message))
 
     def send(self, context, event_type):
-        return self.modal(context, type("Event", (), {"type": event_type, "value": "PRESS"})())
+        t0 = time.perf_counter()
+        out = self.modal(context, type("Event", (), {"type": event_type, "value": "PRESS"})())
+        self.blocks.append(time.perf_counter() - t0)
+        return out
+
+    def run(self, context, until=lambda op: False, timeout=300.0):
+        """Timer events until the operator ends or ``until(self)``; returns the last state."""
+        t_end = time.perf_counter() + timeout
+        while time.perf_counter() < t_end:
+            state = self.send(context, "TIMER")
+            if state != {"RUNNING_MODAL"} or until(self):
+                return state
+            time.sleep(self.TIMER)
+        raise AssertionError(f"still running after {timeout} s (stage {self._run.stage})")
+
+
+def _worker_stops(op, timeout=60.0):
+    op._bg.thread.join(timeout)
+    return not op._bg.thread.is_alive()
+
+
+def _counts():
+    return len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.scenes), len(bpy.data.materials)
 
 
 def test_modal_run_esc_cancels_cleanly(scene_with_room):
     ref, res = scene_with_room
     before = {o.name: (_raw(o.data), sorted(a.name for a in o.data.attributes)) for o in (ref, res)}
+    counts = _counts()
     ctx = bpy.context
     op = _ModalDriver(ctx)
     assert op._running and op.send(ctx, "MOUSEMOVE") == {"PASS_THROUGH"}
-    for _ in range(3):
-        assert op.send(ctx, "TIMER") == {"RUNNING_MODAL"}
-    assert op._run.stage in ("supervoxels", "render", "seeds") and 0 < op._run.progress < 1
+    assert op.run(ctx, until=lambda o: o._run.stage in ("render", "seeds", "masks")) == {"RUNNING_MODAL"}
+    assert 0 < op._run.progress < 1 and op._bg.thread.is_alive()  # the pipeline is off the main thread
     assert op.send(ctx, "ESC") == {"CANCELLED"}
     assert not op._running and ({"WARNING"}, "Detect changes cancelled; nothing was changed") in op.reports
+    assert _worker_stops(op) and not DetectOp.__dict__["_running"]
     assert R.results_collection() is None and not R.result_meshes()
     for o in (ref, res):
         assert (_raw(o.data), sorted(a.name for a in o.data.attributes)) == before[o.name]
+    assert _counts() == counts
 
 
 def test_modal_run_to_the_end_writes_results(scene_with_room):
     ctx = bpy.context
     op = _ModalDriver(ctx)
-    ticks = 0
-    while (state := op.send(ctx, "TIMER")) == {"RUNNING_MODAL"}:
-        ticks += 1
-    assert state == {"FINISHED"} and ticks > 3 and not op._running
+    assert op.run(ctx) == {"FINISHED"} and len(op.blocks) > 3 and not op._running
     assert len(R.change_objects()) == len(ctx.scene.scan_changes.results) >= 1
     assert any(m.startswith("Scan Changes: ") for _, m in op.reports)
+    assert _worker_stops(op) and bpy.ops.scan_changes.detect.poll()
+
+
+def test_modal_cycles_run_renders_on_the_main_thread(scene_with_room):
+    """With Cycles the worker hands every bpy call (scene build, renders, removal) to the
+    timer; the run ends with results and no render scene left."""
+    s = bpy.context.scene.scan_changes
+    s.renderer, s.max_views, s.width = "cycles", 4, 96
+    counts = _counts()
+    ctx = bpy.context
+    op = _ModalDriver(ctx)
+    assert op.run(ctx) == {"FINISHED"}, op.reports
+    assert len(R.change_objects()) >= 1 and _worker_stops(op)
+    made = len(R.change_objects())
+    assert _counts()[2:] == counts[2:] and _counts()[0] == counts[0] + made  # scenes, materials
+
+
+@pytest.mark.parametrize("handler", ["undo_pre", "redo_pre", "load_pre"])
+def test_undo_redo_or_load_during_a_cycles_run_cancels_it(scene_with_room, handler):
+    s = bpy.context.scene.scan_changes
+    s.renderer, s.max_views, s.width = "cycles", 4, 96
+    counts = _counts()
+    ctx = bpy.context
+    op = _ModalDriver(ctx)
+    # Once the first render scene exists, Blender is about to undo / redo / load a file.
+    assert op.run(ctx, until=lambda o: len(bpy.data.scenes) > counts[2]) == {"RUNNING_MODAL"}
+    ours = [f for f in getattr(bpy.app.handlers, handler) if f.__module__.startswith("scan_changes")]
+    assert len(ours) == 1
+    ours[0](ctx.scene)
+    assert _counts() == counts  # its render scene is gone before Blender touches anything
+    assert op.send(ctx, "TIMER") == {"CANCELLED"}
+    word = {"undo_pre": "undo", "redo_pre": "redo", "load_pre": "loading a file"}[handler]
+    assert any(word in m and "nothing was changed" in m for _, m in op.reports)
+    assert _worker_stops(op) and _counts() == counts and R.results_collection() is None
 
 
 def test_cancel_keeps_previous_results(scene_with_room):
