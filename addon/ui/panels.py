@@ -53,7 +53,17 @@ class SCANCHANGES_PT_main(_Panel, bpy.types.Panel):
             col.prop(s, "renderer")
 
         layout.separator()
-        layout.operator("scan_changes.detect", icon="VIEWZOOM")
+        from .run import BackgroundRun
+
+        active = BackgroundRun.active
+        if active is not None:  # a run in progress: its stage and overall progress
+            text = f"{active.run.stage} {active.run.progress:.0%}  (Esc cancels)"
+            if hasattr(layout, "progress"):  # Blender 4.0+
+                layout.progress(factor=active.run.progress, type="BAR", text=text)
+            else:
+                layout.label(text=text, icon="TIME")
+        else:
+            layout.operator("scan_changes.detect", icon="VIEWZOOM")
         if s.summary:
             layout.label(text=s.summary)
 

@@ -309,6 +309,11 @@ def test_modal_run_esc_cancels_cleanly(scene_with_room):
     assert op._running and op.send(ctx, "MOUSEMOVE") == {"PASS_THROUGH"}
     assert op.run(ctx, until=lambda o: o._run.stage in ("render", "seeds", "masks")) == {"RUNNING_MODAL"}
     assert 0 < op._run.progress < 1 and op._bg.thread.is_alive()  # the pipeline is off the main thread
+    from scan_changes.addon.ui import panels
+
+    shown = _draw(panels.SCANCHANGES_PT_main, ctx)  # the panel shows the run's progress
+    assert [k for k, _ in shown].count("progress") == 1 and "Esc cancels" in dict(shown)["progress"]
+    assert ("operator", "scan_changes.detect") not in shown
     assert op.send(ctx, "ESC") == {"CANCELLED"}
     assert not op._running and ({"WARNING"}, "Detect changes cancelled; nothing was changed") in op.reports
     assert _worker_stops(op) and not DetectOp.__dict__["_running"]
@@ -447,6 +452,11 @@ class _Layout:
         assert hasattr(getattr(bpy.ops, module), name), idname
         assert icon in bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items
         self.shown.append(("operator", idname))
+
+    def progress(self, factor=0.0, type="BAR", text=""):
+        params = bpy.types.UILayout.bl_rna.functions["progress"].parameters
+        assert type in params["type"].enum_items and 0.0 <= factor <= 1.0
+        self.shown.append(("progress", text))
 
     def template_list(self, list_type, list_id, data, prop, active_data, active_prop, **kw):
         assert list_type in dir(bpy.types) and prop in data.bl_rna.properties
