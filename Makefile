@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast benchmark bench extension clean
+.PHONY: setup demo test test-fast test-extension benchmark bench extension clean
 
 setup: $(STAMP)
 
@@ -24,6 +24,12 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest -q tests
+
+# The extension as users get it: the real zip with its wheels, installed with Blender's own
+# installer into clean venvs holding only bpy 4.2 / 4.5 / 5.0 (out/matrix/, made once),
+# then import -> detect -> export -> command line -> clear on the demo pair in each.
+test-extension: setup
+	$(PY) headless/extension_matrix.py
 
 test-fast: setup
 	$(PY) -m pytest -q tests/core

@@ -9,9 +9,10 @@ For each Blender version of :data:`VERSIONS` (the ``bpy`` wheel from PyPI, Pytho
    linux-x64), built once from the development venv;
 3. a fresh Blender user folder (``BLENDER_USER_RESOURCES``), the zip installed with
    Blender's own installer (``bpy.ops.extensions.package_install_files``) and enabled;
-4. on the demo pair: import (3RScan layout) -> Detect changes (Cycles, the scan's frames)
+4. on the demo pair: import (3RScan layout) -> Detect changes (Cycles, the scan's frames;
+   driven as the UI drives it, the main thread's longest stretches timed)
    -> export glTF (one result collection excluded from the view layer, one object hidden)
-   -> clear, each checked.
+   -> the ``blender -c scan_changes detect`` command's entry point -> clear, each checked.
 
 The driver runs in the clean venv from a temporary folder, so neither the repository nor
 the development venv is importable there. Prints one line per version; ``--readme
@@ -54,6 +55,7 @@ DRIVER = textwrap.dedent(r'''
     import json, os, sys, time, traceback
     import bpy
     zip_path, demo, work = sys.argv[1:4]
+    RESCAN = "e25ba4c4-b70f-7fb9-532a-9b4f0cd51606"
     out = {"blender": bpy.app.version_string, "steps": {}}
     def step(name, fn):
         t0 = time.perf_counter()
@@ -86,17 +88,37 @@ DRIVER = textwrap.dedent(r'''
     scene = bpy.context.scene
     def do_import():
         r = bpy.ops.scan_changes.import_pair(source="3RSCAN", root=demo,
-                                              rescan_id="e25ba4c4-b70f-7fb9-532a-9b4f0cd51606")
+                                              rescan_id=RESCAN)
         check(r == {"FINISHED"}, f"import returned {r}")
         s = scene.scan_changes
         check(s.reference is not None and s.rescan is not None, "no scans set")
         out["vertices"] = [len(s.reference.data.vertices), len(s.rescan.data.vertices)]
     step("import", do_import)
     def detect():
+        # What the Detect button does in the UI (the operator's modal code, minus the
+        # window event loop a background Blender lacks): the pipeline on a worker thread,
+        # the timer serving its Cycles calls every 50 ms, the result applied at the end.
+        # Each main-thread stretch is timed.
+        from bl_ext.user_default.scan_changes.addon.ui.run import BackgroundRun, DetectionRun
         s = scene.scan_changes
         s.renderer, s.pose_source = "cycles", "SCAN"
-        r = bpy.ops.scan_changes.detect()
-        check(r == {"FINISHED"}, f"detect returned {r}")
+        t0 = time.perf_counter()
+        run = DetectionRun(bpy.context)
+        start = time.perf_counter() - t0
+        bg, ticks = BackgroundRun(run).start(), []
+        while True:
+            t0 = time.perf_counter()
+            state = bg.tick(0.05)
+            ticks.append(time.perf_counter() - t0)
+            if state != "running":
+                break
+            time.sleep(0.05)
+        check(state == "done", f"{state}: {bg.error!r}")
+        t0 = time.perf_counter()
+        run.finish(bpy.context)
+        finish = time.perf_counter() - t0
+        out["block_ms"] = {"start": round(1000 * start), "tick": round(1000 * max(ticks)),
+                           "finish": round(1000 * finish)}
         out["changes"] = len(s.results)
         check(len(s.results) >= 1, "no changes found")
     step("detect", detect)
@@ -120,6 +142,17 @@ DRIVER = textwrap.dedent(r'''
         check(len(files) == len(objs), f"{len(files)} files for {len(objs)} objects")
         out["glb"] = len(files)
     step("export", export)
+    def cli():
+        # `blender -c scan_changes detect ...` calls this entry point (registered on enable).
+        from bl_ext.user_default.scan_changes.addon import cli as command
+        from bl_ext.user_default.scan_changes.addon.ui import _cli
+        check(len(_cli) == 1, "the command line is not registered")
+        d = os.path.join(work, "cli")
+        rc = command.main(["detect", "--3rscan", demo, "--rescan", RESCAN, "--out", d])
+        check(rc == 0, f"exit code {rc}")
+        out["cli_glb"] = len(os.listdir(os.path.join(d, "objects")))
+        check(os.path.getsize(os.path.join(d, "report.png")) > 1000, "no report.png")
+    step("cli", cli)
     def clear():
         r = bpy.ops.scan_changes.clear()
         check(r == {"FINISHED"}, f"clear returned {r}")
@@ -192,16 +225,18 @@ def run_version(version: str, zip_path: Path) -> dict:
 def format_line(version: str, r: dict) -> str:
     steps = ", ".join(f"{k} {v} s" for k, v in r.get("steps", {}).items())
     if r.get("ok"):
+        b = r["block_ms"]
         return (f"| bpy {version} (Blender {r['blender']}) | pass | {steps} | "
-                f"{r['changes']} changes, {r['glb']} GLB files |")
-    return f"| bpy {version} | FAIL | {steps} | {r.get('error', '?')} |"
+                f"{b['start']} / {b['tick']} / {b['finish']} | "
+                f"UI: {r['changes']} changes, {r['glb']} GLB; CLI: {r['cli_glb']} GLB |")
+    return f"| bpy {version} | FAIL | {steps} | | {r.get('error', '?')} |"
 
 
 def write_readme(path: Path, lines: list) -> None:
     text = path.read_text()
     start, end = MARKERS
-    table = "\n".join(["| Blender | result | seconds per step | output |",
-                       "|---|---|---|---|", *lines])
+    table = "\n".join(["| Blender | result | seconds per step | main-thread ms: start / "
+                       "longest tick / apply | output |", "|---|---|---|---|---|", *lines])
     block = f"{start}\n{table}\n{end}"
     if start in text:
         text = re.sub(re.escape(start) + ".*?" + re.escape(end), lambda m: block, text,

@@ -1,7 +1,9 @@
 """Blender UI: scene settings, preferences, operators and the sidebar panel.
 
 ``register`` registers the classes in dependency order (property groups before the
-pointer that uses them, parent panels before children); ``unregister`` reverses it.
+pointer that uses them, parent panels before children), the ``scan_changes`` command line
+(``blender -c scan_changes detect ...``, :mod:`..cli`) and the undo / redo / file-load
+handlers that cancel a run in progress; ``unregister`` reverses it.
 """
 import bpy
 
@@ -42,8 +44,21 @@ _HANDLERS = (("undo_pre", _cancel_on_undo), ("redo_pre", _cancel_on_redo),
              ("load_pre", _cancel_on_load))
 
 
+_cli = []  # the handle of the registered command line
+
+
+def _run_cli(argv) -> int:
+    from ..cli import main
+
+    return main(argv)
+
+
 def register():
     register_renderers()
+    if hasattr(bpy.utils, "register_cli_command"):  # `blender -c scan_changes ...` (4.2+)
+        from ..cli import COMMAND
+
+        _cli.append(bpy.utils.register_cli_command(COMMAND, _run_cli))
     for name, fn in _HANDLERS:
         getattr(bpy.app.handlers, name).append(fn)
     for cls in _classes:
@@ -56,6 +71,8 @@ def unregister():
     from .run import cancel_active_run
 
     cancel_active_run("stopped: the add-on was disabled")
+    while _cli:
+        bpy.utils.unregister_cli_command(_cli.pop())
     for name, fn in _HANDLERS:
         handlers = getattr(bpy.app.handlers, name)
         if fn in handlers:

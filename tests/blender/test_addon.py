@@ -511,3 +511,33 @@ def test_detect_with_cycles_agrees_with_embree(scene_with_room):
     for key, idx in found["embree"].items():
         assert _iou(idx, found["cycles"][key]) > 0.9, key
     assert len(bpy.data.scenes) == 1  # the renderer's own scene is gone
+
+
+# --------------------------------------------------------------------------- command line
+
+def test_cli_command_detects_like_the_headless_cli(tmp_path, room):
+    """`blender -c scan_changes detect ...`: the registered command's entry point."""
+    from scan_changes.addon import cli
+    from scan_changes.addon.core.gltf import read_glb
+    from scan_changes.addon.ui import _cli
+
+    assert len(_cli) == 1  # registered with bpy.utils.register_cli_command
+    for name in ("reference", "rescan"):
+        s = room[name]
+        write_ply(tmp_path / f"{name}.ply", s.vertices, s.faces, s.colors)
+    out = tmp_path / "out"
+    args = ["detect", "--reference", str(tmp_path / "reference.ply"),
+            "--rescan-mesh", str(tmp_path / "rescan.ply"), "--out", str(out),
+            "--renderer", "embree", "--viewpoints", "auto", "--max-views", "12", "--width", "200",
+            "--no-refine-alignment"]
+    assert cli.main(args) == 0
+    changes = json.loads((out / "changes.json").read_text())
+    assert len(changes["objects"]) >= 1 and (out / "report.png").stat().st_size > 1000
+    for o in changes["objects"]:
+        (node,) = read_glb(out / "objects" / f"{o['id']}_{o['type']}.glb")
+        assert node["extras"]["change_id"] == o["id"] and node["extras"]["type"] == o["type"]
+        np.testing.assert_array_equal(node["attributes"]["_SCAN_INDEX"], o["vertex_indices"])
+    assert cli.main(["detect", "--out", str(tmp_path / "x")]) == 2  # no pair named
+    assert cli.main(["detect", "--reference", "nope.ply", "--rescan-mesh", "nope.ply",
+                     "--out", str(tmp_path / "y")]) == 2
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
