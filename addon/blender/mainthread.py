@@ -1,9 +1,9 @@
 """Calls from a worker thread that must run on Blender's main thread.
 
-bpy is not thread-safe: a detection running on a worker thread (so the UI never
-freezes) hands each bpy step (building the Cycles render scene, one render, removing the
-scene) to :data:`CALLS`, and the modal operator's timer runs them with :meth:`serve`
-between UI events. :meth:`MainThreadCalls.cancel` (Esc, undo, file load) makes every
+bpy is not thread-safe: the thread that talks to a detection's worker process (so the UI
+never freezes) hands each bpy step it asks for (building the Cycles render scene, one
+render, removing the scene) to :data:`CALLS`, and the modal operator's timer runs them
+with :meth:`serve` between UI events. :meth:`MainThreadCalls.cancel` (Esc, undo, file load) makes every
 waiting and later call raise :class:`Cancelled`, so the worker unwinds at once.
 """
 from __future__ import annotations
@@ -11,8 +11,6 @@ from __future__ import annotations
 import queue
 import threading
 import time
-
-from ..core.rendering import Renderer
 
 
 class Cancelled(Exception):
@@ -86,6 +84,17 @@ class MainThreadCalls:
         while self._live:
             self._live.pop().close()
 
+    def open(self, factory, *args):
+        """``factory(*args)`` on the main thread, kept to be closed on cancel; returns it."""
+        return self.call(self._open, factory, *args)
+
+    def close(self, obj) -> None:
+        """Close ``obj`` (from :meth:`open`) on the main thread unless cancel() did."""
+        try:
+            self.call(self._close, obj)
+        except Cancelled:
+            pass
+
     def _open(self, factory, *args):
         obj = factory(*args)
         self._live.append(obj)
@@ -108,28 +117,3 @@ class MainThreadCalls:
 
 CALLS = MainThreadCalls()
 
-
-class MainThreadRenderer(Renderer):
-    """A renderer built, used and closed on the main thread for a worker thread.
-
-    ``factory(scan, intrinsics)`` makes the real (bpy) renderer; every call of this
-    proxy waits for the main thread's :meth:`MainThreadCalls.serve`.
-    """
-
-    def __init__(self, factory, scan, intrinsics, calls: MainThreadCalls = None):
-        self._calls = calls or CALLS
-        self._real = self._calls.call(self._calls._open, factory, scan, intrinsics)
-        self.name = self._real.name
-
-    def render(self, pose_c2w):
-        if self._real is None:
-            raise RuntimeError("render() on a closed renderer")
-        return self._calls.call(self._real.render, pose_c2w)
-
-    def close(self) -> None:
-        real, self._real = self._real, None
-        if real is not None:
-            try:
-                self._calls.call(self._calls._close, real)
-            except Cancelled:
-                pass  # cancel() closed it on the main thread

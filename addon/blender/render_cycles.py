@@ -240,14 +240,5 @@ class CyclesRenderer(Renderer):
         shutil.rmtree(self._tmpdir, ignore_errors=True)
 
 
-def _cycles(scan: Scan, intrinsics: Intrinsics) -> Renderer:
-    """A CyclesRenderer; on a worker thread, a proxy running its bpy calls on the main one."""
-    from .mainthread import MainThreadRenderer, on_main_thread
-
-    if on_main_thread():
-        return CyclesRenderer(scan, intrinsics)
-    return MainThreadRenderer(CyclesRenderer, scan, intrinsics)
-
-
 # The core knows renderers only by name; this bridge module provides "cycles".
-register_backend("cycles", _cycles)
+register_backend("cycles", CyclesRenderer)

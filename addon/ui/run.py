@@ -7,13 +7,18 @@ writes the results; :meth:`cancel` closes the generator (the pipeline's renderer
 up their temporary scenes), leaving the file exactly as it was.
 
 The operator drives it blocking on the main thread (background mode, scripts) or, in the
-UI, through :class:`BackgroundRun`: the pipeline runs on a worker thread, its few bpy
-steps (the Cycles renders) are handed to the main thread
-(:data:`~..blender.mainthread.CALLS`), and the modal timer only serves those, polls the
-progress and applies the result at the end (:meth:`BackgroundRun.tick`).
+UI, through :class:`BackgroundRun`: the pipeline runs in a child process (a thread would
+not do: compiled stages hold the GIL for seconds), its few bpy steps (the Cycles
+renders) are handed to the main thread (:data:`~..blender.mainthread.CALLS`), and the
+modal timer only serves those, polls the progress and applies the result at the end
+(:meth:`BackgroundRun.tick`).
 """
 from __future__ import annotations
 
+import os
+import pickle
+import subprocess
+import sys
 import threading
 import time
 
@@ -32,6 +37,8 @@ from .properties import PARAM_FIELDS
 STAGES = ("poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
           "objects", "done")
 _VIEWPOINTS = {"SCAN": "frames", "FILE": "frames", "AUTO": "auto", "BOTH": "both"}
+# Renderers that need bpy: the child process asks the parent (Blender) to run them.
+REMOTE_RENDERERS = ("cycles",)
 
 
 def params_from_settings(settings, prefs=None) -> DetectParams:
@@ -161,16 +168,44 @@ class DetectionRun:
                 f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
 
 
-class BackgroundRun:
-    """A :class:`DetectionRun` whose pipeline runs on a worker thread.
+# Started as ``python -c _CHILD ROOT PACKAGE``: loads the add-on's folder ROOT under the
+# parent's package name (so pickled classes resolve on both sides) and serves one job.
+_CHILD = r"""
+import importlib.util, os, sys, types
+root, name = sys.argv[1], sys.argv[2]
+if name:
+    parts = name.split(".")
+    for i in range(1, len(parts)):
+        mod = types.ModuleType(".".join(parts[:i]))
+        mod.__path__ = []
+        sys.modules.setdefault(mod.__name__, mod)
+    spec = importlib.util.spec_from_file_location(
+        name, os.path.join(root, "__init__.py"), submodule_search_locations=[root])
+    pkg = importlib.util.module_from_spec(spec)
+    sys.modules[name] = pkg
+    spec.loader.exec_module(pkg)
+    remote = importlib.import_module(name + ".addon.core.remote")
+else:
+    sys.path.insert(0, root)
+    import addon.core.remote as remote
+sys.exit(remote.main())
+"""
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_PACKAGE = __name__[: -len(".addon.ui.run")] if __name__.endswith(".addon.ui.run") else ""
 
-    The main thread calls :meth:`tick` from the modal timer; each call runs at most
-    ``budget`` seconds of queued bpy work (one Cycles render is 30-150 ms at 320x240) and
-    returns the state: ``"running"``, ``"done"`` (the result is ready for
-    :meth:`DetectionRun.finish`), ``"failed"`` (:attr:`error` says why) or
-    ``"cancelled"``. :meth:`cancel` returns at once: the worker's waiting bpy calls fail,
-    the render scenes are removed on the spot, and the worker stops at its next stage
-    boundary (a daemon thread; nothing it computes is applied).
+
+class BackgroundRun:
+    """A :class:`DetectionRun` whose pipeline runs in a child process.
+
+    A worker thread starts the child (:mod:`..core.remote`, same Python, same
+    ``sys.path``), sends it the scans and parameters, and relays: progress and log lines
+    into :attr:`run`, and the child's render requests to the main thread (the bpy
+    renderer, Cycles, runs there through :data:`~..blender.mainthread.CALLS`). The main
+    thread calls :meth:`tick` from the modal timer; each call runs at most ``budget``
+    seconds of queued bpy work (one Cycles render is 30-150 ms at 320x240) and returns
+    ``"running"``, ``"done"`` (the result is ready for :meth:`DetectionRun.finish`),
+    ``"failed"`` (:attr:`error` says why) or ``"cancelled"``. :meth:`cancel` returns at
+    once: the child is killed, waiting bpy calls fail and the render scenes are removed.
     """
 
     active = None  # the run in progress in this Blender session (one at a time)
@@ -180,6 +215,8 @@ class BackgroundRun:
         self.error: BaseException | None = None
         self.cancel_reason = ""
         self._stop = threading.Event()
+        self._proc = None
+        self._live: dict = {}  # key -> renderer opened for the child
         self.thread = threading.Thread(target=self._work, name="scan_changes detect",
                                        daemon=True)
 
@@ -189,17 +226,72 @@ class BackgroundRun:
         self.thread.start()
         return self
 
+    def _spawn(self):
+        env = dict(os.environ)
+        # Blender's sys.path holds its numpy and the extension's bundled wheels.
+        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+        return subprocess.Popen([sys.executable, "-c", _CHILD, _ROOT, _PACKAGE],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+
     def _work(self) -> None:
+        from ..core.rendering import make_renderer
+
+        det = self.run.detection
         try:
-            while not self._stop.is_set() and self.run.step():
-                pass
-        except Cancelled:
-            pass
+            self._proc = proc = self._spawn()
+            if self._stop.is_set():
+                proc.kill()
+            pickle.dump({"reference": det.reference, "rescan": det.rescan, "params": det.params,
+                         "remote": list(REMOTE_RENDERERS)}, proc.stdin,
+                        protocol=pickle.HIGHEST_PROTOCOL)
+            proc.stdin.flush()
+            while True:
+                msg = pickle.load(proc.stdout)
+                kind = msg[0]
+                if kind == "progress":
+                    self.run.stage, self.run.fraction = msg[1], msg[2]
+                elif kind == "log":
+                    self.run.messages.append(msg[1])
+                elif kind in ("open", "render", "close"):
+                    try:
+                        if kind == "open":
+                            obj = CALLS.open(make_renderer, msg[1], msg[2], msg[3])
+                            key = len(self._live)
+                            self._live[key] = obj
+                            reply = ("ok", key)
+                        elif kind == "render":
+                            reply = ("ok", CALLS.call(self._live[msg[1]].render, msg[2]))
+                        else:
+                            CALLS.close(self._live.pop(msg[1]))
+                            reply = ("ok", None)
+                    except InputError as e:
+                        reply = ("input_error", (e.path, e.problem))
+                    except Cancelled:
+                        raise
+                    except Exception as e:  # noqa: BLE001 - the child reports it back
+                        reply = ("error", f"{type(e).__name__}: {e}")
+                    pickle.dump(reply, proc.stdin)
+                    proc.stdin.flush()
+                elif kind == "result":
+                    det.result, det.timings = msg[1], msg[2]
+                    self.run.done = True
+                    return
+                elif kind == "input_error":
+                    raise InputError(*msg[1])
+                else:
+                    raise RuntimeError(f"the detection process failed:\n{msg[1]}")
+        except (Cancelled, EOFError, BrokenPipeError, OSError) as e:
+            if not self._stop.is_set():
+                self.error = RuntimeError(f"the detection process ended unexpectedly ({e!r})")
         except BaseException as e:  # noqa: BLE001 - reported by the main thread
             self.error = e
         finally:
-            if self._stop.is_set() or self.error is not None:
-                self.run.cancel()  # the pipeline's cleanup, here on the worker
+            for obj in self._live.values():
+                CALLS.close(obj)
+            self._live.clear()
+            if self._proc is not None:
+                self._proc.kill()
+                self._proc.wait()
 
     @property
     def cancelled(self) -> bool:
@@ -221,6 +313,8 @@ class BackgroundRun:
         if not self._stop.is_set():
             self.cancel_reason = reason
             self._stop.set()
+            if self._proc is not None:
+                self._proc.kill()
             CALLS.cancel()
         self._release()
 

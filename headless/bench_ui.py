@@ -1,0 +1,127 @@
+"""How long Detect changes keeps Blender's main thread busy, as the UI runs it.
+
+The add-on is loaded from the repository as Blender loads the installed extension, and a
+detection is driven exactly as the operator's modal code does (a background Blender has
+no window event loop, so this script plays the timer): :class:`DetectionRun` reads the
+scans (main thread), :class:`BackgroundRun` runs the pipeline on a worker thread, a
+"tick" every 50 ms serves its queued bpy calls (Cycles scene build, renders, removal),
+and :meth:`DetectionRun.finish` applies the result. Every main-thread stretch is timed;
+the table gives the longest, and which call it was.
+
+Usage::
+
+    .venv/bin/python headless/bench_ui.py demo          # the bundled demo pair
+    .venv/bin/python headless/bench_ui.py room --spacing 0.0062   # ~1M vertices per scan
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_changes_bench_"))
+
+import bpy  # noqa: E402
+
+
+def load_addon():
+    spec = importlib.util.spec_from_file_location(
+        "scan_changes", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+    pkg = importlib.util.module_from_spec(spec)
+    sys.modules["scan_changes"] = pkg
+    spec.loader.exec_module(pkg)
+    pkg.register()
+    return pkg
+
+
+def scene_demo():
+    r = bpy.ops.scan_changes.import_pair(source="3RSCAN", root=str(ROOT / "assets" / "demo"),
+                                         rescan_id="e25ba4c4-b70f-7fb9-532a-9b4f0cd51606")
+    assert r == {"FINISHED"}, r
+
+
+def scene_room(spacing: float):
+    from scan_changes.addon.blender.mesh import object_from_scan
+    from tests.scenes import changing_room
+
+    room = changing_room(spacing=spacing)
+    s = bpy.context.scene.scan_changes
+    s.reference = object_from_scan(room["reference"], "reference")
+    s.rescan = object_from_scan(room["rescan"], "rescan")
+
+
+def drive(renderer: str, tick_every: float = 0.05) -> dict:
+    from scan_changes.addon.blender import mainthread
+    from scan_changes.addon.ui.operators import SCANCHANGES_OT_detect as Op
+    from scan_changes.addon.ui.run import BackgroundRun, DetectionRun
+
+    s = bpy.context.scene.scan_changes
+    s.renderer, s.pose_source = renderer, "SCAN"
+    n_vertices = len(s.reference.data.vertices) + len(s.rescan.data.vertices)
+    # Time each bpy call the worker hands over, to name the longest.
+    calls = []
+    serve_one = mainthread.MainThreadCalls.serve
+
+    def timed_serve(self, budget=0.05):
+        t0 = time.perf_counter()
+        n = serve_one(self, budget)
+        if n:
+            calls.append((time.perf_counter() - t0, n))
+        return n
+
+    mainthread.MainThreadCalls.serve = timed_serve
+    try:
+        t_run = time.perf_counter()
+        t0 = time.perf_counter()
+        run = DetectionRun(bpy.context)
+        start = time.perf_counter() - t0
+        bg, ticks, stages = BackgroundRun(run).start(), [], []
+        while True:
+            t0 = time.perf_counter()
+            state = bg.tick(Op.BUDGET)
+            ticks.append(time.perf_counter() - t0)
+            stages.append(run.stage)
+            if state != "running":
+                break
+            time.sleep(tick_every)
+        assert state == "done", (state, bg.error)
+        t0 = time.perf_counter()
+        run.finish(bpy.context)
+        finish = time.perf_counter() - t0
+        total = time.perf_counter() - t_run
+    finally:
+        mainthread.MainThreadCalls.serve = serve_one
+    k = max(range(len(ticks)), key=ticks.__getitem__)
+    quiet = sorted(t for t, st in zip(ticks, stages) if st not in ("render",))
+    return {"vertices": n_vertices, "renderer": renderer, "start": start, "finish": finish,
+            "tick_max": ticks[k], "tick_max_stage": stages[k], "ticks": len(ticks),
+            "tick_max_outside_render": quiet[-1] if quiet else 0.0,
+            "calls": len(calls), "total": total, "changes": len(s.results)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("pair", choices=("demo", "room"))
+    ap.add_argument("--spacing", type=float, default=0.0062,
+                    help="room: vertex spacing in metres (0.0062: ~1M vertices per scan)")
+    ap.add_argument("--renderer", default="cycles", choices=("cycles", "embree"))
+    args = ap.parse_args(argv)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    load_addon()
+    scene_demo() if args.pair == "demo" else scene_room(args.spacing)
+    r = drive(args.renderer)
+    print(f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | {1000 * r['start']:.0f} | "
+          f"{1000 * r['tick_max']:.0f} ({r['tick_max_stage']}) | "
+          f"{1000 * r['tick_max_outside_render']:.0f} | {1000 * r['finish']:.0f} | "
+          f"{r['total']:.1f} | {r['changes']} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
