@@ -3,10 +3,10 @@
 The add-on is loaded from the repository as Blender loads the installed extension, and a
 detection is driven exactly as the operator's modal code does (a background Blender has
 no window event loop, so this script plays the timer): :class:`DetectionRun` reads the
-scans (main thread), :class:`BackgroundRun` runs the pipeline on a worker thread, a
-"tick" every 50 ms serves its queued bpy calls (Cycles scene build, renders, removal),
-and :meth:`DetectionRun.finish` applies the result. Every main-thread stretch is timed;
-the table gives the longest, and which call it was.
+scans (main thread), :class:`BackgroundRun` runs the pipeline, Cycles included, in a
+background process, a timer tick every 0.1 s polls it, and :meth:`DetectionRun.finish`
+applies the result. Every main-thread stretch is timed: the start (reading the scans),
+the longest tick, and the apply.
 
 Usage::
 
@@ -56,53 +56,35 @@ def scene_room(spacing: float):
     s.rescan = object_from_scan(room["rescan"], "rescan")
 
 
-def drive(renderer: str, tick_every: float = 0.05) -> dict:
-    from scan_changes.addon.blender import mainthread
+def drive(renderer: str) -> dict:
     from scan_changes.addon.ui.operators import SCANCHANGES_OT_detect as Op
     from scan_changes.addon.ui.run import BackgroundRun, DetectionRun
 
     s = bpy.context.scene.scan_changes
     s.renderer, s.pose_source = renderer, "SCAN"
     n_vertices = len(s.reference.data.vertices) + len(s.rescan.data.vertices)
-    # Time each bpy call the worker hands over, to name the longest.
-    calls = []
-    serve_one = mainthread.MainThreadCalls.serve
-
-    def timed_serve(self, budget=0.05):
+    t_run = time.perf_counter()
+    t0 = time.perf_counter()
+    run = DetectionRun(bpy.context)
+    start = time.perf_counter() - t0
+    bg, ticks, stages = BackgroundRun(run).start(), [], []
+    while True:
         t0 = time.perf_counter()
-        n = serve_one(self, budget)
-        if n:
-            calls.append((time.perf_counter() - t0, n))
-        return n
-
-    mainthread.MainThreadCalls.serve = timed_serve
-    try:
-        t_run = time.perf_counter()
-        t0 = time.perf_counter()
-        run = DetectionRun(bpy.context)
-        start = time.perf_counter() - t0
-        bg, ticks, stages = BackgroundRun(run).start(), [], []
-        while True:
-            t0 = time.perf_counter()
-            state = bg.tick(Op.BUDGET)
-            ticks.append(time.perf_counter() - t0)
-            stages.append(run.stage)
-            if state != "running":
-                break
-            time.sleep(tick_every)
-        assert state == "done", (state, bg.error)
-        t0 = time.perf_counter()
-        run.finish(bpy.context)
-        finish = time.perf_counter() - t0
-        total = time.perf_counter() - t_run
-    finally:
-        mainthread.MainThreadCalls.serve = serve_one
+        state = bg.tick()
+        ticks.append(time.perf_counter() - t0)
+        stages.append(run.stage)
+        if state != "running":
+            break
+        time.sleep(Op.TIMER)
+    assert state == "done", (state, bg.error)
+    t0 = time.perf_counter()
+    run.finish(bpy.context)
+    finish = time.perf_counter() - t0
+    total = time.perf_counter() - t_run
     k = max(range(len(ticks)), key=ticks.__getitem__)
-    quiet = sorted(t for t, st in zip(ticks, stages) if st not in ("render",))
     return {"vertices": n_vertices, "renderer": renderer, "start": start, "finish": finish,
             "tick_max": ticks[k], "tick_max_stage": stages[k], "ticks": len(ticks),
-            "tick_max_outside_render": quiet[-1] if quiet else 0.0,
-            "calls": len(calls), "total": total, "changes": len(s.results)}
+            "total": total, "changes": len(s.results)}
 
 
 def main(argv=None) -> int:
@@ -118,7 +100,7 @@ def main(argv=None) -> int:
     r = drive(args.renderer)
     print(f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | {1000 * r['start']:.0f} | "
           f"{1000 * r['tick_max']:.0f} ({r['tick_max_stage']}) | "
-          f"{1000 * r['tick_max_outside_render']:.0f} | {1000 * r['finish']:.0f} | "
+          f"{1000 * r['finish']:.0f} | "
           f"{r['total']:.1f} | {r['changes']} |", flush=True)
     return 0
 

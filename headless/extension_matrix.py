@@ -96,9 +96,9 @@ DRIVER = textwrap.dedent(r'''
     step("import", do_import)
     def detect():
         # What the Detect button does in the UI (the operator's modal code, minus the
-        # window event loop a background Blender lacks): the pipeline on a worker thread,
-        # the timer serving its Cycles calls every 50 ms, the result applied at the end.
-        # Each main-thread stretch is timed.
+        # window event loop a background Blender lacks): the pipeline, Cycles included, in
+        # a background process, a timer polling it every 0.1 s, the result applied at the
+        # end. Each main-thread stretch is timed.
         from bl_ext.user_default.scan_changes.addon.ui.run import BackgroundRun, DetectionRun
         s = scene.scan_changes
         s.renderer, s.pose_source = "cycles", "SCAN"
@@ -108,11 +108,11 @@ DRIVER = textwrap.dedent(r'''
         bg, ticks = BackgroundRun(run).start(), []
         while True:
             t0 = time.perf_counter()
-            state = bg.tick(0.05)
+            state = bg.tick()
             ticks.append(time.perf_counter() - t0)
             if state != "running":
                 break
-            time.sleep(0.05)
+            time.sleep(0.1)
         check(state == "done", f"{state}: {bg.error!r}")
         t0 = time.perf_counter()
         run.finish(bpy.context)

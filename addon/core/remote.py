@@ -1,94 +1,68 @@
-"""A detection in a separate Python process, for Blender's UI.
+"""A detection in a separate process, for Blender's UI.
 
 Blender's UI runs on one thread, and a worker *thread* cannot keep it responsive: the
-pipeline's compiled stages (supervoxels, cut pursuit, ...) hold Python's GIL for seconds.
-So the add-on starts this module in a child process of the same Python (Blender's own
-``sys.executable``, with Blender's ``sys.path`` so the bundled wheels import), much as
-Blender's extension manager runs its jobs in a background process.
+pipeline's compiled stages hold Python's GIL for seconds, and Cycles renders on the main
+thread only (its first frame, with the scene sync, takes seconds). So the add-on runs the
+whole detection, Cycles included, in a background process, as Blender's extension
+manager runs its jobs: a background Blender (``blender -b``) where there is a Blender
+binary, else the same Python with the ``bpy`` module. Blender's UI only polls.
 
-Protocol (pickles on the child's stdin / stdout; the child's own prints go to stderr):
+Protocol, through a private folder DIR:
 
-* parent -> child, once: ``{"reference": Scan, "rescan": Scan, "params": DetectParams,
-  "remote": [renderer names the parent renders, e.g. "cycles"]}``;
-* child -> parent: ``("progress", stage, fraction)``, ``("log", text)``,
-  ``("open", name, scan, intrinsics)`` / ``("render", key, pose)`` / ``("close", key)``
-  (answered with ``("ok", value)`` or ``("error", text)``: the parent runs the bpy
-  renderer on Blender's main thread), and last ``("result", DetectionResult, timings)``,
-  ``("input_error", path, problem)`` or ``("failed", traceback text)``.
+* parent -> child: ``DIR/job.pickle`` = ``{"reference": Scan, "rescan": Scan,
+  "params": DetectParams}``;
+* child -> parent, lines on stdout starting with :data:`PREFIX` (Blender prints other
+  lines there too): ``progress STAGE FRACTION``, ``log JSON-TEXT``, ``input_error
+  JSON-[path, problem]``, ``failed JSON-TRACEBACK``, and last ``result``, once
+  ``DIR/result.pickle`` = ``(DetectionResult, timings)`` is written (atomically).
 
 Killing the child cancels the run at once; nothing it computed is applied.
 """
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import sys
 import traceback
 
 from .errors import InputError
-from .rendering import Renderer, register_backend
+
+PREFIX = "SCANCHANGES\t"
+JOB, RESULT = "job.pickle", "result.pickle"
 
 
-class _Channel:
-    def __init__(self, rfile, wfile):
-        self.rfile, self.wfile = rfile, wfile
-
-    def send(self, msg) -> None:
-        pickle.dump(msg, self.wfile, protocol=pickle.HIGHEST_PROTOCOL)
-        self.wfile.flush()
-
-    def ask(self, msg):
-        self.send(msg)
-        kind, value = pickle.load(self.rfile)
-        if kind == "input_error":
-            raise InputError(*value)
-        if kind != "ok":
-            raise RuntimeError(f"the parent's renderer failed: {value}")
-        return value
+def _send(*fields) -> None:
+    sys.__stdout__.write(PREFIX + "\t".join(str(f) for f in fields) + "\n")
+    sys.__stdout__.flush()
 
 
-class RemoteRenderer(Renderer):
-    """A renderer living in the parent process (Blender); every call is a round trip."""
-
-    def __init__(self, channel: _Channel, name: str, scan, intrinsics):
-        self.name = name
-        self._channel = channel
-        self._key = channel.ask(("open", name, scan, intrinsics))
-
-    def render(self, pose_c2w):
-        return self._channel.ask(("render", self._key, pose_c2w))
-
-    def close(self) -> None:
-        key, self._key = self._key, None
-        if key is not None:
-            self._channel.ask(("close", key))
-
-
-def serve(rfile, wfile) -> int:
-    """Run one job from ``rfile``, reporting on ``wfile`` (see the module docstring)."""
+def serve(folder: str) -> int:
+    """Run the job in ``folder`` and report on stdout (see the module docstring)."""
     from .pipeline import Detection
 
-    channel = _Channel(rfile, wfile)
     try:
-        job = pickle.load(rfile)
-        for name in job.get("remote", []):
-            register_backend(name, lambda scan, intr, name=name: RemoteRenderer(
-                channel, name, scan, intr))
+        with open(os.path.join(folder, JOB), "rb") as f:
+            job = pickle.load(f)
         det = Detection(job["reference"], job["rescan"], job["params"],
-                        log=lambda m: channel.send(("log", str(m))))
+                        log=lambda m: _send("log", json.dumps(str(m))))
         for stage, fraction in det.steps():
-            channel.send(("progress", stage, float(fraction)))
-        channel.send(("result", det.result, det.timings))
+            _send("progress", stage, float(fraction))
+        tmp = os.path.join(folder, RESULT + ".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump((det.result, det.timings), f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, os.path.join(folder, RESULT))
+        _send("result")
     except InputError as e:
-        channel.send(("input_error", (e.path, e.problem)))
+        _send("input_error", json.dumps([e.path, e.problem]))
     except Exception:  # noqa: BLE001 - reported to the parent, which shows it
-        channel.send(("failed", traceback.format_exc()))
+        _send("failed", json.dumps(traceback.format_exc()))
     return 0
 
 
-def main() -> int:
-    """Child entry point: pickles on fd 0 / the original fd 1; stray prints to stderr."""
-    out = os.fdopen(os.dup(1), "wb")
-    os.dup2(2, 1)  # libraries that print must not corrupt the message stream
-    sys.stdout = sys.stderr
-    return serve(sys.stdin.buffer, out)
+def read_message(line: str):
+    """``(kind, fields)`` of one of the child's lines, or None for any other line."""
+    if not line.startswith(PREFIX):
+        return None
+    kind, *rest = line.rstrip("\n").split("\t")[1:]
+    return kind, rest

@@ -2,8 +2,8 @@
 
 ``register`` registers the classes in dependency order (property groups before the
 pointer that uses them, parent panels before children), the ``scan_changes`` command line
-(``blender -c scan_changes detect ...``, :mod:`..cli`) and the undo / redo / file-load
-handlers that cancel a run in progress; ``unregister`` reverses it.
+(``blender -c scan_changes detect ...``, :mod:`..cli`) and the file-load handler that
+cancels a run in progress; ``unregister`` reverses it.
 """
 import bpy
 
@@ -18,30 +18,16 @@ def _import_menu_entry(self, context):
 
 
 @bpy.app.handlers.persistent
-def _cancel_on_undo(*_args):
-    from .run import cancel_active_run
-
-    cancel_active_run("cancelled by undo")
-
-
-@bpy.app.handlers.persistent
-def _cancel_on_redo(*_args):
-    from .run import cancel_active_run
-
-    cancel_active_run("cancelled by redo")
-
-
-@bpy.app.handlers.persistent
 def _cancel_on_load(*_args):
     from .run import cancel_active_run
 
     cancel_active_run("cancelled by loading a file")
 
 
-# Undo, redo and file loads free datablocks a running detection's renders use: a run in
-# progress is cancelled (its render scenes removed) before they happen.
-_HANDLERS = (("undo_pre", _cancel_on_undo), ("redo_pre", _cancel_on_redo),
-             ("load_pre", _cancel_on_load))
+# Loading a file cancels a run in progress. Undo and redo need nothing: the run works on
+# copies of the scans in its own process (its Cycles scenes live there), and its result
+# is applied only if both scan objects still exist with their vertex counts.
+_HANDLERS = (("load_pre", _cancel_on_load),)
 
 
 _cli = []  # the handle of the registered command line

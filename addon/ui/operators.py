@@ -141,8 +141,7 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     _running = False  # one run at a time (class-wide)
-    TIMER = 0.05  # seconds between the modal timer's polls
-    BUDGET = 0.05  # seconds of queued bpy work (renders) per poll
+    TIMER = 0.1  # seconds between the modal timer's polls
 
     @classmethod
     def poll(cls, context):
@@ -226,13 +225,13 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
         _redraw_panels(context)
 
     def modal(self, context, event):
-        """Only polls: the pipeline runs on the worker thread (see ui/run.py)."""
+        """Only polls: the pipeline runs in a background process (see ui/run.py)."""
         bg = self._bg
         if event.type == "ESC" and event.value == "PRESS":
             bg.cancel("cancelled")
         elif event.type != "TIMER" and not bg.cancelled:
             return {"PASS_THROUGH"}  # the viewport stays usable during a run
-        state = bg.tick(self.BUDGET)
+        state = bg.tick()
         if state == "running":
             self._status(context)
             return {"RUNNING_MODAL"}

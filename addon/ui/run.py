@@ -7,25 +7,25 @@ writes the results; :meth:`cancel` closes the generator (the pipeline's renderer
 up their temporary scenes), leaving the file exactly as it was.
 
 The operator drives it blocking on the main thread (background mode, scripts) or, in the
-UI, through :class:`BackgroundRun`: the pipeline runs in a child process (a thread would
-not do: compiled stages hold the GIL for seconds), its few bpy steps (the Cycles
-renders) are handed to the main thread (:data:`~..blender.mainthread.CALLS`), and the
-modal timer only serves those, polls the progress and applies the result at the end
-(:meth:`BackgroundRun.tick`).
+UI, through :class:`BackgroundRun`: the whole pipeline, Cycles included, runs in a
+background process (a worker thread would not do: compiled stages hold the GIL for
+seconds and Cycles renders only on the main thread), and the modal timer only polls the
+progress and applies the result at the end.
 """
 from __future__ import annotations
 
+import json
 import os
 import pickle
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
 import bpy
 import numpy as np
 
-from ..blender.mainthread import CALLS, Cancelled
 from ..blender.mesh import scan_from_object
 from ..blender.results import apply_result, original_colors_active
 from ..core.errors import InputError
@@ -37,8 +37,7 @@ from .properties import PARAM_FIELDS
 STAGES = ("poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
           "objects", "done")
 _VIEWPOINTS = {"SCAN": "frames", "FILE": "frames", "AUTO": "auto", "BOTH": "both"}
-# Renderers that need bpy: the child process asks the parent (Blender) to run them.
-REMOTE_RENDERERS = ("cycles",)
+
 
 
 def params_from_settings(settings, prefs=None) -> DetectParams:
@@ -168,11 +167,16 @@ class DetectionRun:
                 f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
 
 
-# Started as ``python -c _CHILD ROOT PACKAGE``: loads the add-on's folder ROOT under the
-# parent's package name (so pickled classes resolve on both sides) and serves one job.
+# The child's script: ``python -c _CHILD -- ROOT PACKAGE DIR`` or ``blender -b
+# --factory-startup --python-expr _CHILD -- ROOT PACKAGE DIR``. It loads the add-on's
+# folder ROOT under the parent's package name (pickled classes resolve on both sides),
+# registers the Cycles renderer and runs the job in DIR.
 _CHILD = r"""
-import importlib.util, os, sys, types
-root, name = sys.argv[1], sys.argv[2]
+import importlib, importlib.util, os, sys, types
+root, name, folder = sys.argv[sys.argv.index("--") + 1:][:3]
+for p in os.environ.get("SCAN_CHANGES_SYS_PATH", "").split(os.pathsep):
+    if p and p not in sys.path:
+        sys.path.append(p)  # Blender's numpy and the extension's bundled wheels
 if name:
     parts = name.split(".")
     for i in range(1, len(parts)):
@@ -184,28 +188,37 @@ if name:
     pkg = importlib.util.module_from_spec(spec)
     sys.modules[name] = pkg
     spec.loader.exec_module(pkg)
-    remote = importlib.import_module(name + ".addon.core.remote")
+    prefix = name + "."
 else:
     sys.path.insert(0, root)
-    import addon.core.remote as remote
-sys.exit(remote.main())
+    prefix = ""
+importlib.import_module(prefix + "addon.blender").register_renderers()
+sys.exit(importlib.import_module(prefix + "addon.core.remote").serve(folder))
 """
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 _PACKAGE = __name__[: -len(".addon.ui.run")] if __name__.endswith(".addon.ui.run") else ""
 
 
-class BackgroundRun:
-    """A :class:`DetectionRun` whose pipeline runs in a child process.
+def child_command(folder: str) -> list:
+    """The background process of a run: a background Blender where there is a binary,
+    else this Python (the ``bpy`` module)."""
+    blender = bpy.app.binary_path
+    if blender and os.path.isfile(blender):
+        return [blender, "-b", "--factory-startup", "--python-expr", _CHILD,
+                "--", _ROOT, _PACKAGE, folder]
+    return [sys.executable, "-c", _CHILD, "--", _ROOT, _PACKAGE, folder]
 
-    A worker thread starts the child (:mod:`..core.remote`, same Python, same
-    ``sys.path``), sends it the scans and parameters, and relays: progress and log lines
-    into :attr:`run`, and the child's render requests to the main thread (the bpy
-    renderer, Cycles, runs there through :data:`~..blender.mainthread.CALLS`). The main
-    thread calls :meth:`tick` from the modal timer; each call runs at most ``budget``
-    seconds of queued bpy work (one Cycles render is 30-150 ms at 320x240) and returns
-    ``"running"``, ``"done"`` (the result is ready for :meth:`DetectionRun.finish`),
-    ``"failed"`` (:attr:`error` says why) or ``"cancelled"``. :meth:`cancel` returns at
-    once: the child is killed, waiting bpy calls fail and the render scenes are removed.
+
+class BackgroundRun:
+    """A :class:`DetectionRun` whose pipeline runs in a background process.
+
+    A worker thread writes the job (the scans as read at the start, the parameters),
+    starts the process (:func:`child_command`, :mod:`..core.remote`), relays its progress
+    and log lines into :attr:`run` and reads its result. The main thread calls
+    :meth:`tick` from the modal timer, which only looks at the worker: ``"running"``,
+    ``"done"`` (the result is ready for :meth:`DetectionRun.finish`), ``"failed"``
+    (:attr:`error` says why) or ``"cancelled"``. :meth:`cancel` returns at once and kills
+    the process; the scene stays as it was.
     """
 
     active = None  # the run in progress in this Blender session (one at a time)
@@ -216,106 +229,88 @@ class BackgroundRun:
         self.cancel_reason = ""
         self._stop = threading.Event()
         self._proc = None
-        self._live: dict = {}  # key -> renderer opened for the child
         self.thread = threading.Thread(target=self._work, name="scan_changes detect",
                                        daemon=True)
 
     def start(self) -> "BackgroundRun":
-        CALLS.reset()
         type(self).active = self
         self.thread.start()
         return self
 
-    def _spawn(self):
-        env = dict(os.environ)
-        # Blender's sys.path holds its numpy and the extension's bundled wheels.
-        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
-        return subprocess.Popen([sys.executable, "-c", _CHILD, _ROOT, _PACKAGE],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-
     def _work(self) -> None:
-        from ..core.rendering import make_renderer
+        from ..core import remote
 
         det = self.run.detection
-        try:
-            self._proc = proc = self._spawn()
-            if self._stop.is_set():
-                proc.kill()
-            pickle.dump({"reference": det.reference, "rescan": det.rescan, "params": det.params,
-                         "remote": list(REMOTE_RENDERERS)}, proc.stdin,
-                        protocol=pickle.HIGHEST_PROTOCOL)
-            proc.stdin.flush()
-            while True:
-                msg = pickle.load(proc.stdout)
-                kind = msg[0]
-                if kind == "progress":
-                    self.run.stage, self.run.fraction = msg[1], msg[2]
-                elif kind == "log":
-                    self.run.messages.append(msg[1])
-                elif kind in ("open", "render", "close"):
-                    try:
-                        if kind == "open":
-                            obj = CALLS.open(make_renderer, msg[1], msg[2], msg[3])
-                            key = len(self._live)
-                            self._live[key] = obj
-                            reply = ("ok", key)
-                        elif kind == "render":
-                            reply = ("ok", CALLS.call(self._live[msg[1]].render, msg[2]))
-                        else:
-                            CALLS.close(self._live.pop(msg[1]))
-                            reply = ("ok", None)
-                    except InputError as e:
-                        reply = ("input_error", (e.path, e.problem))
-                    except Cancelled:
-                        raise
-                    except Exception as e:  # noqa: BLE001 - the child reports it back
-                        reply = ("error", f"{type(e).__name__}: {e}")
-                    pickle.dump(reply, proc.stdin)
-                    proc.stdin.flush()
-                elif kind == "result":
-                    det.result, det.timings = msg[1], msg[2]
-                    self.run.done = True
+        with tempfile.TemporaryDirectory(prefix="scan_changes_run_") as folder:
+            try:
+                with open(os.path.join(folder, remote.JOB), "wb") as f:
+                    pickle.dump({"reference": det.reference, "rescan": det.rescan,
+                                 "params": det.params}, f, protocol=pickle.HIGHEST_PROTOCOL)
+                env = {**os.environ,
+                       "SCAN_CHANGES_SYS_PATH": os.pathsep.join(p for p in sys.path if p)}
+                if self._stop.is_set():
                     return
-                elif kind == "input_error":
-                    raise InputError(*msg[1])
-                else:
-                    raise RuntimeError(f"the detection process failed:\n{msg[1]}")
-        except (Cancelled, EOFError, BrokenPipeError, OSError) as e:
-            if not self._stop.is_set():
-                self.error = RuntimeError(f"the detection process ended unexpectedly ({e!r})")
-        except BaseException as e:  # noqa: BLE001 - reported by the main thread
-            self.error = e
-        finally:
-            for obj in self._live.values():
-                CALLS.close(obj)
-            self._live.clear()
-            if self._proc is not None:
-                self._proc.kill()
-                self._proc.wait()
+                self._proc = proc = subprocess.Popen(
+                    child_command(folder), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                    env=env, text=True, encoding="utf-8", errors="replace")
+                if self._stop.is_set():
+                    proc.kill()
+                self._relay(proc, folder)
+            except BaseException as e:  # noqa: BLE001 - reported by the main thread
+                if not self._stop.is_set():
+                    self.error = e
+            finally:
+                if self._proc is not None:
+                    self._proc.kill()
+                    self._proc.wait()
+                    self._proc.stdout.close()
+
+    def _relay(self, proc, folder: str) -> None:
+        from ..core import remote
+
+        for line in proc.stdout:
+            msg = remote.read_message(line)
+            if msg is None:
+                continue
+            kind, fields = msg
+            if kind == "progress":
+                self.run.stage, self.run.fraction = fields[0], float(fields[1])
+            elif kind == "log":
+                self.run.messages.append(json.loads(fields[0]))
+            elif kind == "input_error":
+                raise InputError(*json.loads(fields[0]))
+            elif kind == "failed":
+                raise RuntimeError("the detection process failed:\n" + json.loads(fields[0]))
+            elif kind == "result":
+                with open(os.path.join(folder, remote.RESULT), "rb") as f:
+                    det = self.run.detection
+                    det.result, det.timings = pickle.load(f)
+                self.run.done = True
+                return
+        if not self._stop.is_set():
+            raise RuntimeError(f"the detection process ended without a result "
+                               f"(exit code {proc.wait()})")
 
     @property
     def cancelled(self) -> bool:
         return self._stop.is_set()
 
-    def tick(self, budget: float = 0.05) -> str:
+    def tick(self) -> str:
+        """The run's state; never blocks (the modal timer's whole work while running)."""
         if self._stop.is_set():
             return "cancelled"
-        CALLS.serve(budget)
         if self.thread.is_alive():
             return "running"
         self._release()
-        if self.error is not None:
-            return "failed"
-        return "done"
+        return "failed" if self.error is not None else "done"
 
     def cancel(self, reason: str = "cancelled") -> None:
-        """Stop the run (main thread); the scene stays exactly as it was."""
+        """Stop the run (main thread): the process is killed, nothing is applied."""
         if not self._stop.is_set():
             self.cancel_reason = reason
             self._stop.set()
             if self._proc is not None:
                 self._proc.kill()
-            CALLS.cancel()
         self._release()
 
     def _release(self) -> None:

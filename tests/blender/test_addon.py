@@ -261,7 +261,7 @@ class _ModalDriver:
     event loop cannot run in background mode): timer events every TIMER seconds, then
     Esc or the end. Records how long each event kept the main thread."""
 
-    TIMER, BUDGET = DetectOp.TIMER, DetectOp.BUDGET
+    TIMER = DetectOp.TIMER
     _running = False
     _start, _begin_modal, modal = DetectOp._start, DetectOp._begin_modal, DetectOp.modal
     _status, _end_modal, _finish = DetectOp._status, DetectOp._end_modal, DetectOp._finish
@@ -308,7 +308,7 @@ def test_modal_run_esc_cancels_cleanly(scene_with_room):
     op = _ModalDriver(ctx)
     assert op._running and op.send(ctx, "MOUSEMOVE") == {"PASS_THROUGH"}
     assert op.run(ctx, until=lambda o: o._run.stage in ("render", "seeds", "masks")) == {"RUNNING_MODAL"}
-    assert 0 < op._run.progress < 1 and op._bg.thread.is_alive()  # the pipeline is off the main thread
+    assert 0 < op._run.progress < 1 and op._bg._proc.poll() is None  # in its own process
     from scan_changes.addon.ui import panels
 
     shown = _draw(panels.SCANCHANGES_PT_main, ctx)  # the panel shows the run's progress
@@ -332,37 +332,46 @@ def test_modal_run_to_the_end_writes_results(scene_with_room):
     assert _worker_stops(op) and bpy.ops.scan_changes.detect.poll()
 
 
-def test_modal_cycles_run_renders_on_the_main_thread(scene_with_room):
-    """With Cycles the worker hands every bpy call (scene build, renders, removal) to the
-    timer; the run ends with results and no render scene left."""
+def test_modal_cycles_run_renders_in_the_background_process(scene_with_room):
+    """With Cycles the render scenes live in the background process: none appears in
+    this file, and the run ends with results."""
     s = bpy.context.scene.scan_changes
     s.renderer, s.max_views, s.width = "cycles", 4, 96
     counts = _counts()
     ctx = bpy.context
     op = _ModalDriver(ctx)
-    assert op.run(ctx) == {"FINISHED"}, op.reports
+    assert op.run(ctx, until=lambda o: len(bpy.data.scenes) > counts[2]) == {"FINISHED"}, op.reports
     assert len(R.change_objects()) >= 1 and _worker_stops(op)
     made = len(R.change_objects())
     assert _counts()[2:] == counts[2:] and _counts()[0] == counts[0] + made  # scenes, materials
 
 
-@pytest.mark.parametrize("handler", ["undo_pre", "redo_pre", "load_pre"])
-def test_undo_redo_or_load_during_a_cycles_run_cancels_it(scene_with_room, handler):
+def test_loading_a_file_during_a_run_cancels_it(scene_with_room):
     s = bpy.context.scene.scan_changes
     s.renderer, s.max_views, s.width = "cycles", 4, 96
     counts = _counts()
     ctx = bpy.context
     op = _ModalDriver(ctx)
-    # Once the first render scene exists, Blender is about to undo / redo / load a file.
-    assert op.run(ctx, until=lambda o: len(bpy.data.scenes) > counts[2]) == {"RUNNING_MODAL"}
-    ours = [f for f in getattr(bpy.app.handlers, handler) if f.__module__.startswith("scan_changes")]
+    assert op.run(ctx, until=lambda o: o._run.stage != "start") == {"RUNNING_MODAL"}
+    ours = [f for f in bpy.app.handlers.load_pre if f.__module__.startswith("scan_changes")]
     assert len(ours) == 1
-    ours[0](ctx.scene)
-    assert _counts() == counts  # its render scene is gone before Blender touches anything
+    ours[0](ctx.scene)  # what Blender calls before it loads another file
     assert op.send(ctx, "TIMER") == {"CANCELLED"}
-    word = {"undo_pre": "undo", "redo_pre": "redo", "load_pre": "loading a file"}[handler]
-    assert any(word in m and "nothing was changed" in m for _, m in op.reports)
+    assert any("loading a file" in m and "nothing was changed" in m for _, m in op.reports)
     assert _worker_stops(op) and _counts() == counts and R.results_collection() is None
+
+
+def test_scan_deleted_during_a_run_is_reported_not_applied(scene_with_room):
+    """Undo (or a deletion) during a run: the run goes on in its own process; at the end
+    the result is not applied to objects that are gone."""
+    ctx = bpy.context
+    op = _ModalDriver(ctx)
+    assert op.run(ctx, until=lambda o: o._run.stage != "start") == {"RUNNING_MODAL"}
+    res = scene_with_room[1]
+    bpy.data.objects.remove(res)
+    assert op.run(ctx) == {"CANCELLED"}
+    assert any("was deleted or edited during the run" in m for _, m in op.reports)
+    assert R.results_collection() is None and _worker_stops(op)
 
 
 def test_cancel_keeps_previous_results(scene_with_room):
