@@ -18,6 +18,7 @@ import numpy as np
 
 from ..core.errors import InputError
 from ..core.gltf import GlbObject, change_extras, write_glb
+from .mesh import corner_vertices, positions
 from .results import CHANGE_ID_PROP, CHANGE_SCORE, COLOR_ATTRIBUTE, SCAN_INDEX
 
 COMBINED_NAME = "changes.glb"
@@ -44,14 +45,11 @@ def glb_object(obj) -> GlbObject:
     """
     mesh = obj.data
     n = len(mesh.vertices)
-    co = np.empty(3 * n, np.float32)
-    mesh.vertices.foreach_get("co", co)
     m = np.array(obj.matrix_world, dtype=np.float64)
-    world = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    world = positions(mesh).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
     sizes = np.empty(len(mesh.polygons), np.int32)
     mesh.polygons.foreach_get("loop_total", sizes)
-    loops = np.empty(len(mesh.loops), np.int32)
-    mesh.loops.foreach_get("vertex_index", loops)
+    loops = corner_vertices(mesh)
     # Polygons as triangle fans (scans are triangles already; a quad gives two).
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     n_tri = np.maximum(sizes - 2, 0)

@@ -35,6 +35,30 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 FRAMES_PROPERTY = "scan_changes_frames"
 
 
+def positions(mesh) -> np.ndarray:
+    """(n, 3) float32 vertex positions exactly as stored (the ``position`` attribute: one
+    bulk copy, ~50x faster than ``vertices.foreach_get("co")``)."""
+    out = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    attr = mesh.attributes.get("position")
+    if attr is not None and attr.data_type == "FLOAT_VECTOR" and attr.domain == "POINT":
+        attr.data.foreach_get("vector", out)
+    else:
+        mesh.vertices.foreach_get("co", out)
+    return out.reshape(-1, 3)
+
+
+def corner_vertices(mesh) -> np.ndarray:
+    """(L,) int32 vertex index of each face corner (the ``.corner_vert`` attribute of
+    Blender 4.x/5.x: ~75x faster than ``loops.foreach_get("vertex_index")``)."""
+    out = np.empty(len(mesh.loops), dtype=np.int32)
+    attr = mesh.attributes.get(".corner_vert")
+    if attr is not None and attr.data_type == "INT" and len(attr.data) == len(out):
+        attr.data.foreach_get("value", out)
+    else:
+        mesh.loops.foreach_get("vertex_index", out)
+    return out
+
+
 def _intrinsics_dict(intr: Intrinsics) -> dict:
     return {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
             "width": intr.width, "height": intr.height}
@@ -184,13 +208,14 @@ def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None,
         raise InputError(None, f"{getattr(obj, 'name', obj)!r} is not a mesh object")
     mesh = obj.data
     n = len(mesh.vertices)
-    co = np.empty(3 * n, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    vertices = co.reshape(n, 3).astype(np.float64)
-
-    mesh.calc_loop_triangles()
-    tris = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tris)
+    vertices = positions(mesh).astype(np.float64)
+    corner_vertex = corner_vertices(mesh)
+    if len(mesh.loops) == 3 * len(mesh.polygons):  # every polygon a triangle: the corners
+        tris = corner_vertex
+    else:
+        mesh.calc_loop_triangles()
+        tris = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tris)
 
     colors = np.full((n, 3), 0.5, dtype=np.float32)
     attr = mesh.color_attributes.active_color
@@ -201,8 +226,6 @@ def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None,
         if attr.domain == "POINT":
             colors = rgb
         else:  # one colour per face corner: average the corners of each vertex
-            corner_vertex = np.empty(len(mesh.loops), dtype=np.int32)
-            mesh.loops.foreach_get("vertex_index", corner_vertex)
             count = np.bincount(corner_vertex, minlength=n)
             used = count > 0
             for c in range(3):

@@ -25,6 +25,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, change_colors
 from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
+from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"
 CHANGE_SCORE = "_change_score"
@@ -133,13 +134,6 @@ def _check_scan_object(obj, name: str, n_labels: int):
                                f"{n_labels}; was the mesh edited after detection?")
 
 
-def _positions(mesh) -> np.ndarray:
-    """(n, 3) float32 vertex positions exactly as stored."""
-    co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    return co.reshape(-1, 3)
-
-
 def _base_colors(obj) -> np.ndarray:
     """(n, 3) float32 sRGB colours of the scan's own active colour attribute."""
     from .mesh import scan_from_object
@@ -168,13 +162,31 @@ def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: d
     mesh.color_attributes.active_color_name = COLOR_ATTRIBUTE
 
 
-def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str):
+def _source_arrays(mesh) -> dict:
+    """What :func:`cut_mesh` reads from a scan mesh, read once for all its changes."""
+    corner_vert = corner_vertices(mesh)
+    loop_start = np.empty(len(mesh.polygons), dtype=np.int32)
+    mesh.polygons.foreach_get("loop_start", loop_start)
+    colors = {}
+    for src in mesh.color_attributes:
+        if src.name == COLOR_ATTRIBUTE and PREVIOUS_COLOR in mesh.keys():
+            continue  # the result's own colours are not part of the scan
+        values = np.empty(4 * len(src.data), dtype=np.float32)
+        src.data.foreach_get("color", values)
+        colors[src.name] = (src.data_type, src.domain, values.reshape(-1, 4))
+    return {"corner_vert": corner_vert, "loop_start": loop_start,
+            "positions": positions(mesh), "colors": colors}
+
+
+def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = None):
     """A new mesh made of ``vertex_indices`` of ``source_mesh`` (sorted, unique).
 
     Keeps the polygons whose corners all lie in the set; vertex ``i`` of the new mesh is
     source vertex ``vertex_indices[i]`` (position copied bit for bit). Colour attributes
-    are copied (POINT or CORNER), the active one stays active. Returns the mesh.
+    are copied (POINT or CORNER), the active one stays active. ``arrays``: the source's
+    :func:`_source_arrays`, when several cuts share it. Returns the mesh.
     """
+    arrays = arrays or _source_arrays(source_mesh)
     idx = np.asarray(vertex_indices, dtype=np.int64)
     n_src = len(source_mesh.vertices)
     inside = np.zeros(n_src, dtype=bool)
@@ -182,10 +194,7 @@ def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str):
     remap = np.full(n_src, -1, dtype=np.int64)
     remap[idx] = np.arange(len(idx))
 
-    corner_vert = np.empty(len(source_mesh.loops), dtype=np.int32)
-    source_mesh.loops.foreach_get("vertex_index", corner_vert)
-    loop_start = np.empty(len(source_mesh.polygons), dtype=np.int32)
-    source_mesh.polygons.foreach_get("loop_start", loop_start)
+    corner_vert, loop_start = arrays["corner_vert"], arrays["loop_start"]
     sizes = np.diff(np.append(loop_start, len(corner_vert)))
     if len(loop_start):
         keep = np.minimum.reduceat(inside[corner_vert].astype(np.int8), loop_start) > 0
@@ -195,7 +204,7 @@ def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str):
 
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(idx))
-    mesh.vertices.foreach_set("co", _positions(source_mesh)[idx].ravel())
+    mesh.vertices.foreach_set("co", arrays["positions"][idx].ravel())
     new_corners = remap[corner_vert[corner_keep]].astype(np.int32)
     mesh.loops.add(len(new_corners))
     mesh.loops.foreach_set("vertex_index", new_corners)
@@ -205,13 +214,9 @@ def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str):
     mesh.update()
 
     active = source_mesh.color_attributes.active_color_name
-    for src in source_mesh.color_attributes:
-        if src.name == COLOR_ATTRIBUTE and PREVIOUS_COLOR in source_mesh.keys():
-            continue  # the result's own colours are not part of the scan
-        values = np.empty(4 * len(src.data), dtype=np.float32)
-        src.data.foreach_get("color", values)
-        values = values.reshape(-1, 4)[idx if src.domain == "POINT" else corner_keep]
-        dst = mesh.color_attributes.new(src.name, src.data_type, src.domain)
+    for cname, (data_type, domain, values) in arrays["colors"].items():
+        values = values[idx if domain == "POINT" else corner_keep]
+        dst = mesh.color_attributes.new(cname, data_type, domain)
         dst.data.foreach_set("color", values.ravel())
     previous = str(source_mesh.get(PREVIOUS_COLOR, "")) or active
     if previous and mesh.color_attributes.get(previous) is not None:
@@ -270,11 +275,14 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
     _, children = _ensure_collections(scene)
 
     made = {}
+    arrays = {}  # per scan, read once for all its changes
     for o in sorted(result.objects, key=lambda o: o.id):
         source = objs[o.scan]
         idx = np.unique(np.asarray(o.vertex_indices, dtype=np.int64))
         name = f"{o.id:03d}_{o.type}"
-        mesh = cut_mesh(source.data, idx, name)
+        if o.scan not in arrays:
+            arrays[o.scan] = _source_arrays(source.data)
+        mesh = cut_mesh(source.data, idx, name, arrays[o.scan])
         _set_point_attribute(mesh, CHANGE_ID, "INT", np.full(len(idx), o.id, dtype=np.int32))
         _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT",
                              np.asarray(result.scores[o.scan], dtype=np.float32)[idx])
