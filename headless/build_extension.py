@@ -9,8 +9,9 @@ Blender's own extension tool does the validating and zipping: it ships inside th
 wheel (``bpy/<ver>/scripts/addons_core/bl_pkg/cli/blender_ext.py``) and runs under plain
 Python, so no Blender executable is needed.
 
-The add-on imports scipy, networkx, trimesh, OpenCV, onnxruntime, pycut-pursuit and
-scikit-image, which Blender does not ship. Their wheels (and the wheels of their runtime
+The add-on imports scipy, networkx, trimesh, OpenCV, onnxruntime, pycut-pursuit,
+scikit-image and embreex (automatic viewpoints, the embree renderer), which Blender does
+not ship. Their wheels (and the wheels of their runtime
 dependencies, never numpy: Blender ships it) are fetched with ``pip download`` into
 ``wheels/`` at the versions installed in the venv, for every platform where PyPI has them
 all. The committed ``blender_manifest.toml`` stays clean: the files go to a staging folder

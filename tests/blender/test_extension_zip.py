@@ -65,7 +65,7 @@ def test_wheels_listed_and_split_per_platform(tmp_path):
     closure = B.dependency_closure()
     assert "numpy" not in closure and "bpy" not in closure
     for name in ("scipy", "networkx", "trimesh", "opencv-python-headless", "onnxruntime",
-                 "pycut-pursuit", "scikit-image", "imageio", "tifffile", "pillow"):
+                 "pycut-pursuit", "scikit-image", "embreex", "imageio", "tifffile", "pillow"):
         assert name in closure, name
     # Placeholder wheels named like the real ones; the extension tool reads only names.
     wheels = tmp_path / "wheels"

@@ -208,3 +208,37 @@ def test_bad_input_raises_input_error(room):
     # Eyes 0.1 m above the floor are all within the 0.3 m clearance.
     with pytest.raises(InputError, match="no free space at least 0.3 m"):
         coverage_poses(v, f, heights=(0.1,))
+
+
+def test_frames_need_no_embreex_and_auto_says_what_is_missing():
+    """Blender without embreex: the scan's own frames work, automatic viewpoints fail with
+    a one-line InputError (no ModuleNotFoundError on import)."""
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    code = textwrap.dedent("""
+        import sys
+        sys.modules["embreex"] = None  # import embreex -> ImportError
+        from addon.core import viewpoints  # noqa: F401
+        from addon.core.errors import InputError
+        from addon.core.pipeline import DetectParams, Detection
+        from tests.scenes import changing_room
+        room = changing_room(spacing=0.1)
+        det = Detection(room["reference"], room["rescan"], DetectParams(viewpoints="frames"))
+        intr, poses = det._poses()
+        print("frames", len(poses))
+        det = Detection(room["reference"], room["rescan"], DetectParams(viewpoints="auto"))
+        try:
+            det._poses()
+        except InputError as e:
+            print("auto", e)
+    """)
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "frames 16"
+    assert lines[1].startswith("auto automatic viewpoints need the 'embreex' package")
