@@ -25,6 +25,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, change_colors
 from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
+from ..core.colors import srgb_to_linear
 from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"
@@ -147,26 +148,33 @@ def _set_point_attribute(mesh, name: str, kind: str, values: np.ndarray):
     return attr
 
 
-def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict) -> None:
+def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict,
+                           rgba: np.ndarray = None) -> None:
+    """``rgba``: the (n, 4) linear colours of the ``Changes`` attribute, if computed."""
     mesh = obj.data
-    colors = _base_colors(obj)
     active = mesh.color_attributes.active_color_name or ""
     _set_point_attribute(mesh, CHANGE_ID, "INT", labels.astype(np.int32))
     _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT", scores.astype(np.float32))
-    rgba = np.ones((len(labels), 4), dtype=np.float32)
-    rgba[:, :3] = change_colors(colors, labels, types)
+    if rgba is None:
+        rgba = np.ones((len(labels), 4), dtype=np.float32)
+        # The change colours are sRGB values, like the scans' colours (see mesh.py), and
+        # Blender stores them linear (converted here: writing "color_srgb" is ~70x slower).
+        rgba[:, :3] = srgb_to_linear(change_colors(_base_colors(obj), labels, types))
     attr = mesh.color_attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
-    # sRGB values, like the scans' colours (see mesh.py): Blender stores them linear.
-    attr.data.foreach_set("color_srgb", rgba.ravel())
+    attr.data.foreach_set("color", rgba.ravel())
     mesh[PREVIOUS_COLOR] = active
     mesh.color_attributes.active_color_name = COLOR_ATTRIBUTE
 
 
-def _source_arrays(mesh) -> dict:
-    """What :func:`cut_mesh` reads from a scan mesh, read once for all its changes."""
+def source_arrays(mesh) -> dict:
+    """What :func:`cut_mesh` reads from a scan mesh (bulk copies: milliseconds for a
+    million vertices), read once for all its changes."""
     corner_vert = corner_vertices(mesh)
-    loop_start = np.empty(len(mesh.polygons), dtype=np.int32)
-    mesh.polygons.foreach_get("loop_start", loop_start)
+    if len(corner_vert) == 3 * len(mesh.polygons):  # all triangles (slow to read otherwise)
+        loop_start = np.arange(0, len(corner_vert), 3, dtype=np.int32)
+    else:
+        loop_start = np.empty(len(mesh.polygons), dtype=np.int32)
+        mesh.polygons.foreach_get("loop_start", loop_start)
     colors = {}
     for src in mesh.color_attributes:
         if src.name == COLOR_ATTRIBUTE and PREVIOUS_COLOR in mesh.keys():
@@ -178,22 +186,14 @@ def _source_arrays(mesh) -> dict:
             "positions": positions(mesh), "colors": colors}
 
 
-def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = None):
-    """A new mesh made of ``vertex_indices`` of ``source_mesh`` (sorted, unique).
-
-    Keeps the polygons whose corners all lie in the set; vertex ``i`` of the new mesh is
-    source vertex ``vertex_indices[i]`` (position copied bit for bit). Colour attributes
-    are copied (POINT or CORNER), the active one stays active. ``arrays``: the source's
-    :func:`_source_arrays`, when several cuts share it. Returns the mesh.
-    """
-    arrays = arrays or _source_arrays(source_mesh)
+def _cut(arrays: dict, vertex_indices: np.ndarray) -> dict:
+    """The numpy half of :func:`cut_mesh` (no bpy): the new mesh's arrays."""
     idx = np.asarray(vertex_indices, dtype=np.int64)
-    n_src = len(source_mesh.vertices)
+    n_src = len(arrays["positions"])
     inside = np.zeros(n_src, dtype=bool)
     inside[idx] = True
     remap = np.full(n_src, -1, dtype=np.int64)
     remap[idx] = np.arange(len(idx))
-
     corner_vert, loop_start = arrays["corner_vert"], arrays["loop_start"]
     sizes = np.diff(np.append(loop_start, len(corner_vert)))
     if len(loop_start):
@@ -201,21 +201,27 @@ def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = 
     else:
         keep = np.zeros(0, dtype=bool)
     corner_keep = np.repeat(keep, sizes)
+    n_keep = int(keep.sum())
+    return {
+        "positions": arrays["positions"][idx],
+        "corners": remap[corner_vert[corner_keep]].astype(np.int32),
+        "starts": np.concatenate([[0], np.cumsum(sizes[keep])[:-1]]).astype(np.int32)[:n_keep],
+        "colors": {name: (data_type, domain, values[idx if domain == "POINT" else corner_keep])
+                   for name, (data_type, domain, values) in arrays["colors"].items()},
+    }
 
+
+def _mesh_from_cut(source_mesh, cut: dict, name: str):
     mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(idx))
-    mesh.vertices.foreach_set("co", arrays["positions"][idx].ravel())
-    new_corners = remap[corner_vert[corner_keep]].astype(np.int32)
-    mesh.loops.add(len(new_corners))
-    mesh.loops.foreach_set("vertex_index", new_corners)
-    mesh.polygons.add(int(keep.sum()))
-    starts = np.concatenate([[0], np.cumsum(sizes[keep])[:-1]]).astype(np.int32)
-    mesh.polygons.foreach_set("loop_start", starts[: int(keep.sum())])
+    mesh.vertices.add(len(cut["positions"]))
+    mesh.vertices.foreach_set("co", cut["positions"].ravel())
+    mesh.loops.add(len(cut["corners"]))
+    mesh.loops.foreach_set("vertex_index", cut["corners"])
+    mesh.polygons.add(len(cut["starts"]))
+    mesh.polygons.foreach_set("loop_start", cut["starts"])
     mesh.update()
-
     active = source_mesh.color_attributes.active_color_name
-    for cname, (data_type, domain, values) in arrays["colors"].items():
-        values = values[idx if domain == "POINT" else corner_keep]
+    for cname, (data_type, domain, values) in cut["colors"].items():
         dst = mesh.color_attributes.new(cname, data_type, domain)
         dst.data.foreach_set("color", values.ravel())
     previous = str(source_mesh.get(PREVIOUS_COLOR, "")) or active
@@ -223,6 +229,36 @@ def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = 
         mesh.color_attributes.active_color_name = previous
         mesh.color_attributes.default_color_name = previous
     return mesh
+
+
+def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = None):
+    """A new mesh made of ``vertex_indices`` of ``source_mesh`` (sorted, unique).
+
+    Keeps the polygons whose corners all lie in the set; vertex ``i`` of the new mesh is
+    source vertex ``vertex_indices[i]`` (position copied bit for bit). Colour attributes
+    are copied (POINT or CORNER), the active one stays active. ``arrays``: the source's
+    :func:`source_arrays`, when several cuts share it. Returns the mesh.
+    """
+    return _mesh_from_cut(source_mesh, _cut(arrays or source_arrays(source_mesh), vertex_indices),
+                          name)
+
+
+def prepare_result(result: DetectionResult, arrays: dict, colors: dict) -> dict:
+    """The numpy half of :func:`apply_result`, for any thread (no bpy).
+
+    ``arrays``: scan -> :func:`source_arrays` of its mesh; ``colors``: scan -> (n, 3)
+    sRGB colours of the scan. Pass the returned dict as ``apply_result(prepared=...)``.
+    """
+    types = {o.id: o.type for o in result.objects}
+    rgba = {}
+    for name in SCANS:
+        values = np.ones((len(result.labels[name]), 4), dtype=np.float32)
+        values[:, :3] = srgb_to_linear(change_colors(colors[name], np.asarray(result.labels[name]),
+                                                     types))
+        rgba[name] = values
+    cuts = {o.id: _cut(arrays[o.scan], np.unique(np.asarray(o.vertex_indices, dtype=np.int64)))
+            for o in result.objects}
+    return {"result": result, "rgba": rgba, "cuts": cuts}
 
 
 def _ensure_collections(scene):
@@ -238,7 +274,8 @@ def _ensure_collections(scene):
     return root, children
 
 
-def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None) -> dict:
+def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
+                 prepared: dict = None) -> dict:
     """Write ``result`` into Blender, replacing any earlier result.
 
     Parameters
@@ -249,12 +286,17 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
         The scan mesh objects the result was computed on.
     scene : bpy.types.Scene, optional
         Where the ``Changes`` collection is linked (context scene by default).
+    prepared : dict, optional
+        :func:`prepare_result` of ``result``, computed off the main thread: only the bpy
+        writes are left here.
 
     Returns
     -------
     dict change id -> bpy.types.Object (the change objects).
     """
     scene = scene or bpy.context.scene
+    if prepared is not None and prepared["result"] is not result:
+        raise ValueError("prepared is not this result's")
     objs = {"reference": reference_obj, "rescan": rescan_obj}
     for name in SCANS:
         _check_scan_object(objs[name], name, len(result.labels[name]))
@@ -271,7 +313,8 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
     types = {o.id: o.type for o in result.objects}
     for name in SCANS:
         _write_scan_attributes(objs[name], np.asarray(result.labels[name]),
-                               np.asarray(result.scores[name]), types)
+                               np.asarray(result.scores[name]), types,
+                               None if prepared is None else prepared["rgba"][name])
     _, children = _ensure_collections(scene)
 
     made = {}
@@ -280,9 +323,12 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
         source = objs[o.scan]
         idx = np.unique(np.asarray(o.vertex_indices, dtype=np.int64))
         name = f"{o.id:03d}_{o.type}"
-        if o.scan not in arrays:
-            arrays[o.scan] = _source_arrays(source.data)
-        mesh = cut_mesh(source.data, idx, name, arrays[o.scan])
+        if prepared is not None:
+            mesh = _mesh_from_cut(source.data, prepared["cuts"][o.id], name)
+        else:
+            if o.scan not in arrays:
+                arrays[o.scan] = source_arrays(source.data)
+            mesh = cut_mesh(source.data, idx, name, arrays[o.scan])
         _set_point_attribute(mesh, CHANGE_ID, "INT", np.full(len(idx), o.id, dtype=np.int32))
         _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT",
                              np.asarray(result.scores[o.scan], dtype=np.float32)[idx])

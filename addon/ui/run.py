@@ -27,7 +27,7 @@ import bpy
 import numpy as np
 
 from ..blender.mesh import scan_from_object
-from ..blender.results import apply_result, original_colors_active
+from ..blender.results import apply_result, original_colors_active, prepare_result, source_arrays
 from ..core.errors import InputError
 from ..core.pipeline import DetectParams, Detection
 from .preferences import get_preferences
@@ -105,6 +105,11 @@ class DetectionRun:
         self.messages: list = []
         if settings.pose_source in ("SCAN", "BOTH") and scans["rescan"].frames is None:
             self.messages.append(f"{res_obj.name!r} has no frames: using automatic viewpoints")
+        # For writing the result later without reading the meshes again (bulk copies).
+        self._arrays = {name: source_arrays(obj.data)
+                        for name, obj in (("reference", ref_obj), ("rescan", res_obj))}
+        self._colors = {name: scan.colors for name, scan in scans.items()}
+        self.prepared = None
         self.detection = Detection(scans["reference"], scans["rescan"], self.params,
                                    log=self.messages.append)
         self._steps = self.detection.steps()
@@ -135,6 +140,10 @@ class DetectionRun:
         self._steps.close()
         self.done = True
 
+    def prepare(self) -> None:
+        """The numpy half of :meth:`finish` (colours, cut meshes), for a worker thread."""
+        self.prepared = prepare_result(self.detection.result, self._arrays, self._colors)
+
     def finish(self, context) -> dict:
         """Write the results into the scene and the results list; returns id -> object."""
         if self.detection.result is None:
@@ -146,7 +155,8 @@ class DetectionRun:
             if obj is None or obj.type != "MESH" or len(obj.data.vertices) != self.vertex_counts[name]:
                 raise InputError(None, f"the {name} {obj_name!r} was deleted or edited during the run")
             objs[name] = obj
-        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene)
+        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene,
+                            prepared=self.prepared)
         settings = scene.scan_changes
         settings.results.clear()
         for o in sorted(self.detection.result.objects, key=lambda o: o.id):
@@ -285,6 +295,7 @@ class BackgroundRun:
                 with open(os.path.join(folder, remote.RESULT), "rb") as f:
                     det = self.run.detection
                     det.result, det.timings = pickle.load(f)
+                self.run.prepare()  # here, so the main thread only writes
                 self.run.done = True
                 return
         if not self._stop.is_set():

@@ -374,3 +374,30 @@ def test_result_read_back_from_scene(pair):
     results.clear_results()
     with pytest.raises(InputError, match="no _change_id attribute"):
         results.result_from_scene(pair["ref"], pair["res"])
+
+
+def _snapshot(pair):
+    out = {}
+    for key in ("ref", "res"):
+        mesh = pair[key].data
+        out[key] = {a.name: _attr(mesh, a.name)[1].tobytes() for a in mesh.attributes
+                    if a.name in (results.CHANGE_ID, results.CHANGE_SCORE)}
+        c = np.empty(4 * len(mesh.vertices), np.float32)
+        mesh.color_attributes[results.COLOR_ATTRIBUTE].data.foreach_get("color", c)
+        out[key]["colors"] = c.tobytes()
+    for o in results.change_objects():
+        out[o.name] = (_raw(o.data), len(o.data.polygons), dict(o.items()).keys())
+    return out
+
+
+def test_prepared_apply_writes_the_same(pair):
+    """The UI computes the numpy half off the main thread (prepare_result): same scene."""
+    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    direct = _snapshot(pair)
+    results.clear_results()
+    arrays = {"reference": results.source_arrays(pair["ref"].data),
+              "rescan": results.source_arrays(pair["res"].data)}
+    colors = {k: s.colors for k, s in pair["scans"].items()}
+    prepared = results.prepare_result(pair["result"], arrays, colors)
+    results.apply_result(pair["result"], pair["ref"], pair["res"], prepared=prepared)
+    assert _snapshot(pair) == direct
