@@ -204,11 +204,15 @@ def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None,
     attribute (POINT, or CORNER averaged per vertex; grey 0.5 without one), and frames
     from :data:`FRAMES_PROPERTY` when present.
     """
+    return scan_from_raw(read_mesh(obj), scan_id=scan_id, world=world)
+
+
+def read_mesh(obj: "bpy.types.Object") -> dict:
+    """The bpy half of :func:`scan_from_object`: bulk copies of what it needs (a few
+    milliseconds for a million vertices); :func:`scan_from_raw` does the rest anywhere."""
     if obj is None or obj.type != "MESH":
         raise InputError(None, f"{getattr(obj, 'name', obj)!r} is not a mesh object")
     mesh = obj.data
-    n = len(mesh.vertices)
-    vertices = positions(mesh).astype(np.float64)
     corner_vertex = corner_vertices(mesh)
     if len(mesh.loops) == 3 * len(mesh.polygons):  # every polygon a triangle: the corners
         tris = corner_vertex
@@ -216,31 +220,43 @@ def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None,
         mesh.calc_loop_triangles()
         tris = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
         mesh.loop_triangles.foreach_get("vertices", tris)
-
-    colors = np.full((n, 3), 0.5, dtype=np.float32)
+    rgba, domain = None, None
     attr = mesh.color_attributes.active_color
     if attr is not None and attr.domain in ("POINT", "CORNER"):
         rgba = np.empty(4 * len(attr.data), dtype=np.float32)
         attr.data.foreach_get("color", rgba)  # linear, also for BYTE_COLOR attributes
-        rgb = linear_to_srgb(rgba.reshape(-1, 4)[:, :3]).astype(np.float32)
-        if attr.domain == "POINT":
+        domain = attr.domain
+    return {"name": obj.name, "positions": positions(mesh), "corner_vertex": corner_vertex,
+            "tris": tris, "rgba": rgba, "color_domain": domain,
+            "frames": str(obj[FRAMES_PROPERTY]) if FRAMES_PROPERTY in obj.keys() else None,
+            "matrix": np.array(obj.matrix_world, dtype=np.float64)}
+
+
+def scan_from_raw(raw: dict, scan_id: Optional[str] = None, world: bool = True) -> Scan:
+    """:func:`scan_from_object` from :func:`read_mesh`'s arrays (no bpy; any thread)."""
+    vertices = raw["positions"].astype(np.float64)
+    n = len(vertices)
+    colors = np.full((n, 3), 0.5, dtype=np.float32)
+    if raw["rgba"] is not None:
+        rgb = linear_to_srgb(raw["rgba"].reshape(-1, 4)[:, :3]).astype(np.float32)
+        if raw["color_domain"] == "POINT":
             colors = rgb
         else:  # one colour per face corner: average the corners of each vertex
+            corner_vertex = raw["corner_vertex"]
             count = np.bincount(corner_vertex, minlength=n)
             used = count > 0
             for c in range(3):
                 total = np.bincount(corner_vertex, weights=rgb[:, c], minlength=n)
                 colors[used, c] = total[used] / count[used]
-
     frames = None
-    if FRAMES_PROPERTY in obj.keys():
-        frames = frames_from_json(str(obj[FRAMES_PROPERTY]), f"{obj.name}[{FRAMES_PROPERTY}]")
-    scan = Scan(id=scan_id or obj.name, vertices=vertices, faces=tris.reshape(-1, 3),
+    if raw["frames"] is not None:
+        frames = frames_from_json(raw["frames"], f"{raw['name']}[{FRAMES_PROPERTY}]")
+    scan = Scan(id=scan_id or raw["name"], vertices=vertices, faces=raw["tris"].reshape(-1, 3),
                 colors=colors, frames=frames)
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    matrix = raw["matrix"]
     if world and not np.array_equal(matrix, np.eye(4)):
         if frames is not None and not is_rigid(matrix):
-            raise InputError(None, f"object {obj.name!r} is scaled or sheared: its stored "
+            raise InputError(None, f"object {raw['name']!r} is scaled or sheared: its stored "
                                    "camera poses cannot follow it (apply the scale first)")
         scan = scan.transformed(matrix)
     return scan

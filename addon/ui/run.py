@@ -26,7 +26,7 @@ import time
 import bpy
 import numpy as np
 
-from ..blender.mesh import scan_from_object
+from ..blender.mesh import read_mesh, scan_from_raw
 from ..blender.results import apply_result, original_colors_active, prepare_result, source_arrays
 from ..core.errors import InputError
 from ..core.pipeline import DetectParams, Detection
@@ -95,27 +95,41 @@ class DetectionRun:
         self.object_names = {"reference": ref_obj.name, "rescan": res_obj.name}
         self.vertex_counts = {"reference": len(ref_obj.data.vertices),
                               "rescan": len(res_obj.data.vertices)}
-        scans = {}
+        # Only bulk copies here (milliseconds); the Scans are built by build(), which the
+        # UI runs on its worker thread.
+        self._raw = {}
         for name, obj in (("reference", ref_obj), ("rescan", res_obj)):
             # Read the scan's own colours even while an earlier result's colours show.
             with original_colors_active(obj):
-                scans[name] = scan_from_object(obj, scan_id=obj.name, world=True)
+                self._raw[name] = read_mesh(obj)
+        self._file_frames = None
         if settings.pose_source == "FILE":
-            scans["rescan"].frames = _frames_from_file(settings.frames_path, res_obj)
+            self._file_frames = _frames_from_file(settings.frames_path, res_obj)
         self.messages: list = []
-        if settings.pose_source in ("SCAN", "BOTH") and scans["rescan"].frames is None:
+        if settings.pose_source in ("SCAN", "BOTH") and self._raw["rescan"]["frames"] is None:
             self.messages.append(f"{res_obj.name!r} has no frames: using automatic viewpoints")
-        # For writing the result later without reading the meshes again (bulk copies).
+        # For writing the result later without reading the meshes again.
         self._arrays = {name: source_arrays(obj.data)
                         for name, obj in (("reference", ref_obj), ("rescan", res_obj))}
-        self._colors = {name: scan.colors for name, scan in scans.items()}
         self.prepared = None
-        self.detection = Detection(scans["reference"], scans["rescan"], self.params,
-                                   log=self.messages.append)
-        self._steps = self.detection.steps()
+        self.detection = None
+        self._steps = None
         self.stage, self.fraction = "start", 0.0
         self.started = time.perf_counter()
         self.done = False
+
+    def build(self) -> Detection:
+        """The Scans and the pipeline's Detection (numpy only: any thread)."""
+        if self.detection is None:
+            scans = {name: scan_from_raw(raw, scan_id=raw["name"], world=True)
+                     for name, raw in self._raw.items()}
+            if self._file_frames is not None:
+                scans["rescan"].frames = self._file_frames
+            self._colors = {name: scan.colors for name, scan in scans.items()}
+            self.detection = Detection(scans["reference"], scans["rescan"], self.params,
+                                       log=self.messages.append)
+            self._steps = self.detection.steps()
+        return self.detection
 
     @property
     def progress(self) -> float:
@@ -129,6 +143,7 @@ class DetectionRun:
         """Advance the pipeline by one yield; False once it has finished."""
         if self.done:
             return False
+        self.build()
         try:
             self.stage, self.fraction = next(self._steps)
         except StopIteration:
@@ -137,7 +152,8 @@ class DetectionRun:
 
     def cancel(self) -> None:
         """Stop the pipeline (its generator runs its cleanup); the scene stays as it was."""
-        self._steps.close()
+        if self._steps is not None:
+            self._steps.close()
         self.done = True
 
     def prepare(self) -> None:
@@ -146,7 +162,7 @@ class DetectionRun:
 
     def finish(self, context) -> dict:
         """Write the results into the scene and the results list; returns id -> object."""
-        if self.detection.result is None:
+        if self.detection is None or self.detection.result is None:
             raise RuntimeError("the detection has not finished")
         scene = bpy.data.scenes.get(self.scene_name) or context.scene
         objs = {}
@@ -171,7 +187,8 @@ class DetectionRun:
         return made
 
     def summary(self) -> str:
-        objects = self.detection.result.objects if self.detection.result else []
+        result = self.detection.result if self.detection is not None else None
+        objects = result.objects if result is not None else []
         counts = {t: sum(o.type == t for o in objects) for t in ("added", "removed", "moved")}
         return (f"{len(objects)} changes ({counts['added']} added, {counts['removed']} removed, "
                 f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
@@ -187,6 +204,10 @@ root, name, folder = sys.argv[sys.argv.index("--") + 1:][:3]
 for p in os.environ.get("SCAN_CHANGES_SYS_PATH", "").split(os.pathsep):
     if p and p not in sys.path:
         sys.path.append(p)  # Blender's numpy and the extension's bundled wheels
+try:  # bpy first: it sets up its own "bl_ext" package, which must not be shadowed
+    import bpy  # noqa: F401
+except ImportError:
+    pass
 if name:
     parts = name.split(".")
     for i in range(1, len(parts)):
@@ -250,9 +271,9 @@ class BackgroundRun:
     def _work(self) -> None:
         from ..core import remote
 
-        det = self.run.detection
         with tempfile.TemporaryDirectory(prefix="scan_changes_run_") as folder:
             try:
+                det = self.run.build()
                 with open(os.path.join(folder, remote.JOB), "wb") as f:
                     pickle.dump({"reference": det.reference, "rescan": det.rescan,
                                  "params": det.params}, f, protocol=pickle.HIGHEST_PROTOCOL)

@@ -315,6 +315,7 @@ def test_modal_run_esc_cancels_cleanly(scene_with_room):
     assert [k for k, _ in shown].count("progress") == 1 and "Esc cancels" in dict(shown)["progress"]
     assert ("operator", "scan_changes.detect") not in shown
     assert op.send(ctx, "ESC") == {"CANCELLED"}
+    assert op._bg._proc.wait(timeout=5) is not None  # the background process was killed
     assert not op._running and ({"WARNING"}, "Detect changes cancelled; nothing was changed") in op.reports
     assert _worker_stops(op) and not DetectOp.__dict__["_running"]
     assert R.results_collection() is None and not R.result_meshes()
