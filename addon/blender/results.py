@@ -18,6 +18,7 @@ removes one and restores the previous active colour attribute.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import bpy
 import numpy as np
@@ -214,9 +215,17 @@ def _cut(arrays: dict, vertex_indices: np.ndarray) -> dict:
 def _mesh_from_cut(source_mesh, cut: dict, name: str):
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(cut["positions"]))
-    mesh.vertices.foreach_set("co", cut["positions"].ravel())
     mesh.loops.add(len(cut["corners"]))
-    mesh.loops.foreach_set("vertex_index", cut["corners"])
+    # Through the attributes where they exist (Blender 4.x/5.x): bulk copies, far faster.
+    pos, corner = mesh.attributes.get("position"), mesh.attributes.get(".corner_vert")
+    if pos is not None and pos.data_type == "FLOAT_VECTOR":
+        pos.data.foreach_set("vector", cut["positions"].ravel())
+    else:
+        mesh.vertices.foreach_set("co", cut["positions"].ravel())
+    if corner is not None and corner.data_type == "INT" and len(corner.data) == len(cut["corners"]):
+        corner.data.foreach_set("value", cut["corners"])
+    else:
+        mesh.loops.foreach_set("vertex_index", cut["corners"])
     mesh.polygons.add(len(cut["starts"]))
     mesh.polygons.foreach_set("loop_start", cut["starts"])
     mesh.update()
@@ -336,8 +345,10 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
         obj = bpy.data.objects.new(name, mesh)
         # Same placement as its scan: the cut overlays the scan exactly.
         obj.matrix_world = source.matrix_world.copy()
-        fields = o.to_json()
+        # The fields without the vertex list (converting it to Python ints is slow).
+        fields = dataclasses.replace(o, vertex_indices=o.vertex_indices[:0]).to_json()
         del fields["vertex_indices"]
+        fields["n_vertices"] = len(o.vertex_indices)
         fields[CHANGE_ID_PROP] = fields.pop("id")
         fields["source"] = source.name
         for key, value in fields.items():
