@@ -6,7 +6,8 @@ no window event loop, so this script plays the timer): :class:`DetectionRun` rea
 scans (main thread), :class:`BackgroundRun` runs the pipeline, Cycles included, in a
 background process, a timer tick every 0.1 s polls it, and :meth:`DetectionRun.finish`
 applies the result. Every main-thread stretch is timed: the start (reading the scans),
-the longest tick, and the apply.
+the longest tick, and the apply; each as wall time (CPU time of the main thread in
+brackets: the wall time grows with whatever else the machine runs).
 
 Usage::
 
@@ -63,26 +64,30 @@ def drive(renderer: str) -> dict:
     s = bpy.context.scene.scan_changes
     s.renderer, s.pose_source = renderer, "SCAN"
     n_vertices = len(s.reference.data.vertices) + len(s.rescan.data.vertices)
+    def timed(fn):
+        """(wall seconds, main-thread CPU seconds, value): CPU time is what the main
+        thread itself spent, whatever else the machine runs."""
+        w, c = time.perf_counter(), time.thread_time()
+        value = fn()
+        return time.perf_counter() - w, time.thread_time() - c, value
+
     t_run = time.perf_counter()
-    t0 = time.perf_counter()
-    run = DetectionRun(bpy.context)
-    start = time.perf_counter() - t0
-    bg, ticks, stages = BackgroundRun(run).start(), [], []
+    start, start_cpu, run = timed(lambda: DetectionRun(bpy.context))
+    bg, ticks, ticks_cpu, stages = BackgroundRun(run).start(), [], [], []
     while True:
-        t0 = time.perf_counter()
-        state = bg.tick()
-        ticks.append(time.perf_counter() - t0)
+        w, c, state = timed(bg.tick)
+        ticks.append(w)
+        ticks_cpu.append(c)
         stages.append(run.stage)
         if state != "running":
             break
         time.sleep(Op.TIMER)
     assert state == "done", (state, bg.error)
-    t0 = time.perf_counter()
-    run.finish(bpy.context)
-    finish = time.perf_counter() - t0
+    finish, finish_cpu, _ = timed(lambda: run.finish(bpy.context))
     total = time.perf_counter() - t_run
     k = max(range(len(ticks)), key=ticks.__getitem__)
     return {"vertices": n_vertices, "renderer": renderer, "start": start, "finish": finish,
+            "start_cpu": start_cpu, "finish_cpu": finish_cpu, "tick_cpu": max(ticks_cpu),
             "tick_max": ticks[k], "tick_max_stage": stages[k], "ticks": len(ticks),
             "total": total, "changes": len(s.results)}
 
@@ -98,10 +103,11 @@ def main(argv=None) -> int:
     load_addon()
     scene_demo() if args.pair == "demo" else scene_room(args.spacing)
     r = drive(args.renderer)
-    print(f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | {1000 * r['start']:.0f} | "
-          f"{1000 * r['tick_max']:.0f} ({r['tick_max_stage']}) | "
-          f"{1000 * r['finish']:.0f} | "
-          f"{r['total']:.1f} | {r['changes']} |", flush=True)
+    ms = lambda x: f"{1000 * x:.0f}"  # noqa: E731
+    print(f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | "
+          f"{ms(r['start'])} ({ms(r['start_cpu'])}) | {ms(r['tick_max'])} ({ms(r['tick_cpu'])}) | "
+          f"{ms(r['finish'])} ({ms(r['finish_cpu'])}) | {r['ticks']} | {r['total']:.1f} | "
+          f"{r['changes']} |", flush=True)
     return 0
 
 
