@@ -383,6 +383,9 @@ def test_missing_package_is_named(monkeypatch, backend, package, module):
 
     monkeypatch.setitem(sys.modules, package, None)  # makes `import package` fail
     monkeypatch.delitem(sys.modules, module, raising=False)
+    parent, _, child = module.rpartition(".")
+    if parent in sys.modules:  # `from . import x` would find an earlier import's attribute
+        monkeypatch.delattr(sys.modules[parent], child, raising=False)
     monkeypatch.setattr(rendering, "_REGISTERED", {})  # as in a process that never had bpy
     if backend == "cycles":
         assert blender.register_renderers() is False  # the bridge cannot provide Cycles
