@@ -76,7 +76,7 @@ def glb_object(obj) -> GlbObject:
                      extras=change_extras(fields))
 
 
-def export_changes(objects, directory, combined: bool = False, context=None) -> list:
+def export_changes(objects, directory, combined: bool = False) -> list:
     """Write change objects as GLB files.
 
     Parameters

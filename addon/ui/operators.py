@@ -304,7 +304,7 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
             if not self.directory:
                 raise InputError(None, "choose a folder to export to")
             paths = export_changes(change_objects(context.scene), self.directory,
-                                   combined=self.combined, context=context)
+                                   combined=self.combined)
         except Exception as e:  # noqa: BLE001
             return _report_failure(self, "Export", e)
         self.report({"INFO"}, f"Wrote {len(paths)} glTF file(s) to {Path(paths[0]).parent}")
