@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 
+from ..core.colors import linear_to_srgb, srgb_to_linear  # noqa: F401 (re-exported)
 from ..core.errors import InputError
 from ..core.geometry import is_rigid
 from ..core.scan import Frames, Intrinsics, Scan
@@ -34,16 +35,28 @@ if TYPE_CHECKING:  # pragma: no cover - typing only
 FRAMES_PROPERTY = "scan_changes_frames"
 
 
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """The sRGB decoding function (IEC 61966-2-1) on values in [0, 1]; same shape."""
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
+def positions(mesh) -> np.ndarray:
+    """(n, 3) float32 vertex positions exactly as stored (the ``position`` attribute: one
+    bulk copy, ~50x faster than ``vertices.foreach_get("co")``)."""
+    out = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    attr = mesh.attributes.get("position")
+    if attr is not None and attr.data_type == "FLOAT_VECTOR" and attr.domain == "POINT":
+        attr.data.foreach_get("vector", out)
+    else:
+        mesh.vertices.foreach_get("co", out)
+    return out.reshape(-1, 3)
 
 
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """The sRGB encoding function (inverse of :func:`srgb_to_linear`); same shape."""
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1.0 / 2.4) - 0.055)
+def corner_vertices(mesh) -> np.ndarray:
+    """(L,) int32 vertex index of each face corner (the ``.corner_vert`` attribute of
+    Blender 4.x/5.x: ~75x faster than ``loops.foreach_get("vertex_index")``)."""
+    out = np.empty(len(mesh.loops), dtype=np.int32)
+    attr = mesh.attributes.get(".corner_vert")
+    if attr is not None and attr.data_type == "INT" and len(attr.data) == len(out):
+        attr.data.foreach_get("value", out)
+    else:
+        mesh.loops.foreach_get("vertex_index", out)
+    return out
 
 
 def _intrinsics_dict(intr: Intrinsics) -> dict:
@@ -191,44 +204,59 @@ def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None,
     attribute (POINT, or CORNER averaged per vertex; grey 0.5 without one), and frames
     from :data:`FRAMES_PROPERTY` when present.
     """
+    return scan_from_raw(read_mesh(obj), scan_id=scan_id, world=world)
+
+
+def read_mesh(obj: "bpy.types.Object") -> dict:
+    """The bpy half of :func:`scan_from_object`: bulk copies of what it needs (a few
+    milliseconds for a million vertices); :func:`scan_from_raw` does the rest anywhere."""
     if obj is None or obj.type != "MESH":
         raise InputError(None, f"{getattr(obj, 'name', obj)!r} is not a mesh object")
     mesh = obj.data
-    n = len(mesh.vertices)
-    co = np.empty(3 * n, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    vertices = co.reshape(n, 3).astype(np.float64)
-
-    mesh.calc_loop_triangles()
-    tris = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tris)
-
-    colors = np.full((n, 3), 0.5, dtype=np.float32)
+    corner_vertex = corner_vertices(mesh)
+    if len(mesh.loops) == 3 * len(mesh.polygons):  # every polygon a triangle: the corners
+        tris = corner_vertex
+    else:
+        mesh.calc_loop_triangles()
+        tris = np.empty(3 * len(mesh.loop_triangles), dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tris)
+    rgba, domain = None, None
     attr = mesh.color_attributes.active_color
     if attr is not None and attr.domain in ("POINT", "CORNER"):
         rgba = np.empty(4 * len(attr.data), dtype=np.float32)
         attr.data.foreach_get("color", rgba)  # linear, also for BYTE_COLOR attributes
-        rgb = linear_to_srgb(rgba.reshape(-1, 4)[:, :3]).astype(np.float32)
-        if attr.domain == "POINT":
+        domain = attr.domain
+    return {"name": obj.name, "positions": positions(mesh), "corner_vertex": corner_vertex,
+            "tris": tris, "rgba": rgba, "color_domain": domain,
+            "frames": str(obj[FRAMES_PROPERTY]) if FRAMES_PROPERTY in obj.keys() else None,
+            "matrix": np.array(obj.matrix_world, dtype=np.float64)}
+
+
+def scan_from_raw(raw: dict, scan_id: Optional[str] = None, world: bool = True) -> Scan:
+    """:func:`scan_from_object` from :func:`read_mesh`'s arrays (no bpy; any thread)."""
+    vertices = raw["positions"].astype(np.float64)
+    n = len(vertices)
+    colors = np.full((n, 3), 0.5, dtype=np.float32)
+    if raw["rgba"] is not None:
+        rgb = linear_to_srgb(raw["rgba"].reshape(-1, 4)[:, :3]).astype(np.float32)
+        if raw["color_domain"] == "POINT":
             colors = rgb
         else:  # one colour per face corner: average the corners of each vertex
-            corner_vertex = np.empty(len(mesh.loops), dtype=np.int32)
-            mesh.loops.foreach_get("vertex_index", corner_vertex)
+            corner_vertex = raw["corner_vertex"]
             count = np.bincount(corner_vertex, minlength=n)
             used = count > 0
             for c in range(3):
                 total = np.bincount(corner_vertex, weights=rgb[:, c], minlength=n)
                 colors[used, c] = total[used] / count[used]
-
     frames = None
-    if FRAMES_PROPERTY in obj.keys():
-        frames = frames_from_json(str(obj[FRAMES_PROPERTY]), f"{obj.name}[{FRAMES_PROPERTY}]")
-    scan = Scan(id=scan_id or obj.name, vertices=vertices, faces=tris.reshape(-1, 3),
+    if raw["frames"] is not None:
+        frames = frames_from_json(raw["frames"], f"{raw['name']}[{FRAMES_PROPERTY}]")
+    scan = Scan(id=scan_id or raw["name"], vertices=vertices, faces=raw["tris"].reshape(-1, 3),
                 colors=colors, frames=frames)
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    matrix = raw["matrix"]
     if world and not np.array_equal(matrix, np.eye(4)):
         if frames is not None and not is_rigid(matrix):
-            raise InputError(None, f"object {obj.name!r} is scaled or sheared: its stored "
+            raise InputError(None, f"object {raw['name']!r} is scaled or sheared: its stored "
                                    "camera poses cannot follow it (apply the scale first)")
         scan = scan.transformed(matrix)
     return scan

@@ -18,6 +18,7 @@ removes one and restores the previous active colour attribute.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import bpy
 import numpy as np
@@ -25,6 +26,8 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, change_colors
 from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
+from ..core.colors import srgb_to_linear
+from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"
 CHANGE_SCORE = "_change_score"
@@ -62,24 +65,41 @@ def change_objects(scene=None) -> list:
     return sorted(objs, key=lambda o: int(o[CHANGE_ID_PROP]))
 
 
-def result_meshes() -> list:
-    """Meshes that hold result attributes (marked by :data:`PREVIOUS_COLOR`)."""
-    return [m for m in bpy.data.meshes if PREVIOUS_COLOR in m.keys()]
+def _scene_collections(scene) -> list:
+    """The collections this module made that belong to ``scene``'s result."""
+    roots = [c for c in _owned_collections()
+             if c.get(OWNED) == "root" and c in scene.collection.children_recursive]
+    return [c for root in roots for c in (root, *root.children_recursive) if c.get(OWNED)]
 
 
-def clear_results() -> None:
-    """Remove every result: change objects and their meshes, the ``Changes`` collections,
-    and the result attributes of the scan meshes (restoring their active colour)."""
-    for coll in _owned_collections():
+def result_meshes(scene=None) -> list:
+    """Meshes that hold result attributes (marked by :data:`PREVIOUS_COLOR`): every such
+    mesh of the file, or those of ``scene``'s objects."""
+    if scene is None:
+        return [m for m in bpy.data.meshes if PREVIOUS_COLOR in m.keys()]
+    meshes = {o.data for o in scene.objects if o.type == "MESH"}
+    return [m for m in meshes if PREVIOUS_COLOR in m.keys()]
+
+
+def clear_results(scene=None) -> None:
+    """Remove ``scene``'s result (context scene): its change objects and their meshes, its
+    ``Changes`` collections, and the result attributes of its scan meshes (restoring their
+    active colour). Other scenes' results stay."""
+    scene = scene or bpy.context.scene
+    colls = _scene_collections(scene)
+    meshes = result_meshes(scene)
+    for coll in colls:
         for obj in list(coll.objects):
             if CHANGE_ID_PROP in obj.keys():
                 mesh = obj.data
                 bpy.data.objects.remove(obj, do_unlink=True)
                 if mesh is not None and mesh.users == 0:
                     bpy.data.meshes.remove(mesh)
-    for coll in _owned_collections():
+    for coll in colls:
         bpy.data.collections.remove(coll)
-    for mesh in result_meshes():
+    for mesh in meshes:
+        if mesh.name not in bpy.data.meshes or mesh.get(PREVIOUS_COLOR) is None:
+            continue
         for name in (CHANGE_ID, CHANGE_SCORE, COLOR_ATTRIBUTE):
             attr = mesh.attributes.get(name)
             if attr is not None:
@@ -116,13 +136,6 @@ def _check_scan_object(obj, name: str, n_labels: int):
                                f"{n_labels}; was the mesh edited after detection?")
 
 
-def _positions(mesh) -> np.ndarray:
-    """(n, 3) float32 vertex positions exactly as stored."""
-    co = np.empty(3 * len(mesh.vertices), dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    return co.reshape(-1, 3)
-
-
 def _base_colors(obj) -> np.ndarray:
     """(n, 3) float32 sRGB colours of the scan's own active colour attribute."""
     from .mesh import scan_from_object
@@ -136,71 +149,125 @@ def _set_point_attribute(mesh, name: str, kind: str, values: np.ndarray):
     return attr
 
 
-def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict) -> None:
+def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict,
+                           rgba: np.ndarray = None) -> None:
+    """``rgba``: the (n, 4) linear colours of the ``Changes`` attribute, if computed."""
     mesh = obj.data
-    colors = _base_colors(obj)
     active = mesh.color_attributes.active_color_name or ""
     _set_point_attribute(mesh, CHANGE_ID, "INT", labels.astype(np.int32))
     _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT", scores.astype(np.float32))
-    rgba = np.ones((len(labels), 4), dtype=np.float32)
-    rgba[:, :3] = change_colors(colors, labels, types)
+    if rgba is None:
+        rgba = np.ones((len(labels), 4), dtype=np.float32)
+        # The change colours are sRGB values, like the scans' colours (see mesh.py), and
+        # Blender stores them linear (converted here: writing "color_srgb" is ~70x slower).
+        rgba[:, :3] = srgb_to_linear(change_colors(_base_colors(obj), labels, types))
     attr = mesh.color_attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
-    # sRGB values, like the scans' colours (see mesh.py): Blender stores them linear.
-    attr.data.foreach_set("color_srgb", rgba.ravel())
+    attr.data.foreach_set("color", rgba.ravel())
     mesh[PREVIOUS_COLOR] = active
     mesh.color_attributes.active_color_name = COLOR_ATTRIBUTE
 
 
-def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str):
-    """A new mesh made of ``vertex_indices`` of ``source_mesh`` (sorted, unique).
+def source_arrays(mesh) -> dict:
+    """What :func:`cut_mesh` reads from a scan mesh (bulk copies: milliseconds for a
+    million vertices), read once for all its changes."""
+    corner_vert = corner_vertices(mesh)
+    if len(corner_vert) == 3 * len(mesh.polygons):  # all triangles (slow to read otherwise)
+        loop_start = np.arange(0, len(corner_vert), 3, dtype=np.int32)
+    else:
+        loop_start = np.empty(len(mesh.polygons), dtype=np.int32)
+        mesh.polygons.foreach_get("loop_start", loop_start)
+    colors = {}
+    for src in mesh.color_attributes:
+        if src.name == COLOR_ATTRIBUTE and PREVIOUS_COLOR in mesh.keys():
+            continue  # the result's own colours are not part of the scan
+        values = np.empty(4 * len(src.data), dtype=np.float32)
+        src.data.foreach_get("color", values)
+        colors[src.name] = (src.data_type, src.domain, values.reshape(-1, 4))
+    return {"corner_vert": corner_vert, "loop_start": loop_start,
+            "positions": positions(mesh), "colors": colors}
 
-    Keeps the polygons whose corners all lie in the set; vertex ``i`` of the new mesh is
-    source vertex ``vertex_indices[i]`` (position copied bit for bit). Colour attributes
-    are copied (POINT or CORNER), the active one stays active. Returns the mesh.
-    """
+
+def _cut(arrays: dict, vertex_indices: np.ndarray) -> dict:
+    """The numpy half of :func:`cut_mesh` (no bpy): the new mesh's arrays."""
     idx = np.asarray(vertex_indices, dtype=np.int64)
-    n_src = len(source_mesh.vertices)
+    n_src = len(arrays["positions"])
     inside = np.zeros(n_src, dtype=bool)
     inside[idx] = True
     remap = np.full(n_src, -1, dtype=np.int64)
     remap[idx] = np.arange(len(idx))
-
-    corner_vert = np.empty(len(source_mesh.loops), dtype=np.int32)
-    source_mesh.loops.foreach_get("vertex_index", corner_vert)
-    loop_start = np.empty(len(source_mesh.polygons), dtype=np.int32)
-    source_mesh.polygons.foreach_get("loop_start", loop_start)
+    corner_vert, loop_start = arrays["corner_vert"], arrays["loop_start"]
     sizes = np.diff(np.append(loop_start, len(corner_vert)))
     if len(loop_start):
         keep = np.minimum.reduceat(inside[corner_vert].astype(np.int8), loop_start) > 0
     else:
         keep = np.zeros(0, dtype=bool)
     corner_keep = np.repeat(keep, sizes)
+    n_keep = int(keep.sum())
+    return {
+        "positions": arrays["positions"][idx],
+        "corners": remap[corner_vert[corner_keep]].astype(np.int32),
+        "starts": np.concatenate([[0], np.cumsum(sizes[keep])[:-1]]).astype(np.int32)[:n_keep],
+        "colors": {name: (data_type, domain, values[idx if domain == "POINT" else corner_keep])
+                   for name, (data_type, domain, values) in arrays["colors"].items()},
+    }
 
+
+def _mesh_from_cut(source_mesh, cut: dict, name: str):
     mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(idx))
-    mesh.vertices.foreach_set("co", _positions(source_mesh)[idx].ravel())
-    new_corners = remap[corner_vert[corner_keep]].astype(np.int32)
-    mesh.loops.add(len(new_corners))
-    mesh.loops.foreach_set("vertex_index", new_corners)
-    mesh.polygons.add(int(keep.sum()))
-    starts = np.concatenate([[0], np.cumsum(sizes[keep])[:-1]]).astype(np.int32)
-    mesh.polygons.foreach_set("loop_start", starts[: int(keep.sum())])
+    mesh.vertices.add(len(cut["positions"]))
+    mesh.loops.add(len(cut["corners"]))
+    # Through the attributes where they exist (Blender 4.x/5.x): bulk copies, far faster.
+    pos, corner = mesh.attributes.get("position"), mesh.attributes.get(".corner_vert")
+    if pos is not None and pos.data_type == "FLOAT_VECTOR":
+        pos.data.foreach_set("vector", cut["positions"].ravel())
+    else:
+        mesh.vertices.foreach_set("co", cut["positions"].ravel())
+    if corner is not None and corner.data_type == "INT" and len(corner.data) == len(cut["corners"]):
+        corner.data.foreach_set("value", cut["corners"])
+    else:
+        mesh.loops.foreach_set("vertex_index", cut["corners"])
+    mesh.polygons.add(len(cut["starts"]))
+    mesh.polygons.foreach_set("loop_start", cut["starts"])
     mesh.update()
-
     active = source_mesh.color_attributes.active_color_name
-    for src in source_mesh.color_attributes:
-        if src.name == COLOR_ATTRIBUTE and PREVIOUS_COLOR in source_mesh.keys():
-            continue  # the result's own colours are not part of the scan
-        values = np.empty(4 * len(src.data), dtype=np.float32)
-        src.data.foreach_get("color", values)
-        values = values.reshape(-1, 4)[idx if src.domain == "POINT" else corner_keep]
-        dst = mesh.color_attributes.new(src.name, src.data_type, src.domain)
+    for cname, (data_type, domain, values) in cut["colors"].items():
+        dst = mesh.color_attributes.new(cname, data_type, domain)
         dst.data.foreach_set("color", values.ravel())
     previous = str(source_mesh.get(PREVIOUS_COLOR, "")) or active
     if previous and mesh.color_attributes.get(previous) is not None:
         mesh.color_attributes.active_color_name = previous
         mesh.color_attributes.default_color_name = previous
     return mesh
+
+
+def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = None):
+    """A new mesh made of ``vertex_indices`` of ``source_mesh`` (sorted, unique).
+
+    Keeps the polygons whose corners all lie in the set; vertex ``i`` of the new mesh is
+    source vertex ``vertex_indices[i]`` (position copied bit for bit). Colour attributes
+    are copied (POINT or CORNER), the active one stays active. ``arrays``: the source's
+    :func:`source_arrays`, when several cuts share it. Returns the mesh.
+    """
+    return _mesh_from_cut(source_mesh, _cut(arrays or source_arrays(source_mesh), vertex_indices),
+                          name)
+
+
+def prepare_result(result: DetectionResult, arrays: dict, colors: dict) -> dict:
+    """The numpy half of :func:`apply_result`, for any thread (no bpy).
+
+    ``arrays``: scan -> :func:`source_arrays` of its mesh; ``colors``: scan -> (n, 3)
+    sRGB colours of the scan. Pass the returned dict as ``apply_result(prepared=...)``.
+    """
+    types = {o.id: o.type for o in result.objects}
+    rgba = {}
+    for name in SCANS:
+        values = np.ones((len(result.labels[name]), 4), dtype=np.float32)
+        values[:, :3] = srgb_to_linear(change_colors(colors[name], np.asarray(result.labels[name]),
+                                                     types))
+        rgba[name] = values
+    cuts = {o.id: _cut(arrays[o.scan], np.unique(np.asarray(o.vertex_indices, dtype=np.int64)))
+            for o in result.objects}
+    return {"result": result, "rgba": rgba, "cuts": cuts}
 
 
 def _ensure_collections(scene):
@@ -216,7 +283,8 @@ def _ensure_collections(scene):
     return root, children
 
 
-def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None) -> dict:
+def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
+                 prepared: dict = None) -> dict:
     """Write ``result`` into Blender, replacing any earlier result.
 
     Parameters
@@ -227,12 +295,17 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
         The scan mesh objects the result was computed on.
     scene : bpy.types.Scene, optional
         Where the ``Changes`` collection is linked (context scene by default).
+    prepared : dict, optional
+        :func:`prepare_result` of ``result``, computed off the main thread: only the bpy
+        writes are left here.
 
     Returns
     -------
     dict change id -> bpy.types.Object (the change objects).
     """
     scene = scene or bpy.context.scene
+    if prepared is not None and prepared["result"] is not result:
+        raise ValueError("prepared is not this result's")
     objs = {"reference": reference_obj, "rescan": rescan_obj}
     for name in SCANS:
         _check_scan_object(objs[name], name, len(result.labels[name]))
@@ -245,19 +318,26 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
                                       np.max(o.vertex_indices) >= len(result.labels[o.scan])):
             raise InputError(None, f"change {o.id} indexes vertices outside the {o.scan}")
 
-    clear_results()
+    clear_results(scene)
     types = {o.id: o.type for o in result.objects}
     for name in SCANS:
         _write_scan_attributes(objs[name], np.asarray(result.labels[name]),
-                               np.asarray(result.scores[name]), types)
+                               np.asarray(result.scores[name]), types,
+                               None if prepared is None else prepared["rgba"][name])
     _, children = _ensure_collections(scene)
 
     made = {}
+    arrays = {}  # per scan, read once for all its changes
     for o in sorted(result.objects, key=lambda o: o.id):
         source = objs[o.scan]
         idx = np.unique(np.asarray(o.vertex_indices, dtype=np.int64))
         name = f"{o.id:03d}_{o.type}"
-        mesh = cut_mesh(source.data, idx, name)
+        if prepared is not None:
+            mesh = _mesh_from_cut(source.data, prepared["cuts"][o.id], name)
+        else:
+            if o.scan not in arrays:
+                arrays[o.scan] = source_arrays(source.data)
+            mesh = cut_mesh(source.data, idx, name, arrays[o.scan])
         _set_point_attribute(mesh, CHANGE_ID, "INT", np.full(len(idx), o.id, dtype=np.int32))
         _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT",
                              np.asarray(result.scores[o.scan], dtype=np.float32)[idx])
@@ -265,8 +345,10 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None)
         obj = bpy.data.objects.new(name, mesh)
         # Same placement as its scan: the cut overlays the scan exactly.
         obj.matrix_world = source.matrix_world.copy()
-        fields = o.to_json()
+        # The fields without the vertex list (converting it to Python ints is slow).
+        fields = dataclasses.replace(o, vertex_indices=o.vertex_indices[:0]).to_json()
         del fields["vertex_indices"]
+        fields["n_vertices"] = len(o.vertex_indices)
         fields[CHANGE_ID_PROP] = fields.pop("id")
         fields["source"] = source.name
         for key, value in fields.items():
@@ -342,7 +424,7 @@ def save_results_blend(path, reference, rescan, result: DetectionResult) -> None
             raise InputError(path.parent, f"cannot create the folder ({e.strerror or e})") from None
         bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     finally:
-        clear_results()
+        clear_results(scene)
         for obj in (ref_obj, res_obj):
             mesh = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)

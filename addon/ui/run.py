@@ -4,18 +4,30 @@
 :class:`~..core.pipeline.Detection` and advances its ``steps()`` generator one yield at a
 time (:meth:`DetectionRun.step`). Nothing in the scene changes until :meth:`finish`
 writes the results; :meth:`cancel` closes the generator (the pipeline's renderers clean
-up their temporary scenes), leaving the file exactly as it was. The operator drives it
-blocking (background mode) or from a modal timer (UI).
+up their temporary scenes), leaving the file exactly as it was.
+
+The operator drives it blocking on the main thread (background mode, scripts) or, in the
+UI, through :class:`BackgroundRun`: the whole pipeline, Cycles included, runs in a
+background process (a worker thread would not do: compiled stages hold the GIL for
+seconds and Cycles renders only on the main thread), and the modal timer only polls the
+progress and applies the result at the end.
 """
 from __future__ import annotations
 
+import json
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+import threading
 import time
 
 import bpy
 import numpy as np
 
-from ..blender.mesh import scan_from_object
-from ..blender.results import apply_result, original_colors_active
+from ..blender.mesh import read_mesh, scan_from_raw
+from ..blender.results import apply_result, original_colors_active, prepare_result, source_arrays
 from ..core.errors import InputError
 from ..core.pipeline import DetectParams, Detection
 from .preferences import get_preferences
@@ -25,6 +37,7 @@ from .properties import PARAM_FIELDS
 STAGES = ("poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
           "objects", "done")
 _VIEWPOINTS = {"SCAN": "frames", "FILE": "frames", "AUTO": "auto", "BOTH": "both"}
+
 
 
 def params_from_settings(settings, prefs=None) -> DetectParams:
@@ -82,22 +95,41 @@ class DetectionRun:
         self.object_names = {"reference": ref_obj.name, "rescan": res_obj.name}
         self.vertex_counts = {"reference": len(ref_obj.data.vertices),
                               "rescan": len(res_obj.data.vertices)}
-        scans = {}
+        # Only bulk copies here (milliseconds); the Scans are built by build(), which the
+        # UI runs on its worker thread.
+        self._raw = {}
         for name, obj in (("reference", ref_obj), ("rescan", res_obj)):
             # Read the scan's own colours even while an earlier result's colours show.
             with original_colors_active(obj):
-                scans[name] = scan_from_object(obj, scan_id=obj.name, world=True)
+                self._raw[name] = read_mesh(obj)
+        self._file_frames = None
         if settings.pose_source == "FILE":
-            scans["rescan"].frames = _frames_from_file(settings.frames_path, res_obj)
+            self._file_frames = _frames_from_file(settings.frames_path, res_obj)
         self.messages: list = []
-        if settings.pose_source in ("SCAN", "BOTH") and scans["rescan"].frames is None:
+        if settings.pose_source in ("SCAN", "BOTH") and self._raw["rescan"]["frames"] is None:
             self.messages.append(f"{res_obj.name!r} has no frames: using automatic viewpoints")
-        self.detection = Detection(scans["reference"], scans["rescan"], self.params,
-                                   log=self.messages.append)
-        self._steps = self.detection.steps()
+        # For writing the result later without reading the meshes again.
+        self._arrays = {name: source_arrays(obj.data)
+                        for name, obj in (("reference", ref_obj), ("rescan", res_obj))}
+        self.prepared = None
+        self.detection = None
+        self._steps = None
         self.stage, self.fraction = "start", 0.0
         self.started = time.perf_counter()
         self.done = False
+
+    def build(self) -> Detection:
+        """The Scans and the pipeline's Detection (numpy only: any thread)."""
+        if self.detection is None:
+            scans = {name: scan_from_raw(raw, scan_id=raw["name"], world=True)
+                     for name, raw in self._raw.items()}
+            if self._file_frames is not None:
+                scans["rescan"].frames = self._file_frames
+            self._colors = {name: scan.colors for name, scan in scans.items()}
+            self.detection = Detection(scans["reference"], scans["rescan"], self.params,
+                                       log=self.messages.append)
+            self._steps = self.detection.steps()
+        return self.detection
 
     @property
     def progress(self) -> float:
@@ -111,6 +143,7 @@ class DetectionRun:
         """Advance the pipeline by one yield; False once it has finished."""
         if self.done:
             return False
+        self.build()
         try:
             self.stage, self.fraction = next(self._steps)
         except StopIteration:
@@ -119,12 +152,17 @@ class DetectionRun:
 
     def cancel(self) -> None:
         """Stop the pipeline (its generator runs its cleanup); the scene stays as it was."""
-        self._steps.close()
+        if self._steps is not None:
+            self._steps.close()
         self.done = True
+
+    def prepare(self) -> None:
+        """The numpy half of :meth:`finish` (colours, cut meshes), for a worker thread."""
+        self.prepared = prepare_result(self.detection.result, self._arrays, self._colors)
 
     def finish(self, context) -> dict:
         """Write the results into the scene and the results list; returns id -> object."""
-        if self.detection.result is None:
+        if self.detection is None or self.detection.result is None:
             raise RuntimeError("the detection has not finished")
         scene = bpy.data.scenes.get(self.scene_name) or context.scene
         objs = {}
@@ -133,7 +171,8 @@ class DetectionRun:
             if obj is None or obj.type != "MESH" or len(obj.data.vertices) != self.vertex_counts[name]:
                 raise InputError(None, f"the {name} {obj_name!r} was deleted or edited during the run")
             objs[name] = obj
-        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene)
+        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene,
+                            prepared=self.prepared)
         settings = scene.scan_changes
         settings.results.clear()
         for o in sorted(self.detection.result.objects, key=lambda o: o.id):
@@ -148,7 +187,176 @@ class DetectionRun:
         return made
 
     def summary(self) -> str:
-        objects = self.detection.result.objects if self.detection.result else []
+        result = self.detection.result if self.detection is not None else None
+        objects = result.objects if result is not None else []
         counts = {t: sum(o.type == t for o in objects) for t in ("added", "removed", "moved")}
         return (f"{len(objects)} changes ({counts['added']} added, {counts['removed']} removed, "
                 f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
+
+
+# The child's script: ``python -c _CHILD -- ROOT PACKAGE DIR`` or ``blender -b
+# --factory-startup --python-expr _CHILD -- ROOT PACKAGE DIR``. It loads the add-on's
+# folder ROOT under the parent's package name (pickled classes resolve on both sides),
+# registers the Cycles renderer and runs the job in DIR.
+_CHILD = r"""
+import importlib, importlib.util, os, sys, types
+root, name, folder = sys.argv[sys.argv.index("--") + 1:][:3]
+for p in os.environ.get("SCAN_CHANGES_SYS_PATH", "").split(os.pathsep):
+    if p and p not in sys.path:
+        sys.path.append(p)  # Blender's numpy and the extension's bundled wheels
+try:  # bpy first: it sets up its own "bl_ext" package, which must not be shadowed
+    import bpy  # noqa: F401
+except ImportError:
+    pass
+if name:
+    parts = name.split(".")
+    for i in range(1, len(parts)):
+        mod = types.ModuleType(".".join(parts[:i]))
+        mod.__path__ = []
+        sys.modules.setdefault(mod.__name__, mod)
+    spec = importlib.util.spec_from_file_location(
+        name, os.path.join(root, "__init__.py"), submodule_search_locations=[root])
+    pkg = importlib.util.module_from_spec(spec)
+    sys.modules[name] = pkg
+    spec.loader.exec_module(pkg)
+    prefix = name + "."
+else:
+    sys.path.insert(0, root)
+    prefix = ""
+importlib.import_module(prefix + "addon.blender").register_renderers()
+sys.exit(importlib.import_module(prefix + "addon.core.remote").serve(folder))
+"""
+_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+_PACKAGE = __name__[: -len(".addon.ui.run")] if __name__.endswith(".addon.ui.run") else ""
+
+
+def child_command(folder: str) -> list:
+    """The background process of a run: a background Blender where there is a binary,
+    else this Python (the ``bpy`` module)."""
+    blender = bpy.app.binary_path
+    if blender and os.path.isfile(blender):
+        return [blender, "-b", "--factory-startup", "--python-expr", _CHILD,
+                "--", _ROOT, _PACKAGE, folder]
+    return [sys.executable, "-c", _CHILD, "--", _ROOT, _PACKAGE, folder]
+
+
+class BackgroundRun:
+    """A :class:`DetectionRun` whose pipeline runs in a background process.
+
+    A worker thread writes the job (the scans as read at the start, the parameters),
+    starts the process (:func:`child_command`, :mod:`..core.remote`), relays its progress
+    and log lines into :attr:`run` and reads its result. The main thread calls
+    :meth:`tick` from the modal timer, which only looks at the worker: ``"running"``,
+    ``"done"`` (the result is ready for :meth:`DetectionRun.finish`), ``"failed"``
+    (:attr:`error` says why) or ``"cancelled"``. :meth:`cancel` returns at once and kills
+    the process; the scene stays as it was.
+    """
+
+    active = None  # the run in progress in this Blender session (one at a time)
+
+    def __init__(self, run: DetectionRun):
+        self.run = run
+        self.error: BaseException | None = None
+        self.cancel_reason = ""
+        self._stop = threading.Event()
+        self._proc = None
+        self.thread = threading.Thread(target=self._work, name="scan_changes detect",
+                                       daemon=True)
+
+    def start(self) -> "BackgroundRun":
+        type(self).active = self
+        self.thread.start()
+        return self
+
+    def _work(self) -> None:
+        from ..core import remote
+
+        with tempfile.TemporaryDirectory(prefix="scan_changes_run_") as folder:
+            try:
+                det = self.run.build()
+                with open(os.path.join(folder, remote.JOB), "wb") as f:
+                    pickle.dump({"reference": det.reference, "rescan": det.rescan,
+                                 "params": det.params}, f, protocol=pickle.HIGHEST_PROTOCOL)
+                env = {**os.environ,
+                       "SCAN_CHANGES_SYS_PATH": os.pathsep.join(p for p in sys.path if p)}
+                if self._stop.is_set():
+                    return
+                self._proc = proc = subprocess.Popen(
+                    child_command(folder), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                    env=env, text=True, encoding="utf-8", errors="replace")
+                if self._stop.is_set():
+                    proc.kill()
+                self._relay(proc, folder)
+            except BaseException as e:  # noqa: BLE001 - reported by the main thread
+                if not self._stop.is_set():
+                    self.error = e
+            finally:
+                if self._proc is not None:
+                    self._proc.kill()
+                    self._proc.wait()
+                    self._proc.stdout.close()
+
+    def _relay(self, proc, folder: str) -> None:
+        from ..core import remote
+
+        for line in proc.stdout:
+            msg = remote.read_message(line)
+            if msg is None:
+                continue
+            kind, fields = msg
+            if kind == "progress":
+                self.run.stage, self.run.fraction = fields[0], float(fields[1])
+            elif kind == "log":
+                self.run.messages.append(json.loads(fields[0]))
+            elif kind == "input_error":
+                raise InputError(*json.loads(fields[0]))
+            elif kind == "failed":
+                raise RuntimeError("the detection process failed:\n" + json.loads(fields[0]))
+            elif kind == "result":
+                with open(os.path.join(folder, remote.RESULT), "rb") as f:
+                    det = self.run.detection
+                    det.result, det.timings = pickle.load(f)
+                self.run.prepare()  # here, so the main thread only writes
+                self.run.done = True
+                return
+        if not self._stop.is_set():
+            raise RuntimeError(f"the detection process ended without a result "
+                               f"(exit code {proc.wait()})")
+
+    @property
+    def cancelled(self) -> bool:
+        return self._stop.is_set()
+
+    def tick(self) -> str:
+        """The run's state; never blocks (the modal timer's whole work while running)."""
+        if self._stop.is_set():
+            return "cancelled"
+        if self.thread.is_alive():
+            return "running"
+        self._release()
+        return "failed" if self.error is not None else "done"
+
+    def cancel(self, reason: str = "cancelled") -> None:
+        """Stop the run (main thread): the process is killed, nothing is applied."""
+        if not self._stop.is_set():
+            self.cancel_reason = reason
+            self._stop.set()
+            if self._proc is not None:
+                self._proc.kill()
+        self._release()
+
+    def _release(self) -> None:
+        if type(self).active is self:
+            type(self).active = None
+
+    @classmethod
+    def busy(cls) -> bool:
+        """A run is active, or a cancelled one's worker has not stopped yet."""
+        return any(t.name == "scan_changes detect" and t.is_alive()
+                   for t in threading.enumerate())
+
+
+def cancel_active_run(reason: str) -> None:
+    """Undo, redo or loading a file during a run: cancel it first (main thread)."""
+    if BackgroundRun.active is not None:
+        BackgroundRun.active.cancel(reason)

@@ -10,6 +10,7 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_changes_bl_"))
@@ -257,15 +258,16 @@ def test_cancelled_run_leaves_scene_unchanged(scene_with_room):
 
 class _ModalDriver:
     """Drives the operator's own modal code the way Blender's event loop would (a window
-    event loop cannot run in background mode): timer ticks, then Esc or the end."""
+    event loop cannot run in background mode): timer events every TIMER seconds, then
+    Esc or the end. Records how long each event kept the main thread."""
 
-    TIME_SLICE = 0.02
+    TIMER = DetectOp.TIMER
     _running = False
     _start, _begin_modal, modal = DetectOp._start, DetectOp._begin_modal, DetectOp.modal
     _status, _end_modal, _finish = DetectOp._status, DetectOp._end_modal, DetectOp._finish
 
     def __init__(self, context):
-        self.reports = []
+        self.reports, self.blocks = [], []
         self._start(context)
         self._begin_modal(context)
 
@@ -273,34 +275,104 @@ class _ModalDriver:
         self.reports.append((set(kind), message))
 
     def send(self, context, event_type):
-        return self.modal(context, type("Event", (), {"type": event_type, "value": "PRESS"})())
+        t0 = time.perf_counter()
+        out = self.modal(context, type("Event", (), {"type": event_type, "value": "PRESS"})())
+        self.blocks.append(time.perf_counter() - t0)
+        return out
+
+    def run(self, context, until=lambda op: False, timeout=300.0):
+        """Timer events until the operator ends or ``until(self)``; returns the last state."""
+        t_end = time.perf_counter() + timeout
+        while time.perf_counter() < t_end:
+            state = self.send(context, "TIMER")
+            if state != {"RUNNING_MODAL"} or until(self):
+                return state
+            time.sleep(self.TIMER)
+        raise AssertionError(f"still running after {timeout} s (stage {self._run.stage})")
+
+
+def _worker_stops(op, timeout=60.0):
+    op._bg.thread.join(timeout)
+    return not op._bg.thread.is_alive()
+
+
+def _counts():
+    return len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.scenes), len(bpy.data.materials)
 
 
 def test_modal_run_esc_cancels_cleanly(scene_with_room):
     ref, res = scene_with_room
     before = {o.name: (_raw(o.data), sorted(a.name for a in o.data.attributes)) for o in (ref, res)}
+    counts = _counts()
     ctx = bpy.context
     op = _ModalDriver(ctx)
     assert op._running and op.send(ctx, "MOUSEMOVE") == {"PASS_THROUGH"}
-    for _ in range(3):
-        assert op.send(ctx, "TIMER") == {"RUNNING_MODAL"}
-    assert op._run.stage in ("supervoxels", "render", "seeds") and 0 < op._run.progress < 1
+    assert op.run(ctx, until=lambda o: o._run.stage in ("render", "seeds", "masks")) == {"RUNNING_MODAL"}
+    assert 0 < op._run.progress < 1 and op._bg._proc.poll() is None  # in its own process
+    from scan_changes.addon.ui import panels
+
+    shown = _draw(panels.SCANCHANGES_PT_main, ctx)  # the panel shows the run's progress
+    assert [k for k, _ in shown].count("progress") == 1 and "Esc cancels" in dict(shown)["progress"]
+    assert ("operator", "scan_changes.detect") not in shown
     assert op.send(ctx, "ESC") == {"CANCELLED"}
+    assert op._bg._proc.wait(timeout=5) is not None  # the background process was killed
     assert not op._running and ({"WARNING"}, "Detect changes cancelled; nothing was changed") in op.reports
+    assert _worker_stops(op) and not DetectOp.__dict__["_running"]
     assert R.results_collection() is None and not R.result_meshes()
     for o in (ref, res):
         assert (_raw(o.data), sorted(a.name for a in o.data.attributes)) == before[o.name]
+    assert _counts() == counts
 
 
 def test_modal_run_to_the_end_writes_results(scene_with_room):
     ctx = bpy.context
     op = _ModalDriver(ctx)
-    ticks = 0
-    while (state := op.send(ctx, "TIMER")) == {"RUNNING_MODAL"}:
-        ticks += 1
-    assert state == {"FINISHED"} and ticks > 3 and not op._running
+    assert op.run(ctx) == {"FINISHED"} and len(op.blocks) > 3 and not op._running
     assert len(R.change_objects()) == len(ctx.scene.scan_changes.results) >= 1
     assert any(m.startswith("Scan Changes: ") for _, m in op.reports)
+    assert _worker_stops(op) and bpy.ops.scan_changes.detect.poll()
+
+
+def test_modal_cycles_run_renders_in_the_background_process(scene_with_room):
+    """With Cycles the render scenes live in the background process: none appears in
+    this file, and the run ends with results."""
+    s = bpy.context.scene.scan_changes
+    s.renderer, s.max_views, s.width = "cycles", 4, 96
+    counts = _counts()
+    ctx = bpy.context
+    op = _ModalDriver(ctx)
+    assert op.run(ctx, until=lambda o: len(bpy.data.scenes) > counts[2]) == {"FINISHED"}, op.reports
+    assert len(R.change_objects()) >= 1 and _worker_stops(op)
+    made = len(R.change_objects())
+    assert _counts()[2:] == counts[2:] and _counts()[0] == counts[0] + made  # scenes, materials
+
+
+def test_loading_a_file_during_a_run_cancels_it(scene_with_room):
+    s = bpy.context.scene.scan_changes
+    s.renderer, s.max_views, s.width = "cycles", 4, 96
+    counts = _counts()
+    ctx = bpy.context
+    op = _ModalDriver(ctx)
+    assert op.run(ctx, until=lambda o: o._run.stage != "start") == {"RUNNING_MODAL"}
+    ours = [f for f in bpy.app.handlers.load_pre if f.__module__.startswith("scan_changes")]
+    assert len(ours) == 1
+    ours[0](ctx.scene)  # what Blender calls before it loads another file
+    assert op.send(ctx, "TIMER") == {"CANCELLED"}
+    assert any("loading a file" in m and "nothing was changed" in m for _, m in op.reports)
+    assert _worker_stops(op) and _counts() == counts and R.results_collection() is None
+
+
+def test_scan_deleted_during_a_run_is_reported_not_applied(scene_with_room):
+    """Undo (or a deletion) during a run: the run goes on in its own process; at the end
+    the result is not applied to objects that are gone."""
+    ctx = bpy.context
+    op = _ModalDriver(ctx)
+    assert op.run(ctx, until=lambda o: o._run.stage != "start") == {"RUNNING_MODAL"}
+    res = scene_with_room[1]
+    bpy.data.objects.remove(res)
+    assert op.run(ctx) == {"CANCELLED"}
+    assert any("was deleted or edited during the run" in m for _, m in op.reports)
+    assert R.results_collection() is None and _worker_stops(op)
 
 
 def test_cancel_keeps_previous_results(scene_with_room):
@@ -335,7 +407,7 @@ def test_detect_reports_bad_input(scene_with_room):
 # --------------------------------------------------------------------------- after a run
 
 def test_export_and_report_operators(scene_with_room, tmp_path):
-    import trimesh
+    from scan_changes.addon.core.gltf import read_glb
 
     assert bpy.ops.scan_changes.export.poll() is False  # nothing to export yet
     assert bpy.ops.scan_changes.detect() == {"FINISHED"}
@@ -344,12 +416,11 @@ def test_export_and_report_operators(scene_with_room, tmp_path):
     files = sorted((tmp_path / "per").glob("*.glb"))
     assert [f.name for f in files] == sorted(f"{o['change_id']}_{o['type']}.glb" for o in changes)
     for obj in changes:
-        geoms = list(trimesh.load(tmp_path / "per" / f"{obj['change_id']}_{obj['type']}.glb")
-                     .geometry.values())
-        # Triangles plus the loose vertices (points): every vertex of the object.
-        assert sum(len(g.vertices) for g in geoms) == len(obj.data.vertices)
-        (tri,) = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
-        assert (np.asarray(tri.vertex_attributes["_CHANGE_ID"]) == obj["change_id"]).all()
+        (node,) = read_glb(tmp_path / "per" / f"{obj['change_id']}_{obj['type']}.glb")
+        # Every vertex of the object (the loose ones in a POINTS primitive).
+        assert len(node["attributes"]["POSITION"]) == len(obj.data.vertices)
+        assert (node["attributes"]["_CHANGE_ID"] == obj["change_id"]).all()
+        assert len(node["triangles"]) == len(obj.data.polygons)
     assert bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True) == {"FINISHED"}
     # The GLB and the list of what the tool wrote there (addon.core.outputs.MANIFEST).
     assert sorted(f.name for f in (tmp_path / "one").iterdir()) == [".scan-changes.json", "changes.glb"]
@@ -392,6 +463,11 @@ class _Layout:
         assert hasattr(getattr(bpy.ops, module), name), idname
         assert icon in bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items
         self.shown.append(("operator", idname))
+
+    def progress(self, factor=0.0, type="BAR", text=""):
+        params = bpy.types.UILayout.bl_rna.functions["progress"].parameters
+        assert type in params["type"].enum_items and 0.0 <= factor <= 1.0
+        self.shown.append(("progress", text))
 
     def template_list(self, list_type, list_id, data, prop, active_data, active_prop, **kw):
         assert list_type in dir(bpy.types) and prop in data.bl_rna.properties
@@ -446,3 +522,33 @@ def test_detect_with_cycles_agrees_with_embree(scene_with_room):
     for key, idx in found["embree"].items():
         assert _iou(idx, found["cycles"][key]) > 0.9, key
     assert len(bpy.data.scenes) == 1  # the renderer's own scene is gone
+
+
+# --------------------------------------------------------------------------- command line
+
+def test_cli_command_detects_like_the_headless_cli(tmp_path, room):
+    """`blender -c scan_changes detect ...`: the registered command's entry point."""
+    from scan_changes.addon import cli
+    from scan_changes.addon.core.gltf import read_glb
+    from scan_changes.addon.ui import _cli
+
+    assert len(_cli) == 1  # registered with bpy.utils.register_cli_command
+    for name in ("reference", "rescan"):
+        s = room[name]
+        write_ply(tmp_path / f"{name}.ply", s.vertices, s.faces, s.colors)
+    out = tmp_path / "out"
+    args = ["detect", "--reference", str(tmp_path / "reference.ply"),
+            "--rescan-mesh", str(tmp_path / "rescan.ply"), "--out", str(out),
+            "--renderer", "embree", "--viewpoints", "auto", "--max-views", "12", "--width", "200",
+            "--no-refine-alignment"]
+    assert cli.main(args) == 0
+    changes = json.loads((out / "changes.json").read_text())
+    assert len(changes["objects"]) >= 1 and (out / "report.png").stat().st_size > 1000
+    for o in changes["objects"]:
+        (node,) = read_glb(out / "objects" / f"{o['id']}_{o['type']}.glb")
+        assert node["extras"]["change_id"] == o["id"] and node["extras"]["type"] == o["type"]
+        np.testing.assert_array_equal(node["attributes"]["_SCAN_INDEX"], o["vertex_indices"])
+    assert cli.main(["detect", "--out", str(tmp_path / "x")]) == 2  # no pair named
+    assert cli.main(["detect", "--reference", "nope.ply", "--rescan-mesh", "nope.ply",
+                     "--out", str(tmp_path / "y")]) == 2
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
