@@ -25,78 +25,103 @@ from .core.errors import InputError
 from .core.pipeline import METHODS, RENDERERS, SEGMENTERS, VIEWPOINTS, DetectParams
 
 COMMAND = "scan_changes"
-_OWN_FLAGS = ("method", "segmenter", "sam_encoder", "sam_decoder", "renderer", "viewpoints",
-              "refine_alignment", "cache_dir")
+# Flags defined by hand (choices, help); every other DetectParams field gets a generic one.
+_CHOICE_FLAGS = {"method": METHODS, "segmenter": SEGMENTERS, "renderer": RENDERERS,
+                 "viewpoints": VIEWPOINTS}
+_HELP = {"sam_encoder": "SAM/SAM2 encoder ONNX file", "sam_decoder": "SAM/SAM2 decoder ONNX file",
+         "cache_dir": "mask cache folder"}
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad argument as one line (exit 2), not a usage dump."""
+class ArgParser(argparse.ArgumentParser):
+    """argparse that reports a bad argument as one line (an InputError: exit 2), not a usage dump."""
 
     def error(self, message):
         raise InputError(None, f"{self.prog}: {message} (see --help)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=f"blender -c {COMMAND}",
-                     description="Scan Changes: find what changed between two scans.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    d = DetectParams()
-    det = sub.add_parser("detect", help="detect changed objects")
-    g = det.add_argument_group("scan pair (one of)")
+def add_pair_args(p, batch: bool = False) -> None:
+    """The scan-pair flags (the command-line contract, DESIGN.md §3); ``--all`` with ``batch``."""
+    g = p.add_argument_group("scan pair (one of)")
     g.add_argument("--3rscan", dest="root", help="3RScan root (holds 3RScan.json)")
     g.add_argument("--rescan", help="rescan id in the 3RScan root")
+    if batch:
+        g.add_argument("--all", action="store_true", help="every rescan listed in 3RScan.json")
     g.add_argument("--reference", help="reference mesh (PLY, OBJ, GLB)")
     g.add_argument("--rescan-mesh", help="rescan mesh (PLY, OBJ, GLB)")
     g.add_argument("--transform", help="rescan->reference 4x4 (text or JSON)")
     g.add_argument("--frames", help="frames.json with the rescan's poses")
-    det.add_argument("--out", required=True, help="output folder (replaced atomically)")
-    det.add_argument("--method", choices=METHODS, default=d.method)
-    det.add_argument("--segmenter", choices=SEGMENTERS, default=d.segmenter)
-    det.add_argument("--sam-encoder", default="", help="SAM/SAM2 encoder ONNX file")
-    det.add_argument("--sam-decoder", default="", help="SAM/SAM2 decoder ONNX file")
-    det.add_argument("--renderer", choices=RENDERERS, default=d.renderer)
-    det.add_argument("--viewpoints", choices=VIEWPOINTS, default=d.viewpoints)
-    det.add_argument("--cache-dir", default="", help="mask cache folder")
-    det.add_argument("--no-refine-alignment", action="store_true",
-                     help="trust the given alignment (skip ICP refinement)")
+
+
+def add_force_arg(p) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="write into an existing folder that holds files this tool did not "
+                        "write (they are kept; a file of an output's name is still refused)")
+
+
+def add_detect_args(p) -> None:
+    """``--out``, ``--force`` and one flag per :class:`DetectParams` field.
+
+    Booleans come in pairs (``--pair-moves / --no-pair-moves``): ``type=bool`` would read
+    "False" as True.
+    """
+    p.add_argument("--out", required=True, help="output folder (replaced atomically)")
+    add_force_arg(p)
+    d = DetectParams()
     for f in dataclasses.fields(DetectParams):
-        if f.name not in _OWN_FLAGS:
-            det.add_argument("--" + f.name.replace("_", "-"), type=type(f.default),
-                             default=f.default, help=f"default {f.default!r}")
-    return parser
+        flag = "--" + f.name.replace("_", "-")
+        if f.name in _CHOICE_FLAGS:
+            p.add_argument(flag, choices=_CHOICE_FLAGS[f.name], default=f.default)
+        elif isinstance(f.default, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                           help=f"default {'on' if f.default else 'off'}")
+        else:
+            p.add_argument(flag, type=type(f.default), default=getattr(d, f.name),
+                           help=_HELP.get(f.name, f"default {f.default!r}"))
 
 
-def _load_pair(args):
+def params_from_args(args) -> DetectParams:
+    """The validated DetectParams of parsed ``detect`` arguments (one flag per field)."""
+    fields = {f.name for f in dataclasses.fields(DetectParams)}
+    return DetectParams(**{k: v for k, v in vars(args).items() if k in fields}).validate()
+
+
+def load_pairs(args) -> list:
+    """``[(name, loader)]`` for the pair(s) the arguments name; ``loader()`` gives a ScanPair."""
     from .core import io_3rscan
 
     if args.root:
         if args.reference or args.rescan_mesh:
             raise InputError(None, "give either --3rscan or --reference/--rescan-mesh, not both")
-        if not args.rescan:
-            raise InputError(None, "--3rscan needs --rescan ID")
-        return io_3rscan.load_3rscan_pair(args.root, args.rescan)
+        if getattr(args, "all", False):
+            ids = io_3rscan.list_rescans(args.root)
+        elif args.rescan:
+            ids = [args.rescan]
+        else:
+            raise InputError(None, "--3rscan needs --rescan ID" +
+                             (" or --all" if hasattr(args, "all") else ""))
+        return [(i, (lambda i=i: io_3rscan.load_3rscan_pair(args.root, i))) for i in ids]
     if args.reference and args.rescan_mesh:
-        return io_3rscan.load_generic_pair(args.reference, args.rescan_mesh, args.transform,
-                                           args.frames)
+        return [(Path(args.rescan_mesh).stem, lambda: io_3rscan.load_generic_pair(
+            args.reference, args.rescan_mesh, args.transform, args.frames))]
     raise InputError(None, "name a scan pair: --3rscan ROOT --rescan ID, or "
                            "--reference A --rescan-mesh B")
 
 
-def detect(args) -> dict:
-    """Run one pair and write its outputs; returns a summary dict."""
+def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False,
+                  report_writer=None):
+    """Detect changes on ``pair`` and write the outputs into ``out_dir`` (atomically).
+
+    Prints a line per stage. Returns ``(run, summary)``: the finished
+    :class:`~.core.pipeline.Detection` and ``{"objects", "added", "removed", "moved",
+    "seconds"}``. ``force``: see :func:`~.core.outputs.write_outputs`.
+    """
     import numpy as np
 
     from .blender import register_renderers
-    from .blender.report import write_report
     from .core.outputs import write_outputs
     from .core.pipeline import Detection
 
-    fields = {f.name for f in dataclasses.fields(DetectParams)}
-    params = DetectParams(**{k: v for k, v in vars(args).items() if k in fields})
-    params.refine_alignment = not args.no_refine_alignment
-    params.validate()
     register_renderers()
-    pair = _load_pair(args)
     run = Detection(pair.reference, pair.rescan, params, log=lambda m: print(f"  {m}", flush=True))
     t0 = time.perf_counter()
     last = None
@@ -104,12 +129,37 @@ def detect(args) -> dict:
         if stage != last:
             print(f"  [{time.perf_counter() - t0:6.1f}s] {stage}", flush=True)
             last = stage
+    result = run.result
     to_own = np.linalg.inv(run.alignment_correction @ pair.transform)
-    write_outputs(Path(args.out), run.reference, run.rescan, run.result, rescan_to_own=to_own,
-                  report_writer=write_report)
-    objects = run.result.objects
-    counts = {t: sum(o.type == t for o in objects) for t in ("added", "removed", "moved")}
-    return {"objects": len(objects), **counts, "seconds": time.perf_counter() - t0}
+    t1 = time.perf_counter()
+    write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own,
+                  report_writer=report_writer, force=force)
+    result.timings["write"] = time.perf_counter() - t1
+    counts = {t: sum(o.type == t for o in result.objects) for t in ("added", "removed", "moved")}
+    return run, {"objects": len(result.objects), **counts, "seconds": time.perf_counter() - t0}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``blender -c scan_changes``: ``detect`` with the contract's flags."""
+    parser = ArgParser(prog=f"blender -c {COMMAND}",
+                       description="Scan Changes: find what changed between two scans.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgParser)
+    det = sub.add_parser("detect", help="detect changed objects")
+    add_pair_args(det)
+    add_detect_args(det)
+    return parser
+
+
+def detect(args) -> dict:
+    """Run one pair and write its outputs; returns the summary dict."""
+    from .blender.report import write_report
+    from .core.outputs import check_output_dir
+
+    params = params_from_args(args)
+    out = Path(args.out)
+    check_output_dir(out, "detect", args.force)  # refused before any work
+    (_, load), = load_pairs(args)
+    return run_detection(load(), params, out, args.force, report_writer=write_report)[1]
 
 
 def main(argv) -> int:

@@ -16,28 +16,20 @@ Exit codes: 0 success, 2 bad input or arguments (one line on stderr), 1 internal
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import signal
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from addon.cli import (ArgParser, add_detect_args, add_force_arg, add_pair_args,  # noqa: E402
+                       load_pairs, params_from_args, run_detection)
 from addon.core.errors import InputError  # noqa: E402
-from addon.core.pipeline import METHODS, RENDERERS, SEGMENTERS, VIEWPOINTS, DetectParams  # noqa: E402
+from addon.core.pipeline import RENDERERS, DetectParams  # noqa: E402
 
 DEMO_ROOT = ROOT / "assets" / "demo"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad argument as one line (exit 2), not a usage dump."""
-
-    def error(self, message):
-        raise InputError(None, f"{self.prog}: {message} (see --help)")
 
 
 def script_argv(argv=None):
@@ -48,59 +40,23 @@ def script_argv(argv=None):
     return argv[1:]
 
 
-def _add_pair_args(p):
-    g = p.add_argument_group("scan pair (one of)")
-    g.add_argument("--3rscan", dest="root", help="3RScan root (holds 3RScan.json)")
-    g.add_argument("--rescan", help="rescan id in the 3RScan root")
-    g.add_argument("--all", action="store_true", help="every rescan listed in 3RScan.json")
-    g.add_argument("--reference", help="reference mesh (PLY, OBJ, GLB)")
-    g.add_argument("--rescan-mesh", help="rescan mesh (PLY, OBJ, GLB)")
-    g.add_argument("--transform", help="rescan→reference 4x4 (text or JSON)")
-    g.add_argument("--frames", help="frames.json with the rescan's poses")
-
-
-def _add_force_arg(p):
-    p.add_argument("--force", action="store_true",
-                   help="write into an existing folder that holds files this tool did not "
-                        "write (they are kept; a file of an output's name is still refused)")
-
-
 def build_parser():
-    parser = _Parser(prog="run.py", description="Scan Changes: find what changed between two scans.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = ArgParser(prog="run.py", description="Scan Changes: find what changed between two scans.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgParser)
     defaults = DetectParams()
 
     det = sub.add_parser("detect", help="detect changed objects")
-    _add_pair_args(det)
-    det.add_argument("--out", required=True, help="output folder")
-    det.add_argument("--method", choices=METHODS, default=defaults.method)
-    det.add_argument("--segmenter", choices=SEGMENTERS, default=defaults.segmenter)
-    det.add_argument("--sam-encoder", default="", help="SAM/SAM2 encoder ONNX file")
-    det.add_argument("--sam-decoder", default="", help="SAM/SAM2 decoder ONNX file")
-    det.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
-    det.add_argument("--viewpoints", choices=VIEWPOINTS, default=defaults.viewpoints)
+    add_pair_args(det, batch=True)
+    add_detect_args(det)
     det.add_argument("--save-blend", default="", help="also save a .blend with the results")
-    _add_force_arg(det)
     from headless.batch import add_batch_arguments
 
     add_batch_arguments(det)
-    for f in dataclasses.fields(DetectParams):
-        if f.name in ("method", "segmenter", "sam_encoder", "sam_decoder", "renderer",
-                      "viewpoints"):
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        if isinstance(f.default, bool):
-            # --pair-moves / --no-pair-moves: type=bool would read "False" as True.
-            det.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                             help=f"default {'on' if f.default else 'off'}")
-        else:
-            det.add_argument(flag, type=type(f.default), default=getattr(defaults, f.name),
-                             help=f"default {f.default!r}")
 
     ren = sub.add_parser("render", help="render both scans from the rescan's poses")
-    _add_pair_args(ren)
+    add_pair_args(ren)
     ren.add_argument("--out", required=True)
-    _add_force_arg(ren)
+    add_force_arg(ren)
     ren.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
     ren.add_argument("--width", type=int, default=defaults.width)
     ren.add_argument("--max-views", type=int, default=8)
@@ -108,28 +64,8 @@ def build_parser():
     demo = sub.add_parser("demo", help="detect changes on the bundled demo pair")
     demo.add_argument("--out", default="out/demo")
     demo.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
-    _add_force_arg(demo)
+    add_force_arg(demo)
     return parser
-
-
-def load_pairs(args):
-    """Yield ``(name, ScanPair-loader)`` for the pair(s) the arguments name."""
-    from addon.core import io_3rscan
-
-    if args.root:
-        if args.reference or args.rescan_mesh:
-            raise InputError(None, "give either --3rscan or --reference/--rescan-mesh, not both")
-        if getattr(args, "all", False):
-            ids = io_3rscan.list_rescans(args.root)
-        elif args.rescan:
-            ids = [args.rescan]
-        else:
-            raise InputError(None, "--3rscan needs --rescan ID or --all")
-        return [(i, (lambda i=i: io_3rscan.load_3rscan_pair(args.root, i))) for i in ids]
-    if args.reference and args.rescan_mesh:
-        return [(Path(args.rescan_mesh).stem, lambda: io_3rscan.load_generic_pair(
-            args.reference, args.rescan_mesh, args.transform, args.frames))]
-    raise InputError(None, "name a scan pair: --3rscan ROOT --rescan ID, or --reference A --rescan-mesh B")
 
 
 def _reset_blender():
@@ -152,39 +88,12 @@ def _report_writer():
 def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
                force: bool = False) -> dict:
     """Run one pair and write its outputs (``force``: see ``write_outputs``); returns a summary dict."""
-    import numpy as np
-
-    from addon.blender import register_renderers
-    from addon.core.outputs import write_outputs
-    from addon.core.pipeline import Detection
-
-    register_renderers()
-
-    run = Detection(pair.reference, pair.rescan, params, log=lambda m: print(f"  {m}", flush=True))
-    t0 = time.perf_counter()
-    last = None
-    for stage, frac in run.steps():
-        if stage != last:
-            print(f"  [{time.perf_counter() - t0:6.1f}s] {stage}", flush=True)
-            last = stage
-    result = run.result
-    to_own = np.linalg.inv(run.alignment_correction @ pair.transform)
-    t1 = time.perf_counter()
-    write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own,
-                  report_writer=_report_writer(), force=force)
-    result.timings["write"] = time.perf_counter() - t1
+    run, summary = run_detection(pair, params, out_dir, force, report_writer=_report_writer())
     if save_blend:
         from addon.blender.results import save_results_blend
 
-        save_results_blend(save_blend, run.reference, run.rescan, result)
-    counts = {t: sum(o.type == t for o in result.objects) for t in ("added", "removed", "moved")}
-    return {"objects": len(result.objects), **counts, "seconds": time.perf_counter() - t0}
-
-
-def params_from_args(args) -> DetectParams:
-    """The validated DetectParams of parsed ``detect`` arguments (one flag per field)."""
-    fields = {f.name for f in dataclasses.fields(DetectParams)}
-    return DetectParams(**{k: v for k, v in vars(args).items() if k in fields}).validate()
+        save_results_blend(save_blend, run.reference, run.rescan, run.result)
+    return summary
 
 
 def cmd_detect(args) -> int:

@@ -182,3 +182,15 @@ def test_render_out_follows_the_folder_rules(generic_pair, tmp_path):  # noqa: F
     names = sorted(os.listdir(fresh))
     assert ".scan-changes.json" in names and "reference_000_depth.png" in names
     assert "rescan_001_color.png" in names and "rescan_002_color.png" not in names
+
+
+def test_blender_command_line_shares_the_flags():
+    """``blender -c scan_changes detect`` parses with the same flag builder as headless/run.py."""
+    from addon import cli
+
+    argv = ["detect", "--reference", "a.ply", "--rescan-mesh", "b.ply", "--out", "o",
+            "--no-pair-moves", "--lam", "0.3", "--force"]
+    ours = cli.build_parser().parse_args(argv)
+    theirs = build_parser().parse_args(argv)
+    assert params_from_args(ours) == params_from_args(theirs)
+    assert ours.pair_moves is False and ours.force is True and ours.lam == 0.3
