@@ -1,10 +1,14 @@
 """Write the synthetic benchmark: changing rooms in the 3RScan layout.
 
     python headless/synth.py --out ROOT [--pairs 12] [--seed 0] [--rescans-per-room 2] [--jobs 1]
+                             [--realism exact|sensor]
 
 Writes ``ROOT/3RScan.json``, one folder per scan (mesh, instance labels, semseg, frame
-sequence) and ``ROOT/benchmark_truth.json`` (see ``headless/benchmark/rooms.py``). The
-files depend only on ``--pairs``, ``--seed`` and ``--rescans-per-room``. Exit 0 on
+sequence) and ``ROOT/benchmark_truth.json`` (see ``headless/benchmark/rooms.py``).
+``--realism exact`` (default) writes the ray-cast surfaces; ``--realism sensor`` the same
+rooms and changes, every scan reconstructed from simulated depth frames (TSDF fusion,
+marching cubes, decimation; ``headless/benchmark/sensor.py``). The files depend only on
+``--pairs``, ``--seed``, ``--rescans-per-room`` and ``--realism``. Exit 0 on
 success, 2 on bad arguments, 1 on an internal error.
 """
 from __future__ import annotations
@@ -32,6 +36,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rescans-per-room", type=int, default=2)
     p.add_argument("--jobs", type=int, default=1, help="rooms generated in parallel processes")
+    p.add_argument("--realism", default="exact", choices=("exact", "sensor"),
+                   help="exact ray-cast surfaces, or scans reconstructed from simulated sensor frames")
     a = p.parse_args(argv)
     from headless.benchmark.rooms import generate_benchmark
 
@@ -41,7 +47,7 @@ def main(argv=None) -> int:
         print(f"room {done}/{total} written ({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
     try:
         truth = generate_benchmark(a.out, pairs=a.pairs, seed=a.seed, rescans_per_room=a.rescans_per_room,
-                                   jobs=max(1, a.jobs), progress=progress)
+                                   jobs=max(1, a.jobs), progress=progress, realism=a.realism)
     except InputError as e:
         print(f"synth.py: {e}", file=sys.stderr)
         return 2

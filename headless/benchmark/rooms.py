@@ -1474,12 +1474,15 @@ def _instance_colors(ids: np.ndarray) -> np.ndarray:
 
 
 def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, faces, colors, ids,
-               poses, depth, color, to_stored: np.ndarray, intr: Intrinsics = INTRINSICS) -> None:
+               poses, depth, color, to_stored: np.ndarray, intr: Intrinsics = INTRINSICS,
+               depth_intr: Optional[Intrinsics] = None, sensor_name: str = "synthetic hand-held RGB-D") -> None:
     """Write one scan in the 3RScan layout.
 
     ``vertices`` and ``poses`` are in the room frame; ``to_stored`` (4x4) maps them into
-    the scan's own frame (identity for a reference).
+    the scan's own frame (identity for a reference). ``intr`` is the colour camera's,
+    ``depth_intr`` the depth camera's (default: the same).
     """
+    depth_intr = depth_intr or intr
     import cv2
 
     from addon.core.io_mesh import write_obj, write_ply
@@ -1498,6 +1501,8 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
     groups = []
     present, counts = np.unique(ids, return_counts=True)
     for k, (tid, cnt) in enumerate(zip(present.tolist(), counts.tolist())):
+        if tid == 0:  # unlabelled vertices (reconstructed surface far from every instance)
+            continue
         t, p = room.things[tid], layout[tid]
         T = to_stored @ p.pose
         if t.kind == "structure":
@@ -1516,13 +1521,14 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
 
     seq = folder / "sequence"
     seq.mkdir(exist_ok=True)
-    K = f"{intr.fx:g} 0 {intr.cx:g} 0 0 {intr.fy:g} {intr.cy:g} 0 0 0 1 0 0 0 0 1"
+    def K(i):
+        return f"{i.fx:g} 0 {i.cx:g} 0 0 {i.fy:g} {i.cy:g} 0 0 0 1 0 0 0 0 1"
     eye16 = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"
-    info = [("m_versionNumber", "4"), ("m_sensorName", "synthetic hand-held RGB-D"),
+    info = [("m_versionNumber", "4"), ("m_sensorName", sensor_name),
             ("m_colorWidth", intr.width), ("m_colorHeight", intr.height),
-            ("m_depthWidth", intr.width), ("m_depthHeight", intr.height),
-            ("m_depthShift", f"{DEPTH_SHIFT:g}"), ("m_calibrationColorIntrinsic", K),
-            ("m_calibrationColorExtrinsic", eye16), ("m_calibrationDepthIntrinsic", K),
+            ("m_depthWidth", depth_intr.width), ("m_depthHeight", depth_intr.height),
+            ("m_depthShift", f"{DEPTH_SHIFT:g}"), ("m_calibrationColorIntrinsic", K(intr)),
+            ("m_calibrationColorExtrinsic", eye16), ("m_calibrationDepthIntrinsic", K(depth_intr)),
             ("m_calibrationDepthExtrinsic", eye16), ("m_frames.size", len(poses))]
     (seq / "_info.txt").write_text("".join(f"{k} = {val}\n" for k, val in info))
     for i, pose in enumerate(poses):
@@ -1540,10 +1546,13 @@ def _visible_counts(ids: np.ndarray) -> dict:
     return dict(zip(u.tolist(), c.tolist()))
 
 
-def generate_room(root: Path, seed: int, index: int, n_rescans: int) -> tuple:
+def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: str = "exact") -> tuple:
     """Generate room ``index`` with its reference and ``n_rescans`` rescans under ``root``.
 
-    Returns (3RScan.json entry, benchmark_truth entries {scan_id: ...}).
+    ``realism`` "exact" writes the ray-cast surfaces; "sensor" the same rooms, changes and
+    trajectories, each scan reconstructed from simulated sensor frames
+    (``headless/benchmark/sensor.py``). Returns (3RScan.json entry, benchmark_truth
+    entries {scan_id: ...}).
     """
     rng = np.random.default_rng([seed, index])
     id_rng = np.random.default_rng([seed, index, 1 << 20])
@@ -1557,11 +1566,17 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int) -> tuple:
     ref_visible = _visible_counts(ref.ids)
     ref_id = _uuid(id_rng)
     noise, warp = float(rng.uniform(0.0015, 0.0025)), float(rng.uniform(0.005, 0.015))
-    v, c = degrade(ref, rng, noise, warp)
-    write_scan(root / ref_id, ref_id, room, room.layout, v, ref.faces, c, ref.ids, ref.poses,
-               ref.depth, ref.color, np.eye(4))
+    if realism == "sensor":
+        n_v, extra = _write_sensor_scan(root, ref_id, room, room.layout, eyes, targets, light, np.eye(4),
+                                        np.random.default_rng([seed, index, 0, SENSOR_STREAM]))
+        ref_counts = extra["sensor"].pop("id_vertices")
+    else:
+        v, c = degrade(ref, rng, noise, warp)
+        write_scan(root / ref_id, ref_id, room, room.layout, v, ref.faces, c, ref.ids, ref.poses,
+                   ref.depth, ref.color, np.eye(4))
+        n_v, extra, ref_counts = len(v), {}, ref_visible
     truth = {ref_id: {"role": "reference", "room": index, "kind": room.kind, "size": room.size.tolist(),
-                      "n_vertices": len(v), "noise_m": noise, "warp_m": warp, "lighting": light.to_json()}}
+                      "n_vertices": n_v, "noise_m": noise, "warp_m": warp, "lighting": light.to_json(), **extra}}
     entry = {"reference": ref_id, "type": "validation", "ambiguity": [], "scans": []}
 
     for k in range(n_rescans):
@@ -1605,9 +1620,15 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int) -> tuple:
         E, err_deg, err_m = registration_error(rrng, np.array([W / 2, D / 2, 1.0]))
         published = E @ A
         noise, warp = float(rrng.uniform(0.0015, 0.0025)), float(rrng.uniform(0.005, 0.015))
-        v, c = degrade(sim, rrng, noise, warp)
-        write_scan(root / resc_id, resc_id, room, layout, v, sim.faces, c, sim.ids, sim.poses,
-                   sim.depth, sim.color, np.linalg.inv(A))
+        if realism == "sensor":
+            n_v, extra = _write_sensor_scan(root, resc_id, room, layout, eyes, targets, light, np.linalg.inv(A),
+                                            np.random.default_rng([seed, index, k + 1, SENSOR_STREAM]))
+            vis = extra["sensor"].pop("id_vertices")
+        else:
+            v, c = degrade(sim, rrng, noise, warp)
+            write_scan(root / resc_id, resc_id, room, layout, v, sim.faces, c, sim.ids, sim.poses,
+                       sim.depth, sim.color, np.linalg.inv(A))
+            n_v, extra = len(v), {}
         rigid = [{"instance_reference": ch.id, "instance_rescan": ch.id, "symmetry": 0,
                   "transform": _colmajor(ch.motion)} for ch in changes if ch.type == "moved"]
         entry["scans"].append({
@@ -1621,10 +1642,10 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int) -> tuple:
             "registration_error": {"rotation_deg": err_deg, "translation_m": err_m,
                                    "pivot": [W / 2, D / 2, 1.0], "transform": E.tolist()},
             "changes": [ch.to_json() for ch in changes], "nonrigid": nonrigid,
-            "visible_vertices": {str(ch.id): {"reference": ref_visible.get(ch.id, 0), "rescan": vis.get(ch.id, 0)}
+            "visible_vertices": {str(ch.id): {"reference": ref_counts.get(ch.id, 0), "rescan": vis.get(ch.id, 0)}
                                  for ch in changes},
-            "n_vertices": len(v), "noise_m": noise, "warp_m": warp, "lighting": light.to_json(),
-            "replans": attempt}
+            "n_vertices": n_v, "noise_m": noise, "warp_m": warp, "lighting": light.to_json(),
+            "replans": attempt, **extra}
     return entry, truth
 
 
@@ -1632,8 +1653,29 @@ def _room_job(args):
     return generate_room(*args)
 
 
+#: The sensor tier's random streams: default_rng([seed, room, scan, SENSOR_STREAM]), apart
+#: from the exact tier's so both tiers share rooms, changes and trajectories.
+SENSOR_STREAM = 2 << 20
+REALISMS = ("exact", "sensor")
+
+
+def _write_sensor_scan(root: Path, scan_id: str, room: Room, layout: dict, eyes, targets, light,
+                       to_stored, srng) -> tuple:
+    """Reconstruct one scan with the simulated sensor and write it. Half the scans keep the
+    dense mesh, half are decimated to 3-5 cm cells. Returns (n_vertices, truth extras)."""
+    from .sensor import COLOR_INTR, DEPTH_INTR, SENSOR_NAME, reconstruct
+
+    cell = None if srng.random() < 0.5 else float(srng.uniform(0.03, 0.05))
+    rec = reconstruct(room, layout, eyes, targets, light, srng, cell=cell)
+    write_scan(root / scan_id, scan_id, room, layout, rec.vertices, rec.faces, rec.colors, rec.ids,
+               rec.poses, rec.depth, rec.color, to_stored, intr=COLOR_INTR, depth_intr=DEPTH_INTR,
+               sensor_name=SENSOR_NAME)
+    stats = dict(rec.stats, id_vertices=_visible_counts(rec.ids))
+    return len(rec.vertices), {"sensor": stats}
+
+
 def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: int = 2,
-                       jobs: int = 1, progress: Optional[Callable] = None) -> dict:
+                       jobs: int = 1, progress: Optional[Callable] = None, realism: str = "exact") -> dict:
     """Write ``pairs`` reference/rescan pairs under ``root`` (see the module docstring).
 
     Rooms hold ``rescans_per_room`` rescans each (the last room fewer if ``pairs`` is not
@@ -1642,13 +1684,15 @@ def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: i
     ``root/benchmark_truth.json``).
     """
     root = Path(root)
+    if realism not in REALISMS:
+        raise InputError(None, f"--realism must be one of {', '.join(REALISMS)}, not {realism!r}")
     if pairs < 1 or rescans_per_room < 1:
         raise InputError(None, "--pairs and --rescans-per-room must be at least 1")
     if (root / "3RScan.json").exists() and not (root / "benchmark_truth.json").exists():
         raise InputError(root, "holds a 3RScan.json that this generator did not write; refusing to overwrite it")
     root.mkdir(parents=True, exist_ok=True)
     counts = [min(rescans_per_room, pairs - i) for i in range(0, pairs, rescans_per_room)]
-    tasks = [(root, int(seed), i, n) for i, n in enumerate(counts)]
+    tasks = [(root, int(seed), i, n, realism) for i, n in enumerate(counts)]
     if jobs > 1:
         import multiprocessing as mp
 
@@ -1666,6 +1710,7 @@ def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: i
                 progress(len(results), len(tasks))
     entries = [e for e, _ in results]
     truth = {"generator": "scan-changes synth_rooms v1", "seed": int(seed), "pairs": int(pairs),
+             **({"realism": realism} if realism != "exact" else {}),
              "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
              "scans": {}}
     for _, t in results:
