@@ -1,12 +1,15 @@
 """``make benchmark``: synthetic changing rooms, every method, the paper's metrics.
 
-1. Generates the benchmark set with ``headless/synth.py`` (fixed seed) unless it exists.
+1. Generates the benchmark set with ``headless/synth.py`` (fixed seed, ``--realism``:
+   ``sensor`` = every scan reconstructed from simulated depth frames, the README's headline
+   table; ``exact`` = the ray-cast surfaces) unless it exists.
 2. Runs every method on every pair; the stages the methods share (alignment, supervoxels,
    renders, seeds, masks) run once per pair. Predictions go to ``OUT/<method>/<rescan>/
    changes.json``.
 3. Evaluates each method with ``headless/evaluate.py``'s library and writes a table
-   (like the paper's Table 1, plus seconds per pair) into README.md between the markers
-   ``<!-- benchmark:start -->`` and ``<!-- benchmark:end -->``.
+   (like the paper's Table 1, plus seconds per pair and where each method's masks came
+   from) into README.md between the markers ``<!-- NAME:start -->`` and
+   ``<!-- NAME:end -->`` (``--marker NAME``, default ``benchmark``).
 
 Parameters are tuned on seed 0 (``--seed 0``) and reported on seed 1 (the default), so the
 README's numbers come from rooms the parameters never saw.
@@ -27,20 +30,36 @@ if str(ROOT) not in sys.path:
 from addon.blender import register_renderers  # noqa: E402
 from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
 
-START, END = "<!-- benchmark:start -->", "<!-- benchmark:end -->"
+def markers(name: str) -> tuple:
+    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
 
 
-def generate(root: Path, pairs: int, seed: int) -> None:
+TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated depth frames "
+                   "(TSDF, marching cubes, holes where unseen, 2-5 cm triangles in half the scans)",
+         "exact": "exact tier: ray-cast surfaces, exact depth"}
+
+
+def generate(root: Path, pairs: int, seed: int, realism: str = "exact") -> None:
     stamp = root / "benchmark_truth.json"
     if stamp.exists():
         truth = json.loads(stamp.read_text())
-        if truth.get("seed") == seed and truth.get("pairs") == pairs:
+        if (truth.get("seed") == seed and truth.get("pairs") == pairs
+                and truth.get("realism", "exact") == realism):
             return
     cmd = [sys.executable, str(ROOT / "headless" / "synth.py"), "--out", str(root),
-           "--pairs", str(pairs), "--seed", str(seed), "--jobs", "2"]
+           "--pairs", str(pairs), "--seed", str(seed), "--jobs", "2", "--realism", realism]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
-    print(f"generated {pairs} pairs (seed {seed}) in {time.perf_counter() - t0:.0f} s", flush=True)
+    print(f"generated {pairs} pairs (seed {seed}, {realism}) in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+def mask_source(method: str, params: DetectParams) -> str:
+    """Where a method's 2D masks come from (the table names it on every row)."""
+    if not method.startswith("sam-"):
+        return "none"
+    if params.segmenter == "sam":
+        return "SAM (ONNX, " + Path(params.sam_encoder).name + ")"
+    return "default segmenter (weights-free)"
 
 
 def run_methods(root: Path, out: Path, methods, params: DetectParams) -> dict:
@@ -66,11 +85,11 @@ def run_methods(root: Path, out: Path, methods, params: DetectParams) -> dict:
     return {m: sum(v) / max(len(v), 1) for m, v in seconds.items()}
 
 
-def table(scores: dict, seconds: dict) -> str:
-    rows = ["| method | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | s / pair |",
-            "|---|---:|---:|---:|---:|---:|---:|"]
+def table(scores: dict, seconds: dict, masks: dict) -> str:
+    rows = ["| method | masks | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | s / pair |",
+            "|---|---|---:|---:|---:|---:|---:|---:|"]
     for m, s in scores.items():
-        rows.append(f"| {m} | {s['recall_vertex@0.20']:.1f} | {s['recall_vertex@0.25']:.1f} | "
+        rows.append(f"| {m} | {masks[m]} | {s['recall_vertex@0.20']:.1f} | {s['recall_vertex@0.25']:.1f} | "
                     f"{s['recall_vertex@0.50']:.1f} | {s['ap_vertex@0.25']:.1f} | "
                     f"{s['recall_voxel@0.25']:.1f} | {seconds[m]:.1f} |")
     return "\n".join(rows)
@@ -87,26 +106,37 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="embree", choices=("embree", "cycles"))
     ap.add_argument("--viewpoints", default="frames", choices=("frames", "auto", "both"))
     ap.add_argument("--readme", default="", help="README.md to update with the table")
+    ap.add_argument("--realism", default="exact", choices=tuple(TIERS),
+                    help="benchmark tier to generate (synth.py --realism)")
+    ap.add_argument("--marker", default="benchmark",
+                    help="README markers <!-- NAME:start --> / <!-- NAME:end --> to write between")
     args = ap.parse_args(argv)
 
     from headless.benchmark.evaluate import evaluate_root
 
     root, out = Path(args.root), Path(args.out)
-    generate(root, args.pairs, args.seed)
+    generate(root, args.pairs, args.seed, args.realism)
     methods = [m for m in args.methods.split(",") if m]
     params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints)
     seconds = run_methods(root, out, methods, params)
     scores = {m: evaluate_root(root, out / m) for m in methods}
-    (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds}, indent=1))
-    text = (f"{args.pairs} pairs, seed {args.seed}, renderer {args.renderer}; IoU on vertex sets "
-            f"(and on a 10 cm voxel grid), recall pooled over objects.\n\n" + table(scores, seconds))
+    masks = {m: mask_source(m, params) for m in methods}
+    (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds, "masks": masks,
+                                                 "realism": args.realism, "seed": args.seed}, indent=1))
+    n_gt = next(iter(scores.values()))["n_gt"] if scores else 0
+    text = (f"{TIERS[args.realism]}. {args.pairs} pairs, seed {args.seed}, {n_gt} ground-truth objects, "
+            f"renderer {args.renderer}; IoU on vertex sets (and on a 10 cm voxel grid), recall pooled "
+            f"over objects.\n\n" + table(scores, seconds, masks))
     print(text)
     if args.readme:
         readme = Path(args.readme)
         s = readme.read_text()
+        START, END = markers(args.marker)
         if START in s and END in s:
             s = s[: s.index(START) + len(START)] + "\n" + text + "\n" + s[s.index(END):]
             readme.write_text(s)
+        else:
+            print(f"run_benchmark.py: {readme} has no {START} ... {END} markers; not updated", file=sys.stderr)
     return 0
 
 

@@ -75,7 +75,7 @@ class SensorModel:
     max_range: float = 4.0        # half the returns are lost here, none beyond +0.5 m
     range_ramp: float = 0.5
     grazing: tuple = (0.12, 0.35)  # |cos incidence|: no return below, all above
-    dark: tuple = (0.05, 0.16)     # albedo luminance: no return below, all above
+    dark: tuple = (0.06, 0.25)     # albedo luminance: no return below, all above
     shiny_keep: float = 0.15       # share of returns kept on shiny things off-normal
     edge_jump: float = 0.04        # relative depth jump that marks a mixed pixel
     blob: int = 6                  # dropout blobs are about this many pixels across
@@ -391,9 +391,9 @@ def color_vertices(vertices, normals, colors_frames, depth_frames, poses, color_
 
 
 def surface_samples(vertices, faces, ids, spacing: float = 0.01):
-    """Points on a triangle mesh about ``spacing`` m apart (vertices, and a barycentric
-    grid on each triangle fine enough for its longest edge) with the id of their triangle's
-    first vertex. Returns (points (k, 3), ids (k,), area weights (k,) m^2)."""
+    """Points on a triangle mesh about ``spacing`` m apart (a barycentric grid on each
+    triangle fine enough for its longest edge, the centroid of small ones) with the id of
+    their triangle's first vertex. Returns (points (k, 3), ids (k,), area weights (k,) m^2)."""
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     edge = np.max(np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
                             np.linalg.norm(a - c, axis=1)]), 0)
