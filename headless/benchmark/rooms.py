@@ -1671,6 +1671,8 @@ def _write_sensor_scan(root: Path, scan_id: str, room: Room, layout: dict, eyes,
                rec.poses, rec.depth, rec.color, to_stored, intr=COLOR_INTR, depth_intr=DEPTH_INTR,
                sensor_name=SENSOR_NAME)
     stats = dict(rec.stats, id_vertices=_visible_counts(rec.ids))
+    # Stage timings vary from run to run: logged, never written (the files are deterministic).
+    log.info("%s: reconstruction stages %s s", scan_id, stats.pop("seconds"))
     return len(rec.vertices), {"sensor": stats}
 
 

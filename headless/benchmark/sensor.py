@@ -185,11 +185,14 @@ def simulate_depth(caster, pose, face_normals, albedo_lum, shiny, faces, model: 
     noisy = 1.0 / np.maximum(np.round(inv / model.quant) * model.quant, 1e-6)
     noisy = np.round(noisy * 1000.0) / 1000.0  # stored in mm
     depth = np.where(drop | ~np.isfinite(noisy), 0.0, noisy).reshape(H, W).astype(np.float32)
-    # Mixed pixels at depth discontinuities: a real sensor filters them out.
+    # Mixed pixels at depth discontinuities: a real sensor filters them out. A jump is a
+    # change of slope (the step to one neighbour differs from the step to the opposite
+    # one), so steep but smooth surfaces such as a floor seen at a grazing angle stay.
     zz = np.where(np.isfinite(z), z, 0.0).reshape(H, W)
     pad = np.pad(zz, 1, mode="edge")
-    nb = np.stack([pad[1 + dy:1 + dy + H, 1 + dx:1 + dx + W] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
-    edge = (nb.max(0) - nb.min(0)) > model.edge_jump * np.maximum(zz, 0.3)
+    c = pad[1:-1, 1:-1]
+    bend = np.maximum(np.abs(pad[1:-1, 2:] + pad[1:-1, :-2] - 2 * c), np.abs(pad[2:, 1:-1] + pad[:-2, 1:-1] - 2 * c))
+    edge = bend > model.edge_jump * np.maximum(zz, 0.3)
     depth[edge] = 0.0
     return depth, z.reshape(H, W).astype(np.float32)
 
@@ -213,6 +216,10 @@ class TSDF:
         self._inblock = g  # (512, 3) voxel offsets inside a block
         self._inflat = (g[:, 0] * self.shape[1] + g[:, 1]) * self.shape[2] + g[:, 2]
         self.updates = 0  # voxel updates so far (a cost figure)
+        a = self.trunc + self.voxel
+        if a > self.voxel * BLOCK:
+            raise ValueError(f"truncation {trunc} m must be at most {BLOCK - 1} voxels")
+        self._reach = np.array([[dx, dy, dz] for dx in (-a, 0, a) for dy in (-a, 0, a) for dz in (-a, 0, a)])
 
     def integrate(self, depth: np.ndarray, intr: Intrinsics, pose: np.ndarray) -> None:
         """Fuse one (H, W) depth image (metres, 0 = none) taken from camera->world ``pose``."""
@@ -223,9 +230,16 @@ class TSDF:
         z = depth[vv, uu].astype(np.float64)
         cam = np.stack([(uu - intr.cx) / intr.fx * z, (vv - intr.cy) / intr.fy * z, z], 1)
         pts = transform_points(pose, cam)
-        # Blocks touched by the truncation band around every point (8 corners of its cube).
-        corners = np.array([[dx, dy, dz] for dx in (-1, 1) for dy in (-1, 1) for dz in (-1, 1)]) * self.trunc
-        b = np.floor((pts[None] + corners[:, None] - self.lo) / (self.voxel * BLOCK)).astype(np.int64).reshape(-1, 3)
+        # Blocks the truncation band around every point reaches. Points are first merged per
+        # voxel; then the offsets {-a, 0, a}^3 with a = trunc + voxel <= the block size reach
+        # every block within trunc of the point (no block is skipped between two offsets).
+        q = np.floor((pts - self.lo) / self.voxel).astype(np.int64)
+        q = q[np.all((q >= -BLOCK) & (q < np.array(self.shape) + BLOCK), 1)] + BLOCK
+        span = np.array(self.shape, np.int64) + 2 * BLOCK
+        qk = np.unique((q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2])
+        q = np.stack([qk // (span[1] * span[2]), (qk // span[2]) % span[1], qk % span[2]], 1) - BLOCK
+        centres = self.lo + (q + 0.5) * self.voxel
+        b = np.floor((centres[None] + self._reach[:, None] - self.lo) / (self.voxel * BLOCK)).astype(np.int64).reshape(-1, 3)
         ok = np.all((b >= 0) & (b < self.nblocks), 1)
         b = b[ok]
         key = np.unique((b[:, 0] * self.nblocks[1] + b[:, 1]) * self.nblocks[2] + b[:, 2])
@@ -281,7 +295,7 @@ class TSDF:
         if not m.any():
             return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
         verts, faces, _, _ = marching_cubes(t, level=0.0, spacing=(self.voxel,) * 3, mask=m,
-                                            gradient_direction="ascent", allow_degenerate=False)
+                                            gradient_direction="descent", allow_degenerate=False)
         origin = self.lo + (np.array([s.start for s in sl]) + 0.5) * self.voxel
         return verts.astype(np.float64) + origin, faces.astype(np.int64)
 
@@ -319,12 +333,14 @@ def vertex_normals(vertices, faces) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
-def decimate(vertices, faces, colors, cell: float, rng=None):
-    """Vertex clustering on a ``cell`` m grid: each occupied cell becomes one vertex (the
-    mean of its vertices, colour likewise); degenerate and duplicate triangles dropped.
+def decimate(vertices, faces, colors, cell: float, offset=(0.0, 0.0, 0.0)):
+    """Vertex clustering on a ``cell`` m grid shifted by ``offset`` (3,) m: each occupied
+    cell becomes one vertex (the mean of its vertices, colour likewise); degenerate and
+    duplicate triangles dropped. (A plane lying on a cell boundary comes out doubled where
+    noise puts its vertices on both sides: callers shift the grid off the room's planes.)
 
     Returns (vertices (k, 3), faces (l, 3), colors (k, 3))."""
-    keys = np.floor(vertices / cell).astype(np.int64)
+    keys = np.floor((vertices - np.asarray(offset, float)) / cell).astype(np.int64)
     _, first, inv = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     inv = inv.reshape(-1)
     order = np.argsort(first)  # keep the cells in first-occurrence order: deterministic, local
@@ -338,11 +354,9 @@ def decimate(vertices, faces, colors, cell: float, rng=None):
     f = cid[faces]
     good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])
     f = f[good]
-    # One triangle per vertex triple (the same cell triple from both sides of a thin
-    # part collapses to two opposite triangles: keep both orientations, drop exact repeats).
-    rot = np.argmin(f, 1)
-    f = np.stack([f[np.arange(len(f)), rot], f[np.arange(len(f)), (rot + 1) % 3], f[np.arange(len(f)), (rot + 2) % 3]], 1)
-    _, keep = np.unique(f, axis=0, return_index=True)
+    # One triangle per vertex triple: clustering folds neighbouring triangles (and the two
+    # sides of thin parts) onto the same triple, in either orientation; the first is kept.
+    _, keep = np.unique(np.sort(f, 1), axis=0, return_index=True)
     f = f[np.sort(keep)]
     v, f, used = _compact(v, f)
     return v, f, c[used].astype(np.float32)
@@ -494,7 +508,7 @@ def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel =
     dense_n = len(verts)
     lap("mesh_and_colour")
     if cell is not None:
-        verts, faces, col = decimate(verts, faces, col, cell)
+        verts, faces, col = decimate(verts, faces, col, cell, offset=rng.uniform(0.2, 0.8, 3) * cell)
         verts, faces, kept = drop_small_components(verts, faces, min_faces=max(4, MIN_COMPONENT_FACES // 10))
         col = col[kept]
 
