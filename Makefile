@@ -28,9 +28,12 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -q tests/core
 
-# The benchmark: synthetic changing rooms with exact ground truth, every method, a table in README.md.
+# The benchmark: synthetic changing rooms, every method, two tables in README.md. The headline
+# is the sensor tier (every scan reconstructed from simulated depth frames); the exact tier
+# (ray-cast surfaces) is the second table.
 benchmark: setup
-	$(PY) headless/run_benchmark.py --root out/bench_data --out out/bench --readme README.md
+	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme README.md --marker benchmark
+	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme README.md --marker benchmark-exact
 
 # Speed and memory of the stages (results go into README by hand).
 bench: setup

@@ -27,7 +27,6 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from addon.blender import register_renderers  # noqa: E402
 from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
 
 def markers(name: str) -> tuple:
@@ -62,26 +61,55 @@ def mask_source(method: str, params: DetectParams) -> str:
     return "default segmenter (weights-free)"
 
 
-def run_methods(root: Path, out: Path, methods, params: DetectParams) -> dict:
-    """Run ``methods`` on every rescan; returns seconds per pair per method."""
-    from addon.core.io_3rscan import list_rescans, load_3rscan_pair
+def _run_pair(args) -> dict:
+    """Run ``methods`` on one rescan and write its predictions; returns seconds per method."""
+    root, out, rid, methods, params = args
+    from addon.core.io_3rscan import load_3rscan_pair
     from addon.core.outputs import write_json_atomic
+
+    if params.renderer == "cycles":  # a spawned worker starts without the Cycles backend
+        from addon.blender import register_renderers
+
+        register_renderers()
+    t0 = time.perf_counter()
+    pair = load_3rscan_pair(root, rid)
+    run = Detection(pair.reference, pair.rescan, params, methods=methods)
+    for _ in run.steps():
+        pass
+    seconds = {}
+    for m, res in run.results.items():
+        d = out / m / rid
+        d.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(d / "changes.json", res.to_json())
+        seconds[m] = sum(res.timings.values())
+    note = "  ".join(f"{m}={len(r.objects)}" for m, r in run.results.items())
+    return {"rescan": rid, "seconds": seconds, "wall": time.perf_counter() - t0, "note": note}
+
+
+def run_methods(root: Path, out: Path, methods, params: DetectParams, jobs: int = 1) -> dict:
+    """Run ``methods`` on every rescan (``jobs`` pairs at a time, in spawned processes when
+    more than one); returns seconds per pair per method."""
+    from addon.core.io_3rscan import list_rescans
 
     seconds = {m: [] for m in methods}
     ids = list_rescans(root)
-    for k, rid in enumerate(ids):
-        t0 = time.perf_counter()
-        pair = load_3rscan_pair(root, rid)
-        run = Detection(pair.reference, pair.rescan, params, methods=methods)
-        for _ in run.steps():
-            pass
-        for m, res in run.results.items():
-            d = out / m / rid
-            d.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(d / "changes.json", res.to_json())
-            seconds[m].append(sum(res.timings.values()))
-        print(f"[{k + 1}/{len(ids)}] {rid}: {time.perf_counter() - t0:.1f} s  " +
-              "  ".join(f"{m}={len(r.objects)}" for m, r in run.results.items()), flush=True)
+    tasks = [(root, out, rid, methods, params) for rid in ids]
+    if jobs > 1:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(min(jobs, len(tasks)))
+        results = pool.imap(_run_pair, tasks)
+    else:
+        pool, results = None, map(_run_pair, tasks)
+    try:
+        for k, r in enumerate(results):
+            for m, sec in r["seconds"].items():
+                seconds[m].append(sec)
+            print(f"[{k + 1}/{len(ids)}] {r['rescan']}: {r['wall']:.1f} s  {r['note']}", flush=True)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
     return {m: sum(v) / max(len(v), 1) for m, v in seconds.items()}
 
 
@@ -96,6 +124,8 @@ def table(scores: dict, seconds: dict, masks: dict) -> str:
 
 
 def main(argv=None) -> int:
+    from addon.blender import register_renderers
+
     register_renderers()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--root", default="out/bench_data")
@@ -106,6 +136,7 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="embree", choices=("embree", "cycles"))
     ap.add_argument("--viewpoints", default="frames", choices=("frames", "auto", "both"))
     ap.add_argument("--readme", default="", help="README.md to update with the table")
+    ap.add_argument("--jobs", type=int, default=1, help="pairs run in parallel processes")
     ap.add_argument("--realism", default="exact", choices=tuple(TIERS),
                     help="benchmark tier to generate (synth.py --realism)")
     ap.add_argument("--marker", default="benchmark",
@@ -118,7 +149,7 @@ def main(argv=None) -> int:
     generate(root, args.pairs, args.seed, args.realism)
     methods = [m for m in args.methods.split(",") if m]
     params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints)
-    seconds = run_methods(root, out, methods, params)
+    seconds = run_methods(root, out, methods, params, jobs=max(1, args.jobs))
     scores = {m: evaluate_root(root, out / m) for m in methods}
     masks = {m: mask_source(m, params) for m in methods}
     (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds, "masks": masks,

@@ -42,6 +42,15 @@ own frame). ``benchmark_truth.json`` holds what tests need beyond that (the true
 rescan->reference transforms, the registration error applied, every object motion,
 nonrigid states, visible vertex counts, noise levels); the evaluator never reads it.
 
+The sensor tier (``realism="sensor"``, ``synth.py --realism sensor``) keeps the same rooms,
+changes, trajectories, transforms and random draws, and replaces each written scan by one
+reconstructed from simulated sensor frames (``headless/benchmark/sensor.py``): portrait
+960x540 colour and 224x172 depth frames with separate intrinsics, a TSDF mesh with holes
+where the sensor never looked, half the scans decimated to 3-5 cm, ids transferred from the
+true instances (0 where no true surface is within 5 cm). Its own draws come from
+``default_rng([seed, room, scan, SENSOR_STREAM])``; ``benchmark_truth.json`` gains
+``realism`` and a ``sensor`` record per scan (mesh sizes, surface error, missing share).
+
 Instance ids are consistent within a room: the same physical object has the same
 ``objectId`` in the reference and in every rescan; an added object gets a fresh id.
 Everything is deterministic for a seed (numpy ``default_rng([seed, room, rescan])``).

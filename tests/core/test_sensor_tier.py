@@ -8,6 +8,9 @@ frames' format and that the project's own loader reads it all.
 import hashlib
 import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -243,3 +246,11 @@ def test_tsdf_meshes_one_surface_per_wall():
     assert np.abs(v[:, 2] - 2.0).max() < 0.011
     n = Z.vertex_normals(v, f)
     assert np.median(n[:, 2]) < -0.99  # outward: towards the camera
+
+
+def test_synth_cli_rejects_an_unknown_realism(tmp_path):
+    synth = Path(__file__).resolve().parents[2] / "headless" / "synth.py"
+    r = subprocess.run([sys.executable, str(synth), "--out", str(tmp_path / "b"), "--realism", "photoreal"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "realism" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "b").exists()
