@@ -15,6 +15,10 @@ Settings and why:
   linear by :mod:`.mesh` (converted from the scan's sRGB values), so the sRGB transfer
   function brings the render back to the scan's values.
 * The Depth pass is camera-space z in metres; rays that hit nothing read 1e10 (-> NaN).
+* Triangle per pixel: each face carries its index + 1 as a FACE float attribute, read
+  by an Attribute node into a Value AOV (face attributes are constant over a face, and a
+  single sample through the pixel centre is not blended). 0 = miss. float32 holds
+  integers exactly up to 2**24, so meshes with more faces are refused.
 * Pixels come back only through a file in background mode: an uncompressed,
   32-bit, single-part ("interleaved") multilayer EXR in a temporary folder, read by
   :func:`.exr.read_exr`.
@@ -47,6 +51,9 @@ _CV_TO_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])
 _MISS_DEPTH = 1e9  # Cycles writes 1e10 where a camera ray leaves the scene
 _SENSOR_WIDTH = 36.0  # mm; any value works, lens is scaled with it
 _COLOR_ATTRIBUTE = "Col"
+_FACE_ATTRIBUTE = "scan_changes_face"  # face index + 1 per face (0 in the AOV: a miss)
+_FACE_AOV = "face"
+_MAX_FACES = 2 ** 24 - 1  # float32 integers are exact up to 2**24
 _LAYER = "ViewLayer"
 
 
@@ -106,7 +113,7 @@ class CyclesRenderer(Renderer):
 
     Everything it creates (a scene, the mesh object, its material, the camera, a
     temporary folder) is removed by :meth:`close`; other scenes are not touched.
-    ``tri_id`` is ``None``: Cycles does not return triangle indices.
+    ``tri_id`` is the triangle hit per pixel (through a face-index AOV), as Embree's.
     """
 
     name = "cycles"
@@ -136,6 +143,11 @@ class CyclesRenderer(Renderer):
         obj = object_from_scan(dataclasses.replace(scan, frames=None), "ScanChanges Render Mesh",
                                collection=scene.collection, color_attribute=_COLOR_ATTRIBUTE)
         self._mesh_obj, self._mesh = obj, obj.data
+        if len(scan.faces) > _MAX_FACES:
+            raise InputError(scan.path or scan.id, f"{len(scan.faces)} faces: the Cycles "
+                             f"renderer handles at most {_MAX_FACES} (decimate the mesh)")
+        face_id = self._mesh.attributes.new(_FACE_ATTRIBUTE, "FLOAT", "FACE")
+        face_id.data.foreach_set("value", np.arange(1, len(scan.faces) + 1, dtype=np.float32))
         self._material = self._emission_material()
         self._mesh.materials.append(self._material)
 
@@ -181,6 +193,8 @@ class CyclesRenderer(Renderer):
         layer = scene.view_layers[0]
         layer.name = _LAYER
         layer.use_pass_z = True
+        aov = layer.aovs.add()
+        aov.name, aov.type = _FACE_AOV, "VALUE"
         # Image format set once, before any render.
         image = render.image_settings
         image.media_type = "MULTI_LAYER_IMAGE"
@@ -202,6 +216,12 @@ class CyclesRenderer(Renderer):
         output = nodes.new("ShaderNodeOutputMaterial")
         links.new(attribute.outputs["Color"], emission.inputs["Color"])
         links.new(emission.outputs["Emission"], output.inputs["Surface"])
+        face = nodes.new("ShaderNodeAttribute")
+        face.attribute_type, face.attribute_name = "GEOMETRY", _FACE_ATTRIBUTE
+        aov = nodes.new("ShaderNodeOutputAOV")
+        aov.aov_name = _FACE_AOV
+        links.new(face.outputs["Fac"] if "Fac" in face.outputs else face.outputs["Factor"],
+                  aov.inputs["Value"])
         return material
 
     def render(self, pose_c2w: np.ndarray) -> RenderedView:
@@ -218,7 +238,18 @@ class CyclesRenderer(Renderer):
         linear = np.stack([channels[f"{_LAYER}.Combined.{c}"] for c in "RGB"], -1)
         color = colors_to_uint8(linear_to_srgb(linear))
         color[~hit] = 0
-        return RenderedView(depth=depth, color=color, tri_id=None)
+        face = np.rint(channels[self._face_channel(channels)]).astype(np.int64) - 1
+        tri_id = np.where(hit & (face >= 0), face, -1).astype(np.int32)
+        return RenderedView(depth=depth, color=color, tri_id=tri_id)
+
+    @staticmethod
+    def _face_channel(channels: dict) -> str:
+        """Name of the face AOV's channel (``ViewLayer.face.X`` or similar)."""
+        prefix = f"{_LAYER}.{_FACE_AOV}."
+        names = [c for c in channels if c.startswith(prefix)]
+        if not names:
+            raise RuntimeError(f"the render has no {_FACE_AOV!r} AOV (channels: {sorted(channels)})")
+        return names[0]
 
     def close(self) -> None:
         # Remove only what this renderer created (users first, then the data they use).

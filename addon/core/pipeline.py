@@ -364,26 +364,22 @@ class Detection:
         self.rescan = self.rescan.transformed(T)
 
     def _render(self, sides, intr, poses):
-        from .projection import pixel_vertices, pixel_vertices_from_tri
+        from .projection import pixel_vertices_from_tri
         from .rendering import make_renderer
-        from scipy.spatial import cKDTree
 
         n = len(poses)
         for k, s in enumerate(sides):
             t0 = time.perf_counter()
-            tree = None
             with make_renderer(self.params.renderer, s.scan, intr) as renderer:
                 for i, pose in enumerate(poses):
                     view = renderer.render(pose)
                     s.depth.append(view.depth)
                     s.color.append(view.color)
-                    if view.tri_id is not None:
-                        pv = pixel_vertices_from_tri(view.tri_id, view.depth, intr, pose,
-                                                     s.scan.vertices, s.scan.faces)
-                    else:
-                        tree = tree or cKDTree(s.scan.vertices)
-                        pv = pixel_vertices(view.depth, intr, pose, tree)
-                    s.pixel_vertex.append(pv)
+                    # Both backends return the triangle per pixel: exact ownership, no
+                    # search radius (a nearest-vertex cut-off loses most pixels of a
+                    # decimated mesh's large triangles).
+                    s.pixel_vertex.append(pixel_vertices_from_tri(
+                        view.tri_id, view.depth, intr, pose, s.scan.vertices, s.scan.faces))
                     if i % 4 == 3:
                         self._timed("render", t0)
                         yield "render", (k * n + i + 1) / (2 * n)

@@ -4,12 +4,14 @@ Both the seeds (depth render-and-compare) and the mask projection need, per rend
 view, a map ``(H, W) int64`` from pixel to the index of the vertex it shows (``-1``: the
 pixel shows nothing, or nothing close enough). Two ways to build it:
 
+* :func:`pixel_vertices_from_tri` (what the pipeline uses, with both Embree and Cycles)
+  takes the triangle id per pixel the renderer returns and the nearest of that
+  triangle's three corners (exact ownership, no search radius, and the vertex is always
+  on the visible surface);
 * :func:`pixel_vertices` back-projects the rendered depth and takes the nearest vertex
-  with a k-d tree (works with any renderer; needs a mesh dense enough that every visible
-  surface point has a vertex within ``max_dist``);
-* :func:`pixel_vertices_from_tri` uses the triangle id per pixel that a ray caster
-  returns and takes the nearest of that triangle's three corners (exact ownership, no
-  search radius, and the vertex is always on the visible surface).
+  with a k-d tree, for depth images without triangle ids. It needs a mesh dense enough
+  that every visible point has a vertex within ``max_dist``: on a floor of 10 cm
+  triangles ~70 % of the pixels find none within 3 cm.
 """
 from __future__ import annotations
 

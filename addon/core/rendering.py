@@ -55,7 +55,7 @@ class RenderedView:
         (``round(scan.colors * 255)`` on a flat-coloured face); 0 where nothing is hit.
     tri_id : (H, W) int32 or None
         Index into ``scan.faces`` of the triangle seen at each pixel, -1 where nothing is
-        hit; ``None`` when the backend cannot tell (Cycles).
+        hit (both backends provide it; the pipeline maps pixels to vertices with it).
     """
 
     depth: np.ndarray

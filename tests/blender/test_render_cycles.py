@@ -58,7 +58,34 @@ def test_silhouette(cycles):
 def test_colors_match_the_stored_vertex_colours(cycles):
     renderer, intr = cycles
     assert check_colors(renderer, intr, tol=2) <= 2
-    assert renderer.render(POSES["cube"]).tri_id is None
+    view = renderer.render(POSES["cube"])
+    assert view.tri_id.dtype == np.int32 and ((view.tri_id >= 0) == view.valid).all()
+
+
+def test_triangle_ids_agree_with_embree_on_coarse_triangles():
+    # A decimated-looking mesh: ~10 cm triangles (the nearest-vertex mapping within 3 cm
+    # loses ~70 % of such a mesh's pixels; the triangle id loses none).
+    from scipy.spatial import cKDTree
+
+    from addon.core.projection import pixel_vertices, pixel_vertices_from_tri
+
+    scan = room_scan(19_000)
+    edges = np.linalg.norm(scan.vertices[scan.faces[:, 0]] - scan.vertices[scan.faces[:, 1]], axis=1)
+    assert 0.09 < np.median(edges) < 0.12
+    intr = Intrinsics(fx=260.0, fy=250.0, cx=165.2, cy=112.7, width=320, height=240)
+    tree = cKDTree(scan.vertices)
+    with make_renderer("cycles", scan, intr) as cyc, make_renderer("embree", scan, intr) as emb:
+        for pose in room_poses(3):
+            a, b = cyc.render(pose), emb.render(pose)
+            hit = (a.tri_id >= 0) | (b.tri_id >= 0)
+            assert hit.mean() > 0.99
+            agree = (a.tri_id == b.tri_id)[hit].mean()
+            assert agree >= 0.99, agree  # measured 0.9998
+            pa = pixel_vertices_from_tri(a.tri_id, a.depth, intr, pose, scan.vertices, scan.faces)
+            pb = pixel_vertices_from_tri(b.tri_id, b.depth, intr, pose, scan.vertices, scan.faces)
+            assert (pa[a.valid] >= 0).all() and (pa == pb)[hit].mean() >= 0.99
+            lost = (pixel_vertices(a.depth, intr, pose, tree)[a.valid] < 0).mean()
+            assert lost > 0.5  # what the nearest-vertex cut-off did (measured ~0.71)
 
 
 def test_agrees_with_embree_on_a_room():
