@@ -326,7 +326,9 @@ def load_3rscan_pair(root, rescan_id: str, with_frames: bool = True, cache_dir=N
     root : str or os.PathLike, the folder holding ``3RScan.json``
     rescan_id : str
     with_frames : bool
-        Also load the rescan's captured frames (``sequence/`` or ``sequence.zip``).
+        Also load both scans' captured frames (``sequence/`` or ``sequence.zip``): the
+        rescan's are the render poses; the reference's tell where it looked (a place it
+        never looked at is not evidence of change, :mod:`addon.core.visibility`).
     cache_dir : see :func:`load_frames`
 
     Returns
@@ -348,6 +350,9 @@ def load_3rscan_pair(root, rescan_id: str, with_frames: bool = True, cache_dir=N
         frames = load_frames(root / rescan_id, cache_dir)
         if frames is not None:
             rescan.frames = _check_pose_units(frames, rescan, root / rescan_id / "sequence")
+        frames = load_frames(root / ref_id, cache_dir)
+        if frames is not None:
+            reference.frames = _check_pose_units(frames, reference, root / ref_id / "sequence")
     return ScanPair(reference=reference, rescan=rescan.transformed(T), transform=T)
 
 

@@ -55,6 +55,8 @@ class DetectParams:
     refine_alignment: bool = True
     seed_threshold: float = 0.10    # metres of depth difference (predecessor: 0.10)
     seed_view_share: float = 0.3    # a vertex is a seed when seeded in this share of its views
+    seen_margin: float = 0.05       # a seed needs the other scan's own cameras to have seen
+                                    # free space this far in front of their surface (metres)
     sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
     sv_seed: float = 0.10           # VCCS seed resolution
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
@@ -81,6 +83,8 @@ class DetectParams:
             v = getattr(self, name)
             if not np.isfinite(v) or v < 0 or (v == 0 and name != "lam"):
                 raise InputError(None, f"{name} must be a positive number, not {v!r}")
+        if not (np.isfinite(self.seen_margin) and self.seen_margin >= 0):
+            raise InputError(None, f"seen_margin must be >= 0 metres, not {self.seen_margin!r}")
         if not 0.5 < self.unary_seed < 1.0:
             raise InputError(None, f"unary_seed must lie in (0.5, 1), not {self.unary_seed!r}")
         if self.width < 16 or self.max_views < 1:
@@ -115,6 +119,7 @@ class _Side:
     color: list = field(default_factory=list)
     pixel_vertex: list = field(default_factory=list)
     seed: np.ndarray = None               # (n,) bool per vertex
+    seed_unseen: np.ndarray = None        # vertex indices whose seed the other scan never saw
     sv_seed: np.ndarray = None            # (S,) bool: supervoxel holds seed vertices
     changed: np.ndarray = None            # (n,) bool per vertex
     value: np.ndarray = None              # (n,) float P(changed) per vertex
@@ -397,9 +402,45 @@ class Detection:
                            min_diff=self.params.seed_threshold,
                            min_view_share=self.params.seed_view_share)
         ref.seed, res.seed = sr.ref_seed, sr.rescan_seed
+        self._seed_result = sr
+        # "Never seen" is not "empty": a seed says the *other* scan is empty there, which
+        # only that scan's own cameras can tell (addon/core/visibility.py).
+        unseen = {}
+        for side, other in ((res, ref), (ref, res)):
+            cand = np.flatnonzero(side.seed)
+            free = self._seen_free(other, side.scan.vertices[cand], intr)
+            if free is None:
+                self.log(f"the {other.name} has no poses: its coverage is unknown, so seeds "
+                         f"where it has no surface are kept")
+                continue
+            side.seed_unseen = cand[free == 0]
+            side.seed[side.seed_unseen] = False
+            unseen[side.name] = int(len(side.seed_unseen))
+        self.info["seeds_dropped_unseen"] = unseen
         self.info["seed_vertices"] = {"reference": int(ref.seed.sum()), "rescan": int(res.seed.sum())}
         self.info["seed_threshold_m"] = float(sr.threshold)
         self._timed("seeds", t0)
+
+    def _seen_free(self, side, points, intr):
+        """(k,) views of ``side``'s own frames that saw free space at ``points``, or None
+        when that scan has no poses. Uses its captured depth frames where they exist,
+        else renders its mesh from its own poses."""
+        from .visibility import frame_depths, seen_free
+
+        frames = side.scan.frames
+        if frames is None or not len(frames):
+            return None
+        if not len(points):
+            return np.zeros(0, dtype=np.int32)
+        if frames.depth_paths is not None:
+            return seen_free(points, frame_depths(frames), margin=self.params.seen_margin)
+        from .rendering import make_renderer
+
+        src = frames.intrinsics
+        small = src.scaled(160, max(8, int(round(160 * src.height / src.width))))
+        with make_renderer(self.params.renderer, side.scan, small) as renderer:
+            views = frame_depths(frames, render=lambda pose: (small, renderer.render(pose).depth))
+            return seen_free(points, views, margin=self.params.seen_margin)
 
     def _masks(self, kind, sides, intr, poses):
         """Segment every view of both scans (``kind`` = "color" or "depth") and give each

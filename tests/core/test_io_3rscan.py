@@ -51,7 +51,10 @@ def _check_pair(pair, tiny):
 def test_load_pair_maps_the_rescan_into_the_reference_frame(tiny):
     pair = load_3rscan_pair(tiny["root"], tiny["rescan_id"])
     _check_pair(pair, tiny)
-    assert pair.reference.frames is None  # only the rescan's frames feed the pipeline
+    # The reference's own frames (where it looked) are loaded too, in its own frame.
+    ref_frames = pair.reference.frames
+    assert len(ref_frames) == 6 and ref_frames.depth_paths is not None
+    assert np.abs(ref_frames.poses - tiny["rescan_poses_reference"]).max() < 1e-9
 
 
 def test_sequence_zip_is_extracted_to_a_cache_and_left_untouched(tmp_path):
