@@ -74,6 +74,10 @@ def build_parser():
     det.add_argument("--renderer", choices=RENDERERS, default=defaults.renderer)
     det.add_argument("--viewpoints", choices=VIEWPOINTS, default=defaults.viewpoints)
     det.add_argument("--save-blend", default="", help="also save a .blend with the results")
+    det.add_argument("--debug", default="", metavar="DIR",
+                     help="write DIR/debug.json: per changed object and per lost seed cluster, "
+                          "its seeds per view, its optimiser component (size, seed share) and "
+                          "the masks that joined it to the rest (why it was flagged or lost)")
     det.add_argument("--no-refine-alignment", action="store_true",
                      help="trust the given alignment (skip ICP refinement)")
     from headless.batch import add_batch_arguments
@@ -136,7 +140,8 @@ def _report_writer():
     return write_report
 
 
-def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") -> dict:
+def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
+               debug_dir: str = "") -> dict:
     """Run one pair and write its outputs; returns a summary dict."""
     import numpy as np
 
@@ -163,6 +168,15 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "") 
         from addon.blender.results import save_results_blend
 
         save_results_blend(save_blend, run.reference, run.rescan, result)
+    if debug_dir:
+        from addon.core.explain import explain_run
+        from addon.core.outputs import write_json_atomic
+
+        Path(debug_dir).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(debug_dir) / "debug.json",
+                          explain_run(run, params.method) if params.method != "c2c"
+                          else {"method": "c2c", "regions": [], "note": "c2c renders nothing"})
+        print(f"  explanations -> {Path(debug_dir) / 'debug.json'}", flush=True)
     counts = {t: sum(o.type == t for o in result.objects) for t in ("added", "removed", "moved")}
     return {"objects": len(result.objects), **counts, "seconds": time.perf_counter() - t0}
 
@@ -176,6 +190,8 @@ def cmd_detect(args) -> int:
         # Many pairs: local worker processes or a Dask cluster, resumable (headless/batch.py).
         if not args.root or not args.all:
             raise InputError(None, "--workers, --scheduler and --resume go with --3rscan ROOT --all")
+        if args.debug:
+            raise InputError(None, "--debug explains one pair: use it without --all")
         from addon.core.io_3rscan import list_rescans
         from headless.batch import run_batch
 
@@ -188,7 +204,7 @@ def cmd_detect(args) -> int:
     (name, load), = pairs
     out = Path(args.out)
     print(f"{name} -> {out}", flush=True)
-    summary = detect_one(load(), params, out, args.save_blend)
+    summary = detect_one(load(), params, out, args.save_blend, args.debug)
     print(f"  {summary['objects']} changed objects ({summary['added']} added, "
           f"{summary['removed']} removed, {summary['moved']} moved) in "
           f"{summary['seconds']:.1f} s -> {out / 'changes.json'}", flush=True)

@@ -33,6 +33,8 @@ METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
 RENDERERS = ("cycles", "embree")
 SEGMENTERS = ("default", "sam")
 VIEWPOINTS = ("frames", "auto", "both")
+#: The mask kinds each mask method uses.
+MASK_KINDS = {"sam-color": ("color",), "sam-depth": ("depth",), "sam-both": ("color", "depth")}
 
 
 @dataclass
@@ -157,6 +159,9 @@ class Detection:
         self.alignment_correction = np.eye(4)
         self.result: DetectionResult | None = None
         self.sides: tuple = ()
+        # Kept for explanations (addon/core/explain.py): per method, per scan, the
+        # optimiser's OptimisationResult.
+        self.optimisations: dict = {}
 
     # -- helpers ---------------------------------------------------------------------
     def _timed(self, stage, t0):
@@ -311,8 +316,7 @@ class Detection:
             weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) / p.lam
                        if p.lam > 0 else np.zeros(len(s.sv.edges)) for s in sides]
         else:
-            kinds = {"sam-color": ("color",), "sam-depth": ("depth",),
-                     "sam-both": ("color", "depth")}[method]
+            kinds = MASK_KINDS[method]
             for kind in kinds:
                 if kind not in self._mask_labels:
                     t1 = time.perf_counter()
@@ -339,8 +343,15 @@ class Detection:
                                    min_seed_share=p.min_seed_share)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
+            self.optimisations.setdefault(method, {})[s.name] = opt
             yield "optimise", (k + 1) / 2
         timings["optimise"] = time.perf_counter() - t0
+
+    def mask_labels_for(self, method: str, side_name: str) -> list:
+        """The per-image (S,) mask labels ``method`` used on one scan ([] if none)."""
+        kinds = MASK_KINDS.get(method, ())
+        k = [s.name for s in self.sides].index(side_name)
+        return [lab for kind in kinds for lab in self._mask_labels.get(kind, [[], []])[k]]
 
     def _c2c(self, timings) -> DetectionResult:
         """The cloud-to-cloud baseline on the (aligned) scans; it renders nothing."""

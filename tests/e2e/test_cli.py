@@ -46,9 +46,13 @@ def test_detect_writes_every_output(generic_pair, tmp_path):
     out = tmp_path / "out"
     r = run_cli("detect", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
                 "--transform", str(d / "T.txt"), "--frames", str(d / "frames.json"),
-                "--renderer", "embree", "--out", str(out))
+                "--renderer", "embree", "--out", str(out), "--debug", str(tmp_path / "why"))
     assert r.returncode == 0, r.stderr
     changes = json.loads((out / "changes.json").read_text())
+    why = json.loads((tmp_path / "why" / "debug.json").read_text())
+    flagged = [x for x in why["regions"] if x["kind"] == "changed"]
+    assert sorted(x["id"] for x in flagged) == sorted(o["id"] for o in changes["objects"])
+    assert all(x["components"][0]["seed_share"] >= x["min_seed_share"] for x in flagged)
     assert changes["version"] == 1 and changes["objects"]
     types = {o["type"] for o in changes["objects"]}
     assert types <= {"added", "removed", "moved"}
