@@ -48,6 +48,16 @@ def script_argv(argv=None):
     return argv[1:]
 
 
+def _flag(text: str) -> bool:
+    """A boolean option's value: true/false, yes/no, 1/0 (``bool("false")`` would be True)."""
+    t = text.strip().lower()
+    if t in ("1", "true", "yes", "on"):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(text)
+
+
 def _add_pair_args(p):
     g = p.add_argument_group("scan pair (one of)")
     g.add_argument("--3rscan", dest="root", help="3RScan root (holds 3RScan.json)")
@@ -87,7 +97,8 @@ def build_parser():
         if f.name in ("method", "segmenter", "sam_encoder", "sam_decoder", "renderer",
                       "viewpoints", "refine_alignment"):
             continue
-        det.add_argument("--" + f.name.replace("_", "-"), type=type(f.default),
+        det.add_argument("--" + f.name.replace("_", "-"),
+                         type=_flag if isinstance(f.default, bool) else type(f.default),
                          default=getattr(defaults, f.name), help=f"default {f.default!r}")
 
     ren = sub.add_parser("render", help="render both scans from the rescan's poses")

@@ -102,7 +102,7 @@ def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
         comps.append({"component": int(c), "region_supervoxels": int(np.isin(sv, members).sum()),
                       "supervoxels": int(sizes_sv[c]), "vertices": int(sizes_v[c]),
                       "seed_share": round(float(opt.seed_share[members[0]]), 4),
-                      "changed": bool(opt.changed[members[0]])})
+                      "changed": bool(opt.seed_share[members[0]] >= det.params.min_seed_share - 1e-12)})
     comps.sort(key=lambda d: -d["region_supervoxels"])
     out["components"] = comps
     out["min_seed_share"] = det.params.min_seed_share

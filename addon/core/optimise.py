@@ -177,8 +177,8 @@ def _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
     return _Problem(seeded, e[first], w[first], node_w, p)
 
 
-def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: float
-                        ) -> OptimisationResult:
+def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: float,
+                        keep_seeds: bool = False) -> OptimisationResult:
     n = int(component.max()) + 1 if len(component) else 0
     mass = np.bincount(component, weights=prob.node_w, minlength=n)
     seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
@@ -187,6 +187,9 @@ def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: f
     # either side by rounding of the weight sums.
     changed = share >= min_seed_share - 1e-12
     value = 0.5 + (prob.p - 0.5) * share
+    if keep_seeds:  # propagation adds to the seeds, never takes them away
+        changed = changed | prob.seeded
+        value = np.where(prob.seeded, np.maximum(value, prob.p), value)
     return OptimisationResult(changed, value, component.astype(np.int64), share)
 
 
@@ -194,7 +197,8 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
                      node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
                      unary: Sequence[float] = (0.8, 0.2),
                      smoothing: float = DEFAULT_SMOOTHING,
-                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE) -> OptimisationResult:
+                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
+                     keep_seeds: bool = False) -> OptimisationResult:
     """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
 
     Parameters
@@ -220,6 +224,11 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     min_seed_share : float in (0, 1]
         Decision rule: a component is changed when at least this node-weighted share of it
         is seeded. A seed-free component is never changed.
+    keep_seeds : bool
+        Seeded supervoxels stay changed whatever their component's share (their value is
+        then at least ``p``): the masks decide only which *unseeded* supervoxels join the
+        seeds. Without it, a seeded object whose masks bleed into a large region is
+        absorbed by it and lost (see "Real reconstructions" below).
 
     Returns
     -------
@@ -233,7 +242,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     S = len(prob.seeded)
     component = np.empty(S, dtype=np.int64)
     if S == 0:
-        return _components_summary(component, prob, min_seed_share)
+        return _components_summary(component, prob, min_seed_share, keep_seeds)
 
     graph = coo_matrix((np.ones(len(prob.edges)), (prob.edges[:, 0], prob.edges[:, 1])),
                        shape=(S, S))
@@ -282,7 +291,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         comp_new[lo:hi] = comp.astype(np.int64) + next_id
         next_id += int(comp.max()) + 1
     component[perm] = comp_new
-    return _components_summary(component, prob, min_seed_share)
+    return _components_summary(component, prob, min_seed_share, keep_seeds)
 
 
 def _changed_reference(p: float, smoothing: float, min_seed_share: float) -> float:

@@ -65,6 +65,7 @@ class DetectParams:
     lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
     mask_weight: str = "any"        # any (paper: shared in >= 1 image) | fraction of views
     min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
+    keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
     voxel: float = 0.10             # object grid (connected components)
@@ -340,7 +341,7 @@ class Detection:
             opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
                                    node_weights=s.sv.sizes.astype(float), lam=p.lam,
                                    unary=(p.unary_seed, 1 - p.unary_seed),
-                                   min_seed_share=p.min_seed_share)
+                                   min_seed_share=p.min_seed_share, keep_seeds=p.keep_seeds)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
             self.optimisations.setdefault(method, {})[s.name] = opt

@@ -366,3 +366,27 @@ def test_too_big_a_connected_region_is_refused_before_the_solver_exits(monkeypat
     got = optimise_changes(s, chain(20), w)                 # regions of 10 are fine
     assert np.array_equal(got.changed, expected.changed)
     assert np.flatnonzero(got.changed).tolist() == [3, 4, 5]
+
+
+def test_keep_seeds_an_object_whose_masks_bleed_into_the_floor_is_not_lost():
+    # The realistic-tier loss (--debug): a 4x4 object half seeded, its masks bleeding onto
+    # a 30x30 floor along all 16 contact edges (weight 1): the solver puts it in the
+    # floor's component, whose seed share (8 / 916) is far under the threshold.
+    floor = grid(30, 30)
+    obj = grid(4, 4, offset=900)
+    contact = np.array([[900 + k, k] for k in range(4)] + [[900 + 4 * k, 30 * k] for k in range(4)]
+                       + [[903 + 4 * k, 30 * k + 3] for k in range(4)] + [[912 + k, 90 + k] for k in range(4)])
+    edges = np.concatenate([floor, obj, contact])
+    w = np.ones(len(edges))
+    seeded = np.zeros(916, bool)
+    seeded[[900, 901, 904, 905, 908, 909, 912, 913]] = True
+    lost = optimise_changes(seeded, edges, w, lam=0.5)
+    assert not lost.changed.any() and lost.seed_share[900] < 0.01
+    kept = optimise_changes(seeded, edges, w, lam=0.5, keep_seeds=True)
+    assert kept.changed[seeded].all() and not kept.changed[:900].any()
+    assert (kept.value[seeded] >= 0.8).all()
+    # Kept seeds never flood: the floor with 2 % noise seeds changes only at the seeds.
+    rng = np.random.default_rng(1)
+    noisy = rng.random(900) < 0.02
+    r = optimise_changes(noisy, floor, np.ones(len(floor)), keep_seeds=True)
+    assert (r.changed == noisy).all()

@@ -38,7 +38,7 @@ def test_changed_objects_are_explained(room):
 def test_lost_seeds_name_the_component_and_the_joining_masks(room):
     # A decision threshold no component reaches: every seed cluster is "lost", and the
     # explanation must say so with the component's share under the threshold.
-    det = _run(room, min_seed_share=0.99)
+    det = _run(room, min_seed_share=0.99, keep_seeds=False)
     report = explain_run(det, "sam-depth")
     lost = [r for r in report["regions"] if r["kind"] == "lost"]
     assert lost and not [r for r in report["regions"] if r["kind"] == "changed"]
