@@ -25,7 +25,7 @@ from addon.blender import register_renderers  # noqa: E402
 from addon.core.pipeline import DetectParams, Detection  # noqa: E402
 
 SWEEPABLE = ("lam", "min_seed_share", "mask_weight", "unary_seed", "voxel", "min_vertices",
-             "photo_gamma", "pair_moves", "keep_seeds")
+             "photo_gamma", "pair_moves", "keep_seeds", "merge_by_masks")
 
 
 def parse_grid(items):

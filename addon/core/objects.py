@@ -140,3 +140,80 @@ def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_
     seed_term = min(1.0, float(seeded.mean()) / SCORE_FULL_SEED_SHARE)
     point_term = len(points) / (len(points) + SCORE_HALF_POINTS)
     return float(size_term * seed_term * point_term)
+
+
+def merge_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, mask_labels,
+                   changed_sv: np.ndarray, min_changed_share: float = 0.5,
+                   min_piece_share: float = 0.2) -> List[np.ndarray]:
+    """Join changed pieces that one 2D mask holds together (the mask constraint, per object).
+
+    The 10 cm grid keeps apart the seeded parts of one object when an unseeded strip
+    between them stays unchanged (on decimated reconstructions a strip of a few large
+    triangles). A mask that covers both parts in some image says they are one object, as
+    the paper's constraint does for supervoxels; but a mask that bleeds over the floor
+    would join everything on it, so only a *mostly changed* mask joins.
+
+    Parameters
+    ----------
+    pieces : list of (k,) int
+        Vertex indices of each changed piece (e.g. from :func:`connected_objects`).
+    sv_of_vertex : (n,) int
+        Supervoxel of every vertex.
+    mask_labels : iterable of (S,) int
+        Per image, the mask label of every supervoxel (-1: none).
+    changed_sv : (S,) bool
+        Supervoxels labelled changed.
+    min_changed_share : float
+        A mask joins only if at least this share of its supervoxels is changed.
+    min_piece_share : float
+        ... and it covers at least this share of each joined piece's supervoxels that
+        the image labels.
+
+    Returns
+    -------
+    list of (k,) int64 sorted vertex indices, merged pieces, largest first.
+    """
+    n = len(pieces)
+    if n < 2:
+        return [np.sort(np.asarray(p, dtype=np.int64)) for p in pieces]
+    parent = list(range(n))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    piece_sv = [np.unique(sv_of_vertex[np.asarray(p, dtype=np.int64)]) for p in pieces]
+    owner = np.full(len(changed_sv), -1, dtype=np.int64)
+    for k, sv in enumerate(piece_sv):
+        owner[sv] = k
+    for lab in mask_labels:
+        lab = np.asarray(lab)
+        valid = lab >= 0
+        if not valid.any():
+            continue
+        size = np.bincount(lab[valid], minlength=int(lab.max()) + 1)
+        changed = np.bincount(lab[valid & changed_sv], minlength=len(size))
+        good = changed >= min_changed_share * np.maximum(size, 1)
+        members = np.flatnonzero(valid & (owner >= 0))
+        if not len(members):
+            continue
+        # (piece, mask) pairs with counts, and per piece the labelled supervoxels.
+        pm = owner[members] * len(size) + lab[members]
+        keys, counts = np.unique(pm, return_counts=True)
+        seen = np.bincount(owner[members], minlength=n)
+        p_of, m_of = keys // len(size), keys % len(size)
+        ok = good[m_of] & (counts >= min_piece_share * seen[p_of])
+        for m in np.unique(m_of[ok]):
+            ps = p_of[ok & (m_of == m)]
+            for q in ps[1:]:
+                ra, rb = find(int(ps[0])), find(int(q))
+                if ra != rb:
+                    parent[rb] = ra
+    groups: dict = {}
+    for k in range(n):
+        groups.setdefault(find(k), []).append(np.asarray(pieces[k], dtype=np.int64))
+    merged = [np.sort(np.concatenate(g)) for g in groups.values()]
+    merged.sort(key=lambda a: (-len(a), int(a[0])))
+    return merged

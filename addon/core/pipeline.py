@@ -64,8 +64,10 @@ class DetectParams:
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
     lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
     mask_weight: str = "any"        # any (paper: shared in >= 1 image) | fraction of views
+                                    # | majority (shared in >= half the views seeing both)
     min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
     keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
+    merge_by_masks: bool = True     # changed pieces a mostly-changed mask covers are one object
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
     voxel: float = 0.10             # object grid (connected components)
@@ -77,7 +79,7 @@ class DetectParams:
     def validate(self) -> "DetectParams":
         """Check choices and ranges; raises InputError naming the parameter."""
         for name, allowed in (("method", METHODS), ("renderer", RENDERERS),
-                              ("mask_weight", ("any", "fraction")),
+                              ("mask_weight", ("any", "fraction", "majority")),
                               ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS)):
             if getattr(self, name) not in allowed:
                 raise InputError(None, f"--{name} must be one of {', '.join(allowed)}, "
@@ -163,6 +165,8 @@ class Detection:
         # Kept for explanations (addon/core/explain.py): per method, per scan, the
         # optimiser's OptimisationResult.
         self.optimisations: dict = {}
+        self._method = None
+        self._mask_labels: dict = {}
 
     # -- helpers ---------------------------------------------------------------------
     def _timed(self, stage, t0):
@@ -303,6 +307,7 @@ class Detection:
         from .optimise import optimise_changes
 
         p = self.params
+        self._method = method  # the objects stage merges pieces with this method's masks
         for s in sides:
             s.sv_seed = np.bincount(s.sv.labels, weights=s.seed, minlength=s.sv.n) > 0
         if method == "seeds":
@@ -334,6 +339,8 @@ class Detection:
                 same, both = mask_agreement(s.sv.edges, per_image)
                 if p.mask_weight == "any":  # the paper: a shared mask in one image suffices
                     weights.append((same > 0).astype(float))
+                elif p.mask_weight == "majority":  # most images seeing both ends agree
+                    weights.append(((same > 0) & (2 * same >= both)).astype(float))
                 else:  # the share of the images seeing both ends that put them in one mask
                     weights.append(same / np.maximum(both, 1))
         yield "optimise", 0.0
@@ -489,9 +496,19 @@ class Detection:
             lab = np.full(s.scan.n_vertices, -1, dtype=np.int32)
             sc = np.zeros(s.scan.n_vertices, dtype=np.float32)
             changed_idx = np.flatnonzero(s.changed)
-            for comp in connected_objects(s.scan.vertices[changed_idx], voxel=p.voxel,
-                                          min_points=p.min_vertices):
-                idx = np.sort(changed_idx[comp])
+            pieces = [changed_idx[c] for c in connected_objects(
+                s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)]
+            masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []
+            if masks and len(pieces) > 1:
+                # Pieces a mostly-changed mask holds together are one object.
+                from .objects import merge_by_masks
+
+                changed_sv = np.bincount(s.sv.labels, weights=s.changed, minlength=s.sv.n) > 0
+                pieces = merge_by_masks(pieces, s.sv.labels, masks, changed_sv)
+            for idx in pieces:
+                if len(idx) < p.min_vertices:
+                    continue
+                idx = np.sort(idx)
                 score = object_score(s.scan.vertices[idx], s.seed[idx], voxel=p.voxel)
                 pts = s.scan.vertices[idx]
                 objects.append(ChangeObject(
