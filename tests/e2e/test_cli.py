@@ -52,7 +52,9 @@ def test_detect_writes_every_output(generic_pair, tmp_path):
     why = json.loads((tmp_path / "why" / "debug.json").read_text())
     flagged = [x for x in why["regions"] if x["kind"] == "changed"]
     assert sorted(x["id"] for x in flagged) == sorted(o["id"] for o in changes["objects"])
-    assert all(x["components"][0]["seed_share"] >= x["min_seed_share"] for x in flagged)
+    # Each flagged object says why: its component's seed share, or its own kept seeds.
+    assert all(x["changed_supervoxels_by_share"] + x["changed_supervoxels_kept_seeds"] > 0
+               for x in flagged)
     assert changes["version"] == 1 and changes["objects"]
     types = {o["type"] for o in changes["objects"]}
     assert types <= {"added", "removed", "moved"}
