@@ -63,15 +63,16 @@ class DetectParams:
     sv_seed: float = 0.10           # VCCS seed resolution
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
     lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
-    mask_weight: str = "any"        # any (paper: shared in >= 1 image) | fraction of views
+    mask_weight: str = "majority"   # any (paper: shared in >= 1 image) | fraction of views
                                     # | majority (shared in >= half the views seeing both)
     min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
     keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
-    merge_by_masks: bool = True     # changed pieces a mostly-changed mask covers are one object
+    merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
+                                    # (measured worse on the tuning seed: off)
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = 0.05           # c2c baseline's distance threshold, metres
     voxel: float = 0.10             # object grid (connected components)
-    min_vertices: int = 80          # smallest object kept
+    min_vertices: int = 30          # smallest object kept (decimated scans: ~30 per 0.05 m^2)
     pair_moves: bool = True         # pair old and new places into "moved" objects
     cache_dir: str = ""             # mask cache ("" = no cache)
     max_vertices: int = 3_000_000   # larger scans are refused (decimate them first)
