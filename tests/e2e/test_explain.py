@@ -30,9 +30,13 @@ def test_changed_objects_are_explained(room):
     for r in changed:
         assert r["seeded_vertices"] > 0
         assert sum(v["seed_pixels"] for v in r["seed_pixels_per_view"]) > 0
-        main = r["components"][0]
-        # Flagged because its component's seed share reached the threshold.
-        assert main["changed"] and main["seed_share"] >= r["min_seed_share"]
+        # Flagged because a component's seed share reached the threshold, or because its
+        # seeds are kept (keep_seeds) although their component's share did not.
+        assert r["changed_supervoxels_by_share"] + r["changed_supervoxels_kept_seeds"] > 0
+        for c in r["components"]:
+            assert c["changed"] == (c["seed_share"] >= r["min_seed_share"])
+    # Some flagged object was completed through its component's share.
+    assert any(r["changed_supervoxels_by_share"] > 0 for r in changed)
 
 
 def test_lost_seeds_name_the_component_and_the_joining_masks(room):
