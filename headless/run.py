@@ -49,6 +49,10 @@ def build_parser():
     add_pair_args(det, batch=True)
     add_detect_args(det)
     det.add_argument("--save-blend", default="", help="also save a .blend with the results")
+    det.add_argument("--debug", default="", metavar="DIR",
+                     help="write DIR/debug.json: per changed object and per lost seed cluster, "
+                          "its seeds per view, its optimiser component (size, seed share) and "
+                          "the masks that joined it to the rest (why it was flagged or lost)")
     from headless.batch import add_batch_arguments
 
     add_batch_arguments(det)
@@ -86,13 +90,26 @@ def _report_writer():
 
 
 def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
-               force: bool = False) -> dict:
-    """Run one pair and write its outputs (``force``: see ``write_outputs``); returns a summary dict."""
+               force: bool = False, debug_dir: str = "") -> dict:
+    """Run one pair and write its outputs (``force``: see ``write_outputs``); returns a summary dict.
+
+    ``debug_dir``: also write ``debug_dir/debug.json`` explaining every flagged object and
+    every lost seed cluster (:func:`addon.core.explain.explain_run`).
+    """
     run, summary = run_detection(pair, params, out_dir, force, report_writer=_report_writer())
     if save_blend:
         from addon.blender.results import save_results_blend
 
         save_results_blend(save_blend, run.reference, run.rescan, run.result)
+    if debug_dir:
+        from addon.core.explain import explain_run
+        from addon.core.outputs import write_json_atomic
+
+        Path(debug_dir).mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(debug_dir) / "debug.json",
+                          explain_run(run, params.method) if params.method != "c2c"
+                          else {"method": "c2c", "regions": [], "note": "c2c renders nothing"})
+        print(f"  explanations -> {Path(debug_dir) / 'debug.json'}", flush=True)
     return summary
 
 
@@ -106,6 +123,8 @@ def cmd_detect(args) -> int:
         # Many pairs: local worker processes or a Dask cluster, resumable (headless/batch.py).
         if not args.root or not args.all:
             raise InputError(None, "--workers, --scheduler and --resume go with --3rscan ROOT --all")
+        if args.debug:
+            raise InputError(None, "--debug explains one pair: use it without --all")
         from addon.core.io_3rscan import list_rescans
         from headless.batch import run_batch
 
@@ -121,7 +140,8 @@ def cmd_detect(args) -> int:
     pairs = load_pairs(args)
     (name, load), = pairs
     print(f"{name} -> {out}", flush=True)
-    summary = detect_one(load(), params, out, args.save_blend, force=args.force)
+    summary = detect_one(load(), params, out, args.save_blend, force=args.force,
+                         debug_dir=args.debug)
     print(f"  {summary['objects']} changed objects ({summary['added']} added, "
           f"{summary['removed']} removed, {summary['moved']} moved) in "
           f"{summary['seconds']:.1f} s -> {out / 'changes.json'}", flush=True)

@@ -37,6 +37,8 @@ RENDERERS = ("cycles", "embree")
 SEGMENTERS = ("default", "sam")
 VIEWPOINTS = ("frames", "auto", "both")
 SAM_MODES = ("amg", "seeds")
+#: The mask kinds each mask method uses.
+MASK_KINDS = {"sam-color": ("color",), "sam-depth": ("depth",), "sam-both": ("color", "depth")}
 
 
 @dataclass
@@ -59,16 +61,22 @@ class DetectParams:
     refine_alignment: bool = True
     seed_threshold: float = SEED_MIN_DIFF  # metres of depth difference (predecessor: 0.10)
     seed_view_share: float = 0.3    # a vertex is a seed when seeded in this share of its views
+    seen_margin: float = 0.05       # a seed needs the other scan's own cameras to have seen
+                                    # free space this far in front of their surface (metres)
     sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
     sv_seed: float = 0.10           # VCCS seed resolution
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
     lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
-    mask_weight: str = "any"        # any (paper: shared in >= 1 image) | fraction of views
+    mask_weight: str = "majority"   # any (paper: shared in >= 1 image) | fraction of views
+                                    # | majority (shared in >= half the views seeing both)
     min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
+    keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
+    merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
+                                    # (measured worse on the tuning seed: off)
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = C2C_TAU        # c2c baseline's distance threshold, metres
     voxel: float = DEFAULT_VOXEL    # object grid (connected components)
-    min_vertices: int = MIN_OBJECT_VERTICES  # smallest object kept
+    min_vertices: int = MIN_OBJECT_VERTICES  # smallest object kept (decimated scans: ~30 per 0.05 m^2)
     pair_moves: bool = True         # pair old and new places into "moved" objects
     sam_mode: str = "amg"           # amg (paper: automatic mask generator) | seeds (prompts at the seeds)
     sam_threads: int = 0            # onnxruntime intra-op threads for SAM (0 = its default)
@@ -78,7 +86,7 @@ class DetectParams:
     def validate(self) -> "DetectParams":
         """Check choices and ranges; raises InputError naming the parameter."""
         for name, allowed in (("method", METHODS), ("renderer", RENDERERS),
-                              ("mask_weight", ("any", "fraction")),
+                              ("mask_weight", ("any", "fraction", "majority")),
                               ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS),
                               ("sam_mode", SAM_MODES)):
             if getattr(self, name) not in allowed:
@@ -103,6 +111,8 @@ class DetectParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and 0 < v <= 1):
                 raise InputError(None, f"{_flag(name)} must lie in (0, 1], not {v!r}")
+        if not (np.isfinite(self.seen_margin) and self.seen_margin >= 0):
+            raise InputError(None, f"--seen-margin must be >= 0 metres, not {self.seen_margin!r}")
         if not 0.5 < self.unary_seed < 1.0:
             raise InputError(None, f"--unary-seed must lie in (0.5, 1), not {self.unary_seed!r}")
         if self.sam_threads < 0:
@@ -148,6 +158,7 @@ class _Side:
     color: list = field(default_factory=list)
     pixel_vertex: list = field(default_factory=list)
     seed: np.ndarray = None               # (n,) bool per vertex
+    seed_unseen: np.ndarray = None        # vertex indices whose seed the other scan never saw
     sv_seed: np.ndarray = None            # (S,) bool: supervoxel holds seed vertices
     changed: np.ndarray = None            # (n,) bool per vertex
     value: np.ndarray = None              # (n,) float P(changed) per vertex
@@ -185,6 +196,11 @@ class Detection:
         self.alignment_correction = np.eye(4)
         self.result: DetectionResult | None = None
         self.sides: tuple = ()
+        # Kept for explanations (addon/core/explain.py): per method, per scan, the
+        # optimiser's OptimisationResult.
+        self.optimisations: dict = {}
+        self._method = None
+        self._mask_labels: dict = {}
 
     # -- helpers ---------------------------------------------------------------------
     def _timed(self, stage, t0):
@@ -328,6 +344,7 @@ class Detection:
         from .optimise import optimise_changes
 
         p = self.params
+        self._method = method  # the objects stage merges pieces with this method's masks
         for s in sides:
             s.sv_seed = np.bincount(s.sv.labels, weights=s.seed, minlength=s.sv.n) > 0
         if method == "seeds":
@@ -342,8 +359,7 @@ class Detection:
             weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) / p.lam
                        for s in sides]
         else:
-            kinds = {"sam-color": ("color",), "sam-depth": ("depth",),
-                     "sam-both": ("color", "depth")}[method]
+            kinds = MASK_KINDS[method]
             for kind in kinds:
                 if kind not in self._mask_labels:
                     t1 = time.perf_counter()
@@ -360,6 +376,8 @@ class Detection:
                 same, both = mask_agreement(s.sv.edges, per_image)
                 if p.mask_weight == "any":  # the paper: a shared mask in one image suffices
                     weights.append((same > 0).astype(float))
+                elif p.mask_weight == "majority":  # most images seeing both ends agree
+                    weights.append(((same > 0) & (2 * same >= both)).astype(float))
                 else:  # the share of the images seeing both ends that put them in one mask
                     weights.append(same / np.maximum(both, 1))
         yield "optimise", 0.0
@@ -367,14 +385,21 @@ class Detection:
             opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
                                    node_weights=s.sv.sizes.astype(float), lam=p.lam,
                                    unary=(p.unary_seed, 1 - p.unary_seed),
-                                   min_seed_share=p.min_seed_share,
+                                   min_seed_share=p.min_seed_share, keep_seeds=p.keep_seeds,
                                    log=lambda m, n=s.name: self.log(f"{n}: {m}"))
             if opt.split_regions:
                 self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
+            self.optimisations.setdefault(method, {})[s.name] = opt
             yield "optimise", (k + 1) / 2
         timings["optimise"] = time.perf_counter() - t0
+
+    def mask_labels_for(self, method: str, side_name: str) -> list:
+        """The per-image (S,) mask labels ``method`` used on one scan ([] if none)."""
+        kinds = MASK_KINDS.get(method, ())
+        k = [s.name for s in self.sides].index(side_name)
+        return [lab for kind in kinds for lab in self._mask_labels.get(kind, [[], []])[k]]
 
     def _c2c(self, timings) -> DetectionResult:
         """The cloud-to-cloud baseline on the (aligned) scans; it renders nothing."""
@@ -407,26 +432,22 @@ class Detection:
         self.rescan = self.rescan.transformed(T)
 
     def _render(self, sides, intr, poses):
-        from .projection import pixel_vertices, pixel_vertices_from_tri
+        from .projection import pixel_vertices_from_tri
         from .rendering import make_renderer
-        from scipy.spatial import cKDTree
 
         n = len(poses)
         for k, s in enumerate(sides):
             t0 = time.perf_counter()
-            tree = None
             with make_renderer(self.params.renderer, s.scan, intr) as renderer:
                 for i, pose in enumerate(poses):
                     view = renderer.render(pose)
                     s.depth.append(view.depth)
                     s.color.append(view.color)
-                    if view.tri_id is not None:
-                        pv = pixel_vertices_from_tri(view.tri_id, view.depth, intr, pose,
-                                                     s.scan.vertices, s.scan.faces)
-                    else:
-                        tree = tree or cKDTree(s.scan.vertices)
-                        pv = pixel_vertices(view.depth, intr, pose, tree)
-                    s.pixel_vertex.append(pv)
+                    # Both backends return the triangle per pixel: exact ownership, no
+                    # search radius (a nearest-vertex cut-off loses most pixels of a
+                    # decimated mesh's large triangles).
+                    s.pixel_vertex.append(pixel_vertices_from_tri(
+                        view.tri_id, view.depth, intr, pose, s.scan.vertices, s.scan.faces))
                     if i % 4 == 3:
                         self._timed("render", t0)
                         yield "render", (k * n + i + 1) / (2 * n)
@@ -444,9 +465,45 @@ class Detection:
                            min_diff=self.params.seed_threshold,
                            min_view_share=self.params.seed_view_share)
         ref.seed, res.seed = sr.ref_seed, sr.rescan_seed
+        self._seed_result = sr
+        # "Never seen" is not "empty": a seed says the *other* scan is empty there, which
+        # only that scan's own cameras can tell (addon/core/visibility.py).
+        unseen = {}
+        for side, other in ((res, ref), (ref, res)):
+            cand = np.flatnonzero(side.seed)
+            free = self._seen_free(other, side.scan.vertices[cand], intr)
+            if free is None:
+                self.log(f"the {other.name} has no poses: its coverage is unknown, so seeds "
+                         f"where it has no surface are kept")
+                continue
+            side.seed_unseen = cand[free == 0]
+            side.seed[side.seed_unseen] = False
+            unseen[side.name] = int(len(side.seed_unseen))
+        self.info["seeds_dropped_unseen"] = unseen
         self.info["seed_vertices"] = {"reference": int(ref.seed.sum()), "rescan": int(res.seed.sum())}
         self.info["seed_threshold_m"] = float(sr.threshold)
         self._timed("seeds", t0)
+
+    def _seen_free(self, side, points, intr):
+        """(k,) views of ``side``'s own frames that saw free space at ``points``, or None
+        when that scan has no poses. Uses its captured depth frames where they exist,
+        else renders its mesh from its own poses."""
+        from .visibility import frame_depths, seen_free
+
+        frames = side.scan.frames
+        if frames is None or not len(frames):
+            return None
+        if not len(points):
+            return np.zeros(0, dtype=np.int32)
+        if frames.depth_paths is not None:
+            return seen_free(points, frame_depths(frames), margin=self.params.seen_margin)
+        from .rendering import make_renderer
+
+        src = frames.intrinsics
+        small = src.scaled(160, max(8, int(round(160 * src.height / src.width))))
+        with make_renderer(self.params.renderer, side.scan, small) as renderer:
+            views = frame_depths(frames, render=lambda pose: (small, renderer.render(pose).depth))
+            return seen_free(points, views, margin=self.params.seen_margin)
 
     def _masks(self, kind, sides, intr, poses):
         """Segment every view of both scans (``kind`` = "color" or "depth") and give each
@@ -490,9 +547,19 @@ class Detection:
             lab = np.full(s.scan.n_vertices, -1, dtype=np.int32)
             sc = np.zeros(s.scan.n_vertices, dtype=np.float32)
             changed_idx = np.flatnonzero(s.changed)
-            for comp in connected_objects(s.scan.vertices[changed_idx], voxel=p.voxel,
-                                          min_points=p.min_vertices):
-                idx = np.sort(changed_idx[comp])
+            pieces = [changed_idx[c] for c in connected_objects(
+                s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)]
+            masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []
+            if masks and len(pieces) > 1:
+                # Pieces a mostly-changed mask holds together are one object.
+                from .objects import merge_by_masks
+
+                changed_sv = np.bincount(s.sv.labels, weights=s.changed, minlength=s.sv.n) > 0
+                pieces = merge_by_masks(pieces, s.sv.labels, masks, changed_sv)
+            for idx in pieces:
+                if len(idx) < p.min_vertices:
+                    continue
+                idx = np.sort(idx)
                 score = object_score(s.scan.vertices[idx], s.seed[idx], voxel=p.voxel)
                 pts = s.scan.vertices[idx]
                 objects.append(ChangeObject(
