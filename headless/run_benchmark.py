@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -113,13 +115,22 @@ def run_methods(root: Path, out: Path, methods, params: DetectParams, jobs: int 
     return {m: sum(v) / max(len(v), 1) for m, v in seconds.items()}
 
 
-def table(scores: dict, seconds: dict, masks: dict) -> str:
-    rows = ["| method | masks | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | s / pair |",
-            "|---|---|---:|---:|---:|---:|---:|---:|"]
+def paired_cell(moves: dict) -> str:
+    """``paired / moves`` and the median translation error of the paired ones (cm)."""
+    cell = f"{moves['moves_paired']} / {moves['n_moves']}"
+    if moves["translation_cm"]:
+        cell += f" ({float(np.median(moves['translation_cm'])):.1f} cm)"
+    return cell
+
+
+def table(scores: dict, seconds: dict, masks: dict, moves: dict) -> str:
+    rows = ["| method | masks | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | paired moves "
+            "(median error) | s / pair |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for m, s in scores.items():
         rows.append(f"| {m} | {masks[m]} | {s['recall_vertex@0.20']:.1f} | {s['recall_vertex@0.25']:.1f} | "
                     f"{s['recall_vertex@0.50']:.1f} | {s['ap_vertex@0.25']:.1f} | "
-                    f"{s['recall_voxel@0.25']:.1f} | {seconds[m]:.1f} |")
+                    f"{s['recall_voxel@0.25']:.1f} | {paired_cell(moves[m])} | {seconds[m]:.1f} |")
     return "\n".join(rows)
 
 
@@ -141,23 +152,31 @@ def main(argv=None) -> int:
                     help="benchmark tier to generate (synth.py --realism)")
     ap.add_argument("--marker", default="benchmark",
                     help="README markers <!-- NAME:start --> / <!-- NAME:end --> to write between")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="score the predictions already in --out (seconds from its scores.json)")
     args = ap.parse_args(argv)
 
-    from headless.benchmark.evaluate import evaluate_root
+    from headless.benchmark.evaluate import evaluate_root, moves_report
 
     root, out = Path(args.root), Path(args.out)
     generate(root, args.pairs, args.seed, args.realism)
     methods = [m for m in args.methods.split(",") if m]
     params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints)
-    seconds = run_methods(root, out, methods, params, jobs=max(1, args.jobs))
+    if args.evaluate_only:
+        seconds = json.loads((out / "scores.json").read_text())["seconds"]
+    else:
+        seconds = run_methods(root, out, methods, params, jobs=max(1, args.jobs))
     scores = {m: evaluate_root(root, out / m) for m in methods}
+    moves = {m: moves_report(root, out / m) for m in methods}
     masks = {m: mask_source(m, params) for m in methods}
     (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds, "masks": masks,
-                                                 "realism": args.realism, "seed": args.seed}, indent=1))
+                                                 "moves": moves, "realism": args.realism,
+                                                 "seed": args.seed}, indent=1))
     n_gt = next(iter(scores.values()))["n_gt"] if scores else 0
     text = (f"{TIERS[args.realism]}. {args.pairs} pairs, seed {args.seed}, {n_gt} ground-truth objects, "
             f"renderer {args.renderer}; IoU on vertex sets (and on a 10 cm voxel grid), recall pooled "
-            f"over objects.\n\n" + table(scores, seconds, masks))
+            f"over objects; a move is paired when both its places are found (IoU >= 0.25) and "
+            f"name each other.\n\n" + table(scores, seconds, masks, moves))
     print(text)
     if args.readme:
         readme = Path(args.readme)
