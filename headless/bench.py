@@ -48,6 +48,7 @@ from addon.core.geometry import look_at  # noqa: E402
 from addon.blender import register_renderers  # noqa: E402
 from addon.core.rendering import BACKENDS, make_renderer  # noqa: E402
 from addon.core.scan import Intrinsics, Scan  # noqa: E402
+from headless.readme_blocks import write_between_markers  # noqa: E402
 
 # The room: 5 x 4 m floor, 2.6 m high, corner at the origin.
 ROOM = np.array([5.0, 4.0, 2.6])
@@ -176,11 +177,14 @@ def bench_render(args) -> int:
                     times.append(time.perf_counter() - t0)
             rest = float(np.median(times[1:])) if len(times) > 1 else float("nan")
             rows.append((backend, f"{w}x{h}", 1e3 * setup, 1e3 * times[0], 1e3 * rest))
-    print("| backend | resolution | setup (ms) | first frame (ms) "
-          "| per pose after the first, median (ms) |")
-    print("|---|---|---:|---:|---:|")
-    for backend, res, setup, first, rest in rows:
-        print(f"| {backend} | {res} | {setup:.0f} | {first:.0f} | {rest:.1f} |")
+    lines = [f"{len(scan.faces):,} triangles, {len(poses)} poses, milliseconds.", "",
+             "| backend | resolution | setup | first frame | per pose after the first (median) |",
+             "|---|---|---:|---:|---:|"]
+    lines += [f"| {backend} | {res} | {setup:.0f} | {first:.0f} | {rest:.1f} |"
+              for backend, res, setup, first, rest in rows]
+    print("\n".join(lines))
+    if args.readme:
+        write_between_markers(args.readme, "bench-render", "\n".join(lines))
     return 0
 
 
@@ -292,14 +296,17 @@ def bench_detect(args) -> int:
     stages = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth",
               "masks_color", "optimise", "objects"]
     n = rows[0][1]["vertices"]
-    print(f"\n{args.method}, {n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, "
-          f"default segmenter:\n")
-    print("| renderer | " + " | ".join(stages) + " | total s | peak MB |")
-    print("|---" * (len(stages) + 3) + "|")
+    lines = [f"{args.method}, {n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, "
+             f"default segmenter; seconds per stage.", "",
+             "| renderer | " + " | ".join(stages) + " | total s | peak MB |",
+             "|---" * (len(stages) + 3) + "|"]
     for renderer, r in rows:
         t = r["timings"]
-        print(f"| {renderer} | " + " | ".join(f"{t.get(s, 0):.1f}" for s in stages) +
-              f" | {r['total']:.1f} | {r['peak_mb']:.0f} |")
+        lines.append(f"| {renderer} | " + " | ".join(f"{t.get(s, 0):.1f}" for s in stages) +
+                     f" | {r['total']:.1f} | {r['peak_mb']:.0f} |")
+    print("\n".join(lines))
+    if args.readme:
+        write_between_markers(args.readme, "bench-detect", "\n".join(lines))
     return 0
 
 
@@ -414,18 +421,14 @@ def bench_pairing(args) -> int:
                      f"| {wrong} |")
     print("\n".join(lines))
     if args.readme:
-        _replace_between(args.readme, PAIRING_MARKERS, "\n".join(lines))
+        write_between_markers(args.readme, "bench-pairing", "\n".join(lines))
     return 0
-
-
-PAIRING_MARKERS = ("<!-- bench-pairing:start -->", "<!-- bench-pairing:end -->")
 
 
 # --------------------------------------------------------------------------- large pair
 
 LARGE_STAGES = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth",
                 "optimise", "objects", "write"]
-LARGE_MARKERS = ("<!-- bench-large:start -->", "<!-- bench-large:end -->")
 
 
 def bench_large(args) -> int:
@@ -466,20 +469,9 @@ def bench_large(args) -> int:
     text = "\n".join(lines)
     print(text)
     if args.readme:
-        _replace_between(args.readme, LARGE_MARKERS, text)
+        write_between_markers(args.readme, "bench-large", text)
     return 0
 
-
-def _replace_between(path, markers, text: str) -> None:
-    """Rewrite the part of ``path`` between the two marker lines with ``text``."""
-    start, end = markers
-    doc = open(path).read()
-    if start not in doc or end not in doc:
-        raise SystemExit(f"{path}: no {start} ... {end} section to rewrite")
-    head, rest = doc.split(start, 1)
-    _, tail = rest.split(end, 1)
-    with open(path, "w") as f:
-        f.write(f"{head}{start}\n{text}\n{end}{tail}")
 
 # ----------------------------------------------------------------------------- sam
 #: The generator before the low-resolution filters (issue 14), for the before/after table.
@@ -626,24 +618,8 @@ def bench_sam(args) -> int:
                  f"{os.getloadavg()[0]:.1f} at the end (other jobs share it).")
     print("\n".join(lines))
     if args.readme:
-        _write_between_markers(args.readme, "bench-sam", "\n".join(lines))
+        write_between_markers(args.readme, "bench-sam", "\n".join(lines))
     return 0
-
-
-def _write_between_markers(path, name, text) -> None:
-    """Replace what lies between ``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` in
-    ``path`` (written to a temporary file and moved into place)."""
-    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-    with open(path, encoding="utf-8") as f:
-        doc = f.read()
-    if start not in doc or end not in doc:
-        raise InputError(path, f"has no {start} ... {end} markers")
-    head, rest = doc.split(start, 1)
-    tail = rest.split(end, 1)[1]
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(f"{head}{start}\n{text}\n{end}{tail}")
-    os.replace(tmp, path)
 
 
 def _agreement(a, b) -> float:
@@ -719,6 +695,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("render", help="time the depth/colour renderers")
     p.add_argument("--triangles", type=int, default=200_000, help="mesh size (default 200000)")
     p.add_argument("--poses", type=int, default=20, help="poses per resolution (default 20)")
+    p.add_argument("--readme", default="", help="rewrite this file's bench-render section")
     p.set_defaults(run=bench_render)
     b = sub.add_parser("batch", help="pairs per hour, serially and with 2 local workers")
     b.add_argument("--pairs", type=int, default=4, help="pairs to run (default 4)")
@@ -730,6 +707,7 @@ def main(argv=None) -> int:
     d.add_argument("--views", type=int, default=30)
     d.add_argument("--method", default="sam-depth")
     d.add_argument("--renderers", default="embree,cycles")
+    d.add_argument("--readme", default="", help="rewrite this file's bench-detect section")
     d.set_defaults(run=bench_detect)
     pr = sub.add_parser("pairing", help="moved-object pairing time at N x N objects")
     pr.add_argument("--objects", type=int, nargs="+", default=[20, 50, 200],

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import subprocess
 import sys
 import tempfile
@@ -49,7 +48,6 @@ VERSIONS = ("4.2.23", "4.5.18", "5.0.1")  # the newest 4.2 LTS, 4.5 LTS and 5.0 
 BLENDER_NUMPY = "1.26.4"
 WORK = ROOT / "out" / "matrix"
 PYTHON = os.environ.get("PYTHON", "python3.11")
-MARKERS = ("<!-- extension-matrix:start -->", "<!-- extension-matrix:end -->")
 
 DRIVER = textwrap.dedent(r'''
     import json, os, sys, time, traceback
@@ -233,17 +231,11 @@ def format_line(version: str, r: dict) -> str:
 
 
 def write_readme(path: Path, lines: list) -> None:
-    text = path.read_text()
-    start, end = MARKERS
+    from headless.readme_blocks import write_between_markers
+
     table = "\n".join(["| Blender | result | seconds per step | main-thread ms: start / "
                        "longest tick / apply | output |", "|---|---|---|---|---|", *lines])
-    block = f"{start}\n{table}\n{end}"
-    if start in text:
-        text = re.sub(re.escape(start) + ".*?" + re.escape(end), lambda m: block, text,
-                      flags=re.S)
-    else:
-        text += "\n" + block + "\n"
-    path.write_text(text)
+    write_between_markers(path, "extension-matrix", table)
 
 
 def main(argv=None) -> int:

@@ -31,10 +31,6 @@ if str(ROOT) not in sys.path:
 
 from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
 
-def markers(name: str) -> tuple:
-    return f"<!-- {name}:start -->", f"<!-- {name}:end -->"
-
-
 TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated depth frames "
                    "(TSDF, marching cubes, holes where unseen, 2-5 cm triangles in half the scans)",
          "exact": "exact tier: ray-cast surfaces, exact depth"}
@@ -179,14 +175,9 @@ def main(argv=None) -> int:
             f"name each other.\n\n" + table(scores, seconds, masks, moves))
     print(text)
     if args.readme:
-        readme = Path(args.readme)
-        s = readme.read_text()
-        START, END = markers(args.marker)
-        if START in s and END in s:
-            s = s[: s.index(START) + len(START)] + "\n" + text + "\n" + s[s.index(END):]
-            readme.write_text(s)
-        else:
-            print(f"run_benchmark.py: {readme} has no {START} ... {END} markers; not updated", file=sys.stderr)
+        from headless.readme_blocks import write_between_markers
+
+        write_between_markers(args.readme, args.marker, text)
     return 0
 
 
