@@ -39,12 +39,13 @@ test-fast: setup
 # (ray-cast surfaces) is the second table.
 benchmark: setup
 	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme README.md --marker benchmark
+	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme README.md --marker benchmark-tuning
 	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme README.md --marker benchmark-exact
 
-# Speed and memory of the stages (results go into README by hand).
+# Speed and memory of the stages (each rewrites its README block).
 bench: setup
-	$(PY) headless/bench.py render
-	$(PY) headless/bench.py detect
+	$(PY) headless/bench.py render --readme README.md
+	$(PY) headless/bench.py detect --readme README.md
 
 # The Blender extension zip(s) in dist/.
 extension: setup
