@@ -46,6 +46,7 @@ class SCANCHANGES_PT_main(_Panel, bpy.types.Panel):
         if s.method != "c2c":
             col.prop(s, "segmenter")
             if s.segmenter == "sam":
+                col.prop(s, "sam_mode")
                 prefs = get_preferences(context)
                 if prefs is None or not (prefs.sam_encoder and prefs.sam_decoder):
                     col.label(text="Set the SAM model files in the add-on preferences",

@@ -7,7 +7,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
                        FloatVectorProperty, IntProperty, PointerProperty, StringProperty)
 
-from ..core.pipeline import METHODS, RENDERERS, SEGMENTERS, DetectParams
+from ..core.pipeline import METHODS, RENDERERS, SAM_MODES, SEGMENTERS, DetectParams
 
 _D = DetectParams()
 
@@ -22,6 +22,10 @@ _METHOD_TEXT = {
 _SEGMENTER_TEXT = {
     "default": ("Default", "Weights-free masks from image edges (no model files)"),
     "sam": ("SAM", "Segment Anything via ONNX; model files are set in the add-on preferences"),
+}
+_SAM_MODE_TEXT = {
+    "amg": ("Automatic (paper)", "SAM's automatic mask generator: 21 crops per image (slow on a CPU)"),
+    "seeds": ("At the seeds", "One encoder pass per view, prompts only at the seeds (much faster)"),
 }
 _RENDERER_TEXT = {
     "cycles": ("Cycles", "Blender's Cycles on the CPU (exact depth)"),
@@ -78,6 +82,8 @@ class ScanChangesSettings(bpy.types.PropertyGroup):
     method: EnumProperty(name="Method", items=_items(METHODS, _METHOD_TEXT), default=_D.method)
     segmenter: EnumProperty(name="Segmenter", items=_items(SEGMENTERS, _SEGMENTER_TEXT),
                             default=_D.segmenter)
+    sam_mode: EnumProperty(name="SAM masks", items=_items(SAM_MODES, _SAM_MODE_TEXT),
+                           default=_D.sam_mode)
     renderer: EnumProperty(name="Renderer", items=_items(RENDERERS, _RENDERER_TEXT),
                            default=_D.renderer)
     width: IntProperty(name="Render width", default=_D.width, min=16, soft_max=1280,
@@ -116,6 +122,6 @@ classes = (ScanChangesResultItem, ScanChangesSettings)
 
 # DetectParams fields the panel sets directly (same names); the rest are built in
 # :func:`.run.params_from_settings` (segmenter files, viewpoints, cache).
-PARAM_FIELDS = ("method", "segmenter", "renderer", "width", "max_views", "refine_alignment",
+PARAM_FIELDS = ("method", "segmenter", "sam_mode", "renderer", "width", "max_views", "refine_alignment",
                 "seed_threshold", "seed_view_share", "unary_seed", "lam", "voxel",
                 "min_vertices")

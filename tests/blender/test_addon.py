@@ -495,6 +495,13 @@ def test_panels_draw_what_the_issue_asks(scene_with_room):
     main = _draw(panels.SCANCHANGES_PT_main, ctx)
     assert ("prop", "frames_path") in main
     assert ("label", "Set the SAM model files in the add-on preferences") in main
+    assert ("prop", "sam_mode") in main  # the seed-prompted mode is offered with SAM
+    from scan_changes.addon.ui.run import params_from_settings
+
+    s.sam_mode = "seeds"
+    prefs = type("Prefs", (), {"cache_dir": "", "sam_encoder": "e.onnx", "sam_decoder": "d.onnx"})
+    assert params_from_settings(s, prefs).sam_mode == "seeds"
+    s.segmenter, s.sam_mode = "default", "amg"
     params = _draw(panels.SCANCHANGES_PT_parameters, ctx)
     assert {n for k, n in params} >= {"seed_threshold", "lam", "unary_seed", "voxel", "min_vertices"}
     res = _draw(panels.SCANCHANGES_PT_results, ctx)
