@@ -461,7 +461,7 @@ def test_pipeline_prompts_seed_mode_at_each_views_seed_pixels(models):
     assert info["params"]["mode"] == "seeds" and info["runtime"] == {"provider": "CPUExecutionProvider",
                                                                      "threads": 1}
     assert result.params["sam_mode"] == "seeds" and result.params["sam_threads"] == 1
-    with pytest.raises(InputError, match="sam_mode must be one of amg, seeds"):
+    with pytest.raises(InputError, match="--sam-mode must be one of amg, seeds"):
         DetectParams(sam_mode="grid").validate()
 
 

@@ -63,7 +63,11 @@ def test_boolean_flags_both_ways_and_no_bool_from_text():
         with pytest.raises(InputError, match="unrecognized arguments"):
             parse("--pair-moves", word)
     bools = [f.name for f in FIELDS if isinstance(f.default, bool)]
-    assert bools == ["refine_alignment", "pair_moves"]
+    assert {"refine_alignment", "pair_moves", "keep_seeds"} <= set(bools)
+    for name in bools:  # every boolean parameter comes as a pair of switches
+        flag = name.replace("_", "-")
+        assert getattr(parse(f"--no-{flag}"), name) is False
+        assert getattr(parse(f"--{flag}"), name) is True
 
 
 @pytest.mark.parametrize("flag,value,needle", [
