@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from addon.core.errors import InputError  # noqa: E402
 from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
 
 TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated depth frames "
@@ -37,12 +38,22 @@ TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated
 
 
 def generate(root: Path, pairs: int, seed: int, realism: str = "exact") -> None:
+    """Write the benchmark set into ``root`` unless it holds exactly this one already.
+
+    A ``root`` holding anything else (another set, or files of the user's) is refused:
+    the generator would overwrite it.
+    """
     stamp = root / "benchmark_truth.json"
     if stamp.exists():
         truth = json.loads(stamp.read_text())
-        if (truth.get("seed") == seed and truth.get("pairs") == pairs
-                and truth.get("realism", "exact") == realism):
+        have = (truth.get("pairs"), truth.get("seed"), truth.get("realism", "exact"))
+        if have == (pairs, seed, realism):
             return
+        raise InputError(root, f"holds another benchmark set ({have[0]} pairs, seed {have[1]}, "
+                               f"{have[2]} tier); pass --pairs {have[0]} --seed {have[1]} "
+                               f"--realism {have[2]}, or another --root")
+    if root.exists() and any(root.iterdir()):
+        raise InputError(root, "is not empty and holds no benchmark set; choose another --root")
     cmd = [sys.executable, str(ROOT / "headless" / "synth.py"), "--out", str(root),
            "--pairs", str(pairs), "--seed", str(seed), "--jobs", "2", "--realism", realism]
     t0 = time.perf_counter()
@@ -182,4 +193,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except InputError as e:
+        print(f"run_benchmark.py: {e}", file=sys.stderr)
+        sys.exit(2)
