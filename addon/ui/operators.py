@@ -4,7 +4,6 @@ Errors a user can fix arrive as :class:`~..core.errors.InputError` and go to
 ``self.report({'ERROR'}, ...)`` as one line; anything else is an internal error, reported
 the same way with its traceback printed to the console.
 """
-import time
 import traceback
 from pathlib import Path
 

@@ -360,7 +360,6 @@ def test_candidates_bound_the_fits_and_keep_the_true_partner():
     """Eight look-alike boxes moved among eight more: every pair passes the cheap gates,
     but only the few most similar partners of each object are fitted."""
     room = Room(seed=3)
-    rng = np.random.default_rng(3)
     truth = []
     for k in range(8):
         ext = [0.5 + 0.03 * k, 0.4, 0.45 + 0.02 * (k % 3)]

@@ -3,7 +3,6 @@ output folders the CLI refuses."""
 import dataclasses
 import json
 import os
-import sys
 import time
 
 import numpy as np

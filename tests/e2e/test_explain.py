@@ -1,7 +1,6 @@
 """Explanations of a run (run.py detect --debug): why an object was flagged, why seeds were lost."""
 import json
 
-import numpy as np
 import pytest
 
 from addon.core.explain import explain_region, explain_run
