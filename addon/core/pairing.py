@@ -44,10 +44,13 @@ module decides which of them are the same object and how it moved:
    ``1 - q`` (rejected pairs cost more than any accepted one and are dropped afterwards),
    so each object is in at most one pair.
 
-Scores: a paired move is extra evidence that both places are real changes (a false
-detection rarely has a shape-and-colour twin elsewhere in the room), so each side's score
-becomes the noisy-or ``1 - (1 - score) * (1 - q)``: it rises with the fit quality and
-never falls below the detection score. Unpaired objects keep their score.
+Scores: pairing leaves every object's detection score as it is. Raising the score of
+paired objects (the noisy-or ``1 - (1 - score) * (1 - q)``, tried first) assumed that a
+false detection rarely has a shape-and-colour twin elsewhere in the room; on fused
+reconstructions, where each place is seen in part, wrong pairs are common, and the raised
+scores of falsely paired detections cost 3 to 10 points of AP@0.25 on the sensor tier of
+the benchmark (every method; DESIGN.md §8). The fit quality stays available in
+``fits``.
 
 Limitations: only turns about +Z are searched (ICP then corrects a few degrees of tilt);
 an object knocked over is not paired. Only a common change of brightness is compensated,
@@ -555,8 +558,8 @@ def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
     -------
     list of ChangeObject
         Copies, in the input order. Paired objects are typed ``moved``, ``match`` is the
-        other side's id, ``transform`` the (4, 4) old -> new matrix (the same on both), and
-        ``score = 1 - (1 - score) * (1 - quality)``. The others are typed ``removed``
+        other side's id and ``transform`` the (4, 4) old -> new matrix (the same on both);
+        scores are unchanged. The others are typed ``removed``
         (reference side) or ``added`` (rescan side) with no match or transform.
 
     Raises
@@ -605,5 +608,4 @@ def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
         a, b = out[old[r]], out[new[c]]
         for o, other in ((a, b), (b, a)):
             o.type, o.match, o.transform = "moved", int(other.id), fit.transform.copy()
-            o.score = float(1.0 - (1.0 - o.score) * (1.0 - fit.quality))
     return out

@@ -192,10 +192,9 @@ def test_moved_object_is_recovered(shape, move):
           f"overlap {fit.overlap:.3f}, rmse {fit.rmse * 1000:.2f} mm")
     # 2 mm noise, different sampling: a tight fit, most points inliers both ways.
     assert fit.rmse < 0.005 and min(fit.overlap_reference, fit.overlap_rescan) > 0.9
-    # Score: the noisy-or of the detection score (0.5) and the fit quality.
-    for o in out:
-        assert o.score == pytest.approx(1 - 0.5 * (1 - fit.quality))
-        assert o.score > 0.5
+    # Pairing types the objects; it leaves their detection scores (0.5) alone.
+    for o, before in zip(out, room.objects):
+        assert o.score == before.score
 
 
 @pytest.mark.parametrize("side", ["reference", "rescan"])
