@@ -219,3 +219,92 @@ def merge_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, mask_labe
     merged = [np.sort(np.concatenate(g)) for g in groups.values()]
     merged.sort(key=lambda a: (-len(a), int(a[0])))
     return merged
+
+
+#: Parts the masks must hold apart before one grid object is split (supervoxels each, about
+#: 0.01 m^2 a supervoxel at the 0.1 m VCCS seed resolution: 8 is a 30 x 30 cm face).
+#: Chosen on the sensor tier's tuning seed, where 5 to 12 gave the same recall.
+SPLIT_MIN_SUPERVOXELS = 8
+
+
+def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np.ndarray,
+                   agreement: np.ndarray, vertices: np.ndarray,
+                   min_supervoxels: int = SPLIT_MIN_SUPERVOXELS) -> List[np.ndarray]:
+    """Split grid objects that the masks see as several objects (touching changed objects).
+
+    The 10 cm grid joins everything that touches: a pillow on a moved bed, a box on a moved
+    table, three nightstands side by side are one object to it, and each scores an IoU of a
+    third to a half. The masks know better. Inside one grid object, the changed supervoxels
+    that most views put in one mask (``agreement >= 0.5``, the majority rule of the
+    optimisation's same-mask edges) form parts. When two or more parts hold at least
+    ``min_supervoxels`` supervoxels each, each is an object of its own and the rest of the
+    piece (small parts, vertices outside any supervoxel) goes to the part of its nearest
+    vertex. A small part is taken for a fragment (a face the masks cut off at a crease),
+    never an object. (Joining two parts back when the edges between them are in one mask
+    in 20-40 % of the views, on average, changed nothing on the tuning seed: the
+    boundaries of one object cut in two are as clean as those between two objects.)
+
+    Parameters
+    ----------
+    pieces : list of (k,) int
+        Vertex indices of each changed piece (from :func:`connected_objects`).
+    sv_of_vertex : (n,) int
+        Supervoxel of every vertex (-1: none).
+    edges : (E, 2) int
+        Supervoxel adjacency.
+    agreement : (E,) float in [0, 1]
+        Per edge, the share of the views seeing both ends that put them in one mask (1
+        where no view sees both: nothing says they are apart).
+    vertices : (n, 3) float64
+        Vertex positions (metres).
+    min_supervoxels : int >= 1
+        Supervoxels a part needs to become an object of its own.
+
+    Returns
+    -------
+    list of (k,) int64 sorted vertex indices, largest first (ties: smaller first index).
+    """
+    from scipy.spatial import cKDTree
+
+    sv_of_vertex = np.asarray(sv_of_vertex, dtype=np.int64)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    agreement = np.asarray(agreement, dtype=np.float64)
+    if agreement.shape != (len(edges),):
+        raise ValueError(f"agreement must be ({len(edges)},), got {agreement.shape}")
+    if min_supervoxels < 1:
+        raise ValueError(f"min_supervoxels must be >= 1, got {min_supervoxels}")
+    joined = agreement >= 0.5
+    n_sv = int(max(sv_of_vertex.max(initial=-1), edges.max(initial=-1))) + 1
+    local = np.full(n_sv + 1, -1, dtype=np.int64)       # supervoxel -> index in the piece
+    out = []
+    for idx in pieces:
+        idx = np.sort(np.asarray(idx, dtype=np.int64))
+        sv = sv_of_vertex[idx]
+        members = np.unique(sv[sv >= 0])
+        if len(members) < 2 * min_supervoxels:
+            out.append(idx)
+            continue
+        local[members] = np.arange(len(members))
+        a, b = local[edges[:, 0]], local[edges[:, 1]]
+        local[members] = -1
+        inside = (a >= 0) & (b >= 0)
+        join = inside & joined
+        graph = coo_matrix((np.ones(int(join.sum())), (a[join], b[join])),
+                           shape=(len(members), len(members)))
+        n_parts, part = connected_components(graph, directed=False)
+        big = np.bincount(part, minlength=n_parts) >= min_supervoxels
+        if big.sum() < 2:
+            out.append(idx)
+            continue
+        rank = np.full(n_parts, -1, dtype=np.int64)
+        rank[big] = np.arange(int(big.sum()))
+        owner = np.full(len(idx), -1, dtype=np.int64)
+        has_sv = sv >= 0
+        owner[has_sv] = rank[part[np.searchsorted(members, sv[has_sv])]]
+        core = owner >= 0
+        if not core.all():  # the rest goes with its nearest core vertex
+            _, nearest = cKDTree(vertices[idx[core]]).query(vertices[idx[~core]])
+            owner[~core] = owner[core][nearest]
+        out.extend(idx[owner == k] for k in range(int(big.sum())))
+    out.sort(key=lambda g: (-len(g), int(g[0]) if len(g) else 0))
+    return out

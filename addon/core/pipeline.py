@@ -15,7 +15,8 @@ Stages (DESIGN.md §1), per scan of the pair:
 5. seeds: render-and-compare in both directions, GHT threshold, back-projection;
 6. masks: 2D label maps on colour and/or depth images, projected onto supervoxels;
 7. optimise: l0 cut pursuit, KL fidelity, Potts weight on same-mask edges;
-8. objects: connected components of changed vertices on a 10 cm grid, scored and typed.
+8. objects: connected components of changed vertices on a 10 cm grid, split where the
+   masks hold touching objects apart, scored and typed.
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import numpy as np
 
 from .c2c import TAU as C2C_TAU
 from .errors import InputError
-from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES
+from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_MIN_SUPERVOXELS
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 from .seeds import SEED_MIN_DIFF
@@ -73,6 +74,8 @@ class DetectParams:
     keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
     merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
                                     # (measured worse on the tuning seed: off)
+    split_by_masks: bool = True     # a grid object the masks hold in separate parts is split
+    split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS  # ... parts of at least this size
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = C2C_TAU        # c2c baseline's distance threshold, metres
     voxel: float = DEFAULT_VOXEL    # object grid (connected components)
@@ -120,6 +123,8 @@ class DetectParams:
         if self.width < 16 or self.max_views < 1:
             raise InputError(None, f"--width must be >= 16 pixels and --max-views >= 1, not "
                                    f"{self.width} and {self.max_views}")
+        if self.split_min_supervoxels < 1:
+            raise InputError(None, f"--split-min-supervoxels must be >= 1, not {self.split_min_supervoxels}")
         if self.min_vertices < 1 or self.max_vertices < 3:
             raise InputError(None, f"--min-vertices must be >= 1 and --max-vertices >= 3, not "
                                    f"{self.min_vertices} and {self.max_vertices}")
@@ -201,6 +206,8 @@ class Detection:
         self.optimisations: dict = {}
         self._method = None
         self._mask_labels: dict = {}
+        # Per mask method, per scan: (E,) share of views putting each supervoxel edge in one mask.
+        self._agreement: dict = {}
 
     # -- helpers ---------------------------------------------------------------------
     def _timed(self, stage, t0):
@@ -374,6 +381,10 @@ class Detection:
             for k, s in enumerate(sides):
                 per_image = [lab for kind in kinds for lab in self._mask_labels[kind][k]]
                 same, both = mask_agreement(s.sv.edges, per_image)
+                # For the objects stage: the share of views holding each edge in one mask
+                # (1 where no view sees both ends: nothing says they are apart).
+                self._agreement.setdefault(method, {})[s.name] = np.where(
+                    both > 0, same / np.maximum(both, 1), 1.0)
                 if p.mask_weight == "any":  # the paper: a shared mask in one image suffices
                     weights.append((same > 0).astype(float))
                 elif p.mask_weight == "majority":  # most images seeing both ends agree
@@ -549,6 +560,13 @@ class Detection:
             changed_idx = np.flatnonzero(s.changed)
             pieces = [changed_idx[c] for c in connected_objects(
                 s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)]
+            agreement = self._agreement.get(self._method, {}).get(s.name)
+            if p.split_by_masks and agreement is not None:
+                # Touching objects the masks tell apart are objects of their own.
+                from .objects import split_by_masks
+
+                pieces = split_by_masks(pieces, s.sv.labels, s.sv.edges, agreement,
+                                        s.scan.vertices, min_supervoxels=p.split_min_supervoxels)
             masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []
             if masks and len(pieces) > 1:
                 # Pieces a mostly-changed mask holds together are one object.
@@ -575,8 +593,6 @@ class Detection:
             from .pairing import pair_objects
 
             objects = pair_objects(self.reference, self.rescan, objects)
-            for o in objects:
-                scores[o.scan][o.vertex_indices] = o.score
         return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores,
                                params={}, timings={})
 

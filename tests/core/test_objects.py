@@ -133,3 +133,36 @@ def test_merge_by_masks_joins_pieces_a_changed_mask_covers_not_a_bleeding_one():
     ch = np.ones(10, bool)
     lab = np.array([2, 3, 3, 3, 3, 3, 3, 3, 3, 2])
     assert len(merge_by_masks(big, sv_of_vertex, [lab], ch)) == 2
+
+
+def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_not():
+    from addon.core.objects import split_by_masks
+
+    # A row of 45 supervoxels, two vertices each, 5 cm apart: one grid object.
+    # Supervoxels 0-19 and 20-39 are two touching objects (the masks agree along each but
+    # almost never across edge 19-20); 40-44 is a 5-supervoxel face the masks cut off.
+    n_sv = 45
+    sv_of_vertex = np.repeat(np.arange(n_sv), 2)
+    vertices = np.c_[np.arange(2 * n_sv) * 0.025, np.zeros((2 * n_sv, 2))]
+    edges = np.c_[np.arange(n_sv - 1), np.arange(1, n_sv)]
+    agreement = np.ones(n_sv - 1)
+    agreement[19] = 0.1
+    agreement[39] = 0.0
+    piece = [np.arange(2 * n_sv)]
+    parts = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=8)
+    assert [p.tolist() for p in parts] == [list(range(40, 90)), list(range(40))]
+    # A vertex outside any supervoxel goes with its nearest part.
+    sv_lost = sv_of_vertex.copy()
+    sv_lost[0] = -1
+    parts = split_by_masks(piece, sv_lost, edges, agreement, vertices, min_supervoxels=8)
+    assert parts[1].tolist() == list(range(40))
+    # The masks agreeing across the contact in half the views keep one object.
+    agreement[19] = 0.5
+    parts = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=8)
+    assert [p.tolist() for p in parts] == [list(range(90))]
+    # Parts smaller than min_supervoxels are fragments: nothing is split.
+    agreement[19] = 0.1
+    parts = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=21)
+    assert [p.tolist() for p in parts] == [list(range(90))]
+    with pytest.raises(ValueError, match="agreement"):
+        split_by_masks(piece, sv_of_vertex, edges, agreement[:-1], vertices)
