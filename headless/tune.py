@@ -47,6 +47,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="sam-color,sam-depth")
     ap.add_argument("--grid", nargs="*", default=[])
     ap.add_argument("--renderer", default="embree")
+    ap.add_argument("--readme", default="", help="README.md to write the table into")
+    ap.add_argument("--marker", default="ablation", help="README block name (<!-- NAME:start -->)")
     args = ap.parse_args(argv)
 
     from headless.benchmark.evaluate import evaluate_root
@@ -65,7 +67,10 @@ def main(argv=None) -> int:
         runs[rid] = run
         print(f"prepared {rid}", file=sys.stderr, flush=True)
     names = list(grid)
-    print("| " + " | ".join(names + ["method", "R@0.25", "R@0.50", "AP@0.25", "R@0.25 vox"]) + " |")
+    cols = ["method", "R@0.20", "R@0.25", "R@0.50", "AP@0.25", "R@0.25 vox"]
+    lines = ["| " + " | ".join(names + cols) + " |",
+             "|" + "---|" * len(names) + "---|" + "---:|" * (len(cols) - 1)]
+    print("\n".join(lines), flush=True)
     for values in itertools.product(*(grid[n] for n in names)):
         with tempfile.TemporaryDirectory() as tmp:
             for rid, run in runs.items():
@@ -81,10 +86,19 @@ def main(argv=None) -> int:
                     write_json_atomic(d / "changes.json", res.to_json())
             for m in methods:
                 s = evaluate_root(args.root, Path(tmp) / m)
-                print("| " + " | ".join([str(v) for v in values] + [m] + [
-                    f"{s[k]:.1f}" for k in ("recall_vertex@0.25", "recall_vertex@0.50",
-                                            "ap_vertex@0.25", "recall_voxel@0.25")]) + " |",
-                      flush=True)
+                lines.append("| " + " | ".join([str(v) for v in values] + [m] + [
+                    f"{s[k]:.1f}" for k in ("recall_vertex@0.20", "recall_vertex@0.25",
+                                            "recall_vertex@0.50", "ap_vertex@0.25",
+                                            "recall_voxel@0.25")]) + " |")
+                print(lines[-1], flush=True)
+    if args.readme:
+        from headless.readme_blocks import write_between_markers
+
+        n_gt = s["n_gt"]
+        head = (f"`headless/tune.py --root {args.root} --methods {args.methods} --grid "
+                f"{' '.join(args.grid)}`: {len(runs)} pairs, {n_gt} ground-truth objects, "
+                f"renderer {args.renderer}, every other parameter at its default.")
+        write_between_markers(args.readme, args.marker, head + "\n\n" + "\n".join(lines))
     return 0
 
 
