@@ -29,6 +29,13 @@ Depth (``(H, W)`` float metres, NaN = nothing seen)
       object's own edges are mostly convex, so a box stays one region instead of
       splitting into faces. Convexity is invariant to the assumed focal length, only
       the angle depends on it: pass ``focal_px`` when the intrinsics are known.
+      "Either side" is 1, 2 and 4 pixels away (``crease_spans``): a fused
+      reconstruction rounds a corner over several centimetres (a 2 cm TSDF), so the
+      normals of direct neighbours differ by a few degrees only; the wider spans find
+      such creases (a test: a floor-wall corner rounded to 4-12 cm is cut only with
+      them). On the sensor tier's tuning seed spans (1, 3), (1, 4), (1, 2, 4) and
+      (1, 2, 3, 4, 6) gave the same R@0.25 (85.7 against 80.4 for ``sam-depth`` with
+      span 1 alone).
 
     Then 4-connected components (``cv2.connectedComponentsWithStats``) of the remaining
     pixels, regions under ``min_region`` pixels are dropped, and boundary / dropped
@@ -192,18 +199,23 @@ def _normals(X: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return n
 
 
-def _concave_creases(X: np.ndarray, n: np.ndarray, max_cos: float) -> np.ndarray:
-    """(H, W) bool: pixels whose two neighbours along x or along y lie on surfaces folding
-    towards the camera by more than the crease angle. X, n: (3, H, W)."""
+def _concave_creases(X: np.ndarray, n: np.ndarray, max_cos: float, spans=(1,)) -> np.ndarray:
+    """(H, W) bool: pixels whose two neighbours ``s`` pixels away along x or along y (for
+    each ``s`` in ``spans``) lie on surfaces folding towards the camera by more than the
+    crease angle. X, n: (3, H, W). A span above 1 finds creases that a fused
+    reconstruction has rounded over several pixels."""
     out = np.zeros(X.shape[1:], dtype=bool)
-    for axis in (1, 2):
-        a, b, c = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
-        a[axis], b[axis], c[axis] = slice(None, -2), slice(2, None), slice(1, -1)
-        na, nb, Xa, Xb = n[tuple(a)], n[tuple(b)], X[tuple(a)], X[tuple(b)]
-        with np.errstate(invalid="ignore"):
-            bent = (na * nb).sum(axis=0) < max_cos
-            concave = ((na - nb) * (Xa - Xb)).sum(axis=0) < 0
-        out[tuple(c[1:])] |= bent & concave  # NaN compares False: unknown normals never cut
+    for s in spans:
+        for axis in (1, 2):
+            if X.shape[axis] <= 2 * s:
+                continue
+            a, b, c = [slice(None)] * 3, [slice(None)] * 3, [slice(None)] * 3
+            a[axis], b[axis], c[axis] = slice(None, -2 * s), slice(2 * s, None), slice(s, -s)
+            na, nb, Xa, Xb = n[tuple(a)], n[tuple(b)], X[tuple(a)], X[tuple(b)]
+            with np.errstate(invalid="ignore"):
+                bent = (na * nb).sum(axis=0) < max_cos
+                concave = ((na - nb) * (Xa - Xb)).sum(axis=0) < 0
+            out[tuple(c[1:])] |= bent & concave  # NaN compares False: unknown normals never cut
     return out
 
 
@@ -259,7 +271,7 @@ def _fill_from_neighbours(labels: np.ndarray, z: np.ndarray, ok: np.ndarray, jum
 
 def depth_regions(depth: np.ndarray, jump: float = 0.03, crease_deg: float = 35.0,
                   min_region: int = 20, focal_px: float | None = None,
-                  fill_passes: int = 8) -> np.ndarray:
+                  fill_passes: int = 8, crease_spans=(1, 2, 4)) -> np.ndarray:
     """Surface regions of an ``(H, W)`` depth image (metres, NaN = none).
 
     Returns ``(H, W) int32`` ids 0..K-1, -1 where there is no depth or no region.
@@ -277,7 +289,8 @@ def depth_regions(depth: np.ndarray, jump: float = 0.03, crease_deg: float = 35.
     w = np.where(ok, 1.0 / np.where(ok, z, 1.0), 0.0)
 
     barrier = ~ok | _jump_far_side(w, ok, jump)
-    barrier |= _concave_creases(X, _normals(X, ok), math.cos(math.radians(crease_deg)))
+    barrier |= _concave_creases(X, _normals(X, ok), math.cos(math.radians(crease_deg)),
+                                spans=tuple(int(k) for k in crease_spans))
     _, labels, stats, _ = cv2.connectedComponentsWithStats((~barrier).astype(np.uint8), connectivity=4)
     small = stats[:, cv2.CC_STAT_AREA] < min_region
     small[0] = True  # component 0 is the barrier itself
@@ -303,7 +316,7 @@ class DefaultSegmenter(Segmenter):
     _COLOR = {"scale": 200.0, "sigma": 0.8, "min_size": 30, "merge_delta_e": 10.0,
               "work_size": 160, "refine_passes": 2}
     _DEPTH = {"jump": 0.03, "crease_deg": 35.0, "min_region": 20, "focal_px": None,
-              "fill_passes": 8}
+              "fill_passes": 8, "crease_spans": (1, 2, 4)}
 
     def __init__(self, color: dict | None = None, depth: dict | None = None):
         for given, known, what in ((color, self._COLOR, "color"), (depth, self._DEPTH, "depth")):

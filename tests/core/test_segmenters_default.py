@@ -153,6 +153,55 @@ def test_depth_jump_threshold_decides_a_step():
         assert (best_iou(lab, square) > 0.9) == separate
 
 
+def rounded_corner_scan(radius=0.08, cell=0.02):
+    """Floor (z = 0, y < 2 - r) and wall (y = 2, z > r) joined by a quarter-cylinder fillet
+    of ``radius`` metres, as a TSDF fusion rounds a concave corner; a Scan and, per vertex,
+    0 floor / 1 fillet / 2 wall."""
+    from addon.core.scan import Scan
+
+    t = np.r_[np.linspace(-1.5, 2.0 - radius, int((3.5 - radius) / cell) + 1)[:-1],
+              (2.0 - radius) + radius * np.sin(np.linspace(0, np.pi / 2, 12)),
+              np.full(int((1.5 - radius) / cell), 2.0)]
+    z = np.r_[np.zeros(int((3.5 - radius) / cell)),
+              radius * (1 - np.cos(np.linspace(0, np.pi / 2, 12))),
+              np.linspace(radius, 1.5, int((1.5 - radius) / cell) + 1)[1:]]
+    part = np.r_[np.zeros(int((3.5 - radius) / cell), int), np.ones(12, int),
+                 np.full(int((1.5 - radius) / cell), 2)]
+    xs = np.linspace(-1.5, 1.5, 76)
+    n = len(t)
+    V = np.array([[x, y, h] for x in xs for y, h in zip(t, z)])
+    F = []
+    for i in range(len(xs) - 1):
+        for j in range(n - 1):
+            a, b, c, d = i * n + j, i * n + j + 1, (i + 1) * n + j, (i + 1) * n + j + 1
+            F += [(a, c, b), (b, c, d)]
+    scan = Scan("corner", V, np.array(F), colors=np.full((len(V), 3), 128, np.uint8))
+    return scan, np.tile(part, len(xs))
+
+
+@pytest.mark.parametrize("radius", [0.04, 0.08, 0.12])
+def test_depth_a_rounded_concave_corner_needs_a_wider_crease_span(radius):
+    # A reconstruction rounds the corner where the floor meets a wall over 4-12 cm: at 2 m the
+    # normals of pixels two apart differ by only a few degrees, so a crease test on the
+    # direct neighbours never cuts, while normals three pixels either side straddle it.
+    from addon.core.projection import pixel_vertices_from_tri
+    from addon.core.rendering import make_renderer
+
+    scan, part = rounded_corner_scan(radius)
+    pose = look_at([0.0, 0.2, 1.2], [0.0, 2.0, 0.3])
+    with make_renderer("embree", scan, INTR) as renderer:
+        view = renderer.render(pose)
+    pv = pixel_vertices_from_tri(view.tri_id, view.depth, INTR, pose, scan.vertices, scan.faces)
+    kind = np.where(pv >= 0, part[np.maximum(pv, 0)], -1)
+    floor, wall = kind == 0, kind == 2
+    assert floor.sum() > 5000 and wall.sum() > 5000
+    narrow = depth_regions(view.depth, focal_px=INTR.fx, crease_spans=(1,))
+    wide = depth_regions(view.depth, focal_px=INTR.fx)  # the default spans (1, 2, 4)
+    # One span: floor and wall are one region; the default spans: two.
+    assert best_iou(narrow, floor) < 0.7 and best_iou(narrow, wall) < 0.7
+    assert best_iou(wide, floor) > 0.85 and best_iou(wide, wall) > 0.85
+
+
 # ------------------------------------------------------------------ interface and speed
 def test_params_options_and_bad_input():
     seg = make_segmenter("default", depth={"crease_deg": 40.0})
