@@ -21,7 +21,7 @@ DEFAULT_VOXEL = 0.10
 #: The smallest object kept, in vertices, for every method (the c2c baseline too). Chosen
 #: on the sensor tier's tuning seed: decimated reconstructions (3-5 cm cells) hold ~30
 #: vertices on a 0.05 m^2 object face, and objects of 32-34 vertices were being dropped
-#: at 80 (README, "Real-like scans").
+#: at 80 (README, "What the method does on reconstructed scans").
 MIN_OBJECT_VERTICES = 30
 #: Size (occupied voxels) at which the size term of :func:`object_score` is one half.
 SCORE_HALF_VOXELS = 8.0
