@@ -67,10 +67,10 @@ class DetectParams:
     sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
     sv_seed: float = 0.10           # VCCS seed resolution
     unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
-    lam: float = 0.15               # Potts weight on same-mask edges (per mean supervoxel)
+    lam: float = 0.3                # Potts weight on same-mask edges (per mean supervoxel)
     mask_weight: str = "majority"   # any (paper: shared in >= 1 image) | fraction of views
                                     # | majority (shared in >= half the views seeing both)
-    min_seed_share: float = 0.2     # a component is changed when this share of it is seeded
+    min_seed_share: float = 0.1     # a component is changed when this share of it is seeded
     keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
     merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
                                     # (measured worse on the tuning seed: off)
