@@ -42,7 +42,11 @@ seeded, 20 runs): lam = 0.15 completed 20 of the 60 objects (14 when 5 % of the
 object-floor edges bleed) and lost none (3 lost at 10 % bleeding); lam = 0.2 completed
 27 but lost 7 at 5 %; lam = 0.1 never completed nor lost one. The cut depends on the
 supervoxel size through the boundary length in edges, so ``lam`` goes with the VCCS seed
-resolution (0.1 m).
+resolution (0.1 m). These landmarks are the solver's own defaults; a run's defaults
+(``DetectParams``: ``lam`` 0.3, ``min_seed_share`` 0.1) were tuned on reconstructed scans
+where seeds are kept (``keep_seeds``) and masks follow rounded creases (DESIGN.md §4);
+with them ``sam-depth``'s AP@0.25 on the tuning seed rose (57.6 -> 62.6), so no floor
+was flooded there.
 
 ``pycut_pursuit`` 0.1.4 facts this module relies on (checked against its source and by
 tests): Y is D x V, Fortran order; the graph is a forward star listing each undirected
