@@ -86,6 +86,7 @@ def main(argv=None) -> int:
                     write_json_atomic(d / "changes.json", res.to_json())
             for m in methods:
                 s = evaluate_root(args.root, Path(tmp) / m)
+                n_gt = s["n_gt"]
                 lines.append("| " + " | ".join([str(v) for v in values] + [m] + [
                     f"{s[k]:.1f}" for k in ("recall_vertex@0.20", "recall_vertex@0.25",
                                             "recall_vertex@0.50", "ap_vertex@0.25",
@@ -94,7 +95,6 @@ def main(argv=None) -> int:
     if args.readme:
         from headless.readme_blocks import write_between_markers
 
-        n_gt = s["n_gt"]
         head = (f"`headless/tune.py --root {args.root} --methods {args.methods} --grid "
                 f"{' '.join(args.grid)}`: {len(runs)} pairs, {n_gt} ground-truth objects, "
                 f"renderer {args.renderer}, every other parameter at its default.")

@@ -273,8 +273,14 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         raise ValueError(f"agreement must be ({len(edges)},), got {agreement.shape}")
     if min_supervoxels < 1:
         raise ValueError(f"min_supervoxels must be >= 1, got {min_supervoxels}")
-    joined = agreement >= 0.5
     n_sv = int(max(sv_of_vertex.max(initial=-1), edges.max(initial=-1))) + 1
+    # Only edges between supervoxels of some piece matter: filter once, not per piece.
+    in_piece = np.zeros(n_sv + 1, dtype=bool)
+    for idx in pieces:
+        in_piece[sv_of_vertex[np.asarray(idx, dtype=np.int64)]] = True
+    in_piece[-1] = False                                # sv -1 (no supervoxel) is no member
+    keep = in_piece[edges[:, 0]] & in_piece[edges[:, 1]]
+    edges, joined = edges[keep], agreement[keep] >= 0.5
     local = np.full(n_sv + 1, -1, dtype=np.int64)       # supervoxel -> index in the piece
     out = []
     for idx in pieces:
