@@ -72,6 +72,21 @@ cluster in space, so the chunk holding an object's seeds has a far higher seed s
 100 draws per chunk cost about as much as 100 draws over the region once. The artificial
 cuts between chunks are undone by cut pursuit's merge step (measured on that region: the
 same partition as with 30+ whole-region draws; chunks of 1000 failed again).
+
+Objects the greedy split misses (``refine``): cut pursuit splits a component by moving
+each supervoxel towards the side its own unary prefers. An unseeded supervoxel (0.5)
+always prefers the *unchanged* side of a component whose value is above 0.5, so a large
+object with a modest seed share (a bed moved 14 cm in its own plane: 148 of its 591
+supervoxels seeded, along its leading and trailing sides) is split into "its seeds" and
+"the rest of it, with the floor", although "the bed against the floor" has the lower
+energy whenever few same-mask edges hold the bed to the floor (4 did, on the tuning seed).
+The greedy step never proposes that partition. The refinement proposes it: every
+component the solver left unchanged though it holds seeds gets one exact two-label
+min-cut of the same energy restricted to two values (:func:`exact_binary_cut`'s binary
+model, whose "changed" value is set so that a group is changed exactly when its seed
+share reaches ``min_seed_share``). The parts it labels changed become components of their
+own; a seed-free or changed component is never touched, and a floor of noise seeds stays
+unchanged (its share is below the threshold, so the binary model keeps it whole).
 """
 from __future__ import annotations
 
@@ -243,7 +258,8 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
                      unary: Sequence[float] = (0.8, 0.2),
                      smoothing: float = DEFAULT_SMOOTHING,
                      min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
-                     keep_seeds: bool = False, log=None) -> OptimisationResult:
+                     keep_seeds: bool = False, refine: bool = False,
+                     log=None) -> OptimisationResult:
     """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
 
     Parameters
@@ -274,6 +290,11 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         then at least ``p``): the masks decide only which *unseeded* supervoxels join the
         seeds. Without it, a seeded object whose masks bleed into a large region is
         absorbed by it and lost (see "Real reconstructions" below).
+    refine : bool
+        After cut pursuit, every component it left unchanged although it holds seeds gets
+        one exact two-label min-cut of its own (:func:`binary_min_cut`, the energy of
+        :func:`exact_binary_cut`); the parts it labels changed become components of their
+        own. See "Objects the greedy split misses" in the module docstring.
     log : callable(str), optional
         Told when a connected region is too large for the solver and is cut into pieces.
 
@@ -344,7 +365,104 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         comp_new[lo:hi] = comp.astype(np.int64) + next_id
         next_id += int(comp.max()) + 1
     component[perm] = comp_new
+    if refine:
+        component = _refine_by_binary_cut(component, prob, smoothing, min_seed_share)
     return _components_summary(component, prob, min_seed_share, split, keep_seeds=keep_seeds)
+
+
+def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: float,
+                          min_seed_share: float) -> np.ndarray:
+    """Give every component the greedy solver left unchanged, though seeded, one exact
+    two-label min-cut of its own (see "Objects the greedy split misses" in the module
+    docstring). Returns the new (S,) component ids: each connected part the cut labels
+    changed becomes a component of its own; everything else keeps its component.
+    """
+    S = len(component)
+    n = int(component.max()) + 1
+    mass = np.bincount(component, weights=prob.node_w, minlength=n)
+    seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
+    size = np.bincount(component, minlength=n)
+    todo = np.flatnonzero((seed_mass > 0) & (seed_mass < (min_seed_share - 1e-12) * mass)
+                          & (size > 1))
+    if not len(todo):
+        return component
+    c1 = _changed_reference(prob.p, smoothing, min_seed_share)
+    y1 = np.where(prob.seeded, prob.p, 0.5)
+    cost_a = prob.node_w * _kl_smoothed(y1, 0.5, smoothing)   # fidelity as "unchanged"
+    cost_c = prob.node_w * _kl_smoothed(y1, c1, smoothing)    # fidelity as "changed"
+    e = prob.edges
+    inside = component[e[:, 0]] == component[e[:, 1]]
+    e, w, ce = e[inside], prob.weights[inside], component[e[inside, 0]]
+    out = component.copy()
+    next_id = n
+    for c in todo:
+        nodes = np.flatnonzero(component == c)          # sorted: searchsorted maps to local
+        ec = np.searchsorted(nodes, e[ce == c])
+        changed = binary_min_cut(cost_a[nodes], cost_c[nodes], ec, w[ce == c])
+        if not changed.any():
+            continue
+        # Each connected part of the changed side is a component of its own.
+        both = changed[ec].all(axis=1)
+        g = coo_matrix((np.ones(int(both.sum())), (ec[both, 0], ec[both, 1])),
+                       shape=(len(nodes), len(nodes)))
+        _, parts = connected_components(g, directed=False)
+        ids, parts = np.unique(parts[changed], return_inverse=True)
+        out[nodes[changed]] = parts + next_id
+        next_id += len(ids)
+    return out
+
+
+def binary_min_cut(cost_a: np.ndarray, cost_c: np.ndarray, edges: np.ndarray,
+                   weights: np.ndarray, scale: float = 1e4) -> np.ndarray:
+    """Exact minimiser of a two-label energy with a Potts term, by one s-t min-cut.
+
+    ``E(x) = sum_v [x_v ? cost_c : cost_a]_v + sum_(u,v) weights_uv [x_u != x_v]``.
+    Solved with scipy's maximum flow (Dinic), which takes integer capacities: costs and
+    weights are rounded to ``1 / scale`` (one ten-thousandth of an average supervoxel's
+    fidelity by default), so ties closer than that may fall either way.
+
+    Parameters
+    ----------
+    cost_a, cost_c : (n,) float >= 0
+        Cost of each node taking label a (False) or c (True).
+    edges : (E, 2) int
+        Node pairs, indices into [0, n); each undirected edge once.
+    weights : (E,) float >= 0
+        Potts weight of each edge.
+
+    Returns
+    -------
+    (n,) bool: True where the optimal labelling is c.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+
+    n = len(cost_a)
+    # Only the difference of the two terminal costs matters for the cut.
+    d = np.rint((np.asarray(cost_c, float) - np.asarray(cost_a, float)) * scale).astype(np.int64)
+    wi = np.rint(np.asarray(weights, float) * scale).astype(np.int64)
+    src, snk = n, n + 1
+    to_c = d < 0        # node prefers c: a source -> node edge
+    nodes = np.arange(n)
+    rows = np.r_[edges[:, 0], edges[:, 1], np.full(int(to_c.sum()), src), nodes[~to_c]]
+    cols = np.r_[edges[:, 1], edges[:, 0], nodes[to_c], np.full(int((~to_c).sum()), snk)]
+    caps = np.r_[wi, wi, -d[to_c], d[~to_c]]
+    keep = caps > 0
+    if caps.max(initial=0) >= 2 ** 31:
+        raise ValueError("binary_min_cut: a capacity overflows int32; lower the scale")
+    graph = csr_matrix((caps[keep].astype(np.int32), (rows[keep], cols[keep])),
+                       shape=(n + 2, n + 2))
+    graph.sum_duplicates()
+    flow = maximum_flow(graph, src, snk, method="dinic").flow
+    residual = (graph - flow).tocsr()
+    residual.data[residual.data < 0] = 0
+    residual.eliminate_zeros()
+    reach = breadth_first_order(residual, src, directed=True, return_predecessors=False)
+    # The source side is label c: a node that prefers c and ends on the sink side has its
+    # source edge cut and pays cost_a - cost_c; one that prefers a pays on its sink edge.
+    is_c = np.zeros(n + 2, dtype=bool)
+    is_c[reach] = True
+    return is_c[:n]
 
 
 def _changed_reference(p: float, smoothing: float, min_seed_share: float) -> float:

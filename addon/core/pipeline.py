@@ -72,6 +72,8 @@ class DetectParams:
                                     # | majority (shared in >= half the views seeing both)
     min_seed_share: float = 0.1     # a component is changed when this share of it is seeded
     keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
+    refine_cut: bool = True         # a component cut pursuit left unchanged though seeded gets
+                                    # one exact two-label min-cut (objects its greedy split misses)
     merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
                                     # (measured worse on the tuning seed: off)
     split_by_masks: bool = True     # a grid object the masks hold in separate parts is split
@@ -397,6 +399,7 @@ class Detection:
                                    node_weights=s.sv.sizes.astype(float), lam=p.lam,
                                    unary=(p.unary_seed, 1 - p.unary_seed),
                                    min_seed_share=p.min_seed_share, keep_seeds=p.keep_seeds,
+                                   refine=p.refine_cut,
                                    log=lambda m, n=s.name: self.log(f"{n}: {m}"))
             if opt.split_regions:
                 self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)

@@ -427,3 +427,70 @@ def test_keep_seeds_an_object_whose_masks_bleed_into_the_floor_is_not_lost():
     noisy = rng.random(900) < 0.02
     r = optimise_changes(noisy, floor, np.ones(len(floor)), keep_seeds=True)
     assert (r.changed == noisy).all()
+
+
+# ------------------------------------------------- refinement: objects the greedy split misses
+
+def bed_on_a_floor(weak_edges=4, seed=0):
+    """A 20 x 20 "bed" (one mask, a quarter of it seeded along one side, as when a bed is
+    moved in its own plane) held to a 60 x 60 "floor" (2 % noise seeds) by a few
+    same-mask edges, as where the bed's depth mask runs onto a wall in a few views."""
+    rng = np.random.default_rng(seed)
+    nb, nf = 20 * 20, 60 * 60
+    bed, floor = grid(20, 20), grid(60, 60, offset=nb)
+    link = np.stack([rng.integers(0, nb, weak_edges), nb + rng.integers(0, nf, weak_edges)], 1)
+    e = np.concatenate([bed, floor, link])
+    seeded = np.r_[np.arange(nb) % 20 < 5, rng.random(nf) < 0.02]
+    return seeded, e, np.ones(len(e)), nb
+
+
+def test_binary_min_cut_reaches_the_exact_binary_optimum():
+    """scipy's max-flow cut against PyMaxflow's, on the binary model's energy."""
+    rng = np.random.default_rng(3)
+    for _ in range(40):
+        seeded, e, w, nw = random_graph(rng, n=60)
+        prob = opt._prepare(seeded, e, w, nw, 0.3, (P, 1 - P), SMOOTH, 0.1)
+        c1 = opt._changed_reference(P, SMOOTH, 0.1)
+        y1 = np.where(prob.seeded, P, 0.5)
+        ca = prob.node_w * opt._kl_smoothed(y1, 0.5, SMOOTH)
+        cc = prob.node_w * opt._kl_smoothed(y1, c1, SMOOTH)
+        mine = opt.binary_min_cut(ca, cc, prob.edges, prob.weights)
+        ref, energy = exact_binary_cut(seeded, e, w, nw, lam=0.3, min_seed_share=0.1)
+
+        def binary_energy(x):
+            cut = (x[prob.edges[:, 0]] != x[prob.edges[:, 1]]) * prob.weights
+            return np.where(x, cc, ca).sum() + cut.sum()
+
+        assert binary_energy(mine) == pytest.approx(binary_energy(ref), abs=1e-3)
+        assert binary_energy(ref) == pytest.approx(energy, abs=1e-6)
+        assert (mine == ref).mean() > 0.95     # ties closer than the rounding may differ
+
+
+def test_refine_completes_a_partly_seeded_object_the_greedy_split_leaves_in_the_floor():
+    seeded, e, w, nb = bed_on_a_floor()
+    nw = np.ones(len(seeded))
+    kw = dict(lam=0.3, min_seed_share=0.1, keep_seeds=True)
+    greedy = optimise_changes(seeded, e, w, nw, **kw)
+    refined = optimise_changes(seeded, e, w, nw, refine=True, **kw)
+    # The failure this fixes: the seeds are split off, the rest of the bed stays floor.
+    assert greedy.changed[:nb].mean() < 0.5
+    assert refined.changed[:nb].mean() > 0.95
+    # The floor's noise seeds stay alone (kept seeds), nothing floods.
+    assert refined.changed[nb:].mean() < 0.05
+    assert refined.changed[nb:].sum() <= greedy.changed[nb:].sum() + 5
+    # The refined partition has the lower energy: the greedy search missed it.
+    e_greedy = l0_energy(greedy.component, seeded, e, w, nw, 0.3)
+    e_refined = l0_energy(refined.component, seeded, e, w, nw, 0.3)
+    assert e_refined < e_greedy - 1.0
+    # Refinement only adds: what the greedy solver called changed stays changed.
+    assert refined.changed[greedy.changed].all()
+
+
+def test_refine_leaves_a_floor_with_noise_seeds_alone():
+    rng = np.random.default_rng(1)
+    e = grid(60, 60)
+    seeded = rng.random(3600) < 0.03
+    for lam in (0.15, 0.3, 0.6):
+        r = optimise_changes(seeded, e, np.ones(len(e)), lam=lam, min_seed_share=0.1,
+                             refine=True)
+        assert not r.changed.any()
