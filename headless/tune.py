@@ -7,6 +7,9 @@ Renders, seeds, supervoxels and masks do not depend on the swept parameters (tho
 optimisation and the objects), so each pair runs them once; every grid point then re-runs
 only the optimisation and object extraction, and is evaluated with the benchmark's
 evaluator. Tune on one seed (0) and report on another (1): see ``headless/run_benchmark.py``.
+
+``--masks oracle`` replaces the segmenter's masks by the ground truth's instances
+(``headless/benchmark/oracle.py``): what perfect masks would give, all else as it is.
 """
 from __future__ import annotations
 
@@ -49,6 +52,9 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="embree")
     ap.add_argument("--readme", default="", help="README.md to write the table into")
     ap.add_argument("--marker", default="ablation", help="README block name (<!-- NAME:start -->)")
+    ap.add_argument("--masks", choices=("segmenter", "oracle"), default="segmenter",
+                    help="oracle: ground-truth instances replace the segmenter's masks "
+                         "(a diagnostic upper bound, headless/benchmark/oracle.py)")
     args = ap.parse_args(argv)
 
     from headless.benchmark.evaluate import evaluate_root
@@ -64,6 +70,10 @@ def main(argv=None) -> int:
                         methods=methods)
         for _ in run.steps():
             pass
+        if args.masks == "oracle":
+            from headless.benchmark.oracle import apply_oracle_masks
+
+            apply_oracle_masks(run, args.root, rid)
         runs[rid] = run
         print(f"prepared {rid}", file=sys.stderr, flush=True)
     names = list(grid)
@@ -95,8 +105,10 @@ def main(argv=None) -> int:
     if args.readme:
         from headless.readme_blocks import write_between_markers
 
-        head = (f"`headless/tune.py --root {args.root} --methods {args.methods} --grid "
-                f"{' '.join(args.grid)}`: {len(runs)} pairs, {n_gt} ground-truth objects, "
+        grid_arg = f" --grid {' '.join(args.grid)}" if args.grid else ""
+        masks_arg = " --masks oracle" if args.masks == "oracle" else ""
+        head = (f"`headless/tune.py --root {args.root} --methods {args.methods}{grid_arg}"
+                f"{masks_arg}`: {len(runs)} pairs, {n_gt} ground-truth objects, "
                 f"renderer {args.renderer}, every other parameter at its default.")
         write_between_markers(args.readme, args.marker, head + "\n\n" + "\n".join(lines))
     return 0
