@@ -377,7 +377,6 @@ def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: floa
     docstring). Returns the new (S,) component ids: each connected part the cut labels
     changed becomes a component of its own; everything else keeps its component.
     """
-    S = len(component)
     n = int(component.max()) + 1
     mass = np.bincount(component, weights=prob.node_w, minlength=n)
     seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
