@@ -391,13 +391,19 @@ def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: floa
     cost_c = prob.node_w * _kl_smoothed(y1, c1, smoothing)    # fidelity as "changed"
     e = prob.edges
     inside = component[e[:, 0]] == component[e[:, 1]]
-    e, w, ce = e[inside], prob.weights[inside], component[e[inside, 0]]
+    e, w = e[inside], prob.weights[inside]
+    # Group nodes and inside edges by component once; each todo component is a slice.
+    node_order = np.argsort(component, kind="stable")
+    node_start = np.r_[0, np.cumsum(size)]
+    edge_order = np.argsort(component[e[:, 0]], kind="stable")
+    edge_start = np.r_[0, np.cumsum(np.bincount(component[e[:, 0]], minlength=n))]
     out = component.copy()
     next_id = n
     for c in todo:
-        nodes = np.flatnonzero(component == c)          # sorted: searchsorted maps to local
-        ec = np.searchsorted(nodes, e[ce == c])
-        changed = binary_min_cut(cost_a[nodes], cost_c[nodes], ec, w[ce == c])
+        nodes = node_order[node_start[c]:node_start[c + 1]]     # sorted (stable argsort)
+        sel = edge_order[edge_start[c]:edge_start[c + 1]]
+        ec = np.searchsorted(nodes, e[sel])                       # local node indices
+        changed = binary_min_cut(cost_a[nodes], cost_c[nodes], ec, w[sel])
         if not changed.any():
             continue
         # Each connected part of the changed side is a component of its own.
