@@ -385,10 +385,7 @@ def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: floa
                           & (size > 1))
     if not len(todo):
         return component
-    c1 = _changed_reference(prob.p, smoothing, min_seed_share)
-    y1 = np.where(prob.seeded, prob.p, 0.5)
-    cost_a = prob.node_w * _kl_smoothed(y1, 0.5, smoothing)   # fidelity as "unchanged"
-    cost_c = prob.node_w * _kl_smoothed(y1, c1, smoothing)    # fidelity as "changed"
+    cost_a, cost_c = _binary_costs(prob, smoothing, min_seed_share)
     e = prob.edges
     inside = component[e[:, 0]] == component[e[:, 1]]
     e, w = e[inside], prob.weights[inside]
@@ -503,6 +500,15 @@ def _kl_smoothed(y1: np.ndarray, x1: float, s: float) -> np.ndarray:
     return np.sum(yh * (np.log(yh) - np.log(xh)), axis=0)
 
 
+def _binary_costs(prob: _Problem, smoothing: float, min_seed_share: float):
+    """Per supervoxel, the binary model's fidelity as "unchanged" (value 0.5) and as
+    "changed" (:func:`_changed_reference`): two (S,) float64 arrays."""
+    c1 = _changed_reference(prob.p, smoothing, min_seed_share)
+    y1 = np.where(prob.seeded, prob.p, 0.5)
+    return (prob.node_w * _kl_smoothed(y1, 0.5, smoothing),
+            prob.node_w * _kl_smoothed(y1, c1, smoothing))
+
+
 def exact_binary_cut(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
                      node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
                      unary: Sequence[float] = (0.8, 0.2),
@@ -528,10 +534,7 @@ def exact_binary_cut(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     prob = _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
                     min_seed_share)
     S = len(prob.seeded)
-    c1 = _changed_reference(prob.p, smoothing, min_seed_share)
-    y1 = np.where(prob.seeded, prob.p, 0.5)
-    cost_a = prob.node_w * _kl_smoothed(y1, 0.5, smoothing)
-    cost_c = prob.node_w * _kl_smoothed(y1, c1, smoothing)
+    cost_a, cost_c = _binary_costs(prob, smoothing, min_seed_share)
     g = maxflow.Graph[float]()
     nodes = g.add_nodes(S)
     if len(prob.edges):

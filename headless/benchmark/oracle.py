@@ -61,14 +61,11 @@ def oracle_labels(per_image: List[np.ndarray], sv_instance: np.ndarray) -> List[
 def apply_oracle_masks(det, root, rescan_id: str) -> None:
     """Replace a finished Detection's mask labels (every kind, both scans) by the ground
     truth's instances read from the 3RScan root's label files."""
-    from addon.core.io_3rscan import read_3rscan_index
+    from addon.core.io_3rscan import find_rescan
     from .evaluate import _read_labels
 
     root = Path(root)
-    ref_id = next((e["reference"] for e in read_3rscan_index(root)
-                   if any(s["reference"] == rescan_id for s in e.get("scans", []))), None)
-    if ref_id is None:
-        raise InputError(root / "3RScan.json", f"lists no rescan {rescan_id}")
+    ref_id, _ = find_rescan(root, rescan_id)
     for k, (side, folder) in enumerate(zip(det.sides, (root / ref_id, root / rescan_id))):
         _, ids = _read_labels(folder)
         if len(ids) != side.scan.n_vertices:

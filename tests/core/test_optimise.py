@@ -450,10 +450,7 @@ def test_binary_min_cut_reaches_the_exact_binary_optimum():
     for _ in range(40):
         seeded, e, w, nw = random_graph(rng, n=60)
         prob = opt._prepare(seeded, e, w, nw, 0.3, (P, 1 - P), SMOOTH, 0.1)
-        c1 = opt._changed_reference(P, SMOOTH, 0.1)
-        y1 = np.where(prob.seeded, P, 0.5)
-        ca = prob.node_w * opt._kl_smoothed(y1, 0.5, SMOOTH)
-        cc = prob.node_w * opt._kl_smoothed(y1, c1, SMOOTH)
+        ca, cc = opt._binary_costs(prob, SMOOTH, 0.1)
         mine = opt.binary_min_cut(ca, cc, prob.edges, prob.weights)
         ref, energy = exact_binary_cut(seeded, e, w, nw, lam=0.3, min_seed_share=0.1)
 
