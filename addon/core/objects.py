@@ -10,7 +10,7 @@ with the room's extent.
 """
 from __future__ import annotations
 
-from typing import List
+from typing import List, Tuple
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -100,11 +100,11 @@ def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
     return groups
 
 
-def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_VOXEL
-                 ) -> float:
+def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_VOXEL,
+                 split_factor: float = 1.0) -> float:
     """Confidence in [0, 1] used to rank detections (AP).
 
-    ``score = size_term * seed_term * point_term`` with
+    ``score = size_term * seed_term * point_term * split_factor`` with
 
     - ``size_term = n / (n + 8)``, n = occupied voxels of the object on the grid: a
       one-voxel blob scores 0.11, a 30 x 30 cm patch (~9 voxels) 0.53, a chair (~60
@@ -117,6 +117,9 @@ def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_
       seed it raised AP@0.25 from 58.6 to 61.9 (sam-depth), 60.9 to 63.7 (sam-color) and
       52.7 to 60.2 (seeds) over ``size_term * seed_term``; a plain ``k / (k + 500)`` gave
       60.4, 61.1 and 59.1.
+    - ``split_factor``: 1 for an object the grid found on its own; :data:`SPLIT_SCORE_FACTOR`
+      (the caller's choice) for one :func:`split_by_masks` cut out of a larger grid object,
+      whose extent is less sure.
 
     Parameters
     ----------
@@ -126,6 +129,8 @@ def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_
         Which of them are seed points.
     voxel : float
         Grid step (metres).
+    split_factor : float in (0, 1]
+        See above.
 
     Returns
     -------
@@ -135,13 +140,15 @@ def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_
     seeded = np.asarray(seeded, dtype=bool)
     if seeded.shape != (len(points),):
         raise ValueError(f"seeded must be ({len(points)},), got {seeded.shape}")
+    if not 0 < split_factor <= 1:
+        raise ValueError(f"split_factor must lie in (0, 1], got {split_factor}")
     if len(points) == 0:
         return 0.0
     n_vox = len(np.unique(_voxel_keys(points, voxel)))
     size_term = n_vox / (n_vox + SCORE_HALF_VOXELS)
     seed_term = min(1.0, float(seeded.mean()) / SCORE_FULL_SEED_SHARE)
     point_term = len(points) / (len(points) + SCORE_HALF_POINTS)
-    return float(size_term * seed_term * point_term)
+    return float(size_term * seed_term * point_term * split_factor)
 
 
 def merge_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, mask_labels,
@@ -222,14 +229,25 @@ def merge_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, mask_labe
 
 
 #: Parts the masks must hold apart before one grid object is split (supervoxels each, about
-#: 0.01 m^2 a supervoxel at the 0.1 m VCCS seed resolution: 8 is a 30 x 30 cm face).
-#: Chosen on the sensor tier's tuning seed, where 5 to 12 gave the same recall.
-SPLIT_MIN_SUPERVOXELS = 8
+#: 0.01 m^2 a supervoxel at the 0.1 m VCCS seed resolution: 10 is a 30 x 35 cm face).
+#: Chosen on the sensor tier's tuning seeds 0 and 2 (DESIGN.md §8): 4 and 6 cut objects into
+#: fragments (R@0.50 -1.8 on seed 0), 12 kept a real object joined (R@0.25 -1.8 on seed 2),
+#: 10 ranked best with :data:`SPLIT_SCORE_FACTOR`.
+SPLIT_MIN_SUPERVOXELS = 10
+#: Score factor of every object cut out of one grid object by :func:`split_by_masks`. Where
+#: changed objects touch, the depth masks part objects from each other but also one object
+#: at its creases (a bed's mattress from its frame): on the tuning seeds about half of the
+#: splits were fragments of one object, which rank among the best-scored false positives
+#: when scored like isolated objects. Ranked lower they cost no recall; AP@0.25 (sam-depth,
+#: seeds 0 / 2) 70.2 / 56.9 at 1, 73.9 / 63.9 at 0.5, 75.5 / 67.0 at 0.15, 73.2 / 66.4 at
+#: 0.05. Scaling only the smaller parts (the largest kept its score) gave 73.8 / 64.9.
+SPLIT_SCORE_FACTOR = 0.15
 
 
 def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np.ndarray,
                    agreement: np.ndarray, vertices: np.ndarray,
-                   min_supervoxels: int = SPLIT_MIN_SUPERVOXELS) -> List[np.ndarray]:
+                   min_supervoxels: int = SPLIT_MIN_SUPERVOXELS
+                   ) -> Tuple[List[np.ndarray], np.ndarray]:
     """Split grid objects that the masks see as several objects (touching changed objects).
 
     The 10 cm grid joins everything that touches: a pillow on a moved bed, a box on a moved
@@ -262,7 +280,10 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
 
     Returns
     -------
-    list of (k,) int64 sorted vertex indices, largest first (ties: smaller first index).
+    parts : list of (k,) int64
+        Sorted vertex indices, largest first (ties: smaller first index).
+    was_split : (len(parts),) bool
+        The part is one of several cut out of one piece (a piece left whole: False).
     """
     from scipy.spatial import cKDTree
 
@@ -282,13 +303,14 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     keep = in_piece[edges[:, 0]] & in_piece[edges[:, 1]]
     edges, joined = edges[keep], agreement[keep] >= 0.5
     local = np.full(n_sv + 1, -1, dtype=np.int64)       # supervoxel -> index in the piece
-    out = []
+    out, split = [], []
     for idx in pieces:
         idx = np.sort(np.asarray(idx, dtype=np.int64))
         sv = sv_of_vertex[idx]
         members = np.unique(sv[sv >= 0])
         if len(members) < 2 * min_supervoxels:
             out.append(idx)
+            split.append(False)
             continue
         local[members] = np.arange(len(members))
         a, b = local[edges[:, 0]], local[edges[:, 1]]
@@ -301,6 +323,7 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         big = np.bincount(part, minlength=n_parts) >= min_supervoxels
         if big.sum() < 2:
             out.append(idx)
+            split.append(False)
             continue
         rank = np.full(n_parts, -1, dtype=np.int64)
         rank[big] = np.arange(int(big.sum()))
@@ -312,5 +335,6 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
             _, nearest = cKDTree(vertices[idx[core]]).query(vertices[idx[~core]])
             owner[~core] = owner[core][nearest]
         out.extend(idx[owner == k] for k in range(int(big.sum())))
-    out.sort(key=lambda g: (-len(g), int(g[0]) if len(g) else 0))
-    return out
+        split.extend([True] * int(big.sum()))
+    order = sorted(range(len(out)), key=lambda k: (-len(out[k]), int(out[k][0]) if len(out[k]) else 0))
+    return [out[k] for k in order], np.array([split[k] for k in order], dtype=bool)

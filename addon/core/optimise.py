@@ -87,6 +87,24 @@ model, whose "changed" value is set so that a group is changed exactly when its 
 share reaches ``min_seed_share``). The parts it labels changed become components of their
 own; a seed-free or changed component is never touched, and a floor of noise seeds stays
 unchanged (its share is below the threshold, so the binary model keeps it whole).
+
+Floods (``trim_share``): the opposite failure. An added cabinet (101 of its 105
+supervoxels seeded) whose depth masks bleed over the floor and two walls through 19
+same-mask edges ends up in one component of 785 supervoxels with seed share 0.13, above
+``min_seed_share`` = 0.1, so the whole floor was "changed" (sensor tier, seed 2: one object
+of 8862 vertices, the cabinet's IoU 0.10). Near ``min_seed_share`` the "changed" value is
+barely above 0.5, so an unseeded supervoxel pays almost nothing to be called changed, and
+the energy cannot tell a flood from an object completed by its masks. The trim asks again
+with a stricter threshold: every changed component whose seed share is below
+``trim_share`` gets one exact two-label min-cut of the binary model set at ``trim_share``
+(an unseeded supervoxel then pays ``KL(0.5 || c)`` to stay changed, c ~ 0.56). The side it
+labels unchanged leaves the component (each connected part a component of its own, decided
+by its own share). A flood is held to the object by a contact line of few edges and leaves
+(the cabinet: 680 flooded supervoxels down to 1); the unseeded part of one object is held
+by the many same-mask edges inside it and stays (a bed moved in its own plane, 18 % of it
+seeded along two sides, stays whole). The rule has a limit: at ``trim_share`` = 0.3 the
+same bed in the other scan (25 % seeded, in one region with the floor) loses most of
+itself, so the default is 0.2 (tests, DESIGN.md §8).
 """
 from __future__ import annotations
 
@@ -259,7 +277,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
                      smoothing: float = DEFAULT_SMOOTHING,
                      min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
                      keep_seeds: bool = False, refine: bool = False,
-                     log=None) -> OptimisationResult:
+                     trim_share: float = 0.0, log=None) -> OptimisationResult:
     """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
 
     Parameters
@@ -295,6 +313,11 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         one exact two-label min-cut of its own (:func:`binary_min_cut`, the energy of
         :func:`exact_binary_cut`); the parts it labels changed become components of their
         own. See "Objects the greedy split misses" in the module docstring.
+    trim_share : float
+        0: off. Otherwise in (``min_seed_share``, 1): every changed component whose seed
+        share is below it gets one exact two-label min-cut at this threshold and loses the
+        side labelled unchanged (a flood through bleeding masks). See "Floods" in the
+        module docstring.
     log : callable(str), optional
         Told when a connected region is too large for the solver and is cut into pieces.
 
@@ -367,25 +390,28 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     component[perm] = comp_new
     if refine:
         component = _refine_by_binary_cut(component, prob, smoothing, min_seed_share)
+    if trim_share:
+        component = _trim_floods(component, prob, smoothing, min_seed_share, trim_share)
     return _components_summary(component, prob, min_seed_share, split, keep_seeds=keep_seeds)
 
 
-def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: float,
-                          min_seed_share: float) -> np.ndarray:
-    """Give every component the greedy solver left unchanged, though seeded, one exact
-    two-label min-cut of its own (see "Objects the greedy split misses" in the module
-    docstring). Returns the new (S,) component ids: each connected part the cut labels
-    changed becomes a component of its own; everything else keeps its component.
-    """
+def _component_shares(component: np.ndarray, prob: _Problem):
+    """Per component: node-weighted seed share, seed mass and supervoxel count; (n,) each."""
     n = int(component.max()) + 1
     mass = np.bincount(component, weights=prob.node_w, minlength=n)
     seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
+    return seed_mass / mass, seed_mass, np.bincount(component, minlength=n)
+
+
+def _cut_components(component: np.ndarray, prob: _Problem, todo: np.ndarray,
+                    cost_a: np.ndarray, cost_c: np.ndarray, moving_side: bool) -> np.ndarray:
+    """One exact two-label min-cut (:func:`binary_min_cut`) inside each component of
+    ``todo``, on the edges inside it. The supervoxels the cut puts on ``moving_side``
+    (True: changed) leave their component, each connected part of them a component of
+    its own; a cut that puts all or none of a component there changes nothing.
+    Returns the new (S,) component ids."""
+    n = int(component.max()) + 1
     size = np.bincount(component, minlength=n)
-    todo = np.flatnonzero((seed_mass > 0) & (seed_mass < (min_seed_share - 1e-12) * mass)
-                          & (size > 1))
-    if not len(todo):
-        return component
-    cost_a, cost_c = _binary_costs(prob, smoothing, min_seed_share)
     e = prob.edges
     inside = component[e[:, 0]] == component[e[:, 1]]
     e, w = e[inside], prob.weights[inside]
@@ -400,18 +426,50 @@ def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: floa
         nodes = node_order[node_start[c]:node_start[c + 1]]     # sorted (stable argsort)
         sel = edge_order[edge_start[c]:edge_start[c + 1]]
         ec = np.searchsorted(nodes, e[sel])                       # local node indices
-        changed = binary_min_cut(cost_a[nodes], cost_c[nodes], ec, w[sel])
-        if not changed.any():
+        moving = binary_min_cut(cost_a[nodes], cost_c[nodes], ec, w[sel]) == moving_side
+        if moving.all() or not moving.any():
             continue
-        # Each connected part of the changed side is a component of its own.
-        both = changed[ec].all(axis=1)
+        both = moving[ec].all(axis=1)
         g = coo_matrix((np.ones(int(both.sum())), (ec[both, 0], ec[both, 1])),
                        shape=(len(nodes), len(nodes)))
         _, parts = connected_components(g, directed=False)
-        ids, parts = np.unique(parts[changed], return_inverse=True)
-        out[nodes[changed]] = parts + next_id
+        ids, parts = np.unique(parts[moving], return_inverse=True)
+        out[nodes[moving]] = parts + next_id
         next_id += len(ids)
     return out
+
+
+def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: float,
+                          min_seed_share: float) -> np.ndarray:
+    """Give every component the greedy solver left unchanged, though seeded, one exact
+    two-label min-cut of its own (see "Objects the greedy split misses" in the module
+    docstring). Returns the new (S,) component ids: each connected part the cut labels
+    changed becomes a component of its own; everything else keeps its component.
+    """
+    share, seed_mass, size = _component_shares(component, prob)
+    todo = np.flatnonzero((seed_mass > 0) & (share < min_seed_share - 1e-12) & (size > 1))
+    if not len(todo):
+        return component
+    cost_a, cost_c = _binary_costs(prob, smoothing, min_seed_share)
+    return _cut_components(component, prob, todo, cost_a, cost_c, moving_side=True)
+
+
+def _trim_floods(component: np.ndarray, prob: _Problem, smoothing: float,
+                 min_seed_share: float, trim_share: float) -> np.ndarray:
+    """Cut the flood off every changed component whose seed share is below
+    ``trim_share`` (see "Floods" in the module docstring): one exact two-label min-cut of
+    the binary model set at ``trim_share``; the supervoxels it labels unchanged leave,
+    each connected part of them a component of its own. Returns the new (S,) ids."""
+    if not min_seed_share < trim_share < 1.0:
+        raise InputError(None, f"trim share must lie between the min seed share "
+                               f"({min_seed_share}) and 1, got {trim_share}")
+    share, _, size = _component_shares(component, prob)
+    todo = np.flatnonzero((share >= min_seed_share - 1e-12) & (share < trim_share)
+                          & (size > 1))
+    if not len(todo):
+        return component
+    cost_a, cost_c = _binary_costs(prob, smoothing, trim_share)
+    return _cut_components(component, prob, todo, cost_a, cost_c, moving_side=False)
 
 
 def binary_min_cut(cost_a: np.ndarray, cost_c: np.ndarray, edges: np.ndarray,

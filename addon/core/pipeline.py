@@ -28,7 +28,8 @@ import numpy as np
 
 from .c2c import TAU as C2C_TAU
 from .errors import InputError
-from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_MIN_SUPERVOXELS
+from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_MIN_SUPERVOXELS,
+                      SPLIT_SCORE_FACTOR)
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 from .seeds import SEED_MIN_DIFF
@@ -74,10 +75,14 @@ class DetectParams:
     keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
     refine_cut: bool = True         # a component cut pursuit left unchanged though seeded gets
                                     # one exact two-label min-cut (objects its greedy split misses)
+    trim_share: float = 0.2         # a changed component seeded below this share loses, by one
+                                    # min-cut at this share, what bleeding masks flooded (0: off)
     merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
                                     # (measured worse on the tuning seed: off)
     split_by_masks: bool = True     # a grid object the masks hold in separate parts is split
     split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS  # ... parts of at least this size
+    split_score: float = SPLIT_SCORE_FACTOR  # score factor of objects split from one grid
+                                    # object (half are fragments of one object): rank them lower
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
     c2c_tau: float = C2C_TAU        # c2c baseline's distance threshold, metres
     voxel: float = DEFAULT_VOXEL    # object grid (connected components)
@@ -125,6 +130,12 @@ class DetectParams:
         if self.width < 16 or self.max_views < 1:
             raise InputError(None, f"--width must be >= 16 pixels and --max-views >= 1, not "
                                    f"{self.width} and {self.max_views}")
+        if self.trim_share and not (np.isfinite(self.trim_share)
+                                    and self.min_seed_share < self.trim_share < 1):
+            raise InputError(None, f"--trim-share must be 0 (off) or lie between --min-seed-share "
+                                   f"({self.min_seed_share}) and 1, not {self.trim_share!r}")
+        if not (np.isfinite(self.split_score) and 0 < self.split_score <= 1):
+            raise InputError(None, f"--split-score must lie in (0, 1], not {self.split_score!r}")
         if self.split_min_supervoxels < 1:
             raise InputError(None, f"--split-min-supervoxels must be >= 1, not {self.split_min_supervoxels}")
         if self.min_vertices < 1 or self.max_vertices < 3:
@@ -399,7 +410,7 @@ class Detection:
                                    node_weights=s.sv.sizes.astype(float), lam=p.lam,
                                    unary=(p.unary_seed, 1 - p.unary_seed),
                                    min_seed_share=p.min_seed_share, keep_seeds=p.keep_seeds,
-                                   refine=p.refine_cut,
+                                   refine=p.refine_cut, trim_share=p.trim_share,
                                    log=lambda m, n=s.name: self.log(f"{n}: {m}"))
             if opt.split_regions:
                 self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)
@@ -564,12 +575,16 @@ class Detection:
             pieces = [changed_idx[c] for c in connected_objects(
                 s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)]
             agreement = self._agreement.get(self._method, {}).get(s.name)
+            from_split = np.zeros(s.scan.n_vertices, dtype=bool)  # vertex of a split object
             if p.split_by_masks and agreement is not None:
                 # Touching objects the masks tell apart are objects of their own.
                 from .objects import split_by_masks
 
-                pieces = split_by_masks(pieces, s.sv.labels, s.sv.edges, agreement,
-                                        s.scan.vertices, min_supervoxels=p.split_min_supervoxels)
+                pieces, was_split = split_by_masks(
+                    pieces, s.sv.labels, s.sv.edges, agreement, s.scan.vertices,
+                    min_supervoxels=p.split_min_supervoxels)
+                for q, split in zip(pieces, was_split):
+                    from_split[q] = split
             masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []
             if masks and len(pieces) > 1:
                 # Pieces a mostly-changed mask holds together are one object.
@@ -581,7 +596,9 @@ class Detection:
                 if len(idx) < p.min_vertices:
                     continue
                 idx = np.sort(idx)
-                score = object_score(s.scan.vertices[idx], s.seed[idx], voxel=p.voxel)
+                # An object cut out of a larger grid object ranks lower (DESIGN.md §8).
+                score = object_score(s.scan.vertices[idx], s.seed[idx], voxel=p.voxel,
+                                     split_factor=p.split_score if from_split[idx].any() else 1.0)
                 pts = s.scan.vertices[idx]
                 objects.append(ChangeObject(
                     id=next_id, scan=s.name, type="added" if s.name == "rescan" else "removed",

@@ -106,8 +106,13 @@ def test_object_score_terms():
     scores = [object_score(blob(rng, [0, 0, 0], size=s, n=5000), np.ones(5000, bool))
               for s in (0.05, 0.2, 0.5, 1.0)]
     assert scores == sorted(scores) and 0.0 < scores[0] and scores[-1] < 1.0
+    # An object split out of a larger grid object: the same terms times the split factor.
+    assert object_score(cube, quarter, split_factor=0.15) == pytest.approx(
+        0.15 * 64 / 72 * 0.5 * pt)
     with pytest.raises(ValueError, match="seeded"):
         object_score(cube, np.ones(3, bool))
+    with pytest.raises(ValueError, match="split_factor"):
+        object_score(cube, quarter, split_factor=0.0)
 
 
 def test_merge_by_masks_joins_pieces_a_changed_mask_covers_not_a_bleeding_one():
@@ -149,20 +154,28 @@ def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_n
     agreement[19] = 0.1
     agreement[39] = 0.0
     piece = [np.arange(2 * n_sv)]
-    parts = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=8)
-    assert [p.tolist() for p in parts] == [list(range(40, 90)), list(range(40))]
+    # A second piece far away, too small to split: it stays whole and is not "split".
+    lone = np.arange(2 * n_sv, 2 * n_sv + 4)
+    sv_all = np.r_[sv_of_vertex, np.full(4, n_sv)]
+    v_all = np.r_[vertices, np.c_[np.full(4, 10.0), np.zeros((4, 2))]]
+    parts, was_split = split_by_masks(piece + [lone], sv_all, edges, agreement, v_all,
+                                      min_supervoxels=8)
+    assert [p.tolist() for p in parts] == [list(range(40, 90)), list(range(40)), lone.tolist()]
+    assert was_split.tolist() == [True, True, False]
     # A vertex outside any supervoxel goes with its nearest part.
     sv_lost = sv_of_vertex.copy()
     sv_lost[0] = -1
-    parts = split_by_masks(piece, sv_lost, edges, agreement, vertices, min_supervoxels=8)
+    parts, _ = split_by_masks(piece, sv_lost, edges, agreement, vertices, min_supervoxels=8)
     assert parts[1].tolist() == list(range(40))
     # The masks agreeing across the contact in half the views keep one object.
     agreement[19] = 0.5
-    parts = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=8)
-    assert [p.tolist() for p in parts] == [list(range(90))]
+    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
+                                      min_supervoxels=8)
+    assert [p.tolist() for p in parts] == [list(range(90))] and not was_split.any()
     # Parts smaller than min_supervoxels are fragments: nothing is split.
     agreement[19] = 0.1
-    parts = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=21)
-    assert [p.tolist() for p in parts] == [list(range(90))]
+    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
+                                      min_supervoxels=21)
+    assert [p.tolist() for p in parts] == [list(range(90))] and was_split.tolist() == [False]
     with pytest.raises(ValueError, match="agreement"):
         split_by_masks(piece, sv_of_vertex, edges, agreement[:-1], vertices)

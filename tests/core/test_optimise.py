@@ -1,5 +1,6 @@
 """l0 cut pursuit on the supervoxel graph: decision rule, balance, cross-checks, speed."""
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -491,3 +492,56 @@ def test_refine_leaves_a_floor_with_noise_seeds_alone():
         r = optimise_changes(seeded, e, np.ones(len(e)), lam=lam, min_seed_share=0.1,
                              refine=True)
         assert not r.changed.any()
+
+
+def _benchmark_graph(name):
+    """A same-mask graph cut from a benchmark run (sensor tier, ``sam-depth``): the
+    connected region holding one object. Keys: seeded (S,) bool, edges (E, 2), weights
+    (E,), node_weights (S,) (points per supervoxel), object (S,) bool (its supervoxels)."""
+    d = np.load(Path(__file__).parent / "data" / name)
+    return (d["seeded"], d["edges"].astype(np.int64), d["weights"].astype(float),
+            d["node_weights"].astype(float), d["object"])
+
+
+RUN_DEFAULTS = dict(lam=0.3, min_seed_share=0.1, keep_seeds=True, refine=True)
+
+
+def test_trim_cuts_a_flood_off_an_added_cabinet():
+    # Seed 2, pair 459db369, rescan: an added cabinet (102 seeded supervoxels) whose depth
+    # masks bleed onto the floor and two walls; 785 supervoxels in one same-mask region.
+    seeded, e, w, nw, obj = _benchmark_graph("graph_flood_cabinet.npz")
+    flooded = optimise_changes(seeded, e, w, nw, **RUN_DEFAULTS)
+    trimmed = optimise_changes(seeded, e, w, nw, trim_share=0.2, **RUN_DEFAULTS)
+    assert flooded.changed[~obj].mean() > 0.99          # the failure: all 680 flooded
+    assert trimmed.changed[~obj].sum() <= 5
+    assert trimmed.changed[obj].mean() > 0.95           # the cabinet stays changed
+
+
+def test_trim_keeps_an_object_its_masks_complete():
+    # Seed 0, pair 6291a7fa: a bed moved in its own plane, seeded along two sides and
+    # completed by the refinement. In the rescan 18 % of it is seeded (511 supervoxels, one
+    # region): the trim at 0.2 looks at it and keeps it whole, the many same-mask edges
+    # inside it hold it together.
+    seeded, e, w, nw, obj = _benchmark_graph("graph_bed_moved_in_plane_rescan.npz")
+    for trim in (0.0, 0.2):
+        r = optimise_changes(seeded, e, w, nw, trim_share=trim, **RUN_DEFAULTS)
+        assert r.changed[obj].mean() > 0.95, trim
+    # In the reference 25 % of it is seeded, in a region of 2525 supervoxels with the
+    # floor: kept at 0.2, but a trim at 0.3 cuts most of it away. The limit of the rule,
+    # and why the default is 0.2 (R@0.50 fell at 0.3 on the tuning seed).
+    seeded, e, w, nw, obj = _benchmark_graph("graph_bed_moved_in_plane.npz")
+    kept = optimise_changes(seeded, e, w, nw, trim_share=0.2, **RUN_DEFAULTS)
+    assert kept.changed[obj].mean() > 0.95 and kept.changed[~obj].sum() == 0
+    cut = optimise_changes(seeded, e, w, nw, trim_share=0.3, **RUN_DEFAULTS)
+    assert cut.changed[obj].mean() < 0.5
+    # The synthetic bed of the refinement test too: trimming takes nothing from it.
+    seeded, e, w, nb = bed_on_a_floor()
+    r = optimise_changes(seeded, e, w, np.ones(len(seeded)), trim_share=0.2, **RUN_DEFAULTS)
+    assert r.changed[:nb].mean() > 0.95
+
+
+def test_trim_share_must_lie_above_the_min_seed_share():
+    seeded, e, w, nb = bed_on_a_floor()
+    for bad in (0.05, 0.1, 1.0):
+        with pytest.raises(InputError, match="trim share"):
+            optimise_changes(seeded, e, w, trim_share=bad, **RUN_DEFAULTS)
