@@ -35,9 +35,15 @@ def capped_memory():
         yield
 
 
-def check_reader(name: str, examples: int, min_share: float = 0.05) -> Counter:
+def check_reader(name: str, examples: int, min_share: float = 0.02) -> Counter:
     """Run reader ``name`` on ``examples`` generated inputs; every one must hold the
-    property, and both loads and InputErrors must be common (the inputs explore both)."""
+    property, and both loads and InputErrors must be common (the inputs explore both).
+
+    ``min_share`` checks exploration, not the reader: which inputs Hypothesis draws shifts
+    with the tests run before (derandomised, its draws still depend on shared state). The
+    sequence readers loaded 3-4 % of 300 mutated sequences after the other core tests and
+    9 % alone, so 5 % failed depending on the order; 2 % still catches a strategy that
+    stopped producing loadable inputs."""
     target = fuzz.TARGETS[name]
     seen = Counter()
 
