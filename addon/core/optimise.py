@@ -313,11 +313,11 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         one exact two-label min-cut of its own (:func:`binary_min_cut`, the energy of
         :func:`exact_binary_cut`); the parts it labels changed become components of their
         own. See "Objects the greedy split misses" in the module docstring.
-    trim_share : float
-        0: off. Otherwise in (``min_seed_share``, 1): every changed component whose seed
-        share is below it gets one exact two-label min-cut at this threshold and loses the
-        side labelled unchanged (a flood through bleeding masks). See "Floods" in the
-        module docstring.
+    trim_share : float in [0, 1)
+        Every changed component whose seed share is below it gets one exact two-label
+        min-cut at this threshold and loses the side labelled unchanged (a flood through
+        bleeding masks). See "Floods" in the module docstring. At or below
+        ``min_seed_share`` (0 included) no changed component is below it: off.
     log : callable(str), optional
         Told when a connected region is too large for the solver and is cut into pieces.
 
@@ -390,8 +390,7 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     component[perm] = comp_new
     if refine:
         component = _refine_by_binary_cut(component, prob, smoothing, min_seed_share)
-    if trim_share:
-        component = _trim_floods(component, prob, smoothing, min_seed_share, trim_share)
+    component = _trim_floods(component, prob, smoothing, min_seed_share, trim_share)
     return _components_summary(component, prob, min_seed_share, split, keep_seeds=keep_seeds)
 
 
@@ -460,9 +459,10 @@ def _trim_floods(component: np.ndarray, prob: _Problem, smoothing: float,
     ``trim_share`` (see "Floods" in the module docstring): one exact two-label min-cut of
     the binary model set at ``trim_share``; the supervoxels it labels unchanged leave,
     each connected part of them a component of its own. Returns the new (S,) ids."""
-    if not min_seed_share < trim_share < 1.0:
-        raise InputError(None, f"trim share must lie between the min seed share "
-                               f"({min_seed_share}) and 1, got {trim_share}")
+    if not 0.0 <= trim_share < 1.0:
+        raise InputError(None, f"trim share must lie in [0, 1), got {trim_share}")
+    if trim_share <= min_seed_share:       # every changed component is above it: nothing to do
+        return component
     share, _, size = _component_shares(component, prob)
     todo = np.flatnonzero((share >= min_seed_share - 1e-12) & (share < trim_share)
                           & (size > 1))

@@ -130,10 +130,8 @@ class DetectParams:
         if self.width < 16 or self.max_views < 1:
             raise InputError(None, f"--width must be >= 16 pixels and --max-views >= 1, not "
                                    f"{self.width} and {self.max_views}")
-        if self.trim_share and not (np.isfinite(self.trim_share)
-                                    and self.min_seed_share < self.trim_share < 1):
-            raise InputError(None, f"--trim-share must be 0 (off) or lie between --min-seed-share "
-                                   f"({self.min_seed_share}) and 1, not {self.trim_share!r}")
+        if not (np.isfinite(self.trim_share) and 0 <= self.trim_share < 1):
+            raise InputError(None, f"--trim-share must lie in [0, 1) (0: off), not {self.trim_share!r}")
         if not (np.isfinite(self.split_score) and 0 < self.split_score <= 1):
             raise InputError(None, f"--split-score must lie in (0, 1], not {self.split_score!r}")
         if self.split_min_supervoxels < 1:

@@ -540,8 +540,12 @@ def test_trim_keeps_an_object_its_masks_complete():
     assert r.changed[:nb].mean() > 0.95
 
 
-def test_trim_share_must_lie_above_the_min_seed_share():
-    seeded, e, w, nb = bed_on_a_floor()
-    for bad in (0.05, 0.1, 1.0):
+def test_trim_share_below_the_min_seed_share_is_off_and_out_of_range_is_refused():
+    seeded, e, w, nw, obj = _benchmark_graph("graph_flood_cabinet.npz")
+    flooded = optimise_changes(seeded, e, w, nw, **RUN_DEFAULTS)
+    for off in (0.0, 0.05, 0.1):   # no changed component is seeded below the min share
+        r = optimise_changes(seeded, e, w, nw, trim_share=off, **RUN_DEFAULTS)
+        assert np.array_equal(r.changed, flooded.changed), off
+    for bad in (-0.1, 1.0, 1.5):
         with pytest.raises(InputError, match="trim share"):
-            optimise_changes(seeded, e, w, trim_share=bad, **RUN_DEFAULTS)
+            optimise_changes(seeded, e, w, nw, trim_share=bad, **RUN_DEFAULTS)
