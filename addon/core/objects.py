@@ -239,8 +239,9 @@ SPLIT_MIN_SUPERVOXELS = 10
 #: at its creases (a bed's mattress from its frame): on the tuning seeds about half of the
 #: splits were fragments of one object, which rank among the best-scored false positives
 #: when scored like isolated objects. Ranked lower they cost no recall; AP@0.25 (sam-depth,
-#: seeds 0 / 2) 70.2 / 56.9 at 1, 73.9 / 63.9 at 0.5, 75.5 / 67.0 at 0.15, 73.2 / 66.4 at
-#: 0.05. Scaling only the smaller parts (the largest kept its score) gave 73.8 / 64.9.
+#: seeds 0 / 2, flood trim off) 70.2 / 56.9 at 1, 73.9 / 63.9 at 0.5, 75.5 / 67.0 at 0.15,
+#: 73.2 / 66.4 at 0.05. Scaling only the smaller parts (the largest kept its score) gave
+#: 73.8 / 64.9.
 SPLIT_SCORE_FACTOR = 0.15
 
 

@@ -91,20 +91,21 @@ unchanged (its share is below the threshold, so the binary model keeps it whole)
 Floods (``trim_share``): the opposite failure. An added cabinet (101 of its 105
 supervoxels seeded) whose depth masks bleed over the floor and two walls through 19
 same-mask edges ends up in one component of 785 supervoxels with seed share 0.13, above
-``min_seed_share`` = 0.1, so the whole floor was "changed" (sensor tier, seed 2: one object
-of 8862 vertices, the cabinet's IoU 0.10). Near ``min_seed_share`` the "changed" value is
-barely above 0.5, so an unseeded supervoxel pays almost nothing to be called changed, and
-the energy cannot tell a flood from an object completed by its masks. The trim asks again
-with a stricter threshold: every changed component whose seed share is below
-``trim_share`` gets one exact two-label min-cut of the binary model set at ``trim_share``
-(an unseeded supervoxel then pays ``KL(0.5 || c)`` to stay changed, c ~ 0.56). The side it
-labels unchanged leaves the component (each connected part a component of its own, decided
-by its own share). A flood is held to the object by a contact line of few edges and leaves
-(the cabinet: 680 flooded supervoxels down to 1); the unseeded part of one object is held
-by the many same-mask edges inside it and stays (a bed moved in its own plane, 18 % of it
-seeded along two sides, stays whole). The rule has a limit: at ``trim_share`` = 0.3 the
-same bed in the other scan (25 % seeded, in one region with the floor) loses most of
-itself, so the default is 0.2 (tests, DESIGN.md §8).
+``min_seed_share`` = 0.1, so the whole floor was "changed" (sensor tier, seed 2: one
+object of 8862 vertices, the cabinet's IoU 0.10). Near ``min_seed_share`` the "changed"
+value is barely above 0.5, so an unseeded supervoxel pays almost nothing to be called
+changed, and the energy cannot tell a flood from an object completed by its masks. The
+trim asks again with a stricter threshold: every changed component whose seed share is
+below ``trim_share`` gets one exact two-label min-cut of the binary model set at
+``trim_share`` (an unseeded supervoxel then pays ``KL(0.5 || c)`` to stay changed, with c
+= 0.62 against 0.56 at ``min_seed_share`` 0.1). The side it labels unchanged leaves the
+component (each connected part a component of its own, decided by its own share). A flood
+is held to the object by a contact line of few edges and leaves (the cabinet: 680 flooded
+supervoxels down to 1); the unseeded part of one object is held by the many same-mask
+edges inside it and stays (a bed moved in its own plane, 18 % of it seeded along two
+sides, stays whole). The rule has a limit: at ``trim_share`` = 0.3 the same bed in the
+other scan (25 % seeded, in one region with the floor) loses most of itself, so the
+default is 0.2 (tests, DESIGN.md §8).
 """
 from __future__ import annotations
 
