@@ -155,6 +155,46 @@ def same_mask_edges(edges: np.ndarray, per_image_labels: Iterable[np.ndarray]) -
     return same > 0
 
 
+def concave_edges(edges: np.ndarray, centroids: np.ndarray, normals: np.ndarray,
+                  min_angle_deg: float) -> np.ndarray:
+    """Which supervoxel edges cross a concave crease sharper than ``min_angle_deg``.
+
+    The local-convexity test of Stein et al. (LCCP, CVPR 2014) on the supervoxel graph:
+    with centroids ``x`` and outward normals ``n``, the surface between supervoxels i and j
+    folds inwards (a concave crease) when ``(n_i - n_j) . (x_i - x_j) < 0``. Objects meet
+    the floor, walls and the furniture they stand on in concave creases, while an object's
+    own edges are mostly convex (a box's top meets its sides convexly). The 2D default
+    segmenter applies the same test per pixel; here it acts on 10 cm supervoxels, whose
+    mean normals survive the few centimetres a fused reconstruction rounds a crease over.
+
+    Parameters
+    ----------
+    edges : (E, 2) int
+        Supervoxel adjacency, indices into [0, S).
+    centroids : (S, 3) float64
+        Supervoxel centroids (metres).
+    normals : (S, 3) float64
+        Unit supervoxel normals, pointing out of the surface (the mesh's winding; the
+        sign of a flipped mesh turns every concave crease convex and vice versa).
+    min_angle_deg : float
+        Creases whose normals differ by at most this angle are not cut.
+
+    Returns
+    -------
+    (E,) bool
+    """
+    centroids = np.asarray(centroids, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    if centroids.shape != normals.shape or centroids.ndim != 2 or centroids.shape[1] != 3:
+        raise ValueError(f"centroids and normals must both be (S, 3), got {centroids.shape} "
+                         f"and {normals.shape}")
+    edges = _check_edges(edges, len(centroids))
+    i, j = edges[:, 0], edges[:, 1]
+    cos = np.einsum("ij,ij->i", normals[i], normals[j])
+    fold = np.einsum("ij,ij->i", normals[i] - normals[j], centroids[i] - centroids[j])
+    return (fold < 0) & (cos < np.cos(np.radians(min_angle_deg)))
+
+
 def photo_weights(edges: np.ndarray, sv_colors: np.ndarray, gamma: float) -> np.ndarray:
     """Taneja's photoconsistency pairwise weight gamma / (||c_i - c_j||^2 + 1).
 

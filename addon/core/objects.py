@@ -10,7 +10,7 @@ with the room's extent.
 """
 from __future__ import annotations
 
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -234,6 +234,13 @@ def merge_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, mask_labe
 #: fragments (R@0.50 -1.8 on seed 0), 12 kept a real object joined (R@0.25 -1.8 on seed 2),
 #: 10 ranked best with :data:`SPLIT_SCORE_FACTOR`.
 SPLIT_MIN_SUPERVOXELS = 10
+#: Concave creases (degrees between the supervoxel normals) that part a grid object even
+#: where the masks hold both sides in one mask (:func:`graph.concave_edges`). On the
+#: sensor tier the depth masks often run from a box or books over the crease onto the table
+#: they stand on. Chosen on the tuning seeds 0 and 2 (``sam-depth`` R@0.50 83.9 -> 85.7 on
+#: both, for every angle from 15 to 30; 10 lost an object at R@0.25 on seed 2, 45 and 60
+#: changed nothing): 25, the middle of that range.
+SPLIT_CONCAVE_DEG = 25.0
 #: Score factor of every object cut out of one grid object by :func:`split_by_masks`. Where
 #: changed objects touch, the depth masks part objects from each other but also one object
 #: at its creases (a bed's mattress from its frame): on the tuning seeds about half of the
@@ -247,7 +254,8 @@ SPLIT_SCORE_FACTOR = 0.15
 
 def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np.ndarray,
                    agreement: np.ndarray, vertices: np.ndarray,
-                   min_supervoxels: int = SPLIT_MIN_SUPERVOXELS
+                   min_supervoxels: int = SPLIT_MIN_SUPERVOXELS,
+                   apart: Optional[np.ndarray] = None
                    ) -> Tuple[List[np.ndarray], np.ndarray]:
     """Split grid objects that the masks see as several objects (touching changed objects).
 
@@ -259,7 +267,10 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     ``min_supervoxels`` supervoxels each, each is an object of its own and the rest of the
     piece (small parts, vertices outside any supervoxel) goes to the part of its nearest
     vertex. A small part is taken for a fragment (a face the masks cut off at a crease),
-    never an object. (Joining two parts back when the edges between them are in one mask
+    never an object. Edges in ``apart`` (concave creases, :func:`graph.concave_edges`)
+    hold their ends in different parts whatever the masks say: a box on a moved table
+    that the depth masks join to the table top is still cut off at the crease where it
+    stands. (Joining two parts back when the edges between them are in one mask
     in 20-40 % of the views, on average, changed nothing on the tuning seed: the
     boundaries of one object cut in two are as clean as those between two objects.)
 
@@ -278,6 +289,8 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         Vertex positions (metres).
     min_supervoxels : int >= 1
         Supervoxels a part needs to become an object of its own.
+    apart : (E,) bool, optional
+        Edges that never join two supervoxels into one part.
 
     Returns
     -------
@@ -293,6 +306,11 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     agreement = np.asarray(agreement, dtype=np.float64)
     if agreement.shape != (len(edges),):
         raise ValueError(f"agreement must be ({len(edges)},), got {agreement.shape}")
+    if apart is not None:
+        apart = np.asarray(apart, dtype=bool)
+        if apart.shape != (len(edges),):
+            raise ValueError(f"apart must be ({len(edges)},), got {apart.shape}")
+        agreement = np.where(apart, 0.0, agreement)
     if min_supervoxels < 1:
         raise ValueError(f"min_supervoxels must be >= 1, got {min_supervoxels}")
     n_sv = int(max(sv_of_vertex.max(initial=-1), edges.max(initial=-1))) + 1

@@ -28,8 +28,8 @@ import numpy as np
 
 from .c2c import TAU as C2C_TAU
 from .errors import InputError
-from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_MIN_SUPERVOXELS,
-                      SPLIT_SCORE_FACTOR)
+from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_CONCAVE_DEG,
+                      SPLIT_MIN_SUPERVOXELS, SPLIT_SCORE_FACTOR)
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 from .seeds import SEED_MIN_DIFF
@@ -81,6 +81,8 @@ class DetectParams:
                                     # (measured worse on the tuning seed: off)
     split_by_masks: bool = True     # a grid object the masks hold in separate parts is split
     split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS  # ... parts of at least this size
+    split_concave_deg: float = SPLIT_CONCAVE_DEG  # ... and parted at concave creases sharper
+                                    # than this (an object where it stands on another; 0: off)
     split_score: float = SPLIT_SCORE_FACTOR  # score factor of objects split from one grid
                                     # object (half are fragments of one object): rank them lower
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
@@ -134,6 +136,9 @@ class DetectParams:
             raise InputError(None, f"--trim-share must lie in [0, 1) (0: off), not {self.trim_share!r}")
         if not (np.isfinite(self.split_score) and 0 < self.split_score <= 1):
             raise InputError(None, f"--split-score must lie in (0, 1], not {self.split_score!r}")
+        if not (np.isfinite(self.split_concave_deg) and 0 <= self.split_concave_deg < 180):
+            raise InputError(None, f"--split-concave-deg must lie in [0, 180) degrees (0: off), "
+                                   f"not {self.split_concave_deg!r}")
         if self.split_min_supervoxels < 1:
             raise InputError(None, f"--split-min-supervoxels must be >= 1, not {self.split_min_supervoxels}")
         if self.min_vertices < 1 or self.max_vertices < 3:
@@ -578,9 +583,15 @@ class Detection:
                 # Touching objects the masks tell apart are objects of their own.
                 from .objects import split_by_masks
 
+                apart = None
+                if p.split_concave_deg > 0:
+                    from .graph import concave_edges
+
+                    apart = concave_edges(s.sv.edges, s.sv.centroids, s.sv.normals,
+                                          p.split_concave_deg)
                 pieces, was_split = split_by_masks(
                     pieces, s.sv.labels, s.sv.edges, agreement, s.scan.vertices,
-                    min_supervoxels=p.split_min_supervoxels)
+                    min_supervoxels=p.split_min_supervoxels, apart=apart)
                 for q, split in zip(pieces, was_split):
                     from_split[q] = split
             masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []

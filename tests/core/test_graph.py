@@ -126,3 +126,21 @@ def test_photo_weights_on_the_0_255_scale():
         photo_weights(edges, colors * 255, gamma=2.0)
     with pytest.raises(ValueError, match="gamma"):
         photo_weights(edges, colors, gamma=0.0)
+
+
+def test_concave_edges_cut_where_a_surface_folds_inwards_not_at_convex_edges():
+    from addon.core.graph import concave_edges
+
+    # Supervoxels of a box standing on a floor (box occupies x < 0): the floor beside it,
+    # the box's side facing +x, the box's top.
+    centroids = np.array([[0.1, 0, 0], [0, 0, 0.1], [-0.1, 0, 0.2], [0.2, 0, 0]])
+    normals = np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, 1.0], [0, 0, 1.0]])
+    edges = np.array([[0, 1], [1, 2], [0, 3]])  # floor-side, side-top, floor-floor
+    assert concave_edges(edges, centroids, normals, 25.0).tolist() == [True, False, False]
+    # A gentler fold than the angle is kept; normals flipped inwards turn concave convex.
+    tilted = normals.copy()
+    tilted[1] = [np.sin(np.radians(20)), 0, np.cos(np.radians(20))]
+    assert not concave_edges(edges, centroids, tilted, 25.0)[0]
+    assert concave_edges(edges, centroids, -normals, 25.0).tolist() == [False, True, False]
+    with pytest.raises(ValueError, match="centroids and normals"):
+        concave_edges(edges, centroids, normals[:3], 25.0)

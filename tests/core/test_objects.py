@@ -179,3 +179,48 @@ def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_n
     assert [p.tolist() for p in parts] == [list(range(90))] and was_split.tolist() == [False]
     with pytest.raises(ValueError, match="agreement"):
         split_by_masks(piece, sv_of_vertex, edges, agreement[:-1], vertices)
+
+
+def _box_on_table():
+    """A 30 cm box standing on a 1.2 x 0.8 m table top (2 cm triangles, outward normals; no
+    surface under the box, as a scan has none): (vertices (n, 3), faces, normals, is_box)."""
+    from headless.benchmark.rooms import Mesh, _box, _grid
+
+    def patch(x0, x1, y0, y1):  # the table top around the box, in four rectangles
+        return _grid(np.array([x0, y0, 0.75]), np.array([x1 - x0, 0, 0]),
+                     np.array([0, y1 - y0, 0]), 0.02)
+
+    top = Mesh.concat([patch(0, 0.45, 0, 0.8), patch(0.75, 1.2, 0, 0.8),
+                       patch(0.45, 0.75, 0, 0.25), patch(0.45, 0.75, 0.55, 0.8)])
+    box = _box([0.45, 0.25, 0.75], [0.75, 0.55, 1.05], 0.02, skip=("-z",))
+    mesh = Mesh.concat([top, box])
+    is_box = np.r_[np.zeros(len(top.vertices), bool), np.ones(len(box.vertices), bool)]
+    return mesh.vertices, mesh.faces, mesh.normals, is_box
+
+
+def test_split_by_masks_parts_an_object_from_the_table_it_stands_on_at_the_concave_crease():
+    from addon.core.graph import concave_edges
+    from addon.core.objects import split_by_masks
+    from addon.core.supervoxels import vccs
+
+    vertices, faces, normals, is_box = _box_on_table()
+    sv = vccs(vertices, np.full((len(vertices), 3), 0.5), normals, faces=faces)
+    agreement = np.ones(len(sv.edges))  # masks that run from the box onto the table top
+    piece = [np.arange(len(vertices))]
+    parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices,
+                                      min_supervoxels=10)
+    assert len(parts) == 1 and not was_split.any()
+    apart = concave_edges(sv.edges, sv.centroids, sv.normals, 25.0)
+    parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices,
+                                      min_supervoxels=10, apart=apart)
+    assert len(parts) == 2 and was_split.all()
+    box_part = max(parts, key=lambda q: is_box[q].sum())
+    iou = is_box[box_part].sum() / (len(box_part) + is_box.sum() - is_box[box_part].sum())
+    assert iou > 0.9
+    # The box alone: its own edges are convex, it stays one object.
+    only = np.flatnonzero(is_box)
+    parts, was_split = split_by_masks([only], sv.labels, sv.edges, agreement, vertices,
+                                      min_supervoxels=10, apart=apart)
+    assert len(parts) == 1 and not was_split.any()
+    with pytest.raises(ValueError, match="apart"):
+        split_by_masks(piece, sv.labels, sv.edges, agreement, vertices, apart=apart[:-1])
