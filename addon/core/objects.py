@@ -241,6 +241,13 @@ SPLIT_MIN_SUPERVOXELS = 10
 #: both, for every angle from 15 to 30; 10 lost an object at R@0.25 on seed 2, 45 and 60
 #: changed nothing): 25, the middle of that range.
 SPLIT_CONCAVE_DEG = 25.0
+#: Supervoxels enough for a *standing* part: one held to the rest of its grid object only
+#: across concave creases (books on a desk, a box on a table), which is rarely a fragment
+#: of the object under it. Chosen on the tuning seeds 0 and 2 with the creases at 25 degrees:
+#: 5 gave ``sam-color`` one object more on seed 0 and ``sam-depth`` / ``sam-color`` /
+#: ``sam-both`` one more on seed 2 (R@0.25), AP@0.25 summed over the six runs 415.1 against
+#: 413.0 without the rule (4: 414.1 ... 6 and 7: 413.7, one object less; 8: no gain).
+SPLIT_MIN_STANDING = 5
 #: Score factor of every object cut out of one grid object by :func:`split_by_masks`. Where
 #: changed objects touch, the depth masks part objects from each other but also one object
 #: at its creases (a bed's mattress from its frame): on the tuning seeds about half of the
@@ -255,7 +262,8 @@ SPLIT_SCORE_FACTOR = 0.15
 def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np.ndarray,
                    agreement: np.ndarray, vertices: np.ndarray,
                    min_supervoxels: int = SPLIT_MIN_SUPERVOXELS,
-                   apart: Optional[np.ndarray] = None
+                   apart: Optional[np.ndarray] = None,
+                   min_standing: int = SPLIT_MIN_STANDING
                    ) -> Tuple[List[np.ndarray], np.ndarray]:
     """Split grid objects that the masks see as several objects (touching changed objects).
 
@@ -291,6 +299,8 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         Supervoxels a part needs to become an object of its own.
     apart : (E,) bool, optional
         Edges that never join two supervoxels into one part.
+    min_standing : int >= 1
+        Supervoxels a part bounded only by ``apart`` edges needs (with ``apart``).
 
     Returns
     -------
@@ -306,13 +316,14 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     agreement = np.asarray(agreement, dtype=np.float64)
     if agreement.shape != (len(edges),):
         raise ValueError(f"agreement must be ({len(edges)},), got {agreement.shape}")
-    if apart is not None:
-        apart = np.asarray(apart, dtype=bool)
-        if apart.shape != (len(edges),):
-            raise ValueError(f"apart must be ({len(edges)},), got {apart.shape}")
-        agreement = np.where(apart, 0.0, agreement)
-    if min_supervoxels < 1:
-        raise ValueError(f"min_supervoxels must be >= 1, got {min_supervoxels}")
+    if apart is None:
+        apart = np.zeros(len(edges), dtype=bool)
+    apart = np.asarray(apart, dtype=bool)
+    if apart.shape != (len(edges),):
+        raise ValueError(f"apart must be ({len(edges)},), got {apart.shape}")
+    if min_supervoxels < 1 or min_standing < 1:
+        raise ValueError(f"min_supervoxels and min_standing must be >= 1, got "
+                         f"{min_supervoxels} and {min_standing}")
     n_sv = int(max(sv_of_vertex.max(initial=-1), edges.max(initial=-1))) + 1
     # Only edges between supervoxels of some piece matter: filter once, not per piece.
     in_piece = np.zeros(n_sv + 1, dtype=bool)
@@ -320,7 +331,8 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         in_piece[sv_of_vertex[np.asarray(idx, dtype=np.int64)]] = True
     in_piece[-1] = False                                # sv -1 (no supervoxel) is no member
     keep = in_piece[edges[:, 0]] & in_piece[edges[:, 1]]
-    edges, joined = edges[keep], agreement[keep] >= 0.5
+    edges, apart = edges[keep], apart[keep]
+    joined = (agreement[keep] >= 0.5) & ~apart
     local = np.full(n_sv + 1, -1, dtype=np.int64)       # supervoxel -> index in the piece
     out, split = [], []
     for idx in pieces:
@@ -339,7 +351,17 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         graph = coo_matrix((np.ones(int(join.sum())), (a[join], b[join])),
                            shape=(len(members), len(members)))
         n_parts, part = connected_components(graph, directed=False)
-        big = np.bincount(part, minlength=n_parts) >= min_supervoxels
+        size = np.bincount(part, minlength=n_parts)
+        big = size >= min_supervoxels
+        if big.any() and apart.any():
+            # Standing parts: every edge leaving them (inside the piece) is a concave crease.
+            pa, pb = part[a[inside]], part[b[inside]]
+            leave = pa != pb
+            ends = np.r_[pa[leave], pb[leave]]
+            held = np.bincount(ends, weights=np.tile(~apart[inside][leave], 2),
+                               minlength=n_parts)
+            bounded = np.bincount(ends, minlength=n_parts) > 0
+            big |= bounded & (held == 0) & (size >= min_standing)
         if big.sum() < 2:
             out.append(idx)
             split.append(False)

@@ -29,7 +29,7 @@ import numpy as np
 from .c2c import TAU as C2C_TAU
 from .errors import InputError
 from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_CONCAVE_DEG,
-                      SPLIT_MIN_SUPERVOXELS, SPLIT_SCORE_FACTOR)
+                      SPLIT_MIN_STANDING, SPLIT_MIN_SUPERVOXELS, SPLIT_SCORE_FACTOR)
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 from .seeds import SEED_MIN_DIFF
@@ -83,6 +83,8 @@ class DetectParams:
     split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS  # ... parts of at least this size
     split_concave_deg: float = SPLIT_CONCAVE_DEG  # ... and parted at concave creases sharper
                                     # than this (an object where it stands on another; 0: off)
+    split_min_standing: int = SPLIT_MIN_STANDING  # ... and a part held to the rest only across
+                                    # such creases needs only this many supervoxels
     split_score: float = SPLIT_SCORE_FACTOR  # score factor of objects split from one grid
                                     # object (half are fragments of one object): rank them lower
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
@@ -139,8 +141,9 @@ class DetectParams:
         if not (np.isfinite(self.split_concave_deg) and 0 <= self.split_concave_deg < 180):
             raise InputError(None, f"--split-concave-deg must lie in [0, 180) degrees (0: off), "
                                    f"not {self.split_concave_deg!r}")
-        if self.split_min_supervoxels < 1:
-            raise InputError(None, f"--split-min-supervoxels must be >= 1, not {self.split_min_supervoxels}")
+        for name in ("split_min_supervoxels", "split_min_standing"):
+            if getattr(self, name) < 1:
+                raise InputError(None, f"{_flag(name)} must be >= 1, not {getattr(self, name)}")
         if self.min_vertices < 1 or self.max_vertices < 3:
             raise InputError(None, f"--min-vertices must be >= 1 and --max-vertices >= 3, not "
                                    f"{self.min_vertices} and {self.max_vertices}")
@@ -591,7 +594,8 @@ class Detection:
                                           p.split_concave_deg)
                 pieces, was_split = split_by_masks(
                     pieces, s.sv.labels, s.sv.edges, agreement, s.scan.vertices,
-                    min_supervoxels=p.split_min_supervoxels, apart=apart)
+                    min_supervoxels=p.split_min_supervoxels, apart=apart,
+                    min_standing=p.split_min_standing)
                 for q, split in zip(pieces, was_split):
                     from_split[q] = split
             masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []

@@ -181,8 +181,8 @@ def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_n
         split_by_masks(piece, sv_of_vertex, edges, agreement[:-1], vertices)
 
 
-def _box_on_table():
-    """A 30 cm box standing on a 1.2 x 0.8 m table top (2 cm triangles, outward normals; no
+def _box_on_table(size=0.3, height=0.3):
+    """A box (30 cm by default) standing on a 1.2 x 0.8 m table top (2 cm triangles, outward normals; no
     surface under the box, as a scan has none): (vertices (n, 3), faces, normals, is_box)."""
     from headless.benchmark.rooms import Mesh, _box, _grid
 
@@ -190,9 +190,11 @@ def _box_on_table():
         return _grid(np.array([x0, y0, 0.75]), np.array([x1 - x0, 0, 0]),
                      np.array([0, y1 - y0, 0]), 0.02)
 
-    top = Mesh.concat([patch(0, 0.45, 0, 0.8), patch(0.75, 1.2, 0, 0.8),
-                       patch(0.45, 0.75, 0, 0.25), patch(0.45, 0.75, 0.55, 0.8)])
-    box = _box([0.45, 0.25, 0.75], [0.75, 0.55, 1.05], 0.02, skip=("-z",))
+    x0, y0 = round(0.6 - size / 2, 6), round(0.4 - size / 2, 6)
+    x1, y1 = round(x0 + size, 6), round(y0 + size, 6)
+    top = Mesh.concat([patch(0, x0, 0, 0.8), patch(x1, 1.2, 0, 0.8),
+                       patch(x0, x1, 0, y0), patch(x0, x1, y1, 0.8)])
+    box = _box([x0, y0, 0.75], [x1, y1, 0.75 + height], 0.02, skip=("-z",))
     mesh = Mesh.concat([top, box])
     is_box = np.r_[np.zeros(len(top.vertices), bool), np.ones(len(box.vertices), bool)]
     return mesh.vertices, mesh.faces, mesh.normals, is_box
@@ -224,3 +226,33 @@ def test_split_by_masks_parts_an_object_from_the_table_it_stands_on_at_the_conca
     assert len(parts) == 1 and not was_split.any()
     with pytest.raises(ValueError, match="apart"):
         split_by_masks(piece, sv.labels, sv.edges, agreement, vertices, apart=apart[:-1])
+
+
+def test_split_by_masks_a_small_part_standing_on_the_rest_is_an_object_of_its_own():
+    from addon.core.objects import split_by_masks
+
+    # A row of 30 supervoxels, two vertices each: a desk top (0-23) and books on it (24-29),
+    # 6 supervoxels, fewer than a part normally needs. The masks join everything.
+    n_sv = 30
+    sv_of_vertex = np.repeat(np.arange(n_sv), 2)
+    vertices = np.c_[np.arange(2 * n_sv) * 0.025, np.zeros((2 * n_sv, 2))]
+    edges = np.c_[np.arange(n_sv - 1), np.arange(1, n_sv)]
+    agreement = np.ones(n_sv - 1)
+    piece = [np.arange(2 * n_sv)]
+    apart = np.zeros(n_sv - 1, dtype=bool)
+    apart[23] = True  # the concave crease where the books stand on the desk
+    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
+                                      min_supervoxels=10, apart=apart, min_standing=5)
+    assert [p.tolist() for p in parts] == [list(range(48)), list(range(48, 60))]
+    assert was_split.all()
+    # Above min_standing it is a fragment, and the piece stays whole.
+    parts, _ = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
+                              min_supervoxels=10, apart=apart, min_standing=7)
+    assert len(parts) == 1
+    # A small part also held to the desk by an edge that is no crease (masks alone cut it
+    # there) is a fragment too.
+    edges2 = np.r_[edges, [[20, 27]]]
+    agreement2 = np.r_[agreement, 0.0]
+    parts, _ = split_by_masks(piece, sv_of_vertex, edges2, agreement2, vertices,
+                              min_supervoxels=10, apart=np.r_[apart, False], min_standing=5)
+    assert len(parts) == 1
