@@ -8,13 +8,21 @@ optimisation and the objects), so each pair runs them once; every grid point the
 only the optimisation and object extraction, and is evaluated with the benchmark's
 evaluator. Tune on one seed (0) and report on another (1): see ``headless/run_benchmark.py``.
 
+``--prepared FILE`` keeps the prepared runs (renders, seeds, supervoxels, masks) in a
+pickle and reuses them on the next call with the same root, renderer and source code of
+``addon/`` and a subset of its methods: the README's ablations on one seed share one
+preparation.
+
 ``--masks oracle`` replaces the segmenter's masks by the ground truth's instances
 (``headless/benchmark/oracle.py``): what perfect masks would give, all else as it is.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
+import os
+import pickle
 import sys
 import tempfile
 from pathlib import Path
@@ -44,6 +52,48 @@ def parse_grid(items):
     return grid
 
 
+def _quiet(msg: str) -> None:
+    """The runs' log (module level, so that prepared runs can be pickled)."""
+
+
+def _code_stamp() -> str:
+    """Hash of the pipeline's source (``addon/``): runs prepared by other code are not reused."""
+    h = hashlib.sha256()
+    for f in sorted((ROOT / "addon").rglob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def prepare_runs(root, methods, renderer: str, cache: str = "") -> dict:
+    """{rescan id: Detection} with every shared stage run, from ``cache`` when it matches."""
+    from addon.core.io_3rscan import list_rescans, load_3rscan_pair
+
+    key = {"root": str(Path(root).resolve()), "renderer": renderer, "code": _code_stamp()}
+    if cache and Path(cache).is_file():
+        with open(cache, "rb") as f:
+            saved = pickle.load(f)
+        if saved.get("key") == key and set(methods) <= set(saved.get("methods", ())):
+            print(f"prepared runs read from {cache}", file=sys.stderr, flush=True)
+            return saved["runs"]
+    runs = {}
+    for rid in list_rescans(root):
+        pair = load_3rscan_pair(root, rid)
+        run = Detection(pair.reference, pair.rescan, DetectParams(renderer=renderer),
+                        methods=methods, log=_quiet)
+        for _ in run.steps():
+            pass
+        run.segmenter = None  # rebuilt on demand; not needed to re-run the optimisation
+        runs[rid] = run
+        print(f"prepared {rid}", file=sys.stderr, flush=True)
+    if cache:
+        tmp = Path(str(cache) + ".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump({"key": key, "methods": list(methods), "runs": runs}, f,
+                        protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, cache)
+    return runs
+
+
 def main(argv=None) -> int:
     register_renderers()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -56,27 +106,21 @@ def main(argv=None) -> int:
     ap.add_argument("--masks", choices=("segmenter", "oracle"), default="segmenter",
                     help="oracle: ground-truth instances replace the segmenter's masks "
                          "(a diagnostic upper bound, headless/benchmark/oracle.py)")
+    ap.add_argument("--prepared", default="",
+                    help="pickle to keep the prepared runs in and reuse (module docstring)")
     args = ap.parse_args(argv)
 
     from headless.benchmark.evaluate import evaluate_root
-    from addon.core.io_3rscan import list_rescans, load_3rscan_pair
     from addon.core.outputs import write_json_atomic
 
     methods = args.methods.split(",")
     grid = parse_grid(args.grid)
-    runs = {}
-    for rid in list_rescans(args.root):
-        pair = load_3rscan_pair(args.root, rid)
-        run = Detection(pair.reference, pair.rescan, DetectParams(renderer=args.renderer),
-                        methods=methods)
-        for _ in run.steps():
-            pass
-        if args.masks == "oracle":
-            from headless.benchmark.oracle import apply_oracle_masks
+    runs = prepare_runs(args.root, methods, args.renderer, args.prepared)
+    if args.masks == "oracle":
+        from headless.benchmark.oracle import apply_oracle_masks
 
+        for rid, run in runs.items():
             apply_oracle_masks(run, args.root, rid)
-        runs[rid] = run
-        print(f"prepared {rid}", file=sys.stderr, flush=True)
     names = list(grid)
     cols = ["method", "R@0.20", "R@0.25", "R@0.50", "AP@0.25", "R@0.25 vox"]
     lines = ["| " + " | ".join(names + cols) + " |",
