@@ -70,6 +70,19 @@ def mask_source(method: str, params: DetectParams) -> str:
     return "default segmenter (weights-free)"
 
 
+def benchmark_params(methods, args) -> DetectParams:
+    """The run's DetectParams from the command line, checked before any scan is generated
+    (a SAM file that is missing or not a model is reported by name)."""
+    params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints,
+                          segmenter=args.segmenter, sam_encoder=args.sam_encoder,
+                          sam_decoder=args.sam_decoder).validate()
+    if params.segmenter == "sam":
+        for path in (params.sam_encoder, params.sam_decoder):
+            if not Path(path).is_file():
+                raise InputError(path, "not found (--sam-encoder / --sam-decoder take ONNX files)")
+    return params
+
+
 def _run_pair(args) -> dict:
     """Run ``methods`` on one rescan and write its predictions; returns seconds per method."""
     root, out, rid, methods, params = args
@@ -159,6 +172,11 @@ def main(argv=None) -> int:
                     help="benchmark tier to generate (synth.py --realism)")
     ap.add_argument("--marker", default="benchmark",
                     help="README markers <!-- NAME:start --> / <!-- NAME:end --> to write between")
+    ap.add_argument("--segmenter", default="default", choices=("default", "sam"),
+                    help="masks of the sam-* methods: the weights-free default segmenter, or "
+                         "SAM from the user's ONNX files (every row names its mask source)")
+    ap.add_argument("--sam-encoder", default="", help="SAM image encoder (.onnx), with --segmenter sam")
+    ap.add_argument("--sam-decoder", default="", help="SAM mask decoder (.onnx), with --segmenter sam")
     ap.add_argument("--evaluate-only", action="store_true",
                     help="score the predictions already in --out (seconds from its scores.json)")
     args = ap.parse_args(argv)
@@ -166,9 +184,9 @@ def main(argv=None) -> int:
     from headless.benchmark.evaluate import evaluate_root, moves_report
 
     root, out = Path(args.root), Path(args.out)
-    generate(root, args.pairs, args.seed, args.realism)
     methods = [m for m in args.methods.split(",") if m]
-    params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints)
+    params = benchmark_params(methods, args)
+    generate(root, args.pairs, args.seed, args.realism)
     if args.evaluate_only:
         seconds = json.loads((out / "scores.json").read_text())["seconds"]
     else:
