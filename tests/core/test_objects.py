@@ -140,17 +140,23 @@ def test_merge_by_masks_joins_pieces_a_changed_mask_covers_not_a_bleeding_one():
     assert len(merge_by_masks(big, sv_of_vertex, [lab], ch)) == 2
 
 
-def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_not():
-    from addon.core.objects import split_by_masks
-
-    # A row of 45 supervoxels, two vertices each, 5 cm apart: one grid object.
-    # Supervoxels 0-19 and 20-39 are two touching objects (the masks agree along each but
-    # almost never across edge 19-20); 40-44 is a 5-supervoxel face the masks cut off.
-    n_sv = 45
+def _row_of_supervoxels(n_sv: int):
+    """A row of ``n_sv`` supervoxels, two vertices each, 2.5 cm apart (one grid object):
+    (sv_of_vertex (2 n_sv,), vertices (2 n_sv, 3), edges (n_sv - 1, 2), agreement all 1)."""
     sv_of_vertex = np.repeat(np.arange(n_sv), 2)
     vertices = np.c_[np.arange(2 * n_sv) * 0.025, np.zeros((2 * n_sv, 2))]
     edges = np.c_[np.arange(n_sv - 1), np.arange(1, n_sv)]
-    agreement = np.ones(n_sv - 1)
+    return sv_of_vertex, vertices, edges, np.ones(n_sv - 1)
+
+
+def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_not():
+    from addon.core.objects import split_by_masks
+
+    # A row of 45 supervoxels: one grid object. Supervoxels 0-19 and 20-39 are two touching
+    # objects (the masks agree along each but almost never across edge 19-20); 40-44 is a
+    # 5-supervoxel face the masks cut off.
+    n_sv = 45
+    sv_of_vertex, vertices, edges, agreement = _row_of_supervoxels(n_sv)
     agreement[19] = 0.1
     agreement[39] = 0.0
     piece = [np.arange(2 * n_sv)]
@@ -231,13 +237,10 @@ def test_split_by_masks_parts_an_object_from_the_table_it_stands_on_at_the_conca
 def test_split_by_masks_a_small_part_standing_on_the_rest_is_an_object_of_its_own():
     from addon.core.objects import split_by_masks
 
-    # A row of 30 supervoxels, two vertices each: a desk top (0-23) and books on it (24-29),
-    # 6 supervoxels, fewer than a part normally needs. The masks join everything.
+    # A row of 30 supervoxels: a desk top (0-23) and books on it (24-29), 6 supervoxels,
+    # fewer than a part normally needs. The masks join everything.
     n_sv = 30
-    sv_of_vertex = np.repeat(np.arange(n_sv), 2)
-    vertices = np.c_[np.arange(2 * n_sv) * 0.025, np.zeros((2 * n_sv, 2))]
-    edges = np.c_[np.arange(n_sv - 1), np.arange(1, n_sv)]
-    agreement = np.ones(n_sv - 1)
+    sv_of_vertex, vertices, edges, agreement = _row_of_supervoxels(n_sv)
     piece = [np.arange(2 * n_sv)]
     apart = np.zeros(n_sv - 1, dtype=bool)
     apart[23] = True  # the concave crease where the books stand on the desk
