@@ -72,7 +72,7 @@ def mask_source(method: str, params: DetectParams) -> str:
 
 def benchmark_params(methods, args) -> DetectParams:
     """The run's DetectParams from the command line, checked before any scan is generated
-    (a SAM file that is missing or not a model is reported by name)."""
+    (a missing SAM file is reported by name; one that is no model, when the run loads it)."""
     params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints,
                           segmenter=args.segmenter, sam_encoder=args.sam_encoder,
                           sam_decoder=args.sam_decoder).validate()
