@@ -71,15 +71,16 @@ def mask_source(method: str, params: DetectParams) -> str:
 
 
 def benchmark_params(methods, args) -> DetectParams:
-    """The run's DetectParams from the command line, checked before any scan is generated
-    (a missing SAM file is reported by name; one that is no model, when the run loads it)."""
+    """The run's DetectParams from the command line, checked before any scan is generated:
+    with ``--segmenter sam`` both ONNX files are opened once here, so a missing file or one
+    that is no model is reported by name (the SAM loader's own checks)."""
     params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints,
                           segmenter=args.segmenter, sam_encoder=args.sam_encoder,
                           sam_decoder=args.sam_decoder).validate()
     if params.segmenter == "sam":
-        for path in (params.sam_encoder, params.sam_decoder):
-            if not Path(path).is_file():
-                raise InputError(path, "not found (--sam-encoder / --sam-decoder take ONNX files)")
+        from addon.segmenters import make_segmenter
+
+        make_segmenter("sam", encoder=params.sam_encoder, decoder=params.sam_decoder)
     return params
 
 
