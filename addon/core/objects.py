@@ -241,13 +241,18 @@ SPLIT_MIN_SUPERVOXELS = 10
 #: both, for every angle from 15 to 30; 10 lost an object at R@0.25 on seed 2, 45 and 60
 #: changed nothing): 25, the middle of that range.
 SPLIT_CONCAVE_DEG = 25.0
-#: Supervoxels enough for a *standing* part: one held to the rest of its grid object only
-#: across concave creases (books on a desk, a box on a table), which is rarely a fragment
-#: of the object under it. Chosen on the tuning seeds 0 and 2 with the creases at 25 degrees:
-#: 5 gave ``sam-color`` one object more on seed 0 and ``sam-depth`` / ``sam-color`` /
-#: ``sam-both`` one more on seed 2 (R@0.25), AP@0.25 summed over the six runs 415.1 against
-#: 413.0 without the rule (4: 414.1 ... 6 and 7: 413.7, one object less; 8: no gain).
+#: Supervoxels enough for a *standing* part: one that rests on the rest of its grid object,
+#: every edge leaving it (inside the object) going down to a lower supervoxel (books on a
+#: desk, a box on a table), which is rarely a fragment of the object under it. Chosen on
+#: the tuning seeds 0, 2 and 3 with the creases at 25 degrees (R@0.25, ``sam-depth`` /
+#: ``sam-color``): off 89.3 / 85.7, 89.3 / 87.5, 83.6 / 82.1; 4 and 5 the same, 89.3 / 87.5,
+#: 91.1 / 89.3, 89.6 / 89.6; 6 lost objects on seeds 0 and 3. 0: off.
 SPLIT_MIN_STANDING = 5
+#: How much lower (metres) the supervoxel across every edge leaving a part must be for the
+#: part to stand on the rest. Chosen on the tuning seeds 0, 2 and 3: 0 and 0.01 gave the
+#: same, 0.03 lost ``sam-color`` an object on seed 3, 0.05 one to four objects on seeds 2
+#: and 3; 1 cm keeps a level seam (two faces of one flat top) from counting as a step.
+STANDING_DROP = 0.01
 #: Score factor of every object cut out of one grid object by :func:`split_by_masks`. Where
 #: changed objects touch, the depth masks part objects from each other but also one object
 #: at its creases (a bed's mattress from its frame): on the tuning seeds about half of the
@@ -263,6 +268,7 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
                    agreement: np.ndarray, vertices: np.ndarray,
                    min_supervoxels: int = SPLIT_MIN_SUPERVOXELS,
                    apart: Optional[np.ndarray] = None,
+                   heights: Optional[np.ndarray] = None,
                    min_standing: int = SPLIT_MIN_STANDING
                    ) -> Tuple[List[np.ndarray], np.ndarray]:
     """Split grid objects that the masks see as several objects (touching changed objects).
@@ -278,9 +284,14 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     never an object. Edges in ``apart`` (concave creases, :func:`graph.concave_edges`)
     hold their ends in different parts whatever the masks say: a box on a moved table
     that the depth masks join to the table top is still cut off at the crease where it
-    stands. (Joining two parts back when the edges between them are in one mask
-    in 20-40 % of the views, on average, changed nothing on the tuning seed: the
-    boundaries of one object cut in two are as clean as those between two objects.)
+    stands. A part that *stands* on the rest of its piece (``heights``: every edge leaving
+    it inside the piece goes down, by more than :data:`STANDING_DROP`) is rarely a
+    fragment and becomes an object from ``min_standing`` supervoxels; when only standing
+    parts were lifted off a piece, the part they stood on is not counted as split (it is
+    the object it was, less what stood on it). (Joining two parts back when the edges
+    between them are in one mask in 20-40 % of the views, on average, changed nothing on
+    the tuning seed: the boundaries of one object cut in two are as clean as those between
+    two objects.)
 
     Parameters
     ----------
@@ -299,15 +310,19 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         Supervoxels a part needs to become an object of its own.
     apart : (E,) bool, optional
         Edges that never join two supervoxels into one part.
-    min_standing : int >= 1
-        Supervoxels a part bounded only by ``apart`` edges needs (with ``apart``).
+    heights : (S,) float, optional
+        Height of each supervoxel's centroid (metres, +z up, as in 3RScan and Blender);
+        without it no part is taken for standing.
+    min_standing : int >= 0
+        Supervoxels a standing part needs (0: no part is taken for standing).
 
     Returns
     -------
     parts : list of (k,) int64
         Sorted vertex indices, largest first (ties: smaller first index).
     was_split : (len(parts),) bool
-        The part is one of several cut out of one piece (a piece left whole: False).
+        The part is one of several cut out of one piece (a piece left whole, or the part
+        that only standing parts were lifted off: False).
     """
     from scipy.spatial import cKDTree
 
@@ -321,10 +336,14 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     apart = np.asarray(apart, dtype=bool)
     if apart.shape != (len(edges),):
         raise ValueError(f"apart must be ({len(edges)},), got {apart.shape}")
-    if min_supervoxels < 1 or min_standing < 1:
-        raise ValueError(f"min_supervoxels and min_standing must be >= 1, got "
+    if min_supervoxels < 1 or min_standing < 0:
+        raise ValueError(f"min_supervoxels must be >= 1 and min_standing >= 0, got "
                          f"{min_supervoxels} and {min_standing}")
     n_sv = int(max(sv_of_vertex.max(initial=-1), edges.max(initial=-1))) + 1
+    if heights is not None:
+        heights = np.asarray(heights, dtype=np.float64)
+        if heights.ndim != 1 or len(heights) < n_sv:
+            raise ValueError(f"heights must be (S,) with S >= {n_sv}, got {heights.shape}")
     # Only edges between supervoxels of some piece matter: filter once, not per piece.
     in_piece = np.zeros(n_sv + 1, dtype=bool)
     for idx in pieces:
@@ -353,15 +372,11 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         n_parts, part = connected_components(graph, directed=False)
         size = np.bincount(part, minlength=n_parts)
         big = size >= min_supervoxels
-        if big.any() and apart.any():
-            # Standing parts: every edge leaving them (inside the piece) is a concave crease.
-            pa, pb = part[a[inside]], part[b[inside]]
-            leave = pa != pb
-            ends = np.r_[pa[leave], pb[leave]]
-            held = np.bincount(ends, weights=np.tile(~apart[inside][leave], 2),
-                               minlength=n_parts)
-            bounded = np.bincount(ends, minlength=n_parts) > 0
-            big |= bounded & (held == 0) & (size >= min_standing)
+        standing = np.zeros(n_parts, dtype=bool)
+        if heights is not None and min_standing > 0 and big.any():
+            standing = _standing(part, a[inside], b[inside], heights[members]) & \
+                (size >= min_standing)
+            big |= standing
         if big.sum() < 2:
             out.append(idx)
             split.append(False)
@@ -376,6 +391,25 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
             _, nearest = cKDTree(vertices[idx[core]]).query(vertices[idx[~core]])
             owner[~core] = owner[core][nearest]
         out.extend(idx[owner == k] for k in range(int(big.sum())))
-        split.extend([True] * int(big.sum()))
+        lifted = standing[big]
+        # Only standing parts lifted off one object: that object is no fragment.
+        split.extend(lifted if (~lifted).sum() == 1 else np.ones(len(lifted), dtype=bool))
     order = sorted(range(len(out)), key=lambda k: (-len(out[k]), int(out[k][0]) if len(out[k]) else 0))
-    return [out[k] for k in order], np.array([split[k] for k in order], dtype=bool)
+    return [out[k] for k in order], np.array([bool(split[k]) for k in order], dtype=bool)
+
+
+def _standing(part: np.ndarray, a: np.ndarray, b: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Which parts stand on the rest: every edge leaving them goes down by > STANDING_DROP.
+
+    ``part`` (m,) is each supervoxel's part, ``a``, ``b`` (E,) the edges' ends and ``z``
+    (m,) the supervoxels' heights (metres), all local to one piece; returns (n_parts,) bool.
+    """
+    n_parts = int(part.max()) + 1
+    pa, pb = part[a], part[b]
+    leave = pa != pb
+    a, b, pa, pb = a[leave], b[leave], pa[leave], pb[leave]
+    ends = np.r_[pa, pb]
+    down = np.r_[z[a] > z[b] + STANDING_DROP, z[b] > z[a] + STANDING_DROP]
+    n_leave = np.bincount(ends, minlength=n_parts)
+    n_down = np.bincount(ends, weights=down, minlength=n_parts)
+    return (n_leave > 0) & (n_down == n_leave)

@@ -83,8 +83,8 @@ class DetectParams:
     split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS  # ... parts of at least this size
     split_concave_deg: float = SPLIT_CONCAVE_DEG  # ... and parted at concave creases sharper
                                     # than this (an object where it stands on another; 0: off)
-    split_min_standing: int = SPLIT_MIN_STANDING  # ... and a part held to the rest only across
-                                    # such creases needs only this many supervoxels
+    split_min_standing: int = SPLIT_MIN_STANDING  # ... and a part standing on the rest (every
+                                    # edge leaving it goes down) needs only this many (0: off)
     split_score: float = SPLIT_SCORE_FACTOR  # score factor of objects split from one grid
                                     # object (half are fragments of one object): rank them lower
     photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
@@ -141,9 +141,12 @@ class DetectParams:
         if not (np.isfinite(self.split_concave_deg) and 0 <= self.split_concave_deg < 180):
             raise InputError(None, f"--split-concave-deg must lie in [0, 180) degrees (0: off), "
                                    f"not {self.split_concave_deg!r}")
-        for name in ("split_min_supervoxels", "split_min_standing"):
-            if getattr(self, name) < 1:
-                raise InputError(None, f"{_flag(name)} must be >= 1, not {getattr(self, name)}")
+        if self.split_min_supervoxels < 1:
+            raise InputError(None, f"--split-min-supervoxels must be >= 1, not "
+                                   f"{self.split_min_supervoxels}")
+        if self.split_min_standing < 0:
+            raise InputError(None, f"--split-min-standing must be >= 0 (0: off), not "
+                                   f"{self.split_min_standing}")
         if self.min_vertices < 1 or self.max_vertices < 3:
             raise InputError(None, f"--min-vertices must be >= 1 and --max-vertices >= 3, not "
                                    f"{self.min_vertices} and {self.max_vertices}")
@@ -595,7 +598,7 @@ class Detection:
                 pieces, was_split = split_by_masks(
                     pieces, s.sv.labels, s.sv.edges, agreement, s.scan.vertices,
                     min_supervoxels=p.split_min_supervoxels, apart=apart,
-                    min_standing=p.split_min_standing)
+                    heights=s.sv.centroids[:, 2], min_standing=p.split_min_standing)
                 for q, split in zip(pieces, was_split):
                     from_split[q] = split
             masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []

@@ -237,25 +237,68 @@ def test_split_by_masks_parts_an_object_from_the_table_it_stands_on_at_the_conca
 def test_split_by_masks_a_small_part_standing_on_the_rest_is_an_object_of_its_own():
     from addon.core.objects import split_by_masks
 
-    # A row of 30 supervoxels: a desk top (0-23) and books on it (24-29), 6 supervoxels,
-    # fewer than a part normally needs. The masks join everything.
+    # A row of 30 supervoxels: a desk top (0-23, 75 cm high) and books on it (24-29, 6
+    # supervoxels, 80 cm), fewer than a part normally needs. The masks join everything; the
+    # concave crease at the books' foot (edge 23) parts them.
     n_sv = 30
     sv_of_vertex, vertices, edges, agreement = _row_of_supervoxels(n_sv)
     piece = [np.arange(2 * n_sv)]
     apart = np.zeros(n_sv - 1, dtype=bool)
-    apart[23] = True  # the concave crease where the books stand on the desk
+    apart[23] = True
+    heights = np.r_[np.full(24, 0.75), np.full(6, 0.80)]
     parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
-                                      min_supervoxels=10, apart=apart, min_standing=5)
+                                      min_supervoxels=10, apart=apart, heights=heights,
+                                      min_standing=5)
     assert [p.tolist() for p in parts] == [list(range(48)), list(range(48, 60))]
-    assert was_split.all()
-    # Above min_standing it is a fragment, and the piece stays whole.
-    parts, _ = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
-                              min_supervoxels=10, apart=apart, min_standing=7)
-    assert len(parts) == 1
-    # A small part also held to the desk by an edge that is no crease (masks alone cut it
-    # there) is a fragment too.
+    # The books are cut out of the grid object; the desk they stood on is still the desk.
+    assert was_split.tolist() == [False, True]
+    # Above min_standing the books are a fragment, and the piece stays whole; so it does
+    # with the rule off (0), without heights, and where the books are level with the desk.
+    for kw in ({"heights": heights, "min_standing": 7}, {"heights": heights, "min_standing": 0},
+               {"min_standing": 5}, {"heights": np.full(30, 0.75), "min_standing": 5},
+               {"heights": np.r_[np.full(24, 0.75), np.full(6, 0.755)], "min_standing": 5}):
+        parts, _ = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
+                                  min_supervoxels=10, apart=apart, **kw)
+        assert len(parts) == 1, kw
+    # A small part that also touches the desk where it does not rest on it (an edge to a
+    # supervoxel as high as itself, which the masks alone cut) is a fragment too.
     edges2 = np.r_[edges, [[20, 27]]]
-    agreement2 = np.r_[agreement, 0.0]
-    parts, _ = split_by_masks(piece, sv_of_vertex, edges2, agreement2, vertices,
-                              min_supervoxels=10, apart=np.r_[apart, False], min_standing=5)
+    heights2 = heights.copy()
+    heights2[20] = 0.80
+    parts, _ = split_by_masks(piece, sv_of_vertex, edges2, np.r_[agreement, 0.0], vertices,
+                              min_supervoxels=10, apart=np.r_[apart, False], heights=heights2,
+                              min_standing=5)
     assert len(parts) == 1
+    with pytest.raises(ValueError, match="heights"):
+        split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, heights=heights[:-1])
+    with pytest.raises(ValueError, match="min_standing"):
+        split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_standing=-1)
+
+
+def test_split_by_masks_a_box_too_small_for_a_part_is_lifted_off_the_table_it_stands_on():
+    from addon.core.graph import concave_edges
+    from addon.core.objects import split_by_masks
+    from addon.core.supervoxels import vccs
+
+    # An 18 x 18 x 12 cm box on a table top (real VCCS, 2 cm triangles): the part the
+    # creases leave of it is smaller than split_min_supervoxels, so without the standing
+    # rule it stays in the table's object (IoU ~0.13 with the box).
+    vertices, faces, normals, is_box = _box_on_table(0.18, 0.12)
+    sv = vccs(vertices, np.full((len(vertices), 3), 0.5), normals, faces=faces)
+    agreement = np.ones(len(sv.edges))  # masks that run from the box onto the table top
+    apart = concave_edges(sv.edges, sv.centroids, sv.normals, 25.0)
+    piece = [np.arange(len(vertices))]
+
+    def box_iou(min_standing):
+        parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices,
+                                          min_supervoxels=10, apart=apart,
+                                          heights=sv.centroids[:, 2], min_standing=min_standing)
+        k = max(range(len(parts)), key=lambda i: is_box[parts[i]].sum())
+        q = parts[k]
+        return len(parts), is_box[q].sum() / (len(q) + is_box.sum() - is_box[q].sum()), was_split
+
+    n, iou, _ = box_iou(0)
+    assert n == 1 and iou < 0.2
+    n, iou, was_split = box_iou(5)
+    assert n == 2 and iou > 0.8
+    assert sorted(was_split.tolist()) == [False, True]  # the table is no fragment
