@@ -36,11 +36,12 @@ test-fast: setup
 
 # The benchmark: synthetic changing rooms, every method, tables in README.md. The headline
 # is the sensor tier (every scan reconstructed from simulated depth frames): report seed 1,
-# tuning seeds 0 and 2; the exact tier (ray-cast surfaces) is the last table.
+# tuning seeds 0, 2 and 3; the exact tier (ray-cast surfaces) is the last table.
 benchmark: setup
 	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme README.md --marker benchmark
 	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme README.md --marker benchmark-tuning
 	$(PY) headless/run_benchmark.py --realism sensor --seed 2 --root out/bench_sensor_seed2 --out out/bench_sensor_seed2_run --readme README.md --marker benchmark-tuning2
+	$(PY) headless/run_benchmark.py --realism sensor --seed 3 --root out/bench_sensor_seed3 --out out/bench_sensor_seed3_run --readme README.md --marker benchmark-tuning3
 	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme README.md --marker benchmark-exact
 
 # Speed and memory of the stages (each rewrites its README block).
