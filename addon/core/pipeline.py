@@ -160,6 +160,18 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def _float32_positions(scan: Scan) -> Scan:
+    """``scan`` with its vertices rounded to float32 (a copy; the input stays as it is).
+
+    Blender keeps mesh positions as float32, a file holds them to any precision: rounded
+    here, the add-on and the command line compute on the same numbers. The difference is
+    at most 0.24 um at 4 m, but it is enough to move a vertex across a VCCS voxel's edge,
+    and on the demo pair that changed 1,540 changed vertices and one object.
+    """
+    rounded = scan.vertices.astype(np.float32).astype(np.float64)
+    return scan if np.array_equal(rounded, scan.vertices) else dataclasses.replace(scan, vertices=rounded)
+
+
 def _json_ready(value):
     """``value`` with numpy scalars and arrays turned into plain Python (for changes.json)."""
     if isinstance(value, dict):
@@ -308,7 +320,8 @@ class Detection:
 
         # Wrong units, no overlap, degenerate faces, too big: explained before any work.
         report = check_pair(self.reference, self.rescan, max_vertices=p.max_vertices, log=self.log)
-        self.reference, self.rescan = report.cleaned(self.reference, self.rescan)
+        self.reference, self.rescan = (_float32_positions(s) for s in
+                                       report.cleaned(self.reference, self.rescan))
         self.info["input_notes"] = list(report.notes)
         self.info["overlap"] = float(report.overlap)
         self._timed("check", t0)
