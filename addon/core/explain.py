@@ -107,10 +107,13 @@ def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
     out["components"] = comps
     out["min_seed_share"] = det.params.min_seed_share
     # Changed supervoxels of the region by cause: their component's seed share reached
-    # the threshold, or they are seeds kept although it did not (keep_seeds).
+    # the threshold, they are seeds kept although it did not (keep_seeds), or changed
+    # supervoxels enclose them and the masks hold them there (fill_enclaves).
     by_share = opt.seed_share[sv] >= det.params.min_seed_share - 1e-12
+    enclosed = opt.enclosed[sv] if opt.enclosed is not None else np.zeros(len(sv), bool)
     out["changed_supervoxels_by_share"] = int((opt.changed[sv] & by_share).sum())
-    out["changed_supervoxels_kept_seeds"] = int((opt.changed[sv] & ~by_share).sum())
+    out["changed_supervoxels_kept_seeds"] = int((opt.changed[sv] & ~by_share & ~enclosed).sum())
+    out["changed_supervoxels_enclosed"] = int(enclosed.sum())
 
     # Masks that tied the region to the rest of its main component.
     masks = det.mask_labels_for(method, side_name)

@@ -106,6 +106,20 @@ edges inside it and stays (a bed moved in its own plane, 18 % of it seeded along
 sides, stays whole). The rule has a limit: at ``trim_share`` = 0.3 the same bed in the
 other scan (25 % seeded, in one region with the floor) loses most of itself, so the
 default is 0.2 (tests, DESIGN.md §8).
+
+Enclosed regions (:func:`fill_enclaves`): the solver gives each component one value, the
+mean of its members' unary, so an unseeded region of an object joins that object's seeds
+only if the cut edges it saves outweigh the dilution of their value. A chair whose legs
+and back were seeded but whose seat was not (the rescan's seat lies where the depth
+comparison sees no change) keeps its seat as a component of its own at 0.5, although
+every edge leaving the seat goes to the changed chair: nothing in the graph ties it to
+the unchanged rest of the scene. Such a region is filled after the solve when the masks
+hold it to its enclosure (at least ``ENCLAVE_HELD_SHARE`` of the edges enclosing it lie
+in one mask) and it is small (at most ``ENCLAVE_MAX_SUPERVOXELS``): the background of a
+room is one connected region of thousands of supervoxels, but changed supervoxels can
+cut large parts of a scan off from it (with neither test, a region of 2871 supervoxels was
+filled in one benchmark pair), so the size is capped (DESIGN.md §8: 60 supervoxels, about 0.6 m² at the 10 cm VCCS seed resolution, chosen on
+the tuning seeds; 30 gained less AP@0.25, 100 lost an object on one of them).
 """
 from __future__ import annotations
 
@@ -133,6 +147,10 @@ _TIE_BREAK = 1e-6
 #: (library default: the whole component). See "Rare seeds" in the module docstring.
 _KMPP_INITS = 100
 _MAX_SPLIT_SIZE = 256
+#: Largest unchanged region (supervoxels) that :func:`fill_enclaves` fills.
+ENCLAVE_MAX_SUPERVOXELS = 60
+#: Share of a region's enclosing edges the masks must hold for it to be filled.
+ENCLAVE_HELD_SHARE = 0.5
 
 
 @dataclass(frozen=True)
@@ -154,6 +172,8 @@ class OptimisationResult:
     split_regions : tuple of int
         Sizes (supervoxels) of the connected regions too large for the solver that were
         cut into pieces of at most ``MAX_COMPONENT_SIZE`` (empty when none was).
+    enclosed : (S,) bool or None
+        Supervoxels :func:`fill_enclaves` added to ``changed`` (None: not run).
     """
 
     changed: np.ndarray
@@ -161,6 +181,7 @@ class OptimisationResult:
     component: np.ndarray
     seed_share: np.ndarray
     split_regions: tuple = ()
+    enclosed: Optional[np.ndarray] = None
 
 
 @dataclass(frozen=True)
@@ -605,3 +626,61 @@ def exact_binary_cut(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     flow = g.maxflow()
     changed = g.get_grid_segments(nodes).astype(bool)
     return changed, float(flow)
+
+
+def fill_enclaves(changed: np.ndarray, edges: np.ndarray, held: np.ndarray,
+                  max_supervoxels: int = ENCLAVE_MAX_SUPERVOXELS,
+                  min_held_share: float = ENCLAVE_HELD_SHARE) -> np.ndarray:
+    """Unchanged regions that changed supervoxels enclose and the masks hold to them.
+
+    A region is a connected set of unchanged supervoxels (over every adjacency edge,
+    whatever the masks say) that no adjacency edge joins to another unchanged
+    supervoxel; it is enclosed when at least one edge leaves it (all of them then go to
+    changed supervoxels). It is filled when it holds at most ``max_supervoxels`` and
+    at least ``min_held_share`` of its leaving edges are ``held`` (see the module
+    docstring, "Enclosed regions").
+
+    Parameters
+    ----------
+    changed : (S,) bool
+        Supervoxels labelled changed.
+    edges : (E, 2) int
+        Supervoxel adjacency.
+    held : (E,) bool
+        Edge whose two supervoxels the masks put in one mask.
+    max_supervoxels : int >= 1
+    min_held_share : float in [0, 1]
+
+    Returns
+    -------
+    (S,) bool
+        The unchanged supervoxels to label changed (False wherever ``changed``).
+    """
+    changed = np.asarray(changed, dtype=bool)
+    edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    held = np.asarray(held, dtype=bool)
+    S = len(changed)
+    if held.shape != (len(edges),):
+        raise ValueError(f"held must be ({len(edges)},), got {held.shape}")
+    if len(edges) and (edges.min() < 0 or edges.max() >= S):
+        raise ValueError(f"edges index supervoxels outside [0, {S})")
+    if max_supervoxels < 1 or not 0 <= min_held_share <= 1:
+        raise ValueError(f"max_supervoxels must be >= 1 and min_held_share in [0, 1], got "
+                         f"{max_supervoxels} and {min_held_share}")
+    out = np.zeros(S, dtype=bool)
+    un = ~changed
+    a_un, b_un = un[edges[:, 0]], un[edges[:, 1]]
+    inner = a_un & b_un
+    graph = coo_matrix((np.ones(int(inner.sum())), (edges[inner, 0], edges[inner, 1])),
+                       shape=(S, S))
+    n, region = connected_components(graph, directed=False)
+    leaving = a_un != b_un
+    if not leaving.any():
+        return out
+    inside = np.where(a_un[leaving], edges[leaving, 0], edges[leaving, 1])
+    n_leaving = np.bincount(region[inside], minlength=n)
+    n_held = np.bincount(region[inside], weights=held[leaving], minlength=n)
+    size = np.bincount(region[un], minlength=n)
+    fill = (n_leaving > 0) & (size <= max_supervoxels) & (n_held >= min_held_share * n_leaving)
+    out[un] = fill[region[un]]
+    return out

@@ -30,6 +30,7 @@ from .c2c import TAU as C2C_TAU
 from .errors import InputError
 from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_CONCAVE_DEG,
                       SPLIT_MIN_STANDING, SPLIT_MIN_SUPERVOXELS, SPLIT_SCORE_FACTOR)
+from .optimise import ENCLAVE_MAX_SUPERVOXELS
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 from .seeds import SEED_MIN_DIFF
@@ -77,6 +78,9 @@ class DetectParams:
                                     # one exact two-label min-cut (objects its greedy split misses)
     trim_share: float = 0.2         # a changed component seeded below this share loses, by one
                                     # min-cut at this share, what bleeding masks flooded (0: off)
+    enclave_max_supervoxels: int = ENCLAVE_MAX_SUPERVOXELS  # an unchanged region of at most
+                                    # this size that changed supervoxels enclose and the masks
+                                    # hold to them is changed too (mask methods; 0: off)
     merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
                                     # (measured worse on the tuning seed: off)
     split_by_masks: bool = True     # a grid object the masks hold in separate parts is split
@@ -144,6 +148,9 @@ class DetectParams:
         if self.split_min_supervoxels < 1:
             raise InputError(None, f"--split-min-supervoxels must be >= 1, not "
                                    f"{self.split_min_supervoxels}")
+        if self.enclave_max_supervoxels < 0:
+            raise InputError(None, f"--enclave-max-supervoxels must be >= 0 (0: off), not "
+                                   f"{self.enclave_max_supervoxels}")
         if self.split_min_standing < 0:
             raise InputError(None, f"--split-min-standing must be >= 0 (0: off), not "
                                    f"{self.split_min_standing}")
@@ -383,7 +390,7 @@ class Detection:
 
     def _changed(self, method, sides, intr, poses, timings):
         """Per side: which vertices changed under ``method`` (sets ``changed``, ``value``)."""
-        from .optimise import optimise_changes
+        from .optimise import fill_enclaves, optimise_changes
 
         p = self.params
         self._method = method  # the objects stage merges pieces with this method's masks
@@ -436,6 +443,13 @@ class Detection:
                                    log=lambda m, n=s.name: self.log(f"{n}: {m}"))
             if opt.split_regions:
                 self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)
+            if method != "photo" and p.enclave_max_supervoxels > 0:
+                # What the changed supervoxels enclose and the masks hold to them is changed
+                # too: the solver's one value per component left it out (optimise.py).
+                held = self._agreement[method][s.name] >= 0.5
+                enclosed = fill_enclaves(opt.changed, s.sv.edges, held,
+                                         max_supervoxels=p.enclave_max_supervoxels)
+                opt = dataclasses.replace(opt, changed=opt.changed | enclosed, enclosed=enclosed)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
             self.optimisations.setdefault(method, {})[s.name] = opt

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 import addon.core.optimise as opt
 from addon.core.errors import InputError
-from addon.core.optimise import exact_binary_cut, optimise_changes
+from addon.core.optimise import exact_binary_cut, fill_enclaves, optimise_changes
 
 P, SMOOTH = 0.8, opt.DEFAULT_SMOOTHING
 
@@ -549,3 +549,64 @@ def test_trim_share_below_the_min_seed_share_is_off_and_out_of_range_is_refused(
     for bad in (-0.1, 1.0, 1.5):
         with pytest.raises(InputError, match="trim share"):
             optimise_changes(seeded, e, w, nw, trim_share=bad, **RUN_DEFAULTS)
+
+
+# ------------------------------------------------- enclosed regions: what the solver leaves out
+
+def chair_on_a_floor(seat_side=5):
+    """A 20 x 20 floor and a chair whose four 2-supervoxel legs and 3 x ``seat_side`` back
+    are seeded and whose seat is not (its depth did not change). As measured on the
+    report seed's moved chair (pair 40fe6deb), the seat touches only the legs' tops and
+    the back has no edge to it; the seat's supervoxels hold more points than a leg's.
+    Returns seeded (S,), edges (E, 2), node weights (S,), the seat's and floor's indices."""
+    nf, ns = 400, seat_side * seat_side
+    seat0, leg0 = nf, nf + ns
+    back0 = leg0 + 8
+    corners = [0, seat_side - 1, ns - seat_side, ns - 1]
+    feet = [105, 110, 205, 210]
+    parts = [grid(20, 20), grid(seat_side, seat_side, seat0), grid(3, seat_side, back0)]
+    for k in range(4):
+        top, bottom = leg0 + 2 * k, leg0 + 2 * k + 1
+        parts.append(np.array([[seat0 + corners[k], top], [top, bottom], [bottom, feet[k]]]))
+    n = back0 + 3 * seat_side
+    seeded = np.zeros(n, bool)
+    seeded[leg0:] = True
+    nw = np.full(n, 25.0)
+    nw[leg0:back0] = 20.0
+    return seeded, np.concatenate(parts), nw, np.arange(seat0, seat0 + ns), np.arange(nf)
+
+
+def test_the_seat_a_changed_chair_encloses_is_filled_and_the_floor_is_not():
+    seeded, e, nw, seat, floor = chair_on_a_floor()
+    r = optimise_changes(seeded, e, np.ones(len(e)), nw, **RUN_DEFAULTS)
+    # The failure: joining the seat would dilute the seeds' value more than the four
+    # cut edges cost, so the seat stays a component of its own, unchanged.
+    assert r.changed[seeded].all() and not r.changed[seat].any() and not r.changed[floor].any()
+    held = np.ones(len(e), bool)
+    filled = fill_enclaves(r.changed, e, held)
+    assert filled[seat].all() and not filled[floor].any() and not filled[r.changed].any()
+    # The masks must hold it: with 2 of its 4 enclosing edges in one mask it is filled
+    # (ENCLAVE_HELD_SHARE 0.5), with 1 it is not.
+    leaving = np.isin(e, seat).sum(1) == 1
+    for n_held, want in ((2, True), (1, False)):
+        h = held.copy()
+        h[np.flatnonzero(leaving)[n_held:]] = False
+        assert fill_enclaves(r.changed, e, h)[seat].all() == want, n_held
+    # Too large a region is not filled; nor one an edge joins to the unchanged floor.
+    assert not fill_enclaves(r.changed, e, held, max_supervoxels=len(seat) - 1).any()
+    touching = np.concatenate([e, [[seat[12], floor[0]]]])
+    assert not fill_enclaves(r.changed, touching, np.ones(len(touching), bool)).any()
+
+
+def test_fill_enclaves_leaves_isolated_and_changed_supervoxels_alone_and_checks_input():
+    changed = np.array([True, False, False, True, False])
+    e = np.array([[0, 1], [1, 2], [2, 3]])   # 1-2 enclosed by 0 and 3; 4 has no edge
+    got = fill_enclaves(changed, e, np.ones(3, bool))
+    assert got.tolist() == [False, True, True, False, False]
+    assert not fill_enclaves(changed, np.zeros((0, 2), int), np.zeros(0, bool)).any()
+    with pytest.raises(ValueError, match="held"):
+        fill_enclaves(changed, e, np.ones(2, bool))
+    with pytest.raises(ValueError, match="outside"):
+        fill_enclaves(changed, np.array([[0, 5]]), np.ones(1, bool))
+    with pytest.raises(ValueError, match="max_supervoxels"):
+        fill_enclaves(changed, e, np.ones(3, bool), max_supervoxels=0)

@@ -83,6 +83,7 @@ def test_boolean_flags_both_ways_and_no_bool_from_text():
     ("--mask-weight", "most", "--mask-weight"),
     ("--split-min-supervoxels", "0", "--split-min-supervoxels must be >= 1"),
     ("--split-min-standing", "-1", "--split-min-standing must be >= 0 (0: off)"),
+    ("--enclave-max-supervoxels", "-1", "--enclave-max-supervoxels must be >= 0 (0: off)"),
 ])
 def test_bad_values_refused_before_any_work(generic_pair, tmp_path, flag, value, needle):  # noqa: F811
     d, _, _ = generic_pair
