@@ -36,6 +36,12 @@ def test_changed_objects_are_explained(room):
             assert c["changed"] == (c["seed_share"] >= r["min_seed_share"])
     # Some flagged object was completed through its component's share.
     assert any(r["changed_supervoxels_by_share"] > 0 for r in changed)
+    # Supervoxels filled because changed ones enclose them are counted apart, never more
+    # than the run filled; with the fill off there are none.
+    enclosed = sum(det.optimisations["sam-depth"][s].enclosed.sum() for s in ("reference", "rescan"))
+    assert 0 <= sum(r["changed_supervoxels_enclosed"] for r in changed) <= enclosed
+    off = explain_run(_run(room, enclave_max_supervoxels=0), "sam-depth")
+    assert all(r.get("changed_supervoxels_enclosed", 0) == 0 for r in off["regions"])
 
 
 def test_lost_seeds_name_the_component_and_the_joining_masks(room):
