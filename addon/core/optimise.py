@@ -118,8 +118,9 @@ hold it to its enclosure (at least ``ENCLAVE_HELD_SHARE`` of the edges enclosing
 in one mask) and it is small (at most ``ENCLAVE_MAX_SUPERVOXELS``): the background of a
 room is one connected region of thousands of supervoxels, but changed supervoxels can
 cut large parts of a scan off from it (with neither test, a region of 2871 supervoxels was
-filled in one benchmark pair), so the size is capped (DESIGN.md §8: 60 supervoxels, about 0.6 m² at the 10 cm VCCS seed resolution, chosen on
-the tuning seeds; 30 gained less AP@0.25, 100 lost an object on one of them).
+filled in one benchmark pair), so the size is capped (DESIGN.md §8: 60 supervoxels,
+about 0.6 m² at the 10 cm VCCS seed resolution, chosen on the tuning seeds; 30 gained
+less AP@0.25, 100 lost an object on one of them).
 """
 from __future__ import annotations
 
