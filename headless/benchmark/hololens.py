@@ -33,6 +33,8 @@ How
    would give two near-identical reconstructions (neighbouring frames, same tracking
    error). Chunks of 8 give two captures from distinct frames and viewpoints that each
    cover ~80 % of the other (10 cm voxels seen), like a rescan that walks the same room.
+   Each seed takes its own chunk length (6-11), boundaries and order (``seed_split``), so
+   every seed's no-change pair is its own pair of captures.
 3. **Fusion** with the sensor tier's own ``TSDF`` (voxel ``VOXEL`` = 2 cm, truncation
    ``TRUNC`` = 6 cm: HoloLens depth noise measured on the floor here is ~4 mm at 2 m and
    ~2 cm at 4 m, within the band, so no change was needed), its marching cubes,
@@ -105,8 +107,10 @@ log = logging.getLogger(__name__)
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "hololens-000"
 SENSOR_NAME = "Microsoft HoloLens (real frames, hololens-000)"
 REALISM = "hololens"
-#: Frames alternate between reference and rescan in chunks of this many.
+#: Frames alternate between reference and rescan in chunks of this many (the default of
+#: ``split_parts``); each seed takes its own length, CHUNK_MIN .. CHUNK_MIN + CHUNK_CHOICES - 1.
 CHUNK = 8
+CHUNK_MIN, CHUNK_CHOICES = 6, 6
 #: Default number of pairs: one without change and five changed ones.
 DEFAULT_PAIRS = 6
 #: Random streams: default_rng([seed, pair, scan, STREAM]).
@@ -244,11 +248,25 @@ def gravity_frame(poses: np.ndarray, depth: np.ndarray, intr: Intrinsics) -> np.
     return G
 
 
-def split_parts(n: int, chunk: int = CHUNK) -> tuple:
+def split_parts(n: int, chunk: int = CHUNK, phase: int = 0, swap: bool = False) -> tuple:
     """(reference frame indices, rescan frame indices) of an ``n``-frame sequence: chunks of
-    ``chunk`` consecutive frames, alternating (see the module docstring)."""
+    ``chunk`` consecutive frames, alternating (see the module docstring). The chunk
+    boundaries are shifted by ``phase`` frames and ``swap`` exchanges the parts, so each
+    seed's two captures are made of different frames."""
     k = np.arange(n)
-    return k[(k // chunk) % 2 == 0], k[(k // chunk) % 2 == 1]
+    first = ((k + phase) // chunk) % 2 == int(swap)
+    return k[first], k[~first]
+
+
+def seed_split(seed: int) -> tuple:
+    """(chunk, phase, swap) of :func:`split_parts` for ``seed``: its own chunk length
+    (6-11 frames, a different one for each of six consecutive seeds), boundaries and order.
+    Two seeds with different chunk lengths share about half their reference frames, as two
+    unrelated splits would, so each seed's no-change pair is its own pair of captures (one
+    sequence cannot give disjoint ones)."""
+    rng = np.random.default_rng([seed, STREAM, 2])
+    chunk = CHUNK_MIN + seed % CHUNK_CHOICES
+    return chunk, int(rng.integers(0, chunk)), bool(rng.integers(0, 2))
 
 
 # =========================================================================== fusion
@@ -1135,12 +1153,12 @@ def _exposure(color: np.ndarray) -> np.ndarray:
 
 
 def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA, frames=None,
-                      chunk: int = CHUNK, progress: Optional[Callable] = None) -> dict:
+                      chunk: Optional[int] = None, progress: Optional[Callable] = None) -> dict:
     """Write ``pairs`` pairs under ``root`` (pair 0 without change, the others changed; see
     the module docstring) and return the benchmark truth (also ``root/benchmark_truth.json``).
 
-    ``frames`` (indices into the sequence, default all 373) and ``chunk`` choose the frames
-    and the parts; ``progress(done, total)`` is called after each pair."""
+    ``frames`` (indices into the sequence, default all 373) and ``chunk`` (default the
+    seed's own, ``seed_split``) choose the frames and the parts; ``progress(done, total)`` is called after each pair."""
     import cv2  # noqa: F401  (fail early when OpenCV is missing)
 
     root = Path(root)
@@ -1151,7 +1169,9 @@ def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA
     root.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     seq = load_sequence(data, frames)
-    ref_idx, resc_idx = split_parts(len(seq.poses), chunk)
+    seed_chunk, phase, swap = seed_split(seed)
+    chunk = seed_chunk if chunk is None else chunk
+    ref_idx, resc_idx = split_parts(len(seq.poses), chunk, phase, swap)
     parts = {"reference": ref_idx, "rescan": resc_idx}
     lo, hi = volume_bounds(seq)
     grid_rng = np.random.default_rng([seed, STREAM])
@@ -1172,7 +1192,7 @@ def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA
     entries = []
     truth = {"generator": "scan-changes hololens v1", "seed": int(seed), "pairs": int(pairs), "realism": REALISM,
              "source": {"data": "hololens-000 (DeepVideoMVS sample data, MIT)", "frames": len(seq.poses),
-                        "chunk": int(chunk)},
+                        "chunk": int(chunk), "phase": phase, "swap": swap},
              "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
              "to_stored": seq.to_stored.tolist(), "support_levels": scene.levels,
              "parts": {role: [seq.names[i] for i in idx] for role, idx in parts.items()},

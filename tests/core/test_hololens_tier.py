@@ -58,7 +58,8 @@ def test_pairs_load_with_the_projects_loader(bench):
     root, truth, index = bench
     assert truth["realism"] == "hololens" and truth["pairs"] == 2 and len(index) == 2
     parts = truth["parts"]
-    assert len(parts["reference"]) == len(parts["rescan"]) == 16
+    want = HL.split_parts(len(FRAMES), *HL.seed_split(SEED))  # seed 3: chunks of 9 -> 14 + 18
+    assert [len(parts[r]) for r in ("reference", "rescan")] == [len(w) for w in want] == [14, 18]
     assert not set(parts["reference"]) & set(parts["rescan"])
     for entry in index:
         rid = entry["scans"][0]["reference"]
@@ -69,7 +70,7 @@ def test_pairs_load_with_the_projects_loader(bench):
             assert scan.n_vertices == rec["sensor"]["vertices"] > 1000
             fr = scan.frames
             assert (fr.intrinsics.width, fr.intrinsics.height) == (540, 360)
-            assert fr.depth_intrinsics == fr.intrinsics and len(fr.poses) == 16
+            assert fr.depth_intrinsics == fr.intrinsics and len(fr.poses) == len(rec["frames"])
             # Poses are in the stored frame, +Z up: the cameras stand 1.4-1.9 m above the floor.
             assert np.all((fr.poses[:, 2, 3] > 1.3) & (fr.poses[:, 2, 3] < 2.0))
             assert np.allclose(fr.poses[:, :3, :3].transpose(0, 2, 1) @ fr.poses[:, :3, :3], np.eye(3), atol=1e-4)
@@ -151,7 +152,7 @@ _plan_cache = {}
 def _plans(bench, seq):
     """The generator's plan of each pair, redrawn from its seed: the exact object meshes."""
     root, truth, index = bench
-    parts = dict(zip(("reference", "rescan"), HL.split_parts(len(seq.poses))))
+    parts = dict(zip(("reference", "rescan"), HL.split_parts(len(seq.poses), *HL.seed_split(SEED))))
     lo, hi = HL.volume_bounds(seq)
     grid = np.random.default_rng([SEED, HL.STREAM])
     offsets = {role: grid.uniform(0, HL.VOXEL, 3) for role in parts}
@@ -255,3 +256,16 @@ def test_deterministic_for_a_seed(bench, tmp_path):
     assert again == json.loads(json.dumps(truth))
     a, b = _hashes(root), _hashes(tmp_path / "again")
     assert len(a) > 80 and a == b
+
+
+def test_each_seed_has_its_own_captures():
+    """Six consecutive seeds split the 373 frames six ways: any two seeds' references share
+    40-60 % of their frames (independent splits share about half), and each part keeps
+    chunks of consecutive frames (35-65 % of the frames)."""
+    refs = {s: HL.split_parts(373, *HL.seed_split(s))[0] for s in range(6)}
+    assert len({HL.seed_split(s)[0] for s in range(6)}) == 6
+    for s, ref in refs.items():
+        assert 0.35 < len(ref) / 373 < 0.65
+        for t in range(s):
+            shared = len(np.intersect1d(ref, refs[t])) / len(ref)
+            assert 0.4 < shared < 0.6, (s, t, shared)
