@@ -1,11 +1,12 @@
 """A detection's confidence: the estimated probability that it is a real change (issue 24).
 
-A logistic model of the detection's evidence (``addon/core/evidence.py``), its ranking
-score and whether it is one place of a paired move, fitted per method on the benchmark's
+A logistic model of the detection's evidence (``addon/core/evidence.py``) and its ranking
+score, fitted per method on the benchmark's
 tuning seeds by ``headless/calibrate.py`` and shipped as data in
-``addon/core/data/confidence.json`` (``{"version": 1, "methods": {method: {"mean",
-"scale", "coef", "intercept", "min_confidence", "fitted_on", ...}}}``). A method without a
-fitted model keeps its ranking score.
+``addon/core/data/confidence.json`` (``{"version": 2, "min_confidence", "methods":
+{method: {"mean", "scale", "coef", "intercept", "features", "operating_point",
+"fitted_on", ...}}}``). A method without a fitted model keeps its ranking score and lists
+every detection.
 """
 from __future__ import annotations
 
@@ -17,24 +18,33 @@ from pathlib import Path
 import numpy as np
 
 DATA_PATH = Path(__file__).resolve().parent / "data" / "confidence.json"
+
+
+def _data() -> dict:
+    return json.loads(DATA_PATH.read_text()) if DATA_PATH.is_file() else {}
+
+
 #: The default operating point: detections less likely than this to be real are not
-#: listed. Chosen on the tuning seeds by ``headless/calibrate.py`` (see its docstring).
-MIN_CONFIDENCE = 0.0
+#: listed. Chosen on the tuning seeds by ``headless/calibrate.py --set-default`` and read
+#: from the data file (0: list everything, when there is none).
+MIN_CONFIDENCE = float(_data().get("min_confidence", 0.0))
 #: The model's inputs, in order (see :func:`features`).
-FEATURE_NAMES = ("log_vertices", "log_voxels", "log_extent", "seed_share", "vote_share",
-                 "log_seen_views", "border_share", "long_edge_share", "mask_agreement",
-                 "has_masks", "paired", "rank_score")
+FEATURE_NAMES = ("log_vertices", "log_voxels", "log_extent", "log_thickness", "log_other_distance",
+                 "seed_share", "vote_share", "log_seen_views", "border_share", "long_edge_share",
+                 "mask_agreement", "has_masks", "rank_score")
 
 
 def features(obj: dict) -> list:
     """The model's inputs (:data:`FEATURE_NAMES`) from one ``changes.json`` object dict
-    (``evidence`` with its ``rank_score``, and ``type``)."""
+    (its ``evidence``, with the ``rank_score``). Whether the object was paired is not an
+    input: only places confident on their own are paired (``pipeline``)."""
     e = obj["evidence"]
     has_masks = e["mask_agreement"] >= 0
     return [math.log1p(e["n_vertices"]), math.log1p(e["voxels"]), math.log(e["extent_m"] + 0.01),
+            math.log(e["thickness_m"] + 0.005), math.log(e["other_distance_m"] + 0.005),
             e["seed_share"], e["vote_share"], math.log1p(e["seen_views"]), e["border_share"],
             e["long_edge_share"], e["mask_agreement"] if has_masks else 0.0, float(has_masks),
-            float(obj.get("type") == "moved"), float(e["rank_score"] if "rank_score" in e else obj["score"])]
+            float(e["rank_score"] if "rank_score" in e else obj["score"])]
 
 
 def feature_matrix(objects: list) -> np.ndarray:
@@ -51,9 +61,12 @@ def probability(model: dict, obj: dict) -> float:
 
 @functools.lru_cache(maxsize=1)
 def _models() -> dict:
-    if not DATA_PATH.is_file():
-        return {}
-    return json.loads(DATA_PATH.read_text()).get("methods", {})
+    models = _data().get("methods", {})
+    for name, m in models.items():
+        if m.get("features", list(FEATURE_NAMES)) != list(FEATURE_NAMES):
+            raise RuntimeError(f"{DATA_PATH}: the {name} model was fitted on other features; "
+                               "refit it with headless/calibrate.py")
+    return models
 
 
 def model_for(method: str) -> "dict | None":

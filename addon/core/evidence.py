@@ -15,8 +15,11 @@ from __future__ import annotations
 import numpy as np
 
 #: The evidence of one object, in the order ``changes.json`` lists it.
-FEATURES = ("n_vertices", "voxels", "extent_m", "seed_share", "vote_share", "seen_views",
-            "border_share", "long_edge_share", "mask_agreement", "rank_score")
+FEATURES = ("n_vertices", "voxels", "extent_m", "thickness_m", "other_distance_m", "seed_share",
+            "vote_share", "seen_views", "border_share", "long_edge_share", "mask_agreement",
+            "rank_score")
+#: Distances to the other scan are clipped here (metres): beyond it, "far" is all it says.
+MAX_OTHER_DISTANCE = 0.5
 #: An edge longer than this many times the scan's median edge is a "long triangle" edge
 #: (the fans fusion leaves where a surface was seen at a grazing angle).
 LONG_EDGE_FACTOR = 4.0
@@ -71,10 +74,21 @@ def long_edge_vertices(vertices: np.ndarray, faces: np.ndarray,
     return out
 
 
+def thickness(points: np.ndarray) -> float:
+    """Extent (metres) of ``points`` (k, 3) along their thinnest principal axis: four
+    standard deviations. A patch of a wall or floor that noise made "change" is a thin sheet
+    (millimetres); an object standing on a surface shows its height or depth too."""
+    if len(points) < 4:
+        return 0.0
+    ev = np.linalg.eigvalsh(np.cov(np.asarray(points, np.float64).T))
+    return float(4.0 * np.sqrt(max(float(ev[0]), 0.0)))
+
+
 def object_evidence(idx: np.ndarray, vertices: np.ndarray, seed: np.ndarray, votes: np.ndarray,
                     seen: np.ndarray, border: np.ndarray, long_edge: np.ndarray, voxel: float,
                     sv_labels: "np.ndarray | None" = None, edges: "np.ndarray | None" = None,
-                    agreement: "np.ndarray | None" = None) -> dict:
+                    agreement: "np.ndarray | None" = None,
+                    other_distance: "np.ndarray | None" = None) -> dict:
     """The evidence of one object (see :data:`FEATURES`).
 
     Parameters
@@ -87,11 +101,15 @@ def object_evidence(idx: np.ndarray, vertices: np.ndarray, seed: np.ndarray, vot
     sv_labels : (n,) int supervoxel per vertex; edges : (E, 2) supervoxel pairs;
     agreement : (E,) float in [0, 1], how often the masks hold each edge's two supervoxels
         together (None for methods without masks)
+    other_distance : (k,) float metres, each of the object's vertices' distance to the
+        nearest vertex of the other scan (reference frame); None: not measured (0)
 
     Returns
     -------
     dict of floats: ``n_vertices``; ``voxels`` (occupied ``voxel`` cells); ``extent_m``
-    (box diagonal); ``seed_share``; ``vote_share`` (mean votes / seen over its vertices
+    (box diagonal); ``thickness_m`` (:func:`thickness`); ``other_distance_m`` (median of
+    ``other_distance``, clipped at :data:`MAX_OTHER_DISTANCE`: how far the other scan's
+    surface is, the depth difference in 3D); ``seed_share``; ``vote_share`` (mean votes / seen over its vertices
     seen at least once); ``seen_views`` (median views comparing them); ``border_share``;
     ``long_edge_share``; ``mask_agreement`` (mean agreement of the edges inside it; -1
     without masks or inner edges). The pipeline adds ``rank_score``, the object's ranking
@@ -109,8 +127,12 @@ def object_evidence(idx: np.ndarray, vertices: np.ndarray, seed: np.ndarray, vot
         both = mine[edges[:, 0]] & mine[edges[:, 1]]
         if both.any():
             inner = float(np.mean(agreement[both]))
+    far = 0.0
+    if other_distance is not None and len(other_distance):
+        far = float(min(np.median(other_distance), MAX_OTHER_DISTANCE))
     return {"n_vertices": float(len(idx)), "voxels": float(len(cells)),
             "extent_m": float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(idx) else 0.0,
+            "thickness_m": thickness(pts), "other_distance_m": far,
             "seed_share": float(seed[idx].mean()) if len(idx) else 0.0,
             "vote_share": float(np.mean(votes[idx][looked] / s[looked])) if looked.any() else 0.0,
             "seen_views": float(np.median(s)) if len(idx) else 0.0,

@@ -651,19 +651,29 @@ class Detection:
         p = self.params
         objects, labels, scores = [], {}, {}
         next_id = 1
-        from .evidence import border_vertices, long_edge_vertices, object_evidence
+        from .evidence import MAX_OTHER_DISTANCE, border_vertices, long_edge_vertices, object_evidence
 
         sr = getattr(self, "_seed_result", None)
-        for s in sides:
+        for k, s in enumerate(sides):
             lab = np.full(s.scan.n_vertices, -1, dtype=np.int32)
             sc = np.zeros(s.scan.n_vertices, dtype=np.float32)
             # What each object is made of, for the confidence (addon/core/evidence.py).
             zeros = np.zeros(s.scan.n_vertices, np.int32)
             votes = zeros if sr is None else (sr.ref_votes if s.name == "reference" else sr.rescan_votes)
             seen = zeros if sr is None else (sr.ref_seen if s.name == "reference" else sr.rescan_seen)
+            other = sides[1 - k].scan.vertices if len(sides) == 2 else np.zeros((0, 3))
             border = border_vertices(s.scan.n_vertices, s.scan.faces)
             long_edge = long_edge_vertices(s.scan.vertices, s.scan.faces)
             changed_idx = np.flatnonzero(s.changed)
+            # How far the other scan's surface is from each changed vertex (clipped: only
+            # "near" or "far" matters), for the evidence.
+            far = np.full(s.scan.n_vertices, MAX_OTHER_DISTANCE)
+            if len(other) and len(changed_idx):
+                from scipy.spatial import cKDTree
+
+                far[changed_idx] = cKDTree(other).query(s.scan.vertices[changed_idx],
+                                                        distance_upper_bound=MAX_OTHER_DISTANCE)[0]
+                far = np.minimum(far, MAX_OTHER_DISTANCE)
             pieces = [changed_idx[c] for c in connected_objects(
                 s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)]
             agreement = self._agreement.get(self._method, {}).get(s.name)
@@ -700,7 +710,8 @@ class Detection:
                                      split_factor=p.split_score if from_split[idx].any() else 1.0)
                 pts = s.scan.vertices[idx]
                 evidence = object_evidence(idx, s.scan.vertices, s.seed, votes, seen, border,
-                                           long_edge, p.voxel, s.sv.labels, s.sv.edges, agreement)
+                                           long_edge, p.voxel, s.sv.labels, s.sv.edges, agreement,
+                                           other_distance=far[idx])
                 evidence["rank_score"] = float(score)
                 objects.append(ChangeObject(
                     id=next_id, scan=s.name, type="added" if s.name == "rescan" else "removed",
@@ -710,12 +721,16 @@ class Detection:
                 sc[idx] = score
                 next_id += 1
             labels[s.name], scores[s.name] = lab, sc
+        self._calibrate(objects, labels, scores)
         if p.pair_moves and objects:
-            # Old and new places of the same object become one "moved" pair (issue 7).
+            # Old and new places of the same object become one "moved" pair (issue 7), from
+            # places confident on their own only: two noise blobs of similar shape are not a
+            # move. Unlisted places stay what they are.
             from .pairing import pair_objects
 
-            objects = pair_objects(self.reference, self.rescan, objects)
-        self._calibrate(objects, labels, scores)
+            listed = [o for o in objects if o.listed]
+            paired = iter(pair_objects(self.reference, self.rescan, listed) if listed else [])
+            objects = [next(paired) if o.listed else o for o in objects]
         return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores,
                                params={}, timings={})
 

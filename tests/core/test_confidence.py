@@ -9,7 +9,8 @@ from addon.core.outputs import write_outputs
 from addon.core.result import ChangeObject, DetectionResult
 from addon.core.scan import Scan
 
-EVIDENCE = {"n_vertices": 99.0, "voxels": 4.0, "extent_m": 0.3, "seed_share": 0.5, "vote_share": 0.8,
+EVIDENCE = {"n_vertices": 99.0, "voxels": 4.0, "extent_m": 0.3, "thickness_m": 0.095, "other_distance_m": 0.0,
+            "seed_share": 0.5, "vote_share": 0.8,
             "seen_views": 5.0, "border_share": 0.1, "long_edge_share": 0.0, "mask_agreement": -1.0,
             "rank_score": 0.4}
 
@@ -19,7 +20,9 @@ def test_features_and_probability_by_hand():
     assert len(f) == len(FEATURE_NAMES)
     named = dict(zip(FEATURE_NAMES, f))
     assert named["log_vertices"] == math.log(100) and named["has_masks"] == 0.0
-    assert named["mask_agreement"] == 0.0 and named["paired"] == 1.0 and named["rank_score"] == 0.4
+    assert named["mask_agreement"] == 0.0 and named["rank_score"] == 0.4
+    assert np.isclose(named["log_thickness"], math.log(0.1)) and np.isclose(named["log_other_distance"], math.log(0.005))
+    assert "paired" not in FEATURE_NAMES   # only places confident on their own are paired
     n = len(FEATURE_NAMES)
     coef = [0.0] * n
     coef[FEATURE_NAMES.index("seed_share")] = 2.0

@@ -1,7 +1,7 @@
 """Per-object evidence (addon/core/evidence.py) on hand-made meshes: every number by hand."""
 import numpy as np
 
-from addon.core.evidence import border_vertices, long_edge_vertices, object_evidence
+from addon.core.evidence import MAX_OTHER_DISTANCE, thickness, border_vertices, long_edge_vertices, object_evidence
 
 
 def grid(nx, ny, step=0.01):
@@ -61,3 +61,17 @@ def test_object_evidence_by_hand():
     assert e["long_edge_share"] == 0.0
     assert e["mask_agreement"] == 0.75               # only edge (0, 1) lies inside it
     assert object_evidence(idx, v, seed, votes, seen, border, long_edge, 0.1)["mask_agreement"] == -1.0
+    # A flat patch has no thickness; the other scan's distance is the median, clipped.
+    assert e["thickness_m"] < 1e-9 and e["other_distance_m"] == 0.0
+    far = object_evidence(idx, v, seed, votes, seen, border, long_edge, 0.1,
+                          other_distance=np.array([0.01, 0.03, 0.05, 2.0]))
+    assert np.isclose(far["other_distance_m"], 0.04)
+    assert object_evidence(idx, v, seed, votes, seen, border, long_edge, 0.1,
+                           other_distance=np.full(4, 2.0))["other_distance_m"] == MAX_OTHER_DISTANCE
+
+
+def test_thickness_is_the_thinnest_extent():
+    rng = np.random.default_rng(0)
+    box = rng.uniform(0, 1, (4000, 3)) * [0.4, 0.3, 0.1]    # uniform: std = side / sqrt(12)
+    assert np.isclose(thickness(box), 4 * 0.1 / np.sqrt(12), rtol=0.05)
+    assert thickness(box[:3]) == 0.0
