@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -40,18 +41,39 @@ TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated
                      "(every detection is false), the others synthetic objects rendered into the real frames"}
 
 
+def generator_version(realism: str) -> str:
+    """The ``generator`` a set of this tier made by today's code records."""
+    if realism == "hololens":
+        from headless.benchmark.hololens import GENERATOR
+        return GENERATOR
+    from headless.benchmark import rooms
+
+    return getattr(rooms, "GENERATOR", "scan-changes synth_rooms v1")
+
+
 def generate(root: Path, pairs: int, seed: int, realism: str = "exact") -> None:
     """Write the benchmark set into ``root`` unless it holds exactly this one already.
 
-    A ``root`` holding anything else (another set, or files of the user's) is refused:
-    the generator would overwrite it.
+    A set of the same pairs, seed and tier made by an older version of our generator
+    (``benchmark_truth.json``'s ``generator``) is a stale cache: it is made again. A
+    ``root`` holding anything else (another set, or files of the user's) is refused: the
+    generator would overwrite it.
     """
     stamp = root / "benchmark_truth.json"
     if stamp.exists():
         truth = json.loads(stamp.read_text())
         have = (truth.get("pairs"), truth.get("seed"), truth.get("realism", "exact"))
-        if have == (pairs, seed, realism):
+        if have == (pairs, seed, realism) and truth.get("generator") == generator_version(realism):
             return
+        if have == (pairs, seed, realism) and str(truth.get("generator", "")).startswith("scan-changes "):
+            # Our own set of this seed, made by an older generator: a cache, made again.
+            print(f"{root}: made by {truth.get('generator')}, not {generator_version(realism)}; "
+                  "generating it again", flush=True)
+            shutil.rmtree(root)
+            return generate(root, pairs, seed, realism)
+        if have == (pairs, seed, realism):
+            raise InputError(root, f"holds a benchmark set made by {truth.get('generator')!r}, not by "
+                                   f"this project's generator; choose another --root")
         raise InputError(root, f"holds another benchmark set ({have[0]} pairs, seed {have[1]}, "
                                f"{have[2]} tier); pass --pairs {have[0]} --seed {have[1]} "
                                f"--realism {have[2]}, or another --root")

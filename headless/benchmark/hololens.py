@@ -106,6 +106,8 @@ log = logging.getLogger(__name__)
 #: The sequence (read-only, MIT licence; see its README).
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "hololens-000"
 SENSOR_NAME = "Microsoft HoloLens (real frames, hololens-000)"
+#: Written into benchmark_truth.json; a set made by another version is made again.
+GENERATOR = "scan-changes hololens v2"
 REALISM = "hololens"
 #: Frames alternate between reference and rescan in chunks of this many (the default of
 #: ``split_parts``); each seed takes its own length, CHUNK_MIN .. CHUNK_MIN + CHUNK_CHOICES - 1.
@@ -1190,7 +1192,7 @@ def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA
              [round(z, 3) for z in scene.levels])
 
     entries = []
-    truth = {"generator": "scan-changes hololens v1", "seed": int(seed), "pairs": int(pairs), "realism": REALISM,
+    truth = {"generator": GENERATOR, "seed": int(seed), "pairs": int(pairs), "realism": REALISM,
              "source": {"data": "hololens-000 (DeepVideoMVS sample data, MIT)", "frames": len(seq.poses),
                         "chunk": int(chunk), "phase": phase, "swap": swap},
              "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",

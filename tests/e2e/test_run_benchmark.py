@@ -10,12 +10,16 @@ from headless import run_benchmark
 def test_a_root_with_another_set_or_other_files_is_refused(tmp_path):
     other = tmp_path / "other_set"
     other.mkdir()
-    stamp = {"seed": 0, "pairs": 12, "realism": "sensor"}
+    stamp = {"seed": 0, "pairs": 12, "realism": "sensor", "generator": run_benchmark.generator_version("sensor")}
     (other / "benchmark_truth.json").write_text(json.dumps(stamp))
     with pytest.raises(InputError, match="--pairs 12 --seed 0 --realism sensor"):
         run_benchmark.generate(other, pairs=6, seed=0, realism="sensor")
     run_benchmark.generate(other, pairs=12, seed=0, realism="sensor")  # the same set: kept
     assert json.loads((other / "benchmark_truth.json").read_text()) == stamp
+
+    (other / "benchmark_truth.json").write_text(json.dumps(dict(stamp, generator="someone else's")))
+    with pytest.raises(InputError, match="someone else's"):
+        run_benchmark.generate(other, pairs=12, seed=0, realism="sensor")
 
     users = tmp_path / "users"
     users.mkdir()
@@ -46,3 +50,27 @@ def test_sam_rows_name_the_users_onnx_files_and_a_missing_one_is_refused_before_
                             "sam", "--sam-encoder", str(enc), "--sam-decoder",
                             str(tmp_path / "missing.onnx")])
     assert not root.exists()
+
+
+def test_a_set_made_by_an_older_generator_is_made_again(tmp_path, monkeypatch):
+    root = tmp_path / "set"
+    root.mkdir()
+    (root / "benchmark_truth.json").write_text(json.dumps(
+        {"seed": 2, "pairs": 3, "realism": "exact", "generator": "scan-changes synth_rooms v0"}))
+    (root / "old_scan").mkdir()
+    made = []
+
+    def fake_synth(cmd, check):
+        out = cmd[cmd.index("--out") + 1]
+        made.append(cmd)
+        assert not (tmp_path / "set" / "old_scan").exists()  # the stale set is cleared first
+        (tmp_path / "set").mkdir(exist_ok=True)
+        (tmp_path / "set" / "benchmark_truth.json").write_text(json.dumps(
+            {"seed": 2, "pairs": 3, "realism": "exact", "generator": run_benchmark.generator_version("exact")}))
+        assert out == str(root)
+
+    monkeypatch.setattr(run_benchmark.subprocess, "run", fake_synth)
+    run_benchmark.generate(root, pairs=3, seed=2, realism="exact")
+    assert len(made) == 1 and made[0][made[0].index("--seed") + 1] == "2"
+    run_benchmark.generate(root, pairs=3, seed=2, realism="exact")   # current now: kept
+    assert len(made) == 1
