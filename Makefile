@@ -36,21 +36,21 @@ test-extension: setup
 test-fast: setup
 	$(PY) -m pytest -q tests/core
 
-# The benchmark: synthetic changing rooms, every method, tables in README.md. The headline
+# The benchmark: synthetic changing rooms, every method, tables in docs/benchmark.md. The headline
 # is the sensor tier (every scan reconstructed from simulated depth frames): report seed 1,
 # tuning seeds 0, 2 and 3; the exact tier (ray-cast surfaces) is the last table.
 benchmark: setup
-	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme README.md --marker benchmark
-	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme README.md --marker benchmark-tuning
-	$(PY) headless/run_benchmark.py --realism sensor --seed 2 --root out/bench_sensor_seed2 --out out/bench_sensor_seed2_run --readme README.md --marker benchmark-tuning2
-	$(PY) headless/run_benchmark.py --realism sensor --seed 3 --root out/bench_sensor_seed3 --out out/bench_sensor_seed3_run --readme README.md --marker benchmark-tuning3
-	$(PY) headless/run_benchmark.py --realism hololens --root out/bench_hololens --out out/bench_hololens_run --readme README.md --marker benchmark-hololens
-	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme README.md --marker benchmark-exact
+	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme docs/benchmark.md --marker benchmark
+	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme docs/benchmark.md --marker benchmark-tuning
+	$(PY) headless/run_benchmark.py --realism sensor --seed 2 --root out/bench_sensor_seed2 --out out/bench_sensor_seed2_run --readme docs/benchmark.md --marker benchmark-tuning2
+	$(PY) headless/run_benchmark.py --realism sensor --seed 3 --root out/bench_sensor_seed3 --out out/bench_sensor_seed3_run --readme docs/benchmark.md --marker benchmark-tuning3
+	$(PY) headless/run_benchmark.py --realism hololens --root out/bench_hololens --out out/bench_hololens_run --readme docs/benchmark.md --marker benchmark-hololens
+	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme docs/benchmark.md --marker benchmark-exact
 
-# Speed and memory of the stages (each rewrites its README block).
+# Speed and memory of the stages (each rewrites its block in docs/speed.md).
 bench: setup
-	$(PY) headless/bench.py render --readme README.md
-	$(PY) headless/bench.py detect --readme README.md
+	$(PY) headless/bench.py render --readme docs/speed.md
+	$(PY) headless/bench.py detect --readme docs/speed.md
 
 # The Blender extension zips in dist/, one per platform (the linux-x64 cp311 pycut-pursuit
 # wheel is compiled from its sdist: a C++ compiler, a few minutes once, kept in wheels/).

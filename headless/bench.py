@@ -23,7 +23,11 @@ seconds, pairs fitted, and how many of the true moves it pairs.
 
 ``large``: one end-to-end detection (check to written outputs) on a pair of about
 ``--vertices`` vertices per scan with ``--views`` views: seconds per stage and peak memory
-per renderer, each in a fresh process (``--readme`` rewrites README's bench-large section).
+per renderer, each in a fresh process.
+
+``--readme FILE`` writes a subcommand's table between its markers in FILE (the blocks
+``bench-render``, ``bench-detect``, ``bench-large`` and ``bench-pairing`` live in
+``docs/speed.md``, ``bench-sam`` in ``docs/sam.md``).
 ``sam``: the SAM mask stage. The automatic mask generator before (the version at
 ``AMG_BEFORE_COMMIT``, read from git) and after the low-resolution filters, on the
 tests' tiny models (ms per image for encoding, decoding and the generator's own work);
@@ -682,7 +686,7 @@ def add_sam_parser(sub):
     s.add_argument("--pair-views", type=int, default=40, help="views per pair for the per-pair columns")
     s.add_argument("--no-e2e", action="store_true", help="skip the end-to-end pair")
     s.add_argument("--readme", default="", help="also write the tables between the bench-sam markers "
-                                                "of this file (README.md)")
+                                                "of this file (docs/sam.md)")
     s.add_argument("--amg-views", type=int, default=4, help="views of the end-to-end pair with AMG "
                                                             "(default 4: ~10 s per image with the tiny models)")
     s.set_defaults(run=bench_sam)
@@ -695,7 +699,7 @@ def main(argv=None) -> int:
     p = sub.add_parser("render", help="time the depth/colour renderers")
     p.add_argument("--triangles", type=int, default=200_000, help="mesh size (default 200000)")
     p.add_argument("--poses", type=int, default=20, help="poses per resolution (default 20)")
-    p.add_argument("--readme", default="", help="rewrite this file's bench-render section")
+    p.add_argument("--readme", default="", help="rewrite this file's bench-render block (docs/speed.md)")
     p.set_defaults(run=bench_render)
     b = sub.add_parser("batch", help="pairs per hour, serially and with 2 local workers")
     b.add_argument("--pairs", type=int, default=4, help="pairs to run (default 4)")
@@ -707,7 +711,7 @@ def main(argv=None) -> int:
     d.add_argument("--views", type=int, default=30)
     d.add_argument("--method", default="sam-depth")
     d.add_argument("--renderers", default="embree,cycles")
-    d.add_argument("--readme", default="", help="rewrite this file's bench-detect section")
+    d.add_argument("--readme", default="", help="rewrite this file's bench-detect block (docs/speed.md)")
     d.set_defaults(run=bench_detect)
     pr = sub.add_parser("pairing", help="moved-object pairing time at N x N objects")
     pr.add_argument("--objects", type=int, nargs="+", default=[20, 50, 200],
@@ -716,13 +720,13 @@ def main(argv=None) -> int:
     pr.add_argument("--all-pairs-up-to", type=int, default=20,
                     help="also fit every gated pair (the old way) up to this many objects")
     pr.add_argument("--seed", type=int, default=0)
-    pr.add_argument("--readme", default="", help="rewrite this file's bench-pairing section")
+    pr.add_argument("--readme", default="", help="rewrite this file's bench-pairing block (docs/speed.md)")
     pr.set_defaults(run=bench_pairing)
     lg = sub.add_parser("large", help="a real-sized pair end to end: stages and peak memory")
     lg.add_argument("--vertices", type=int, default=1_000_000, help="per scan (default 1000000)")
     lg.add_argument("--views", type=int, default=40)
     lg.add_argument("--renderers", default="embree", help="comma-separated (default embree)")
-    lg.add_argument("--readme", default="", help="rewrite this file's bench-large section")
+    lg.add_argument("--readme", default="", help="rewrite this file's bench-large block (docs/speed.md)")
     lg.set_defaults(run=bench_large)
     add_sam_parser(sub)
     if argv is None and sys.argv[1:2] == ["_detect_worker"]:  # internal: one fresh process

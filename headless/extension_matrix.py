@@ -22,13 +22,13 @@ For each:
 
 The driver runs in the clean venv from a temporary folder, so neither the repository nor
 the development venv is importable there. Prints one line per environment; ``--readme
-README.md`` writes them between the ``extension-matrix`` markers. Exit code 1 when an
+docs/extension.md`` writes them between the ``extension-matrix`` markers. Exit code 1 when an
 environment fails.
 
 Usage::
 
     .venv/bin/python headless/extension_matrix.py [--versions 4.2.23,5.2.3]
-                                                  [--readme README.md]
+                                                  [--readme docs/extension.md]
 """
 from __future__ import annotations
 
@@ -326,7 +326,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--versions", default=",".join(VERSIONS),
                     help="bpy versions whose environments run (default: all six)")
-    ap.add_argument("--readme", default="")
+    ap.add_argument("--readme", default="",
+                    help="write the table between the extension-matrix markers of this file "
+                         "(docs/extension.md)")
     args = ap.parse_args(argv)
     wanted = {v.strip() for v in args.versions.split(",") if v.strip()}
     envs = [e for e in ENVIRONMENTS if e.bpy in wanted]

@@ -10,8 +10,8 @@ evaluator. Tune on one seed (0) and report on another (1): see ``headless/run_be
 
 ``--prepared FILE`` keeps the prepared runs (renders, seeds, supervoxels, masks) in a
 pickle and reuses them on the next call with the same root, renderer and source code of
-``addon/`` and a subset of its methods: the README's ablations on one seed share one
-preparation.
+``addon/`` and a subset of its methods: the ablations on one seed (``docs/ablations.md``)
+share one preparation.
 
 ``--masks oracle`` replaces the segmenter's masks by the ground truth's instances
 (``headless/benchmark/oracle.py``): what perfect masks would give, all else as it is.
@@ -101,8 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="sam-color,sam-depth")
     ap.add_argument("--grid", nargs="*", default=[])
     ap.add_argument("--renderer", default="embree")
-    ap.add_argument("--readme", default="", help="README.md to write the table into")
-    ap.add_argument("--marker", default="ablation", help="README block name (<!-- NAME:start -->)")
+    ap.add_argument("--readme", default="", help="Markdown file to write the table into (docs/ablations.md)")
+    ap.add_argument("--marker", default="ablation", help="block name in that file (<!-- NAME:start -->)")
     ap.add_argument("--masks", choices=("segmenter", "oracle"), default="segmenter",
                     help="oracle: ground-truth instances replace the segmenter's masks "
                          "(a diagnostic upper bound, headless/benchmark/oracle.py)")
