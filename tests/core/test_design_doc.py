@@ -12,7 +12,7 @@ def _sections():
 
 def _citations():
     for path in [*ROOT.glob("addon/**/*.py"), *ROOT.glob("headless/**/*.py"), ROOT / "README.md",
-                 ROOT / "requirements.txt"]:
+                 *ROOT.glob("docs/*.md"), ROOT / "requirements.txt"]:
         for m in re.finditer(r"(ARCHITECTURE|DESIGN)(\.md)? (§|section )(\d+)", path.read_text()):
             yield path.relative_to(ROOT).as_posix(), m.group(1), int(m.group(4))
 
