@@ -34,8 +34,8 @@ class PairPieces:
     iou : (G, P) vertex IoU of ground-truth objects and predictions
     scores : (P,) float; listed : (P,) bool
     real : (P,) bool, best IoU with a ground-truth object >= AP_THRESHOLD
-    cover : float, the largest share of a scan's vertices its listed predictions cover
-        (used on no-change pairs)
+    vertices : [(scan, (k,) int64 vertex indices)] per prediction
+    n_vertices : {scan: vertex count}
     """
 
     rescan: str
@@ -43,7 +43,17 @@ class PairPieces:
     scores: np.ndarray
     listed: np.ndarray
     real: np.ndarray
-    cover: float
+    vertices: list
+    n_vertices: dict
+
+    def cover(self) -> float:
+        """The largest share of a scan's vertices its listed predictions cover."""
+        best = 0.0
+        for scan, n in self.n_vertices.items():
+            keep = [v for (sc, v), ok in zip(self.vertices, self.listed) if ok and sc == scan]
+            if n and keep:
+                best = max(best, len(np.unique(np.concatenate(keep))) / n)
+        return best
 
 
 def load_run(root, pred_dir) -> tuple:
@@ -96,15 +106,10 @@ def pair_pieces(pairs: list, predictions: dict) -> list:
         iv, _ = iou_matrices(pair, preds)
         iv = iv if iv.size else np.zeros((len(pair.gt), len(preds)))
         listed = np.array([p.listed for p in preds], bool)
-        cover = 0.0
-        for scan in SCANS:
-            n = len(pair.points[scan])
-            keep = [p.vertices for p, ok in zip(preds, listed) if ok and p.scan == scan]
-            if n and keep:
-                cover = max(cover, len(np.unique(np.concatenate(keep))) / n)
         out.append(PairPieces(pair.rescan, iv, np.array([p.score for p in preds], np.float64), listed,
                               (iv.max(0) >= AP_THRESHOLD) if iv.shape[0] else np.zeros(len(preds), bool),
-                              cover))
+                              [(p.scan, np.asarray(p.vertices)) for p in preds],
+                              {scan: len(pair.points[scan]) for scan in SCANS}))
     return out
 
 
@@ -130,7 +135,7 @@ def figures(pieces: list) -> dict:
             "list_recall@0.25": pct(np.mean(lbest > AP_THRESHOLD)) if n_gt else float("nan"),
             "nochange_pairs": len(nochange),
             "nochange_false_per_pair": float(np.mean([p.listed.sum() for p in nochange])) if nochange else float("nan"),
-            "nochange_cover": pct(max(p.cover for p in nochange)) if nochange else float("nan")}
+            "nochange_cover": pct(max(p.cover() for p in nochange)) if nochange else float("nan")}
 
 
 def bootstrap(pieces: list, resamples: int = RESAMPLES, seed: int = 0) -> dict:

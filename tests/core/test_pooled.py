@@ -4,17 +4,20 @@ import numpy as np
 from headless.benchmark.pooled import PairPieces, bootstrap, figures, reliability
 
 
-def _pair(name, iou, scores, listed, cover=0.0):
+def _pair(name, iou, scores, listed, vertices=None):
     iou = np.asarray(iou, float).reshape(-1, len(scores)) if len(iou) else np.zeros((0, len(scores)))
+    vertices = vertices or [("rescan", np.arange(1))] * len(scores)
     return PairPieces(name, iou, np.asarray(scores, float), np.asarray(listed, bool),
-                      (iou.max(0) >= 0.25) if iou.shape[0] else np.zeros(len(scores), bool), cover)
+                      (iou.max(0) >= 0.25) if iou.shape[0] else np.zeros(len(scores), bool),
+                      vertices, {"reference": 1000, "rescan": 1000})
 
 
 def _pieces():
     # Pair a: two objects; predictions 0 (matches object 0), 1 (false), 2 (matches object 1,
     # unlisted). Pair b: no change, one listed false detection covering 0.4 % of a scan.
     a = _pair("a", [[0.8, 0.0, 0.0], [0.0, 0.1, 0.6]], [0.9, 0.7, 0.2], [True, True, False])
-    b = _pair("b", [], [0.6], [True], cover=0.004)
+    b = _pair("b", [], [0.6, 0.1], [True, False],
+              [("rescan", np.arange(4)), ("rescan", np.arange(100, 150))])   # 4 of 1000 listed
     return [a, b]
 
 
@@ -22,12 +25,16 @@ def test_figures_by_hand():
     f = figures(_pieces())
     assert f["pairs"] == 2 and f["n_gt"] == 2 and f["nochange_pairs"] == 1
     assert f["recall@0.25"] == 100.0                      # both objects have a prediction > 0.25
-    # Ranked 0.9 (TP), 0.7 (FP), 0.6 (FP, pair b), 0.2 (TP): AP = 0.5 * 1 + 0.5 * 2/4.
+    # Ranked 0.9 (TP), 0.7 (FP), 0.6 (FP, pair b), 0.2 (TP), 0.1 (FP): AP = 0.5 * 1 + 0.5 * 2/4.
     assert np.isclose(f["ap@0.25"], 75.0)
     assert f["listed_per_pair"] == 1.5                    # 2 + 1 listed
     assert np.isclose(f["list_precision"], 100 / 3)       # one of the three listed is real
     assert f["list_recall@0.25"] == 50.0                  # object 1's only match is unlisted
     assert f["nochange_false_per_pair"] == 1.0 and np.isclose(f["nochange_cover"], 0.4)
+    import dataclasses
+
+    everything = [dataclasses.replace(p, listed=np.ones_like(p.listed)) for p in _pieces()]
+    assert np.isclose(figures(everything)["nochange_cover"], 5.4)   # the unlisted one counts now
 
 
 def test_bootstrap_brackets_the_pooled_figure_and_keeps_both_kinds_of_pair():
