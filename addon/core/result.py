@@ -125,6 +125,20 @@ class DetectionResult:
             scores[scan] = np.where(hidden, 0, self.scores[scan]).astype(self.scores[scan].dtype)
         return replace(self, objects=objects, labels=labels, scores=scores)
 
+    def with_threshold(self, threshold: float) -> "DetectionResult":
+        """This result (a copy) with each object listed exactly when its confidence
+        reaches ``threshold`` (``score >= threshold``); everything else, pairs included, as
+        it is (:meth:`listed_only` unpairs what the threshold splits)."""
+        from dataclasses import replace
+
+        return replace(self, objects=[replace(o, listed=bool(o.score >= threshold))
+                                      for o in self.objects])
+
+    def listed_at(self, threshold: float) -> "DetectionResult":
+        """What the outputs would show at ``threshold``: :meth:`with_threshold` then
+        :meth:`listed_only` (the add-on's confidence slider)."""
+        return self.with_threshold(threshold).listed_only()
+
     def to_json(self) -> dict:
         return {
             "version": 1, "reference": self.reference_id, "rescan": self.rescan_id,
