@@ -12,6 +12,16 @@
   ``_change_id``, ``_change_score`` and ``_scan_index`` (the vertex's index in its scan) and
   the change's fields (``changes.json``) as custom properties.
 
+Every detection of a run is kept, listed or not (issue 24), so the confidence threshold
+can change afterwards without running again (:func:`filter_results`, the panel's slider).
+What shows is what :meth:`DetectionResult.listed_at` gives at the threshold: the scan
+attributes colour and label only the listed objects; an unlisted change object is hidden
+(viewport and render, custom property ``listed`` False); a moved place whose other place
+is unlisted shows unpaired (its ``type``, ``match``, ``transform``, name and collection
+are those shown, the detection's own are kept in ``detected_type``, ``detected_match``,
+``detected_transform``). The threshold is stored on the ``Changes`` collection
+(:data:`THRESHOLD_PROP`), so a saved file opens as it was shown.
+
 :func:`apply_result` replaces any earlier result of the scene (no duplicates);
 :func:`clear_results` removes one and restores the previous active colour attribute.
 
@@ -48,6 +58,14 @@ OWNED = "scan_changes_owned"
 CHANGE_ID_PROP = "change_id"
 # Root collection custom properties: the scan meshes its result was computed on.
 SCAN_MESH_PROPS = {"reference": "scan_changes_reference_mesh", "rescan": "scan_changes_rescan_mesh"}
+# Root collection custom property: the confidence threshold the result is shown at.
+THRESHOLD_PROP = "scan_changes_min_confidence"
+# Change object custom properties: shown or not, and the detection's own type and pair
+# (``type``, ``match``, ``transform`` are what shows: unpaired when the other place is not).
+LISTED_PROP = "listed"
+DETECTED_TYPE = "detected_type"
+DETECTED_MATCH = "detected_match"
+DETECTED_TRANSFORM = "detected_transform"
 
 
 def _owned_collections():
@@ -232,10 +250,11 @@ def out_of_edit_mode(objects):
 
 
 def _base_colors(obj) -> np.ndarray:
-    """(n, 3) float32 sRGB colours of the scan's own active colour attribute."""
+    """(n, 3) float32 sRGB colours of the scan's own colour attribute (not ``Changes``)."""
     from .mesh import scan_from_object
 
-    return scan_from_object(obj, world=False).colors
+    with original_colors_active(obj):
+        return scan_from_object(obj, world=False).colors
 
 
 def _set_point_attribute(mesh, name: str, kind: str, values: np.ndarray):
@@ -357,11 +376,12 @@ def prepare_result(result: DetectionResult, arrays: dict, colors: dict) -> dict:
     ``arrays``: scan -> :func:`source_arrays` of its mesh; ``colors``: scan -> (n, 3)
     sRGB colours of the scan. Pass the returned dict as ``apply_result(prepared=...)``.
     """
-    types = {o.id: o.type for o in result.objects}
+    shown = result.listed_only()
+    types = {o.id: o.type for o in shown.objects}
     rgba = {}
     for name in SCANS:
-        values = np.ones((len(result.labels[name]), 4), dtype=np.float32)
-        values[:, :3] = srgb_to_linear(change_colors(colors[name], np.asarray(result.labels[name]),
+        values = np.ones((len(shown.labels[name]), 4), dtype=np.float32)
+        values[:, :3] = srgb_to_linear(change_colors(colors[name], np.asarray(shown.labels[name]),
                                                      types))
         rgba[name] = values
     cuts = {o.id: _cut(arrays[o.scan], np.unique(np.asarray(o.vertex_indices, dtype=np.int64)))
@@ -385,13 +405,15 @@ def _ensure_collections(scene, scan_objects: dict):
 
 
 def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
-                 prepared: dict = None) -> dict:
+                 prepared: dict = None, threshold: float = None) -> dict:
     """Write ``result`` into Blender, replacing any earlier result.
 
     Parameters
     ----------
     result : DetectionResult
         Its labels index the vertices of the two objects' meshes (input vertex order).
+        Every object becomes a change object; its own ``listed`` flag says whether it
+        shows (:meth:`DetectionResult.listed_only` is what the scan attributes hold).
     reference_obj, rescan_obj : bpy.types.Object
         The scan mesh objects the result was computed on.
     scene : bpy.types.Scene, optional
@@ -399,6 +421,9 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
     prepared : dict, optional
         :func:`prepare_result` of ``result``, computed off the main thread: only the bpy
         writes are left here.
+    threshold : float, optional
+        The confidence the listed flags were set at (the run's ``min_confidence``), stored
+        as the result's threshold; by default ``result.params["min_confidence"]`` if there.
 
     Returns
     -------
@@ -430,18 +455,57 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
             if len(o.vertex_indices) and (np.min(o.vertex_indices) < 0 or
                                           np.max(o.vertex_indices) >= len(result.labels[o.scan])):
                 raise InputError(None, f"change {o.id} indexes vertices outside the {o.scan}")
-        return _write_result(result, objs, scene, prepared)
+        if threshold is None:
+            threshold = (result.params or {}).get("min_confidence")
+        return _write_result(result, objs, scene, prepared, threshold)
 
 
-def _write_result(result: DetectionResult, objs: dict, scene, prepared) -> dict:
+def _show_object(obj, detected: ChangeObject, shown, children: dict) -> None:
+    """Show change object ``obj`` as ``shown`` (its :meth:`~DetectionResult.listed_only`
+    version) or hide it (``shown`` None): custom properties, visibility, name, colour
+    and type collection."""
+    o = shown if shown is not None else detected
+    obj[LISTED_PROP] = shown is not None
+    obj["type"] = o.type
+    if o.match is None:
+        for key in ("match", "transform"):
+            if key in obj.keys():
+                del obj[key]
+    else:
+        obj["match"] = int(o.match)
+        obj["transform"] = [float(x) for x in np.asarray(o.transform).reshape(-1)]
+    hidden = shown is None
+    if obj.hide_viewport != hidden or obj.hide_render != hidden:
+        obj.hide_viewport = obj.hide_render = hidden
+    name = f"{o.id:03d}_{o.type}"
+    if not obj.name.startswith(name):  # (keeps a ".001" Blender added to a taken name)
+        obj.name = name
+    obj.color = (*TYPE_COLORS[o.type], 1.0)  # the viewport's "Object" colour mode
+    for typ, coll in children.items():
+        inside = obj.name in coll.objects
+        if typ == o.type and not inside:
+            coll.objects.link(obj)
+        elif typ != o.type and inside:
+            coll.objects.unlink(obj)
+
+
+def _type_collections(root) -> dict:
+    return {str(c[OWNED]): c for c in root.children_recursive if c.get(OWNED) in TYPES}
+
+
+def _write_result(result: DetectionResult, objs: dict, scene, prepared, threshold) -> dict:
     """:func:`apply_result`'s writes, once everything is checked."""
     clear_results(scene)
-    types = {o.id: o.type for o in result.objects}
+    shown = result.listed_only()
+    types = {o.id: o.type for o in shown.objects}
     for name in SCANS:
-        _write_scan_attributes(objs[name], np.asarray(result.labels[name]),
-                               np.asarray(result.scores[name]), types,
+        _write_scan_attributes(objs[name], np.asarray(shown.labels[name]),
+                               np.asarray(shown.scores[name]), types,
                                None if prepared is None else prepared["rgba"][name])
-    _, children = _ensure_collections(scene, objs)
+    root, children = _ensure_collections(scene, objs)
+    if threshold is not None:
+        root[THRESHOLD_PROP] = float(threshold)
+    shown_by_id = {o.id: o for o in shown.objects}
 
     made = {}
     arrays = {}  # per scan, read once for all its changes
@@ -470,10 +534,91 @@ def _write_result(result: DetectionResult, objs: dict, scene, prepared) -> dict:
         fields["source"] = source.name
         for key, value in fields.items():
             obj[key] = value
-        obj.color = (*TYPE_COLORS[o.type], 1.0)  # the viewport's "Object" colour mode
-        children[o.type].objects.link(obj)
+        obj[DETECTED_TYPE] = o.type
+        if o.match is not None:
+            obj[DETECTED_MATCH] = fields["match"]
+            obj[DETECTED_TRANSFORM] = fields["transform"]
+        _show_object(obj, o, shown_by_id.get(o.id), children)
         made[o.id] = obj
     return made
+
+
+def result_threshold(scene=None):
+    """The confidence threshold ``scene``'s result is shown at, or None (no result, or
+    one applied without a threshold)."""
+    root = results_collection(scene)
+    if root is None or THRESHOLD_PROP not in root.keys():
+        return None
+    return float(root[THRESHOLD_PROP])
+
+
+def shown_change_objects(scene=None) -> list:
+    """The change objects of ``scene``'s result that show at its threshold."""
+    return [o for o in change_objects(scene) if bool(o.get(LISTED_PROP, True))]
+
+
+def result_scans(scene=None) -> dict:
+    """scan name -> the scan object ``scene``'s result was computed on: the object its
+    change objects were cut from, else an object of the scene using the recorded mesh.
+
+    Raises
+    ------
+    InputError
+        No result, or a scan object is gone.
+    """
+    scene = scene or bpy.context.scene
+    root = results_collection(scene)
+    if root is None:
+        raise InputError(None, "there are no results in this scene; run Detect changes first")
+    changes = change_objects(scene)
+    out = {}
+    for name, prop in SCAN_MESH_PROPS.items():
+        mesh = root.get(prop)
+        sources = [bpy.data.objects.get(str(o.get("source"))) for o in changes
+                   if o.get("scan") == name]
+        found = [o for o in sources if o is not None and o.type == "MESH"
+                 and (mesh is None or o.data == mesh)]
+        if not found and mesh is not None:
+            found = [o for o in scene.objects if o.type == "MESH" and o.data == mesh]
+        if not found:
+            raise InputError(None, f"the {name} scan of this result is gone; run Detect changes again")
+        out[name] = found[0]
+    return out
+
+
+def filter_results(threshold: float, scene=None) -> DetectionResult:
+    """Show ``scene``'s result at confidence ``threshold``, without running again: what
+    :meth:`DetectionResult.listed_at` gives (the scan attributes, the change objects'
+    visibility, type, pair, name and collection). Returns every detection, listed per
+    ``threshold`` (:func:`result_from_scene` afterwards gives the same).
+
+    Nothing is rewritten when the shown objects stay the same.
+
+    Raises
+    ------
+    InputError
+        No result, or the scans no longer fit it (edited, deleted).
+    """
+    scene = scene or bpy.context.scene
+    threshold = float(min(1.0, max(0.0, threshold)))
+    objs = result_scans(scene)
+    root = results_collection(scene)
+    with out_of_edit_mode(objs.values()):
+        full = result_from_scene(objs["reference"], objs["rescan"], scene).with_threshold(threshold)
+        shown = full.listed_only()
+        shown_by_id = {o.id: o for o in shown.objects}
+        changes = {int(c[CHANGE_ID_PROP]): c for c in change_objects(scene)}
+        before = {cid: (bool(c.get(LISTED_PROP, True)), str(c["type"])) for cid, c in changes.items()}
+        after = {o.id: (o.id in shown_by_id, shown_by_id.get(o.id, o).type) for o in full.objects}
+        if after != before:
+            types = {o.id: o.type for o in shown.objects}
+            for name in SCANS:
+                _write_scan_attributes(objs[name], shown.labels[name], shown.scores[name], types)
+            children = _type_collections(root)
+            for o in full.objects:
+                _show_object(changes[o.id], o, shown_by_id.get(o.id), children)
+        root[THRESHOLD_PROP] = threshold
+    return full
 
 
 def _read_point_attribute(mesh, name: str, dtype) -> np.ndarray:
@@ -486,19 +631,28 @@ def _read_point_attribute(mesh, name: str, dtype) -> np.ndarray:
 
 
 def result_from_scene(reference_obj, rescan_obj, scene=None) -> DetectionResult:
-    """The result shown in Blender, read back from the attributes and change objects.
+    """The result in Blender, read back from the change objects: every detection, listed
+    as the scene shows it (its threshold: :func:`filter_results`).
 
-    The inverse of :func:`apply_result` (ids, types, vertex indices, scores, boxes, matches
-    and transforms; ``params`` and ``timings`` are not stored in the scene). The scan ids
-    are the objects' names.
+    The inverse of :func:`apply_result`: ids, the detections' own types, matches and
+    transforms, vertex indices, scores, boxes, evidence and the listed flags; ``labels``
+    and ``scores`` hold every detection (``.listed_only()`` is what the scan attributes
+    show). ``params`` and ``timings`` are not stored in the scene. The scan ids are the
+    objects' names.
+
+    Raises
+    ------
+    InputError
+        A scan holds no result attributes, or the change objects were not cut from it.
     """
     objs = {"reference": reference_obj, "rescan": rescan_obj}
     labels, scores = {}, {}
     for name, obj in objs.items():
         if obj is None or obj.type != "MESH":
             raise InputError(None, f"the {name} must be a mesh object")
-        labels[name] = _read_point_attribute(obj.data, CHANGE_ID, np.int32)
-        scores[name] = _read_point_attribute(obj.data, CHANGE_SCORE, np.float32)
+        n = len(_read_point_attribute(obj.data, CHANGE_ID, np.int32))  # it holds a result
+        labels[name] = np.full(n, -1, dtype=np.int32)
+        scores[name] = np.zeros(n, dtype=np.float32)
     objects = []
     for obj in change_objects(scene):
         scan = str(obj["scan"])
@@ -506,19 +660,37 @@ def result_from_scene(reference_obj, rescan_obj, scene=None) -> DetectionResult:
             raise InputError(None, f"change object {obj.name!r} was cut from {obj.get('source')!r}, "
                                    "not from the chosen scans; run Detect changes again")
         idx = _read_point_attribute(obj.data, SCAN_INDEX, np.int32).astype(np.int64)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(labels[scan])):
+            raise InputError(None, f"change object {obj.name!r} indexes vertices outside "
+                                   f"{objs[scan].name!r}; was the mesh edited after detection?")
+        keys = obj.keys()
+        cid = int(obj[CHANGE_ID_PROP])
+        labels[scan][idx] = cid
+        scores[scan][idx] = _read_point_attribute(obj.data, CHANGE_SCORE, np.float32)
+        # The detection's own pair (``match`` / ``transform`` are what shows; a result
+        # written before the detected_* properties shows its detection).
+        detected = DETECTED_TYPE in keys
+        match = obj.get(DETECTED_MATCH if detected else "match")
+        transform = obj.get(DETECTED_TRANSFORM if detected else "transform")
+        evidence = obj.get("evidence")
         objects.append(ChangeObject(
-            id=int(obj[CHANGE_ID_PROP]), scan=scan, type=str(obj["type"]), vertex_indices=idx,
+            id=cid, scan=scan, type=str(obj.get(DETECTED_TYPE, obj["type"])), vertex_indices=idx,
             score=float(obj["score"]), bbox_min=np.array(obj["bbox_min"], dtype=np.float64),
             bbox_max=np.array(obj["bbox_max"], dtype=np.float64),
             centroid=np.array(obj["centroid"], dtype=np.float64),
-            match=int(obj["match"]) if "match" in obj.keys() else None,
-            transform=np.array(obj["transform"], dtype=np.float64).reshape(4, 4)
-            if "transform" in obj.keys() else None))
+            match=None if match is None else int(match),
+            transform=None if transform is None else
+            np.array(transform, dtype=np.float64).reshape(4, 4),
+            evidence=None if evidence is None else dict(evidence.to_dict()),
+            listed=bool(obj.get(LISTED_PROP, True))))
     return DetectionResult(reference_obj.name, rescan_obj.name, objects, labels, scores)
 
 
 def save_results_blend(path, reference, rescan, result: DetectionResult) -> None:
-    """Write a .blend holding both scans (from :class:`Scan` arrays) with ``result`` applied.
+    """Write a .blend holding both scans (from :class:`Scan` arrays) with ``result`` applied:
+    every detection, shown as the run listed them, at the run's ``min_confidence``
+    (``result.params``), so the file opens as the outputs show it and its confidence
+    slider can filter it.
 
     For the headless CLI (``--save-blend``): the objects it creates are removed again
     afterwards, so several pairs can be saved in one session.
@@ -533,7 +705,7 @@ def save_results_blend(path, reference, rescan, result: DetectionResult) -> None
     ref_obj = object_from_scan(reference, f"reference {reference.id}", coll)
     res_obj = object_from_scan(rescan, f"rescan {rescan.id}", coll)
     try:
-        apply_result(result.listed_only(), ref_obj, res_obj, scene)
+        apply_result(result, ref_obj, res_obj, scene)
         path = Path(path).resolve()
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
