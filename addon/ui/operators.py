@@ -292,8 +292,9 @@ class SCANCHANGES_OT_clear(bpy.types.Operator):
     def execute(self, context):
         from ..blender.results import clear_results
 
-        clear_results(context.scene)  # this scene's result only
         s = context.scene.scan_changes
+        s.min_confidence_value = s.min_confidence  # the slider keeps its place
+        clear_results(context.scene)  # this scene's result only
         s.results.clear()
         s.results_index = -1
         s.summary = ""
@@ -301,7 +302,7 @@ class SCANCHANGES_OT_clear(bpy.types.Operator):
 
 
 class SCANCHANGES_OT_export(bpy.types.Operator):
-    """Export the changed objects as glTF (one GLB per object, or one combined file)"""
+    """Export the changed objects the confidence slider shows as glTF (one GLB each, or one file)"""
 
     bl_idname = "scan_changes.export"
     bl_label = "Export changed objects (glTF)"
@@ -329,12 +330,17 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
 
     def execute(self, context):
         from ..blender.export import export_changes
-        from ..blender.results import change_objects
+        from ..blender.results import shown_change_objects
 
         try:
             if not self.directory:
                 raise InputError(None, "choose a folder to export to")
-            paths = export_changes(change_objects(context.scene), self.directory,
+            shown = shown_change_objects(context.scene)  # what the slider shows
+            if not shown:
+                raise InputError(None, f"no change reaches the confidence "
+                                       f"{context.scene.scan_changes.min_confidence:.2f}; lower "
+                                       "the Confidence slider to export some")
+            paths = export_changes(shown, self.directory,
                                    combined=self.combined, replace=self.replace)
         except Exception as e:  # noqa: BLE001
             return _report_failure(self, "Export", e)
@@ -343,7 +349,7 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
 
 
 class SCANCHANGES_OT_report(bpy.types.Operator):
-    """Render report.png: both scans from above, changes coloured by type"""
+    """Render report.png: both scans from above, the changes shown coloured by type"""
 
     bl_idname = "scan_changes.report"
     bl_label = "Render report picture"
@@ -379,7 +385,8 @@ class SCANCHANGES_OT_report(bpy.types.Operator):
         wm = context.window_manager
         wm.progress_begin(0, 100)
         try:
-            result = result_from_scene(s.reference, s.rescan, context.scene)
+            # What the slider shows (the scans' colours are those already).
+            result = result_from_scene(s.reference, s.rescan, context.scene).listed_only()
             path = report_path(self.filepath)
             render_report(path, s.reference, s.rescan, result, width=self.width,
                           progress=lambda f: wm.progress_update(int(round(100 * f))))

@@ -8,7 +8,19 @@ _TYPE_ICONS = {"added": "ADD", "removed": "REMOVE", "moved": "ARROW_LEFTRIGHT"}
 
 
 class SCANCHANGES_UL_results(bpy.types.UIList):
-    """Changed objects: id and type, size, score. Clicking one selects and frames it."""
+    """Changed objects: id and type, size, score. Clicking one selects and frames it.
+    Rows below the confidence slider are not shown (:meth:`filter_items`)."""
+
+    def filter_items(self, context, data, propname):
+        """Only the rows the confidence threshold lists (``item.listed``), and of those the
+        ones the list's own name filter keeps (it matches the type)."""
+        items = getattr(data, propname)
+        flags = [self.bitflag_filter_item if item.listed else 0 for item in items]
+        if self.filter_name:
+            by_name = bpy.types.UI_UL_list.filter_items_by_name(
+                self.filter_name, self.bitflag_filter_item, items, "change_type")
+            flags = [a & b for a, b in zip(flags, by_name)]
+        return flags, []
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
         row = layout.row(align=True)
@@ -92,6 +104,7 @@ class SCANCHANGES_PT_results(_Panel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.scan_changes
         layout = self.layout
+        layout.prop(s, "min_confidence", slider=True)
         layout.template_list("SCANCHANGES_UL_results", "", s, "results", s, "results_index", rows=4)
         layout.prop(s, "export_mode", text="")
         layout.prop(s, "export_replace")

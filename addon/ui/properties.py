@@ -65,7 +65,27 @@ class ScanChangesResultItem(bpy.types.PropertyGroup):
     n_vertices: IntProperty(name="Vertices")
     size: FloatVectorProperty(name="Size", size=3, subtype="XYZ_LENGTH", unit="LENGTH")
     score: FloatProperty(name="Score", min=0.0, max=1.0)
+    listed: BoolProperty(name="Shown", default=True,
+                         description="Its confidence reaches the threshold (else the list hides it)")
     object: PointerProperty(name="Object", type=bpy.types.Object)
+
+
+def _get_min_confidence(self):
+    """The threshold the scene's result shows at (stored with the result, so a saved file
+    or another scene showing it agrees), else the last value set."""
+    from ..blender.results import result_threshold
+
+    threshold = result_threshold(self.id_data)
+    return self.min_confidence_value if threshold is None else threshold
+
+
+def _set_min_confidence(self, value):
+    """Moving the slider filters the result in place (no run: :func:`.run.show_confidence`)."""
+    from .run import show_confidence
+
+    value = min(1.0, max(0.0, float(value)))
+    self.min_confidence_value = value
+    show_confidence(self.id_data, value)
 
 
 class ScanChangesSettings(bpy.types.PropertyGroup):
@@ -108,6 +128,18 @@ class ScanChangesSettings(bpy.types.PropertyGroup):
     min_vertices: IntProperty(name="Smallest object", default=_D.min_vertices, min=1,
                               description="Objects with fewer vertices are dropped")
 
+    min_confidence: FloatProperty(
+        name="Confidence", min=0.0, max=1.0, subtype="FACTOR", default=_D.min_confidence,
+        get=_get_min_confidence, set=_set_min_confidence,
+        description="Show the changes at least this likely to be real. Moving it filters the "
+                    "list, the colours and the collections without running again; a run "
+                    "lists (changes.json) at this value")
+    min_confidence_value: FloatProperty(default=_D.min_confidence, min=0.0, max=1.0,
+                                        options={"HIDDEN"},
+                                        description="The slider's value while no result holds one")
+    run_seconds: FloatProperty(default=0.0, options={"HIDDEN"},
+                               description="How long the last run took")
+
     results: CollectionProperty(type=ScanChangesResultItem)
     results_index: IntProperty(name="Change", default=-1, update=_select_result,
                                description="Click a change to select and frame it")
@@ -127,4 +159,4 @@ classes = (ScanChangesResultItem, ScanChangesSettings)
 # :func:`.run.params_from_settings` (segmenter files, viewpoints, cache).
 PARAM_FIELDS = ("method", "segmenter", "sam_mode", "renderer", "width", "max_views", "refine_alignment",
                 "seed_threshold", "seed_view_share", "unary_seed", "lam", "voxel",
-                "min_vertices")
+                "min_vertices", "min_confidence")

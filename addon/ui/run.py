@@ -165,10 +165,15 @@ class DetectionRun:
 
     def prepare(self) -> None:
         """The numpy half of :meth:`finish` (colours, cut meshes), for a worker thread."""
-        self.prepared = prepare_result(self.shown, self._arrays, self._colors)
+        self.prepared = prepare_result(self.detection.result, self._arrays, self._colors)
 
     def finish(self, context) -> dict:
-        """Write the results into the scene and the results list; returns id -> object."""
+        """Write the results into the scene and the results list; returns id -> object.
+
+        Every detection is written, the unlisted ones hidden, at the run's
+        ``min_confidence`` (the panel's slider when the run started): the scene shows what
+        ``changes.json`` lists, and the slider filters it afterwards (:func:`show_confidence`).
+        """
         if self.detection is None or self.detection.result is None:
             raise RuntimeError("the detection has not finished")
         scene = bpy.data.scenes.get(self.scene_name) or context.scene
@@ -178,27 +183,73 @@ class DetectionRun:
             if obj is None or obj.type != "MESH" or len(obj.data.vertices) != self.vertex_counts[name]:
                 raise InputError(None, f"the {name} {obj_name!r} was deleted or edited during the run")
             objs[name] = obj
-        shown = self.shown
-        made = apply_result(shown, objs["reference"], objs["rescan"], scene, prepared=self.prepared)
+        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene,
+                            prepared=self.prepared, threshold=self.params.min_confidence)
         settings = scene.scan_changes
-        settings.results.clear()
-        for o in sorted(shown.objects, key=lambda o: o.id):
-            item = settings.results.add()
-            item.change_id, item.change_type, item.scan = o.id, o.type, o.scan
-            item.n_vertices = len(o.vertex_indices)
-            item.size = tuple(np.asarray(o.bbox_max) - np.asarray(o.bbox_min))
-            item.score = float(o.score)
-            item.object = made[o.id]
+        settings.run_seconds = time.perf_counter() - self.started
+        fill_results_list(scene)
         settings.results_index = -1
-        settings.summary = self.summary()
         return made
 
     def summary(self) -> str:
         result = self.detection.result if self.detection is not None else None
-        objects = result.listed_only().objects if result is not None else []
-        counts = {t: sum(o.type == t for o in objects) for t in ("added", "removed", "moved")}
-        return (f"{len(objects)} changes ({counts['added']} added, {counts['removed']} removed, "
-                f"{counts['moved']} moved) in {time.perf_counter() - self.started:.1f} s")
+        if result is None:
+            return summary_text(0, [], time.perf_counter() - self.started)
+        return summary_text(len(result.objects), [o.type for o in result.listed_only().objects],
+                            time.perf_counter() - self.started)
+
+
+def summary_text(n_total: int, shown_types: list, seconds: float = 0.0) -> str:
+    """The panel's summary line: how many changes show of how many, by type (the shown
+    types: a move split by the threshold counts as added / removed), and the run's time."""
+    counts = {t: sum(typ == t for typ in shown_types) for t in ("added", "removed", "moved")}
+    text = (f"{len(shown_types)} of {n_total} changes shown ({counts['added']} added, "
+            f"{counts['removed']} removed, {counts['moved']} moved)")
+    return text + (f" in {seconds:.1f} s" if seconds > 0 else "")
+
+
+def fill_results_list(scene) -> None:
+    """The results list (and summary) of ``scene`` from its change objects: one row per
+    detection, ``listed`` as shown (the list hides the others), types as shown. Rows are
+    updated in place while the changes are the same ones (the active row stays)."""
+    from ..blender.results import LISTED_PROP, change_objects
+
+    settings = scene.scan_changes
+    objs = change_objects(scene)
+    if [item.change_id for item in settings.results] != [int(o["change_id"]) for o in objs]:
+        settings.results.clear()
+        for _ in objs:
+            settings.results.add()
+        settings.results_index = -1
+    for item, obj in zip(settings.results, objs):
+        item.change_id, item.change_type, item.scan = int(obj["change_id"]), str(obj["type"]), str(obj["scan"])
+        item.n_vertices = int(obj["n_vertices"])
+        item.size = tuple(np.asarray(obj["bbox_max"], float) - np.asarray(obj["bbox_min"], float))
+        item.score = float(obj["score"])
+        item.listed = bool(obj.get(LISTED_PROP, True))
+        if item.object != obj:
+            item.object = obj
+    settings.summary = summary_text(len(objs), [i.change_type for i in settings.results if i.listed],
+                                    settings.run_seconds)
+
+
+def show_confidence(scene, threshold: float) -> bool:
+    """The confidence slider's work, no run: ``scene``'s result shown at ``threshold``
+    (:func:`~..blender.results.filter_results`: scan colours and labels, the change
+    objects' visibility and collections) and its results list filtered. False when there
+    is nothing to filter or the scans no longer fit the result (said on the console: a
+    slider cannot report)."""
+    from ..blender.results import filter_results, results_collection
+
+    if results_collection(scene) is None:
+        return False
+    try:
+        filter_results(threshold, scene)
+    except InputError as e:
+        print(f"Scan Changes: the results cannot be filtered: {e}", flush=True)
+        return False
+    fill_results_list(scene)
+    return True
 
 
 # The child's script, written as DIR/child.py and run as ``blender -b --factory-startup

@@ -212,7 +212,10 @@ def test_detect_writes_results_and_keeps_scans(scene_with_room, room):
     best = max(_iou(np.flatnonzero(_labels(ref) == o["change_id"]), room["gt"]["reference"])
                for o in changes if o["scan"] == "reference")
     assert best > 0.5, best
-    assert s.summary.startswith(f"{len(changes)} changes")
+    # Every detection is in the scene (the confidence slider filters them, issue 24).
+    n_shown = sum(bool(o["listed"]) for o in changes)
+    assert s.summary.startswith(f"{n_shown} of {len(changes)} changes shown")
+    assert [bool(o["listed"]) for o in changes] == [o.listed for o in direct.objects]
 
     # Clicking a row selects (and would frame) its object.
     s.results_index = 0
@@ -412,7 +415,7 @@ def test_export_and_report_operators(scene_with_room, tmp_path):
 
     assert bpy.ops.scan_changes.export.poll() is False  # nothing to export yet
     assert bpy.ops.scan_changes.detect() == {"FINISHED"}
-    changes = R.change_objects()
+    changes = R.shown_change_objects()  # what the confidence slider shows (issue 24)
     assert bpy.ops.scan_changes.export(directory=str(tmp_path / "per")) == {"FINISHED"}
     files = sorted((tmp_path / "per").glob("*.glb"))
     assert [f.name for f in files] == sorted(f"{o['change_id']}_{o['type']}.glb" for o in changes)
