@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast test-extension benchmark bench extension clean
+.PHONY: setup demo test test-fast test-extension calibrate benchmark bench extension clean
 
 setup: $(STAMP)
 
@@ -36,15 +36,37 @@ test-extension: setup
 test-fast: setup
 	$(PY) -m pytest -q tests/core
 
-# The benchmark: synthetic changing rooms, every method, tables in docs/benchmark.md. The headline
-# is the sensor tier (every scan reconstructed from simulated depth frames): report seed 1,
-# tuning seeds 0, 2 and 3; the exact tier (ray-cast surfaces) is the last table.
+# The tuning runs and the confidence fit; every choice is made here, on tuning seeds only
+# (hololens seeds 0, 2, 3 and sensor seeds 0, 2). Writes addon/core/data/confidence.json:
+# each method's logistic model and the default min_confidence (headless/calibrate.py).
+TUNE_METHODS := sam-depth,seeds
+TUNE_RUNS := out/bench_hololens_seed0:out/bench_hololens_seed0_tune out/bench_hololens_seed2:out/bench_hololens_seed2_tune \
+	out/bench_hololens_seed3:out/bench_hololens_seed3_tune out/bench_sensor_seed0:out/bench_sensor_seed0_tune \
+	out/bench_sensor_seed2:out/bench_sensor_seed2_tune
+calibrate: setup
+	for s in 0 2 3; do $(PY) headless/run_benchmark.py --realism hololens --seed $$s --root out/bench_hololens_seed$$s --out out/bench_hololens_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
+	for s in 0 2; do $(PY) headless/run_benchmark.py --realism sensor --seed $$s --root out/bench_sensor_seed$$s --out out/bench_sensor_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
+	$(PY) headless/calibrate.py --method sam-depth --set-default --write --runs $(TUNE_RUNS)
+	$(PY) headless/calibrate.py --method seeds --write --runs $(TUNE_RUNS)
+
+# The benchmark: synthetic changing rooms, every method, tables in docs/benchmark.md; the
+# headline in README.md pools the report seeds 1, 4 and 5 (no choice looked at them) of the
+# sensor tier (every scan reconstructed from simulated depth frames) and of the real-frame
+# tier, with 95 % bootstrap intervals. Seeds 4 and 5 run the default method, its seeds-only
+# ablation and the c2c baseline; the exact tier (ray-cast surfaces) is the last table.
+REPORT_METHODS := sam-depth,seeds,c2c
 benchmark: setup
 	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme docs/benchmark.md --marker benchmark
+	$(PY) headless/run_benchmark.py --realism sensor --seed 4 --root out/bench_sensor_seed4 --out out/bench_sensor_seed4_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-report4
+	$(PY) headless/run_benchmark.py --realism sensor --seed 5 --root out/bench_sensor_seed5 --out out/bench_sensor_seed5_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-report5
+	$(PY) headless/pool_seeds.py --methods $(REPORT_METHODS) --readme README.md --marker benchmark-headline --runs out/bench_sensor:out/bench_sensor_run out/bench_sensor_seed4:out/bench_sensor_seed4_run out/bench_sensor_seed5:out/bench_sensor_seed5_run
 	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme docs/benchmark.md --marker benchmark-tuning
 	$(PY) headless/run_benchmark.py --realism sensor --seed 2 --root out/bench_sensor_seed2 --out out/bench_sensor_seed2_run --readme docs/benchmark.md --marker benchmark-tuning2
 	$(PY) headless/run_benchmark.py --realism sensor --seed 3 --root out/bench_sensor_seed3 --out out/bench_sensor_seed3_run --readme docs/benchmark.md --marker benchmark-tuning3
 	$(PY) headless/run_benchmark.py --realism hololens --root out/bench_hololens --out out/bench_hololens_run --readme docs/benchmark.md --marker benchmark-hololens
+	$(PY) headless/run_benchmark.py --realism hololens --seed 4 --root out/bench_hololens_seed4 --out out/bench_hololens_seed4_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens4
+	$(PY) headless/run_benchmark.py --realism hololens --seed 5 --root out/bench_hololens_seed5 --out out/bench_hololens_seed5_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens5
+	$(PY) headless/pool_seeds.py --methods $(REPORT_METHODS) --readme README.md --marker benchmark-headline-hololens --runs out/bench_hololens:out/bench_hololens_run out/bench_hololens_seed4:out/bench_hololens_seed4_run out/bench_hololens_seed5:out/bench_hololens_seed5_run
 	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme docs/benchmark.md --marker benchmark-exact
 
 # Speed and memory of the stages (each rewrites its block in docs/speed.md).

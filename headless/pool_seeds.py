@@ -15,6 +15,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -22,6 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
 
 from addon.core.errors import InputError  # noqa: E402
 
@@ -40,24 +43,31 @@ def pooled_text(runs: list, methods: list, resamples: int) -> str:
     from headless.benchmark.pooled import bootstrap, figures, load_run, pair_pieces, reliability
 
     head = ("| method | listed per pair | precision of the list | R@0.25 of the list | "
-            "false changes per no-change pair | vertices they cover (largest, %) | R@0.25 | AP@0.25 |")
-    rows = [head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
+            "false changes per no-change pair | vertices they cover (largest, %) | R@0.25 | AP@0.25 | "
+            "AP@0.25 by the ranking score |")
+    rows = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     calibrated, counts = [], None
     for m in methods:
-        pieces = []
+        pieces, ranked = [], []
         for root, out in runs:
-            pairs, preds, _ = load_run(root, Path(out) / m)
+            pairs, preds, objects = load_run(root, Path(out) / m)
             if not pairs:
                 raise InputError(Path(out) / m, "holds no changes.json of this benchmark set")
             pieces += pair_pieces(pairs, preds)
+            # The same detections ranked as before the confidence (its evidence's rank_score).
+            ranked += [dataclasses.replace(pc, scores=np.array(
+                [o.get("evidence", {}).get("rank_score", o["score"]) for o in objects[pc.rescan]], np.float64))
+                for pc in pieces[len(ranked):]]
         f, ci = figures(pieces), bootstrap(pieces, resamples)
+        fr, cir = figures(ranked), bootstrap(ranked, resamples)
         counts = (f["pairs"], f["nochange_pairs"], f["n_gt"])
         rows.append(f"| {m} | {_cell(f['listed_per_pair'], ci['listed_per_pair'])} | "
                     f"{_cell(f['list_precision'], ci['list_precision'])} | "
                     f"{_cell(f['list_recall@0.25'], ci['list_recall@0.25'])} | "
                     f"{_cell(f['nochange_false_per_pair'], ci['nochange_false_per_pair'], 2)} | "
                     f"{_cell(f['nochange_cover'], None, 2)} | "
-                    f"{_cell(f['recall@0.25'], ci['recall@0.25'])} | {_cell(f['ap@0.25'], ci['ap@0.25'])} |")
+                    f"{_cell(f['recall@0.25'], ci['recall@0.25'])} | {_cell(f['ap@0.25'], ci['ap@0.25'])} | "
+                    f"{_cell(fr['ap@0.25'], cir['ap@0.25'])} |")
         if model_for(m) is not None:
             calibrated.append((m, reliability(pieces)))
     names = ", ".join(f"{Path(r).name}" for r, _ in runs)
@@ -65,7 +75,8 @@ def pooled_text(runs: list, methods: list, resamples: int) -> str:
             f"without change, {counts[2]} ground-truth objects. Each figure with its 95 % bootstrap "
             f"interval over pairs ({resamples} resamples). The list is what the default outputs "
             f"show (objects at or above the default min_confidence); R@0.25 and AP@0.25 score every "
-            f"detection.\n\n" + "\n".join(rows))
+            f"detection, ranked by its confidence, and the last column ranks the same detections by "
+            f"the score they had before the confidence (its evidence's rank_score).\n\n" + "\n".join(rows))
     for m, rel in calibrated:
         text += (f"\n\nReliability of {m}'s confidence (every detection; real = vertex IoU >= 0.25 with "
                  "a ground-truth change):\n\n| confidence | detections | mean confidence | share real |\n"

@@ -37,7 +37,7 @@ TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated
                    "(TSDF, marching cubes, holes where unseen, 2-5 cm triangles in half the scans)",
          "exact": "exact tier: ray-cast surfaces, exact depth",
          "hololens": "hololens tier: real HoloLens RGB-D frames of one unchanging room (hololens-000), "
-                     "reference and rescan fused from alternating 8-frame chunks; pair 0 has no change "
+                     "reference and rescan fused from alternating chunks of 6-11 frames (each seed its own split); pair 0 has no change "
                      "(every detection is false), the others synthetic objects rendered into the real frames"}
 
 
