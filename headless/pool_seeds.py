@@ -43,9 +43,9 @@ def pooled_text(runs: list, methods: list, resamples: int) -> str:
     from headless.benchmark.pooled import bootstrap, figures, load_run, pair_pieces, reliability
 
     head = ("| method | listed per pair | precision of the list | R@0.25 of the list | "
-            "false changes per no-change pair | vertices they cover (largest, %) | R@0.25 | AP@0.25 | "
-            "AP@0.25 by the ranking score |")
-    rows = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+            "false changes per no-change pair | vertices they cover (largest, %) | R@0.25 | R@0.50 | "
+            "AP@0.25 | AP@0.25 by the ranking score |")
+    rows = [head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     calibrated, counts = [], None
     for m in methods:
         pieces, ranked = [], []
@@ -66,7 +66,8 @@ def pooled_text(runs: list, methods: list, resamples: int) -> str:
                     f"{_cell(f['list_recall@0.25'], ci['list_recall@0.25'])} | "
                     f"{_cell(f['nochange_false_per_pair'], ci['nochange_false_per_pair'], 2)} | "
                     f"{_cell(f['nochange_cover'], None, 2)} | "
-                    f"{_cell(f['recall@0.25'], ci['recall@0.25'])} | {_cell(f['ap@0.25'], ci['ap@0.25'])} | "
+                    f"{_cell(f['recall@0.25'], ci['recall@0.25'])} | {_cell(f['recall@0.50'], ci['recall@0.50'])} | "
+                    f"{_cell(f['ap@0.25'], ci['ap@0.25'])} | "
                     f"{_cell(fr['ap@0.25'], cir['ap@0.25'])} |")
         if model_for(m) is not None:
             calibrated.append((m, reliability(pieces)))

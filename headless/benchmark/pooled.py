@@ -114,7 +114,7 @@ def pair_pieces(pairs: list, predictions: dict) -> list:
 
 
 def figures(pieces: list) -> dict:
-    """Pooled figures (percent, per pair) of ``pieces``: ``recall@0.25``, ``ap@0.25``,
+    """Pooled figures (percent, per pair) of ``pieces``: ``recall@0.25``, ``recall@0.50``, ``ap@0.25``,
     ``listed_per_pair``, ``list_precision``, ``list_recall@0.25``, ``nochange_pairs``,
     ``nochange_false_per_pair``, ``nochange_cover`` (the largest share of a scan's vertices
     the listed false changes of one no-change pair cover, percent)."""
@@ -129,6 +129,7 @@ def figures(pieces: list) -> dict:
     pct = lambda x: 100.0 * float(x)  # noqa: E731
     return {"pairs": len(pieces), "n_gt": n_gt,
             "recall@0.25": pct(np.mean(best > AP_THRESHOLD)) if n_gt else float("nan"),
+            "recall@0.50": pct(np.mean(best > 0.5)) if n_gt else float("nan"),
             "ap@0.25": pct(average_precision(tp, n_gt)) if n_gt else float("nan"),
             "listed_per_pair": n_listed / len(pieces) if pieces else float("nan"),
             "list_precision": pct(ltp.mean()) if n_listed else float("nan"),

@@ -25,6 +25,7 @@ def test_figures_by_hand():
     f = figures(_pieces())
     assert f["pairs"] == 2 and f["n_gt"] == 2 and f["nochange_pairs"] == 1
     assert f["recall@0.25"] == 100.0                      # both objects have a prediction > 0.25
+    assert f["recall@0.50"] == 100.0 and figures([_pair("x", [[0.4]], [0.5], [True])])["recall@0.50"] == 0.0
     # Ranked 0.9 (TP), 0.7 (FP), 0.6 (FP, pair b), 0.2 (TP), 0.1 (FP): AP = 0.5 * 1 + 0.5 * 2/4.
     assert np.isclose(f["ap@0.25"], 75.0)
     assert f["listed_per_pair"] == 1.5                    # 2 + 1 listed
