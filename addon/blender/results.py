@@ -41,7 +41,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, change_colors
 from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
-from ..core.colors import srgb_to_linear
+from ..core.colors import linear_to_srgb, srgb_to_linear
 from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"
@@ -305,27 +305,55 @@ def source_arrays(mesh) -> dict:
             "positions": positions(mesh), "colors": colors}
 
 
+def _corner_index(arrays: dict) -> dict:
+    """Per scan, once (kept in ``arrays``): polygon sizes, each corner's polygon, and the
+    corners of each vertex (CSR), so a cut costs what the object touches, not the scan."""
+    index = arrays.get("_corner_index")
+    if index is None:
+        corner_vert, loop_start = arrays["corner_vert"], arrays["loop_start"]
+        sizes = np.diff(np.append(loop_start, len(corner_vert))).astype(np.int64)
+        order = np.argsort(corner_vert, kind="stable")
+        starts = np.searchsorted(corner_vert[order], np.arange(len(arrays["positions"]) + 1))
+        index = arrays["_corner_index"] = {
+            "sizes": sizes, "poly": np.repeat(np.arange(len(loop_start)), sizes),
+            "order": order, "starts": starts}
+    return index
+
+
+def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``concatenate([arange(s, s + c) for s, c in zip(starts, counts)])``, vectorised."""
+    counts = np.asarray(counts, dtype=np.int64)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.repeat(np.cumsum(counts) - counts, counts)
+    return np.repeat(np.asarray(starts, dtype=np.int64), counts) + np.arange(total) - offsets
+
+
 def _cut(arrays: dict, vertex_indices: np.ndarray) -> dict:
-    """The numpy half of :func:`cut_mesh` (no bpy): the new mesh's arrays."""
+    """The numpy half of :func:`cut_mesh` (no bpy): the new mesh's arrays (the polygons
+    whose corners are all in ``vertex_indices``, in the scan's order)."""
     idx = np.asarray(vertex_indices, dtype=np.int64)
-    n_src = len(arrays["positions"])
-    inside = np.zeros(n_src, dtype=bool)
-    inside[idx] = True
-    remap = np.full(n_src, -1, dtype=np.int64)
-    remap[idx] = np.arange(len(idx))
     corner_vert, loop_start = arrays["corner_vert"], arrays["loop_start"]
-    sizes = np.diff(np.append(loop_start, len(corner_vert)))
-    if len(loop_start):
-        keep = np.minimum.reduceat(inside[corner_vert].astype(np.int8), loop_start) > 0
+    index = _corner_index(arrays)
+    starts = index["starts"]
+    touching = np.unique(index["poly"][index["order"][_ranges(starts[idx], starts[idx + 1] - starts[idx])]])
+    sizes = index["sizes"][touching]
+    corners = _ranges(np.asarray(loop_start, dtype=np.int64)[touching], sizes)
+    verts = corner_vert[corners]
+    pos = np.minimum(np.searchsorted(idx, verts), max(len(idx) - 1, 0))
+    inside = (idx[pos] == verts) if len(idx) else np.zeros(len(verts), dtype=bool)
+    if len(touching):
+        keep = np.minimum.reduceat(inside.astype(np.int8), np.cumsum(sizes) - sizes) > 0
     else:
         keep = np.zeros(0, dtype=bool)
     corner_keep = np.repeat(keep, sizes)
-    n_keep = int(keep.sum())
+    kept = sizes[keep]
     return {
         "positions": arrays["positions"][idx],
-        "corners": remap[corner_vert[corner_keep]].astype(np.int32),
-        "starts": np.concatenate([[0], np.cumsum(sizes[keep])[:-1]]).astype(np.int32)[:n_keep],
-        "colors": {name: (data_type, domain, values[idx if domain == "POINT" else corner_keep])
+        "corners": pos[corner_keep].astype(np.int32),
+        "starts": np.concatenate([[0], np.cumsum(kept)[:-1]]).astype(np.int32)[:len(kept)],
+        "colors": {name: (data_type, domain, values[idx if domain == "POINT" else corners[corner_keep]])
                    for name, (data_type, domain, values) in arrays["colors"].items()},
     }
 
@@ -612,13 +640,56 @@ def filter_results(threshold: float, scene=None) -> DetectionResult:
         after = {o.id: (o.id in shown_by_id, shown_by_id.get(o.id, o).type) for o in full.objects}
         if after != before:
             types = {o.id: o.type for o in shown.objects}
+            was_listed = [cid for cid, (listed, _) in before.items() if listed]
+            changed = [o for o in full.objects if after[o.id] != before.get(o.id)]
             for name in SCANS:
-                _write_scan_attributes(objs[name], shown.labels[name], shown.scores[name], types)
+                if not _update_scan_attributes(objs[name], full.labels[name], shown, name,
+                                               was_listed, changed, types):
+                    _write_scan_attributes(objs[name], shown.labels[name], shown.scores[name],
+                                           types)
             children = _type_collections(root)
             for o in full.objects:
                 _show_object(changes[o.id], o, shown_by_id.get(o.id), children)
         root[THRESHOLD_PROP] = threshold
     return full
+
+
+def _update_scan_attributes(obj, labels: np.ndarray, shown: DetectionResult, name: str,
+                            was_listed: list, changed: list, types: dict) -> bool:
+    """:func:`filter_results`'s fast path: rewrite a scan's attributes in place, the
+    colours only on the vertices of the ``changed`` objects (the slider stays live on
+    scans of millions of vertices). The same values as :func:`_write_scan_attributes`.
+    False (nothing written) unless the scan shows exactly the earlier state of this result
+    (``labels`` with only ``was_listed`` ids) with its own colours in a POINT attribute."""
+    mesh = obj.data
+    ids_attr, score_attr = mesh.attributes.get(CHANGE_ID), mesh.attributes.get(CHANGE_SCORE)
+    color = mesh.color_attributes.get(COLOR_ATTRIBUTE)
+    own = mesh.color_attributes.get(str(mesh.get(PREVIOUS_COLOR, "")) or "\0")
+    n = len(labels)
+    if (ids_attr is None or score_attr is None or color is None or own is None
+            or own.name == COLOR_ATTRIBUTE or own.domain != "POINT" or color.domain != "POINT"
+            or color.data_type != "FLOAT_COLOR" or len(mesh.vertices) != n):
+        return False
+    current = np.empty(n, dtype=np.int32)
+    ids_attr.data.foreach_get("value", current)
+    if not np.array_equal(current, np.where(np.isin(labels, was_listed), labels, -1)):
+        return False  # another result's attributes (a scene sharing the mesh)
+    ids_attr.data.foreach_set("value", shown.labels[name].astype(np.int32))
+    score_attr.data.foreach_set("value", shown.scores[name].astype(np.float32))
+    mine = [np.asarray(o.vertex_indices, dtype=np.int64) for o in changed if o.scan == name]
+    if not mine:
+        return True
+    touched = np.concatenate(mine)
+    rgba = np.empty(4 * n, dtype=np.float32)
+    color.data.foreach_get("color", rgba)
+    rgba = rgba.reshape(-1, 4)
+    base = np.empty(4 * n, dtype=np.float32)
+    own.data.foreach_get("color", base)  # linear, as read_mesh reads it
+    base = linear_to_srgb(base.reshape(-1, 4)[touched, :3]).astype(np.float32)
+    rgba[touched, :3] = srgb_to_linear(change_colors(base, shown.labels[name][touched], types))
+    rgba[touched, 3] = 1.0
+    color.data.foreach_set("color", rgba.ravel())
+    return True
 
 
 def _read_point_attribute(mesh, name: str, dtype) -> np.ndarray:
