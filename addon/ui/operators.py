@@ -301,6 +301,26 @@ class SCANCHANGES_OT_clear(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class SCANCHANGES_OT_list_results(bpy.types.Operator):
+    """List the changes this scene holds (a file saved by the command line's --save-blend)"""
+
+    bl_idname = "scan_changes.list_results"
+    bl_label = "List changes"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        from ..blender.results import change_objects
+
+        return bool(change_objects(context.scene))
+
+    def execute(self, context):
+        from .run import fill_results_list
+
+        fill_results_list(context.scene)
+        return {"FINISHED"}
+
+
 class SCANCHANGES_OT_export(bpy.types.Operator):
     """Export the changed objects the confidence slider shows as glTF (one GLB each, or one file)"""
 
@@ -399,4 +419,5 @@ class SCANCHANGES_OT_report(bpy.types.Operator):
 
 
 classes = (SCANCHANGES_OT_import_pair, SCANCHANGES_OT_detect, SCANCHANGES_OT_cancel,
-           SCANCHANGES_OT_clear, SCANCHANGES_OT_export, SCANCHANGES_OT_report)
+           SCANCHANGES_OT_clear, SCANCHANGES_OT_list_results, SCANCHANGES_OT_export,
+           SCANCHANGES_OT_report)

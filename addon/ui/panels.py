@@ -2,6 +2,7 @@
 import bpy
 
 from ..blender.mesh import FRAMES_PROPERTY
+from ..blender.results import change_objects
 from .preferences import get_preferences
 
 _TYPE_ICONS = {"added": "ADD", "removed": "REMOVE", "moved": "ARROW_LEFTRIGHT"}
@@ -105,6 +106,8 @@ class SCANCHANGES_PT_results(_Panel, bpy.types.Panel):
         s = context.scene.scan_changes
         layout = self.layout
         layout.prop(s, "min_confidence", slider=True)
+        if not s.results and change_objects(context.scene):  # a file saved by the CLI
+            layout.operator("scan_changes.list_results", icon="FILE_REFRESH")
         layout.template_list("SCANCHANGES_UL_results", "", s, "results", s, "results_index", rows=4)
         layout.prop(s, "export_mode", text="")
         layout.prop(s, "export_replace")

@@ -293,6 +293,10 @@ def test_saved_blend_opens_at_the_runs_threshold_and_filters(scene, tmp_path):
     assert sorted(objs) == [1, 2, 3, 4]
     assert [cid for cid, o in objs.items() if o.hide_viewport] == [3]
     assert objs[2].name == "002_removed"
+    assert len(s.results) == 0 and ("operator", "scan_changes.list_results") in _draw_results_panel()
+    assert bpy.ops.scan_changes.list_results() == {"FINISHED"}
+    assert _visible_rows(s) == [(1, "removed"), (2, "removed"), (4, "added")]
+    assert ("operator", "scan_changes.list_results") not in _draw_results_panel()
     s.min_confidence = 0.0
     assert not any(o.hide_viewport for o in R.change_objects())
     assert objs[2].name == "002_moved" and objs[2]["match"] == 3
@@ -300,3 +304,64 @@ def test_saved_blend_opens_at_the_runs_threshold_and_filters(scene, tmp_path):
     ref = bpy.data.objects["reference ref"]
     np.testing.assert_array_equal(_point(ref.data, R.CHANGE_ID, np.int32), full.labels["reference"])
     bpy.ops.wm.read_homefile(use_empty=True)
+
+
+def test_slider_while_a_scan_is_in_edit_mode(scene):
+    """Written in Object Mode and the user put back in Edit Mode (as a run's result is)."""
+    s = scene["s"]
+    _apply(scene)
+    view_layer = bpy.context.view_layer
+    for o in view_layer.objects:
+        o.select_set(o == scene["res"])
+    view_layer.objects.active = scene["res"]
+    bpy.ops.object.mode_set(mode="EDIT")
+    s.min_confidence = 0.5
+    assert scene["res"].mode == "EDIT"
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(_point(scene["res"].data, R.CHANGE_ID, np.int32),
+                                  scene["result"].listed_at(0.5).labels["rescan"])
+
+
+def test_slider_on_an_edited_scan_changes_nothing(scene, capsys):
+    """Vertices deleted after the run: the result no longer fits, the slider says so on
+    the console and leaves the scene as it was."""
+    import bmesh
+
+    s = scene["s"]
+    _apply(scene)
+    before = _object_state()
+    mesh = scene["res"].data
+    bm = bmesh.new()
+    bm.from_mesh(mesh)
+    bm.verts.ensure_lookup_table()
+    bm.verts.remove(bm.verts[len(bm.verts) - 1])
+    bm.to_mesh(mesh)
+    bm.free()
+    s.min_confidence = 0.5
+    assert "the results cannot be filtered" in capsys.readouterr().out
+    assert _object_state() == before and _visible_rows(s) == [
+        (1, "removed"), (2, "moved"), (3, "moved"), (4, "added")]
+
+
+def test_in_place_rewrite_equals_the_full_one(scene, monkeypatch):
+    """The slider rewrites only the vertices whose object changed (fast on big scans):
+    the same attribute bytes as writing the scans' attributes anew."""
+    s = scene["s"]
+    taken = []
+    fast = R._update_scan_attributes
+    monkeypatch.setattr(R, "_update_scan_attributes", lambda *a: taken.append(fast(*a)) or taken[-1])
+    _apply(scene)
+    states = []
+    for value in (0.5, 0.7, 0.95, 0.2, 0.0):
+        s.min_confidence = value
+        states.append(_scan_state(scene))
+    assert taken and all(taken)  # every step took the in-place path
+    monkeypatch.setattr(R, "_update_scan_attributes", lambda *a: False)
+    R.clear_results()
+    _apply(scene)
+    for value, want in zip((0.5, 0.7, 0.95, 0.2, 0.0), states):
+        s.min_confidence = value
+        got = _scan_state(scene)
+        for scan in ("reference", "rescan"):
+            for a, b in zip(got[scan], want[scan]):
+                assert a.tobytes() == b.tobytes(), (value, scan)
