@@ -6,8 +6,13 @@
 Writes ``ROOT/3RScan.json``, one folder per scan (mesh, instance labels, semseg, frame
 sequence) and ``ROOT/benchmark_truth.json`` (see ``headless/benchmark/rooms.py``).
 ``--realism exact`` (default) writes the ray-cast surfaces; ``--realism sensor`` the same
-rooms and changes, every scan reconstructed from simulated depth frames (TSDF fusion,
-marching cubes, decimation; ``headless/benchmark/sensor.py``). The files depend only on
+rooms and changes, every scan reconstructed from simulated depth frames with a sensor's
+structured errors (range, incidence and material bias, flying pixels, multipath,
+loop-closure warp, exposure and white balance; TSDF fusion, marching cubes, decimation;
+``headless/benchmark/sensor.py``), plus one pair without any change (the last room's
+reference state scanned again along another path; ``"no_change": true`` in
+``benchmark_truth.json``): ``--pairs 12 --realism sensor`` writes 12 changed pairs and
+1 unchanged. The files depend only on
 ``--pairs``, ``--seed``, ``--rescans-per-room`` and ``--realism``. Exit 0 on
 success, 2 on bad arguments, 1 on an internal error.
 """
@@ -32,7 +37,8 @@ class _Parser(argparse.ArgumentParser):
 def main(argv=None) -> int:
     p = _Parser(description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="benchmark root folder to write")
-    p.add_argument("--pairs", type=int, default=12, help="reference/rescan pairs (default 12)")
+    p.add_argument("--pairs", type=int, default=12,
+                   help="reference/rescan pairs with changes (default 12; the sensor tier adds 1 unchanged)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rescans-per-room", type=int, default=2)
     p.add_argument("--jobs", type=int, default=1, help="rooms generated in parallel processes")
@@ -53,7 +59,9 @@ def main(argv=None) -> int:
         return 2
     rescans = [s for s in truth["scans"].values() if s["role"] == "rescan"]
     n_changes = sum(len(s["changes"]) for s in rescans)
-    print(f"wrote {len(rescans)} pairs ({n_changes} object changes) to {a.out} "
+    n_same = sum(bool(s.get("no_change")) for s in rescans)
+    same = f", {n_same} without change" if n_same else ""
+    print(f"wrote {len(rescans)} pairs ({n_changes} object changes{same}) to {a.out} "
           f"in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -45,11 +45,24 @@ nonrigid states, visible vertex counts, noise levels); the evaluator never reads
 The sensor tier (``realism="sensor"``, ``synth.py --realism sensor``) keeps the same rooms,
 changes, trajectories, transforms and random draws, and replaces each written scan by one
 reconstructed from simulated sensor frames (``headless/benchmark/sensor.py``): portrait
-960x540 colour and 224x172 depth frames with separate intrinsics, a TSDF mesh with holes
-where the sensor never looked, half the scans decimated to 3-5 cm, ids transferred from the
-true instances (0 where no true surface is within 5 cm). Its own draws come from
+960x540 colour and 224x172 depth frames with separate intrinsics, the sensor's structured
+errors (range, incidence and material depth bias, flying pixels, multipath, a loop-closure
+warp of 1-4 cm, per-session exposure and white balance), a TSDF mesh with holes where the
+sensor never looked, half the scans decimated to 3-5 cm, ids transferred from the true
+instances (0 where no true surface is within 5 cm). Its own draws come from
 ``default_rng([seed, room, scan, SENSOR_STREAM])``; ``benchmark_truth.json`` gains
-``realism`` and a ``sensor`` record per scan (mesh sizes, surface error, missing share).
+``realism``, ``no_change_pairs`` and a ``sensor`` record per scan (mesh sizes, surface
+error, missing share, loop-closure warp, exposure gain, white balance).
+
+The sensor tier also writes **one pair without any change** per seed, after the changed
+ones: the last room's reference state scanned again along another full-room loop (another
+start, direction and inset; its own lighting, frame, registration error, sensor noise,
+warp and exposure; draws from ``default_rng([seed, room, NOCHANGE_STREAM])``). It is the
+last rescan in ``3RScan.json`` (no ``rigid``/``removed``/``nonrigid``), its truth record
+has ``"no_change": true`` and no changes, and rescan vertices of things the reference's
+reconstruction never saw are written unlabelled, so its ground truth is empty. Every
+detection on it is false (``evaluate.list_metrics``' no-change figures). ``pairs`` counts
+the changed pairs: ``--pairs 12 --realism sensor`` writes 13 rescans.
 
 Instance ids are consistent within a room: the same physical object has the same
 ``objectId`` in the reference and in every rescan; an added object gets a fresh id.
@@ -1288,12 +1301,12 @@ def assemble(room: Room, layout: dict):
     return Mesh.concat(parts), np.concatenate(ids)
 
 
-def trajectory(region, n: int, rng, open_side: Optional[np.ndarray] = None) -> tuple:
+def trajectory(region, n: int, rng, open_side: Optional[np.ndarray] = None, inset: float = 1.0) -> tuple:
     """Eye and target points of a hand-held sweep looking down into ``region``.
 
     Eyes stay at 1.3-1.7 m and look at points 0.25-0.8 m high, so the pitch is ~15-35°
-    down. Without ``open_side`` (a full scan) they walk a loop inset ~1 m from the
-    region's borders and the view sweeps across the room. With ``open_side`` (unit 2D
+    down. Without ``open_side`` (a full scan) they walk a loop inset ``inset`` (~1 m) from
+    the region's borders and the view sweeps across the room. With ``open_side`` (unit 2D
     vector pointing from the region to the rest of the room: a partial rescan) they walk
     back and forth near that side and look away from it, so the rest of the room is
     seen only at the edges of some views.
@@ -1308,7 +1321,7 @@ def trajectory(region, n: int, rng, open_side: Optional[np.ndarray] = None) -> t
     ph1, ph2 = rng.uniform(0, 2 * math.pi, 2)
     z = 1.5 + 0.15 * np.sin(2 * math.pi * np.arange(n) / n * 2 + ph1) + rng.normal(0, 0.02, n)
     if open_side is None:
-        a, b = np.maximum(0.35, half - 1.0)
+        a, b = np.maximum(0.35, half - inset)
         theta = rng.uniform(0, 2 * math.pi) + 2 * math.pi * (np.arange(n) + rng.uniform(-0.2, 0.2, n)) / n
         eyes = np.column_stack([c[0] + a * np.cos(theta), c[1] + b * np.sin(theta), z])
         look = theta + math.pi + np.radians(65) * np.sin(3 * theta + ph2)
@@ -1555,13 +1568,16 @@ def _visible_counts(ids: np.ndarray) -> dict:
     return dict(zip(u.tolist(), c.tolist()))
 
 
-def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: str = "exact") -> tuple:
+def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: str = "exact",
+                  no_change: bool = False) -> tuple:
     """Generate room ``index`` with its reference and ``n_rescans`` rescans under ``root``.
 
     ``realism`` "exact" writes the ray-cast surfaces; "sensor" the same rooms, changes and
     trajectories, each scan reconstructed from simulated sensor frames
-    (``headless/benchmark/sensor.py``). Returns (3RScan.json entry, benchmark_truth
-    entries {scan_id: ...}).
+    (``headless/benchmark/sensor.py``). ``no_change`` (sensor tier only) appends one more
+    rescan of the reference's own room state along another full-room path
+    (:func:`_no_change_rescan`). Returns (3RScan.json entry, benchmark_truth entries
+    {scan_id: ...}).
     """
     rng = np.random.default_rng([seed, index])
     id_rng = np.random.default_rng([seed, index, 1 << 20])
@@ -1655,11 +1671,66 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: st
                                  for ch in changes},
             "n_vertices": n_v, "noise_m": noise, "warp_m": warp, "lighting": light.to_json(),
             "replans": attempt, **extra}
+    if no_change:
+        if realism != "sensor":
+            raise ValueError("the no-change pair is made by the sensor tier only")
+        resc_id = _uuid(id_rng)
+        scan, rec = _no_change_rescan(root, seed, index, room, resc_id, ref_id, set(ref_counts))
+        entry["scans"].append(scan)
+        truth[resc_id] = rec
     return entry, truth
+
+
+#: The no-change rescan's draws: default_rng([seed, room, NOCHANGE_STREAM]) for its path,
+#: lighting and frame, and [seed, room, NOCHANGE_STREAM, SENSOR_STREAM] for its sensor;
+#: apart from every changed rescan's streams ([seed, room, k + 1], k < 2^20).
+NOCHANGE_STREAM = 3 << 20
+
+
+def _no_change_rescan(root: Path, seed: int, index: int, room: Room, resc_id: str, ref_id: str,
+                      ref_ids: set) -> tuple:
+    """The sensor tier's unchanged pair: room ``index``'s reference state (``room.layout``)
+    scanned again along a different full-room loop (another start, walking direction and
+    inset, its own lighting, rigid frame, registration error, sensor noise, drift,
+    loop-closure warp and camera exposure), written as ``resc_id``.
+
+    Its ground truth is empty: no ``rigid``/``removed``/``nonrigid`` records, and vertices
+    of things the reference's reconstruction never saw (``ref_ids``: ids with vertices
+    there) are written unlabelled (0), since the evaluator would call them added. Returns
+    (the 3RScan.json scan record, the benchmark_truth record)."""
+    W, D = room.size
+    full = (0.0, float(W), 0.0, float(D))
+    nrng = np.random.default_rng([seed, index, NOCHANGE_STREAM])
+    eyes, targets = trajectory(full, int(nrng.integers(32, 41)), nrng, inset=float(nrng.uniform(0.75, 1.25)))
+    reverse = bool(nrng.random() < 0.5)
+    if reverse:  # walked the other way round
+        eyes, targets = eyes[::-1].copy(), targets[::-1].copy()
+    light = Lighting.random(room, nrng, warm=nrng.choice([-1, 1]) * nrng.uniform(0.6, 1.0))
+    A = random_rigid(nrng)
+    E, err_deg, err_m = registration_error(nrng, np.array([W / 2, D / 2, 1.0]))
+    published = E @ A
+    n_v, extra = _write_sensor_scan(root, resc_id, room, room.layout, eyes, targets, light, np.linalg.inv(A),
+                                    np.random.default_rng([seed, index, NOCHANGE_STREAM, SENSOR_STREAM]),
+                                    keep_ids=ref_ids)
+    extra["sensor"].pop("id_vertices")
+    scan = {"reference": resc_id, "transform": _colmajor(published), "rigid": [], "removed": [], "nonrigid": []}
+    rec = {"role": "rescan", "room": index, "reference": ref_id, "no_change": True, "region": list(full),
+           "trajectory": {"eyes": eyes.tolist(), "reversed": reverse},
+           "true_transform": A.tolist(), "published_transform": published.tolist(),
+           "registration_error": {"rotation_deg": err_deg, "translation_m": err_m,
+                                  "pivot": [W / 2, D / 2, 1.0], "transform": E.tolist()},
+           "changes": [], "nonrigid": [], "visible_vertices": {},
+           "n_vertices": n_v, "lighting": light.to_json(), **extra}
+    return scan, rec
 
 
 def _room_job(args):
     return generate_room(*args)
+
+
+#: ``benchmark_truth.json``'s ``generator`` (v2: the sensor tier's structured errors and
+#: its no-change pair).
+GENERATOR = "scan-changes synth_rooms v2"
 
 
 #: The sensor tier's random streams: default_rng([seed, room, scan, SENSOR_STREAM]), apart
@@ -1669,13 +1740,19 @@ REALISMS = ("exact", "sensor")
 
 
 def _write_sensor_scan(root: Path, scan_id: str, room: Room, layout: dict, eyes, targets, light,
-                       to_stored, srng) -> tuple:
+                       to_stored, srng, keep_ids: Optional[set] = None) -> tuple:
     """Reconstruct one scan with the simulated sensor and write it. Half the scans keep the
-    dense mesh, half are decimated to 3-5 cm cells. Returns (n_vertices, truth extras)."""
+    dense mesh, half are decimated to 3-5 cm cells. With ``keep_ids``, vertices of other
+    instances are written unlabelled (0; their count goes to the stats as
+    ``relabelled_vertices``). Returns (n_vertices, truth extras)."""
     from .sensor import COLOR_INTR, DEPTH_INTR, SENSOR_NAME, reconstruct
 
     cell = None if srng.random() < 0.5 else float(srng.uniform(0.03, 0.05))
     rec = reconstruct(room, layout, eyes, targets, light, srng, cell=cell)
+    if keep_ids is not None:
+        drop = ~np.isin(rec.ids, np.array(sorted(keep_ids | {0}), np.int64))
+        rec.ids = np.where(drop, 0, rec.ids).astype(np.int32)
+        rec.stats["relabelled_vertices"] = int(drop.sum())
     write_scan(root / scan_id, scan_id, room, layout, rec.vertices, rec.faces, rec.colors, rec.ids,
                rec.poses, rec.depth, rec.color, to_stored, intr=COLOR_INTR, depth_intr=DEPTH_INTR,
                sensor_name=SENSOR_NAME)
@@ -1687,12 +1764,17 @@ def _write_sensor_scan(root: Path, scan_id: str, room: Room, layout: dict, eyes,
 
 def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: int = 2,
                        jobs: int = 1, progress: Optional[Callable] = None, realism: str = "exact") -> dict:
-    """Write ``pairs`` reference/rescan pairs under ``root`` (see the module docstring).
+    """Write ``pairs`` reference/rescan pairs with changes under ``root`` (see the module
+    docstring), and with ``realism="sensor"`` one more pair without any change.
 
-    Rooms hold ``rescans_per_room`` rescans each (the last room fewer if ``pairs`` is not
-    a multiple). ``jobs`` > 1 generates rooms in parallel processes; the files do not
-    depend on it. Returns the benchmark truth dict (also written to
-    ``root/benchmark_truth.json``).
+    Rooms hold ``rescans_per_room`` changed rescans each (the last room fewer if
+    ``pairs`` is not a multiple). The sensor tier adds its no-change pair as the last
+    rescan of the last room (the last pair of ``3RScan.json``; its truth record has
+    ``"no_change": true``), so ``pairs=12`` writes 12 changed pairs and 1 unchanged, 13
+    rescans, and the changed pairs are the same as without it; ``benchmark_truth.json``
+    keeps ``"pairs": 12`` and gains ``"no_change_pairs": 1``. ``jobs`` > 1 generates rooms
+    in parallel processes; the files do not depend on it. Returns the benchmark truth dict
+    (also written to ``root/benchmark_truth.json``).
     """
     root = Path(root)
     if realism not in REALISMS:
@@ -1703,7 +1785,10 @@ def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: i
         raise InputError(root, "holds a 3RScan.json that this generator did not write; refusing to overwrite it")
     root.mkdir(parents=True, exist_ok=True)
     counts = [min(rescans_per_room, pairs - i) for i in range(0, pairs, rescans_per_room)]
-    tasks = [(root, int(seed), i, n, realism) for i, n in enumerate(counts)]
+    # The sensor tier's no-change pair: one more rescan of the last room, after its
+    # changed ones (its own random streams: the changed pairs are as without it).
+    tasks = [(root, int(seed), i, n, realism, realism == "sensor" and i == len(counts) - 1)
+             for i, n in enumerate(counts)]
     if jobs > 1:
         import multiprocessing as mp
 
@@ -1720,8 +1805,8 @@ def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: i
             if progress:
                 progress(len(results), len(tasks))
     entries = [e for e, _ in results]
-    truth = {"generator": "scan-changes synth_rooms v1", "seed": int(seed), "pairs": int(pairs),
-             **({"realism": realism} if realism != "exact" else {}),
+    truth = {"generator": GENERATOR, "seed": int(seed), "pairs": int(pairs),
+             **({"realism": realism, "no_change_pairs": 1} if realism == "sensor" else {}),
              "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
              "scans": {}}
     for _, t in results:

@@ -2,40 +2,68 @@
 
 ``headless/benchmark/rooms.py`` builds the rooms, their changes and the trajectories and
 ray casts the *exact* state. With ``realism="sensor"`` each scan is instead made the way a
-real 3RScan scan is made:
+real 3RScan scan is made, with the errors real sensors and real fusion make: random ones,
+which fusion averages away, and structured ones (``SensorModel``), which it does not and
+which differ between two scans of the same room, so they make false changes. Each
+structured error is measured in ``tests/core/test_sensor_errors.py``.
 
 1. **A depth camera along the scan's own path.** The trajectory's key poses plus the
    poses halfway between them (the sweep), the phone held sideways (a 90° roll on every
    pose, so the stored images look turned, as in 3RScan). Depth ``DEPTH_INTR`` (224x172)
    and colour ``COLOR_INTR`` (960x540) share the pose, with their own intrinsics. Each
    depth pixel is ray cast against the true room state, then degraded
-   (``SensorModel``): axial noise ``sigma(z, theta) = 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2 +
-   0.1 mm/sqrt(z) * theta^2 / (pi/2 - theta)^2`` (Nguyen, Izadi, Lovell 2012, the
-   structured-light/ToF depth noise model), inverse-depth quantisation (steps of
-   ``quant * z^2``), storage in whole millimetres, and missing returns in coherent blobs:
-   at grazing angles, on dark or shiny materials, beyond ~4 m, and at depth edges (mixed
-   pixels a real sensor filters out).
-2. **Tracking error.** The poses the reconstruction uses (and that are written) are the
-   true ones with a slow random-walk drift and a small per-frame jitter, so surfaces seen
-   from distant frames disagree by millimetres, as in real fused scans.
+   (``simulate_depth``):
+
+   * **structured bias** (``SensorModel.bias``): range (2.5 mm/m plus a 1.5 mm
+     "wiggling", 3.5 mm at 1 m, 8.5 mm at 3 m), incidence (6 mm * (1 - cos), 3 mm at
+     60°), material (up to 8 mm deeper on dark albedo, 5 mm on glass/screens/glazed
+     things ``SHINY_LABELS``, 3 mm on textiles ``SOFT_LABELS``);
+   * **multipath** (``multipath_bias``): one Lambertian bounce between the frame's own
+     surfaces, phase-summed at the 80 MHz modulation, scaled by ``multipath`` = 0.25 and
+     capped at 3 cm: 3-10 mm deeper within ~0.6 m of a room corner 2 m away, nothing on a
+     plane or a convex shape;
+   * axial noise ``sigma(z, theta) = 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2 + 0.1 mm/sqrt(z) *
+     theta^2 / (pi/2 - theta)^2`` (Nguyen, Izadi, Lovell 2012, the structured-light/ToF
+     depth noise model), inverse-depth quantisation (steps of ``quant * z^2``), storage
+     in whole millimetres;
+   * missing returns in coherent blobs: at grazing angles, on dark or shiny materials,
+     beyond ~4 m, and at depth edges (mixed pixels a real sensor filters), except
+     **flying pixels**: a quarter of the edge pixels (``flying_keep``) survive with a
+     depth interpolated between the foreground and the background.
+2. **Tracking error** (``tracked_poses``). The poses the reconstruction uses (and that
+   are written) are the true ones with a slow random-walk drift and a small per-frame
+   jitter (millimetres), then the **loop-closure warp** (``loop_warp``): a smooth
+   deformation over the room (wavelengths 1.5-3 room diagonals, its largest non-rigid
+   displacement 1-4 cm) moves each frame rigidly with the displacement and local
+   rotation at the point it looks at, so the scan agrees with itself to millimetres
+   locally and is bent by centimetres across the room (the rigid part over what the
+   scan saw is taken out: the scan's own frame absorbs it).
 3. **TSDF fusion** (``TSDF``): voxel-hashed in blocks of 4^3 voxels of ``voxel`` m; every
    frame updates the blocks around its points, each voxel centre projected into the
    depth image (projective signed distance, truncated at ``trunc``), running weighted
    average. **Marching cubes** (``skimage.measure.marching_cubes``) on cubes whose eight
    corners were observed; components under ``MIN_COMPONENT_FACES`` dropped. What the
    camera never saw stays a hole; behind a removed object the rescan holds only what the
-   sensor saw there.
+   sensor saw there. Projective fusion has its own artefacts, kept as real pipelines
+   have them: a surface thinner than the truncation band seen from both sides comes out
+   as two sheets up to ~2 ``trunc`` apart (measured in the tests).
 4. **Colour from the frames**: each vertex averages the colour pixels it projects to in
    the frames where it is visible (depth test against that frame's sensor depth),
-   weighted by view angle and distance.
+   weighted by view angle and distance. The colour camera has its session's **auto
+   exposure and white balance** (a gain in 0.85-1.15, red and blue within ±8 % of green)
+   and a slow exposure wander from frame to frame, so two scans of one room state differ
+   in colour by ~10-20 %.
 5. **Decimation** to real densities: some scans keep the dense marching-cubes mesh
    (~1.5 cm edges), others are vertex-clustered to 3-5 cm cells (3-6 cm edges).
 6. **Ground truth transferred from the source instances**: each reconstructed vertex takes
    the ``objectId`` of the nearest point of the true state's surface within
    ``GT_RADIUS``, else 0 (unlabelled).
 
-The frames written are the simulated sensor's (noisy, holed depth; colour from the true
-state under the scan's lighting). Everything is deterministic for a seed.
+The frames written are the simulated sensor's (biased, noisy, holed depth; colour from the
+true state under the scan's lighting and camera gains) with the tracked poses.
+Everything is deterministic for a seed. The defaults of ``TSDF``, ``color_vertices``,
+``decimate`` and the other helpers the HoloLens tier imports are unchanged by the error
+model (it lives in ``simulate_depth``, ``tracked_poses`` and ``reconstruct``).
 """
 from __future__ import annotations
 
@@ -63,9 +91,29 @@ SHINY_LABELS = ("window", "monitor", "vase")
 SENSOR_NAME = "simulated hand-held RGB-D (sensor tier)"
 
 
+#: Labels whose surfaces scatter the sensor's light under the surface (textiles): ToF
+#: depth on them reads a few mm deep (``SensorModel.soft_bias``).
+SOFT_LABELS = ("sofa", "bed", "pillow", "curtain")
+#: Multipath is computed on a coarse grid: the receiving pixels every
+#: ``MULTIPATH_STRIDE`` pixels (then interpolated), the reflecting ones every twice that.
+MULTIPATH_STRIDE = 6
+#: The ToF modulation wavelength c / f (80 MHz, as pmd and Kinect v2 sensors use): a
+#: bounce's extra path shifts the return's phase by 2 pi extra / MODULATION_WAVELENGTH.
+MODULATION_WAVELENGTH = 3.75
+
+
 @dataclass(frozen=True)
 class SensorModel:
-    """The depth camera's error model (metres, radians)."""
+    """The depth camera's error model (metres, radians).
+
+    Random errors (``sigma``, dropout) average out over the frames a TSDF fuses; the
+    *structured* ones below do not, because they depend on where the camera was (range,
+    incidence, what else it saw, when in the sweep) and so differ between two scans of the
+    same room. Each is measured in ``tests/core/test_sensor_errors.py``. The magnitudes
+    are those published for hand-held time-of-flight depth cameras such as the Tango
+    phone's pmd sensor that 3RScan used (224x172), and for Kinect v2; no single sensor's
+    calibration is copied.
+    """
 
     sigma0: float = 0.0012        # axial noise at 0.4 m
     sigma2: float = 0.0019        # growth per m^2 of (z - 0.4 m)
@@ -83,11 +131,79 @@ class SensorModel:
     drift_deg: float = 0.02
     jitter_m: float = 0.0015       # independent per-frame pose error
     jitter_deg: float = 0.05
+    # --- structured depth bias (added to the measured depth, metres) -------------------
+    # Range: ToF distance error grows with range, ~2-3 mm at 1 m to ~1 cm at 4 m, with a
+    # periodic "wiggling" of a few mm from the non-sinusoidal modulation (Lindner & Kolb
+    # 2006; Fuchs & Hirzinger 2008; Lachat et al. 2015 and Fuersattel et al. 2016 for
+    # Kinect v2). bias = bias_per_m * z + wiggle_m * sin(2 pi z / wiggle_period + phase).
+    bias_per_m: float = 0.0025
+    wiggle_m: float = 0.0015
+    wiggle_period: float = 1.0
+    wiggle_phase: float = 0.7
+    # Incidence: oblique surfaces read deeper, a few mm at 60-80 degrees (Lachat et al.
+    # 2015; Fuersattel et al. 2016): bias = angle_bias * (1 - cos incidence).
+    angle_bias: float = 0.006
+    # Material: weak (dark) returns read deeper, the amplitude-dependent ToF error of
+    # several mm (Lindner & Kolb 2006; Fuersattel et al. 2016): dark_bias * (1 - lum /
+    # dark_bias_lum) for albedo luminance below dark_bias_lum; glass, screens and glazed
+    # ceramics (``SHINY_LABELS``) a few mm more from inter-reflection and transmission;
+    # textiles (``SOFT_LABELS``) ~3 mm from subsurface scattering.
+    dark_bias: float = 0.008
+    dark_bias_lum: float = 0.5
+    shiny_bias: float = 0.005
+    soft_bias: float = 0.003
+    # --- flying pixels --------------------------------------------------------------
+    # A pixel whose footprint straddles a depth edge mixes the foreground's and the
+    # background's returns and reads a depth between them (Reynolds et al. 2011; Sabov &
+    # Krueger 2008). Most are filtered; this share of the edge pixels survives, its depth
+    # interpolated at a uniform random fraction between the two.
+    flying_keep: float = 0.25
+    # --- multipath --------------------------------------------------------------------
+    # Light reaching a pixel's surface after one bounce off another surface travels
+    # further, so concave corners read deeper: mm to cm in room corners (Fuchs 2010;
+    # Freedman et al. 2014; Jimenez et al. 2014). Computed from the frame's own geometry
+    # as one Lambertian bounce (see ``multipath_bias``); ``multipath`` scales it (1 = the
+    # one-bounce estimate, 0 = off); the bias is capped at ``multipath_max``.
+    multipath: float = 0.25
+    multipath_max: float = 0.03
+    # --- loop-closure warp ------------------------------------------------------------
+    # After loop closure a hand-held scan is locally consistent (mm) but bent over the
+    # room by a smooth low-frequency deformation of 1-5 cm (ElasticFusion, Whelan et al.
+    # 2016; BundleFusion, Dai et al. 2017; 3RScan's own rescans need non-rigid
+    # alignment for this): each frame's pose is moved with the deformation of the point
+    # it looks at. ``loop_warp`` is the range of the scan's largest displacement over the
+    # room (mean displacement removed); the field's wavelengths are ``loop_wavelength``
+    # times the room's diagonal.
+    loop_warp: tuple = (0.01, 0.04)
+    loop_wavelength: tuple = (1.5, 3.0)
+    # --- colour camera ------------------------------------------------------------------
+    # Auto exposure and auto white balance settle differently in every session: per-scan
+    # exposure gain within ``exposure`` and red/blue gains within +-``white_balance`` of
+    # green (differences of ~10-20 % between two scans of a room are common on phone
+    # cameras), plus a slow per-frame exposure wander of ``exposure_wander`` (log sd per
+    # frame, a random walk pulled back to the scan's gain).
+    exposure: tuple = (0.85, 1.15)
+    white_balance: float = 0.08
+    exposure_wander: float = 0.015
 
     def sigma(self, z: np.ndarray, cos_inc: np.ndarray) -> np.ndarray:
         theta = np.arccos(np.clip(cos_inc, 0.0, 1.0))
         ang = theta ** 2 / np.maximum(math.pi / 2 - theta, 0.05) ** 2
         return self.sigma0 + self.sigma2 * (z - 0.4) ** 2 + self.sigma_angle / np.sqrt(np.maximum(z, 0.1)) * ang
+
+    def range_bias(self, z: np.ndarray) -> np.ndarray:
+        """(n,) metres the sensor adds at depth ``z`` (m) on a bright frontal surface."""
+        return self.bias_per_m * z + self.wiggle_m * np.sin(2 * math.pi * z / self.wiggle_period + self.wiggle_phase)
+
+    def bias(self, z, cos_inc, lum, shiny=None, soft=None) -> np.ndarray:
+        """(n,) metres of structured depth bias: range + incidence + material (no multipath)."""
+        b = self.range_bias(z) + self.angle_bias * (1.0 - np.clip(cos_inc, 0.0, 1.0))
+        b = b + self.dark_bias * np.clip(1.0 - lum / self.dark_bias_lum, 0.0, 1.0)
+        if shiny is not None:
+            b = b + self.shiny_bias * shiny
+        if soft is not None:
+            b = b + self.soft_bias * soft
+        return b
 
 
 def _ramp(x, lo, hi):
@@ -115,9 +231,67 @@ def sensor_poses(eyes, targets, rng) -> np.ndarray:
     return poses_from(e, g, roll)
 
 
-def tracked_poses(poses: np.ndarray, model: SensorModel, rng) -> np.ndarray:
-    """The poses a tracker would estimate: the first one exact, then a random-walk drift
-    plus independent jitter (right-multiplied, i.e. in the camera's frame)."""
+def _skew(r: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) matrices with skew(r) @ w = r x w."""
+    z = np.zeros(len(r))
+    return np.stack([np.stack([z, -r[:, 2], r[:, 1]], 1), np.stack([r[:, 2], z, -r[:, 0]], 1),
+                     np.stack([-r[:, 1], r[:, 0], z], 1)], 1)
+
+
+def rigid_part(points, disp):
+    """The small rigid motion closest to the displacements ``disp`` (n, 3) at ``points``
+    (n, 3): ``(t (3,), w (3,), centre (3,))`` with ``disp ~ t + w x (points - centre)``."""
+    c = np.asarray(points, float).mean(0)
+    r = np.asarray(points, float) - c
+    M = np.concatenate([np.broadcast_to(np.eye(3), (len(r), 3, 3)), -_skew(r)], 2).reshape(-1, 6)
+    x = np.linalg.lstsq(M, np.asarray(disp, float).reshape(-1), rcond=None)[0]
+    return x[:3], x[3:], c
+
+
+def loop_warp(extent, model: SensorModel, rng):
+    """A scan's loop-closure deformation over the box ``extent`` = (lo (3,), hi (3,)) m.
+
+    Three plane waves ``sum_k a_k sin(k_k . p + phi_k)`` with wavelengths of
+    ``model.loop_wavelength`` times the box's diagonal, their rigid part over the box (a
+    20 cm grid) taken out, scaled so that the largest displacement left on that grid is
+    ``A`` drawn from ``model.loop_warp``. Returns ``(warp, A)``: ``warp(points (n, 3)) ->
+    (displacement (n, 3), rotation (n, 3) axis-angle vectors)``, the rotation being the
+    field's local rotation (half its curl)."""
+    lo, hi = np.asarray(extent[0], float), np.asarray(extent[1], float)
+    diag = float(np.linalg.norm(hi - lo))
+    k = rng.normal(size=(3, 3))
+    k *= (2 * math.pi / (diag * rng.uniform(*model.loop_wavelength, (3, 1)))) / np.linalg.norm(k, axis=1, keepdims=True)
+    a = rng.normal(size=(3, 3))
+    phase = rng.uniform(0, 2 * math.pi, 3)
+    amp = float(rng.uniform(*model.loop_warp))
+    axes = [np.arange(lo[j], hi[j] + 0.1, 0.2) for j in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    raw = np.sin(grid @ k.T + phase) @ a
+    t, w, c = rigid_part(grid, raw)
+    res = raw - t - np.cross(w, grid - c)
+    scale = amp / max(float(np.linalg.norm(res, axis=1).max()), 1e-12)
+    curl = np.cross(k, a)  # curl of a sin(k.p + phi) is cos(k.p + phi) k x a
+
+    def warp(points):
+        p = np.asarray(points, float)
+        arg = p @ k.T + phase
+        d = np.sin(arg) @ a - t - np.cross(w, p - c)
+        return d * scale, (0.5 * (np.cos(arg) @ curl) - w) * scale
+    return warp, amp
+
+
+def tracked_poses(poses: np.ndarray, model: SensorModel, rng, anchors=None, extent=None):
+    """The poses a tracker would estimate after loop closure.
+
+    A random-walk drift plus independent jitter (right-multiplied, i.e. in the camera's
+    frame; the first pose without them), then, with ``anchors`` (n, 3) (the point each
+    frame looks at, room frame) and ``extent`` (the room's box), the loop-closure warp
+    (:func:`loop_warp`): frame i is moved rigidly by the warp's displacement and local
+    rotation at its anchor, so frames that see the same place agree to millimetres while
+    the scan is bent by centimetres across the room. Returns (n, 4, 4), or with anchors
+    ``(poses, info)`` where ``info`` = {"loop_warp_m": the drawn amplitude over the room,
+    "anchor_displacement": (n, 3) each frame's displacement at its anchor, the rigid part
+    over the anchors taken out (the scan's own frame absorbs it)}."""
     out = np.empty_like(poses)
     drift = np.eye(4)
     for i, P in enumerate(poses):
@@ -130,7 +304,22 @@ def tracked_poses(poses: np.ndarray, model: SensorModel, rng) -> np.ndarray:
         jit[:3, :3] = _axis_angle(rng.normal(size=3), np.radians(rng.normal(0, model.jitter_deg)))
         jit[:3, 3] = rng.normal(0, model.jitter_m, 3)
         out[i] = P @ drift @ jit if i else P
-    return out
+    if anchors is None:
+        return out
+    anchors = np.asarray(anchors, float)
+    if extent is None:
+        extent = (anchors.min(0) - 1.0, anchors.max(0) + 1.0)
+    warp, amp = loop_warp(extent, model, rng)
+    disp, rot = warp(anchors)
+    # The scan's own frame absorbs the rigid part of the warp over what it saw.
+    t, w, c = rigid_part(anchors, disp)
+    disp, rot = disp - t - np.cross(w, anchors - c), rot - w
+    for i, (a, d, w) in enumerate(zip(anchors, disp, rot)):
+        M = np.eye(4)  # x -> R (x - a) + a + d
+        M[:3, :3] = _axis_angle(w, float(np.linalg.norm(w)))
+        M[:3, 3] = a + d - M[:3, :3] @ a
+        out[i] = M @ out[i]
+    return out, {"loop_warp_m": amp, "anchor_displacement": disp}
 
 
 def _blobs(rng, shape, size: int) -> np.ndarray:
@@ -147,18 +336,80 @@ def _blobs(rng, shape, size: int) -> np.ndarray:
     return r.reshape(h, w)
 
 
+def multipath_bias(X: np.ndarray, n: np.ndarray, lum: np.ndarray, intr: Intrinsics,
+                   stride: int = MULTIPATH_STRIDE) -> np.ndarray:
+    """(H, W) metres of camera depth that one-bounce multipath adds, unscaled and uncapped.
+
+    ``X`` (H, W, 3) camera-frame surface points (NaN = no surface), ``n`` (H, W, 3) their
+    unit normals facing the camera, ``lum`` (H, W) albedo luminance. The camera's light
+    source lights every pixel's cone alike, so a reflecting patch ``q`` of the frame (a
+    block of ``2 * stride`` pixels, solid angle ``Omega_q``) sends ``rho_q Omega_q cos_q
+    cos_p / (pi d^2)`` to the receiving point ``p`` against ``cos_pc / |X_p|^2`` straight
+    from the camera. A time-of-flight pixel reads the phase of the sum of the direct
+    return (1) and every bounce's phasor ``r_q exp(2 pi i L_q / MODULATION_WAVELENGTH)``,
+    ``L_q = |X_q| + d - |X_p|`` the bounce's extra path; half its path length is the
+    distance error (along the ray, returned as camera z). Occlusion between the two
+    surfaces is ignored; a plane (cos    = 0 between its own points) and convex shapes get nothing, concave corners the most.
+    """
+    import cv2
+
+    H, W = lum.shape
+    src = (slice(stride, None, 2 * stride), slice(stride, None, 2 * stride))
+    dst = (slice(stride // 2, None, stride), slice(stride // 2, None, stride))
+    Xq, nq, rq = X[src].reshape(-1, 3), n[src].reshape(-1, 3), lum[src].reshape(-1)
+    okq = np.isfinite(Xq[:, 2])
+    Xq, nq, rq = Xq[okq], nq[okq], rq[okq]
+    Xp, np_ = X[dst], n[dst]
+    gh, gw = Xp.shape[:2]
+    Xp, np_ = Xp.reshape(-1, 3), np_.reshape(-1, 3)
+    okp = np.isfinite(Xp[:, 2])
+    out = np.zeros(gh * gw)
+    if okq.any() and okp.any():
+        P, Np = Xp[okp], np_[okp]
+        lq = np.linalg.norm(Xq, axis=1)
+        omega = (2 * stride) ** 2 / (intr.fx * intr.fy) * (Xq[:, 2] / lq) ** 3
+        lp = np.linalg.norm(P, axis=1)
+        cos_pc = np.maximum(-np.einsum("ij,ij->i", Np, P) / lp, 0.1)
+        re = np.zeros(len(P), np.float32)
+        im = np.zeros(len(P), np.float32)
+        k = np.float32(2 * math.pi / MODULATION_WAVELENGTH)
+        Xq32, nq32 = Xq.astype(np.float32), nq.astype(np.float32)
+        wq = (rq * omega / math.pi).astype(np.float32)
+        for i in range(0, len(P), 1024):
+            Pi, Ni = P[i:i + 1024].astype(np.float32), Np[i:i + 1024].astype(np.float32)
+            Dx, Dy, Dz = (Xq32[None, :, j] - Pi[:, None, j] for j in range(3))  # p -> q
+            d = np.maximum(np.sqrt(Dx * Dx + Dy * Dy + Dz * Dz), np.float32(0.02))
+            cp = np.maximum(Dx * Ni[:, 0, None] + Dy * Ni[:, 1, None] + Dz * Ni[:, 2, None], 0)
+            cq = np.maximum(-(Dx * nq32[None, :, 0] + Dy * nq32[None, :, 1] + Dz * nq32[None, :, 2]), 0)
+            r = wq[None] * cp * cq / (d * d * d * d)
+            r *= (lp[i:i + 1024] ** 2 / cos_pc[i:i + 1024]).astype(np.float32)[:, None]
+            phase = k * (lq.astype(np.float32)[None] + d - lp[i:i + 1024, None].astype(np.float32))
+            re[i:i + 1024] = (r * np.cos(phase)).sum(1)
+            im[i:i + 1024] = (r * np.sin(phase)).sum(1)
+        # The pixel's phase is that of the direct return (1) plus every bounce's phasor.
+        excess = np.arctan2(im, 1 + re) / k / 2
+        out[np.nonzero(okp)[0]] = excess * P[:, 2] / lp
+    coarse = out.reshape(gh, gw).astype(np.float32)
+    full = cv2.resize(coarse, (gw * stride, gh * stride), interpolation=cv2.INTER_LINEAR)
+    res = np.zeros((H, W), np.float32)
+    res[:min(H, full.shape[0]), :min(W, full.shape[1])] = full[:H, :W]
+    return res
+
+
 def simulate_depth(caster, pose, face_normals, albedo_lum, shiny, faces, model: SensorModel, rng,
-                   intr: Intrinsics = DEPTH_INTR):
+                   intr: Intrinsics = DEPTH_INTR, soft=None):
     """One sensor depth frame from the true ``pose``.
 
     Parameters
     ----------
     caster : rooms._Caster of the true state; face_normals (m, 3) unit; albedo_lum (n,)
-        vertex albedo luminance; shiny (n,) bool per vertex; faces (m, 3).
+        vertex albedo luminance; shiny (n,) bool per vertex; faces (m, 3); soft (n,) bool
+        per vertex (textiles) or None.
 
     Returns
     -------
-    depth : (H, W) float32 metres after noise and quantisation, 0 = no return
+    depth : (H, W) float32 metres after bias, noise, quantisation and flying pixels,
+        0 = no return
     exact : (H, W) float32 metres of the true surface along the pixel ray (NaN = miss)
     """
     prim, dep, u, v = caster.view(pose, intr)
@@ -167,33 +418,57 @@ def simulate_depth(caster, pose, face_normals, albedo_lum, shiny, faces, model: 
     p = np.where(hit, prim, 0)
     from addon.core.geometry import pixel_rays
 
-    rays = pixel_rays(intr).reshape(-1, 3) @ pose[:3, :3].T
+    cam_rays = pixel_rays(intr).reshape(-1, 3)
+    rays = cam_rays @ pose[:3, :3].T
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    cos_inc = np.abs(np.einsum("ij,ij->i", face_normals[p], rays))
+    dots = np.einsum("ij,ij->i", face_normals[p], rays)
+    cos_inc = np.abs(dots)
     f = faces[p]
     w = np.stack([1 - u - v, u, v], 1)
     lum = (albedo_lum[f] * w).sum(1)
     shiny_hit = shiny[f].any(1)
+    soft_hit = soft[f].any(1) if soft is not None else None
     z = np.where(hit, dep, np.nan)
     keep = _ramp(cos_inc, *model.grazing) * _ramp(lum, *model.dark)
     keep *= 1.0 - _ramp(z, model.max_range - model.range_ramp, model.max_range + model.range_ramp)
     keep *= np.where(shiny_hit & (cos_inc < 0.97), model.shiny_keep, 1.0)
     keep = np.where(hit & (z > model.min_range), keep, 0.0)
     drop = _blobs(rng, (H, W), model.blob).reshape(-1) >= keep
-    noisy = z + rng.normal(0, 1, z.shape) * model.sigma(np.nan_to_num(z, nan=1.0), cos_inc)
+    z1 = np.nan_to_num(z, nan=1.0)
+    bias = model.bias(z1, cos_inc, lum, shiny_hit, soft_hit)
+    if model.multipath > 0:
+        X = np.where(hit[:, None], cam_rays * z1[:, None], np.nan).reshape(H, W, 3)
+        # Normals in the camera frame, turned to face the camera.
+        n_cam = (face_normals[p] @ pose[:3, :3]) * -np.sign(dots + 1e-12)[:, None]
+        mp = multipath_bias(X, n_cam.reshape(H, W, 3), lum.reshape(H, W), intr)
+        bias = bias + np.minimum(model.multipath * mp.reshape(-1), model.multipath_max)
+    noisy = z + bias + rng.normal(0, 1, z.shape) * model.sigma(z1, cos_inc)
     inv = 1.0 / np.maximum(noisy, 1e-3)
     noisy = 1.0 / np.maximum(np.round(inv / model.quant) * model.quant, 1e-6)
     noisy = np.round(noisy * 1000.0) / 1000.0  # stored in mm
     depth = np.where(drop | ~np.isfinite(noisy), 0.0, noisy).reshape(H, W).astype(np.float32)
-    # Mixed pixels at depth discontinuities: a real sensor filters them out. A jump is a
-    # change of slope (the step to one neighbour differs from the step to the opposite
-    # one), so steep but smooth surfaces such as a floor seen at a grazing angle stay.
+    # Mixed pixels at depth discontinuities. A jump is a change of slope (the step to one
+    # neighbour differs from the step to the opposite one), so steep but smooth surfaces
+    # such as a floor seen at a grazing angle stay. The sensor's filter removes most; a
+    # share ``flying_keep`` survives as flying pixels between the nearest and the
+    # farthest surface of its 3x3 neighbourhood.
+    from scipy.ndimage import maximum_filter, minimum_filter
+
     zz = np.where(np.isfinite(z), z, 0.0).reshape(H, W)
     pad = np.pad(zz, 1, mode="edge")
     c = pad[1:-1, 1:-1]
     bend = np.maximum(np.abs(pad[1:-1, 2:] + pad[1:-1, :-2] - 2 * c), np.abs(pad[2:, 1:-1] + pad[:-2, 1:-1] - 2 * c))
     edge = bend > model.edge_jump * np.maximum(zz, 0.3)
     depth[edge] = 0.0
+    if model.flying_keep > 0:
+        zf = np.where(zz > 0, zz, np.inf)
+        near = minimum_filter(zf, size=3, mode="nearest")
+        far = maximum_filter(zz, size=3, mode="nearest")  # misses (0) never win
+        t = rng.random((H, W))
+        fly = edge & (rng.random((H, W)) < model.flying_keep) & np.isfinite(near) & (far > near)
+        fly &= (far - near) > model.edge_jump * np.maximum(near, 0.3)
+        mixed = near[fly] + t[fly] * (far[fly] - near[fly])
+        depth[fly] = (np.round(mixed * 1000.0) / 1000.0).astype(np.float32)
     return depth, z.reshape(H, W).astype(np.float32)
 
 
@@ -444,6 +719,7 @@ class Reconstruction:
     depth: np.ndarray
     color: np.ndarray
     stats: dict
+    poses_true: Optional[np.ndarray] = None
 
 
 def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel = SensorModel(),
@@ -475,26 +751,47 @@ def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel =
     lum = mesh.albedo @ np.array([0.3, 0.59, 0.11], np.float32)
     shiny_things = np.array([t for t, th in room.things.items() if th.label in SHINY_LABELS] or [-1])
     shiny = np.isin(src_ids, shiny_things)
+    soft_things = np.array([t for t, th in room.things.items() if th.label in SOFT_LABELS] or [-1])
+    soft = np.isin(src_ids, soft_things)
 
     true_poses = sensor_poses(eyes, targets, rng)
-    poses = tracked_poses(true_poses, model, rng)
     W, D = room.size
-    vol = TSDF((-0.3, -0.3, -0.3), (W + 0.3, D + 0.3, ROOM_HEIGHT + 0.3), voxel=voxel, trunc=3 * voxel)
-    depths = np.empty((len(poses), DEPTH_INTR.height, DEPTH_INTR.width), np.float32)
-    colors = np.empty((len(poses), COLOR_INTR.height, COLOR_INTR.width, 3), np.uint8)
+    depths = np.empty((len(true_poses), DEPTH_INTR.height, DEPTH_INTR.width), np.float32)
+    anchors = np.empty((len(true_poses), 3))
     exact_valid = 0
+    from addon.core.geometry import pixel_rays
+
+    rays = pixel_rays(DEPTH_INTR).reshape(-1, 3)
+    for i, T in enumerate(true_poses):
+        depths[i], exact = simulate_depth(caster, T, fn, lum, shiny, mesh.faces, model, rng, soft=soft)
+        ok = np.isfinite(exact.reshape(-1))
+        exact_valid += int(ok.sum())
+        # The frame's anchor for the loop-closure warp: the median point it sees.
+        pts = rays[ok] * exact.reshape(-1)[ok, None] if ok.any() else np.array([[0.0, 0.0, 2.0]])
+        anchors[i] = transform_points(T, np.median(pts, 0)[None])[0]
+    poses, warp_info = tracked_poses(true_poses, model, rng, anchors=anchors,
+                                     extent=((0.0, 0.0, 0.0), (W, D, ROOM_HEIGHT)))
+    # The colour camera's auto exposure and white balance for this session, and the
+    # exposure's slow wander from frame to frame.
+    gain = float(rng.uniform(*model.exposure))
+    wb = np.array([1 + rng.uniform(-model.white_balance, model.white_balance), 1.0,
+                   1 + rng.uniform(-model.white_balance, model.white_balance)], np.float32)
+    wander = np.zeros(len(poses))
+    for i in range(1, len(poses)):
+        wander[i] = 0.9 * wander[i - 1] + rng.normal(0, model.exposure_wander)
+    frame_gain = gain * np.exp(wander)
+    vol = TSDF((-0.3, -0.3, -0.3), (W + 0.3, D + 0.3, ROOM_HEIGHT + 0.3), voxel=voxel, trunc=3 * voxel)
+    colors = np.empty((len(poses), COLOR_INTR.height, COLOR_INTR.width, 3), np.uint8)
     half = COLOR_INTR.scaled(COLOR_INTR.width // 2, COLOR_INTR.height // 2)
     for i, (T, P) in enumerate(zip(true_poses, poses)):
-        dep, exact = simulate_depth(caster, T, fn, lum, shiny, mesh.faces, model, rng)
-        exact_valid += int(np.isfinite(exact).sum())
-        depths[i] = dep
-        vol.integrate(dep, DEPTH_INTR, P)
+        vol.integrate(depths[i], DEPTH_INTR, P)
         # Colour is cast at half resolution and upsampled: the source's vertex colours
         # (1.5-3 cm apart) hold no finer detail, and it saves three quarters of the rays.
         prim, _, u, v = caster.view(T, half)
         hit = prim >= 0
         f = mesh.faces[np.where(hit, prim, 0)]
         rgb = shaded[f[:, 0]] * (1 - u - v)[:, None] + shaded[f[:, 1]] * u[:, None] + shaded[f[:, 2]] * v[:, None]
+        rgb = rgb * (wb * np.float32(frame_gain[i]))
         rgb = np.where(hit[:, None], rgb + rng.normal(0, 0.01, rgb.shape).astype(np.float32), 0.0)
         img = np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8).reshape(half.height, half.width, 3)
         colors[i] = cv2.resize(img, (COLOR_INTR.width, COLOR_INTR.height), interpolation=cv2.INTER_LINEAR)
@@ -532,7 +829,9 @@ def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel =
              "surface_error_median_m": float(np.median(err)) if len(err) else None,
              "surface_error_p90_m": float(np.percentile(err, 90)) if len(err) else None,
              "unlabelled_share": float((ids == 0).mean()) if len(ids) else 0.0,
-             "true_surface_missing_share": float(sw[~np.isfinite(dsrc)].sum() / sw.sum())}
+             "true_surface_missing_share": float(sw[~np.isfinite(dsrc)].sum() / sw.sum()),
+             "loop_warp_m": warp_info["loop_warp_m"],
+             "exposure_gain": gain, "white_balance": [float(x) for x in wb]}
     lap("statistics")
     stats["seconds"] = seconds
-    return Reconstruction(verts, faces, col, ids, poses, depths, colors, stats)
+    return Reconstruction(verts, faces, col, ids, poses, depths, colors, stats, true_poses)

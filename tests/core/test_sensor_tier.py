@@ -100,16 +100,19 @@ def test_frames_are_portrait_rotated_and_depth_is_lower_resolution_sensor_depth(
     # The stored depth is the sensor's: holes, and it differs from the true surface.
     room, box, eyes, targets, light = TINY
     mesh, _ = S.assemble(room, room.layout)
-    # The written pose is the tracked one (a few mm off the true one).
+    # The written pose is the tracked one (mm to cm off the true one).
     _, exact, _, _ = S._Caster(mesh.vertices, mesh.faces).view(frames.poses[4], Z.DEPTH_INTR)
     exact = exact.reshape(172, 224)
     hit = np.isfinite(exact)
     assert hit.mean() > 0.95
     stored = depth / 1000.0
-    assert 0.03 < (stored[hit] == 0).mean() < 0.5
+    # Holes (dropout blobs, filtered edges): ~3 % of this frame (2.8 % with these draws;
+    # flying pixels fill a quarter of the edge pixels, tests/core/test_sensor_errors.py).
+    assert 0.02 < (stored[hit] == 0).mean() < 0.5
     both = hit & (stored > 0)
     err = stored[both] - exact[both]
-    # Tracking error moves the pose a few millimetres: compare robustly.
+    # Bias (range, incidence, material, multipath: ~5-10 mm here) and the tracking and
+    # loop-closure error of the pose: compare robustly.
     assert 0.001 < np.median(np.abs(err)) < 0.03
 
 
