@@ -114,7 +114,8 @@ def scan_resolution(vertices: np.ndarray) -> float:
     if len(v) < 5:
         return 0.0
     sample = v[:: max(1, len(v) // _RES_SAMPLE)]
-    d, _ = cKDTree(v).query(sample, k=5)
+    # Distances do not depend on the tree's layout: build the quickest.
+    d, _ = cKDTree(v, balanced_tree=False, compact_nodes=False).query(sample, k=5)
     return float(np.median(d[:, 4]))
 
 
@@ -126,36 +127,58 @@ def _voxelise(v: np.ndarray, voxel: float):
     vox : (n,) int64 voxel index per vertex, in [0, V)
     keys : (V,) int64 sorted linear grid keys of the occupied voxels
     strides : (3,) int64 key step per +1 along x, y, z
+    first : (V,) int64 lowest index of a vertex in each voxel
     """
     ijk = np.floor((v - v.min(0)) / voxel).astype(np.int64) + 1  # +1: room for offset -1
     dims = ijk.max(0) + 2
     strides = np.array([dims[1] * dims[2], dims[2], 1], dtype=np.int64)
-    keys, vox = np.unique(ijk @ strides, return_inverse=True)
-    return vox.ravel(), keys, strides
+    key = ijk[:, 0] * strides[0] + ijk[:, 1] * strides[1] + ijk[:, 2]
+    perm = np.argsort(key)
+    sk = key[perm]
+    head = np.r_[True, sk[1:] != sk[:-1]]
+    vox = np.empty(len(key), dtype=np.int64)
+    vox[perm] = np.cumsum(head) - 1
+    return vox, sk[head], strides, np.minimum.reduceat(perm, np.flatnonzero(head))
 
 
 def _unique_pairs(e: np.ndarray, V: int) -> np.ndarray:
     """Unique unordered pairs of the (E, 2) int64 ``e`` (entries in [0, V)) without
     self-pairs, as (E', 2) int64 rows with a < b, sorted."""
-    e = np.sort(e[e[:, 0] != e[:, 1]], axis=1)
-    code = np.unique(e[:, 0] * V + e[:, 1])
+    e = e[e[:, 0] != e[:, 1]]
+    code = np.unique(np.minimum(e[:, 0], e[:, 1]) * V + np.maximum(e[:, 0], e[:, 1]))
     return np.stack([code // V, code % V], 1)
 
 
 def _voxel_edges(keys: np.ndarray, strides: np.ndarray, vox: np.ndarray,
                  faces: np.ndarray) -> np.ndarray:
-    """Undirected voxel adjacency: 26-neighbourhood plus mesh edges; (E, 2) int64, a < b."""
+    """Undirected voxel adjacency: 26-neighbourhood plus mesh edges; (E, 2) int64, a < b,
+    sorted (by a, then b)."""
     V = len(keys)
-    pairs = []
-    for off in _HALF_26 @ strides:
-        target = keys + off
-        pos = np.minimum(np.searchsorted(keys, target), V - 1)
-        hit = keys[pos] == target
-        pairs.append(np.stack([np.flatnonzero(hit), pos[hit]], 1))
+    offsets = _HALF_26 @ strides  # increasing (lexicographic offsets), all > 0
+    pos = np.empty((V, len(offsets)), dtype=np.int64)
+    keys_end = np.r_[keys, -1]  # keys_end[V]: matches no key
+    # One search per (dx, dy); the dz = -1, 0, +1 neighbours are then the keys just
+    # before, at and after the insertion point.
+    pos[:, 0] = np.arange(1, V + 1)  # (0, 0, +1): the next key
+    for j, (dx, dy) in zip((1, 4, 7, 10), ((0, 1), (1, -1), (1, 0), (1, 1))):
+        p = np.searchsorted(keys, keys + dx * strides[0] + dy * strides[1])
+        pos[:, j] = p - 1
+        pos[:, j + 1] = p
+        pos[:, j + 2] = p + (keys_end[p] == keys + (offsets[j + 1]))
+    np.clip(pos, 0, V, out=pos)
+    hit = keys_end[pos] == (keys[:, None] + offsets)
+    # Row by row, in increasing offset: already sorted by (a, b), each pair once.
+    a, j = np.nonzero(hit)
+    code = a * V + pos[a, j]
     if len(faces):
         fv = vox[faces]
-        pairs.append(np.concatenate([fv[:, [0, 1]], fv[:, [1, 2]], fv[:, [2, 0]]]))
-    return _unique_pairs(np.concatenate(pairs), V)
+        e = np.concatenate([fv[:, [0, 1]], fv[:, [1, 2]], fv[:, [2, 0]]])
+        lo, hi = np.minimum(e[:, 0], e[:, 1]), np.maximum(e[:, 0], e[:, 1])
+        # Mesh edges between 26-neighbours are there already; add the longer ones.
+        far = (lo != hi) & ~np.isin(keys[hi] - keys[lo], offsets)
+        extra = np.unique(lo[far] * V + hi[far])
+        code = np.insert(code, np.searchsorted(code, extra), extra)
+    return np.stack([code // V, code % V], 1)
 
 
 def _group_mean(values: np.ndarray, group: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -180,15 +203,40 @@ def _aligned_normal(normals: np.ndarray, group: np.ndarray, ref: np.ndarray) -> 
     return out
 
 
-def _grid_seeds(xyz: np.ndarray, cand: np.ndarray, origin: np.ndarray, seed: float) -> np.ndarray:
+def _grid_seeds(xyz: np.ndarray, cand: np.ndarray, origin: np.ndarray, seed: float,
+                tree: cKDTree = None) -> np.ndarray:
     """The voxel among ``cand`` nearest the centre of each seed-grid cell ``cand`` occupies.
 
     xyz : (V, 3) voxel centroids; cand : (k,) int64 indices into it; origin : (3,)
-    grid corner; seed : cell edge (metres). Returns sorted unique int64 voxel indices.
+    grid corner; seed : cell edge (metres); tree : ``cKDTree(xyz[cand])`` if already
+    built. Returns sorted unique int64 voxel indices.
     """
-    cells = np.unique(np.floor((xyz[cand] - origin) / seed).astype(np.int64), axis=0)
-    _, j = cKDTree(xyz[cand]).query(origin + (cells + 0.5) * seed)
+    ijk = np.floor((xyz[cand] - origin) / seed).astype(np.int64)
+    low = ijk.min(0)
+    ijk -= low
+    dims = ijk.max(0) + 1
+    key = np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2])
+    cells = np.stack([key // (dims[1] * dims[2]), key // dims[2] % dims[1], key % dims[2]], 1)
+    tree = cKDTree(xyz[cand]) if tree is None else tree
+    _, j = tree.query(origin + (cells + low + 0.5) * seed)
     return np.unique(cand[j])
+
+
+def _ranges(ptr: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Entry indices of the CSR rows ``rows`` (int64) with row pointers ``ptr``, row by
+    row: the concatenation of ``arange(ptr[r], ptr[r + 1])``."""
+    start = ptr[rows]
+    length = ptr[rows + 1] - start
+    return np.repeat(start - (np.cumsum(length) - length), length) + np.arange(int(length.sum()))
+
+
+def _stable_order(key: np.ndarray, V: int):
+    """Stable argsort of ``key`` (k,) int64 in [0, V) and the (V + 1,) pointers of its
+    groups: a counting sort (scipy's CSR to CSC conversion)."""
+    k = len(key)
+    csc = sparse.csr_matrix((np.arange(k, dtype=np.int64), key, np.array([0, k])),
+                            shape=(1, V)).tocsc()
+    return csc.data, csc.indptr.astype(np.int64)
 
 
 class _Flow:
@@ -197,6 +245,14 @@ class _Flow:
     owner : (V,) int64 supervoxel per voxel, -1 while unowned
     dist : (V,) float64 distance D at which the owner took the voxel
     cx, cc, cn : (S, 3) centroid position, colour and unit normal per supervoxel
+
+    The clustering is defined by scoring every edge against the centroids every
+    iteration (module docstring, 4); :meth:`grow` gets the same result by re-scoring, each
+    iteration, only the voxels whose offers can have changed since the last (those whose
+    owner changed, that touch a voxel whose owner changed, or that touch a voxel of another
+    supervoxel whose centroid moved), each supervoxel offering once per voxel, and by
+    recomputing only the centroids that can move. Every other voxel would be offered what
+    it did not take before; see tests/core/test_supervoxels_equivalence.py.
     """
 
     def __init__(self, xyz, rgb, nrm, seed, w_color, w_spatial, w_normal):
@@ -207,6 +263,8 @@ class _Flow:
         self.cx = np.zeros((0, 3))
         self.cc = np.zeros((0, 3))
         self.cn = np.zeros((0, 3))
+        # Contiguous columns, for the per-supervoxel sums.
+        self._cols = [np.ascontiguousarray(a[:, j]) for a in (xyz, rgb) for j in range(3)]
 
     def add_seeds(self, seeds: np.ndarray) -> None:
         """New supervoxels, one per seed voxel, initialised with that voxel's features."""
@@ -219,39 +277,121 @@ class _Flow:
 
     def distance(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
         """D between supervoxel centroids ``s`` and voxels ``v`` (both (k,) int64)."""
-        dn = 1.0 - np.abs(np.einsum("ij,ij->i", self.cn[s], self.nrm[v]))
-        dc = np.linalg.norm(self.cc[s] - self.rgb[v], axis=1)
-        ds = np.linalg.norm(self.cx[s] - self.xyz[v], axis=1)
+        take = np.take
+        dn = 1.0 - np.abs(np.einsum("ij,ij->i", take(self.cn, s, 0), take(self.nrm, v, 0)))
+        dc = np.linalg.norm(take(self.cc, s, 0) - take(self.rgb, v, 0), axis=1)
+        ds = np.linalg.norm(take(self.cx, s, 0) - take(self.xyz, v, 0), axis=1)
         return self.wn * dn + self.wc * dc + (self.ws / self.seed) * ds
 
     def grow(self, src: np.ndarray, dst: np.ndarray, n_iter: int) -> None:
         """Expand along the directed voxel edges ``src -> dst`` for ``n_iter`` layers,
-        then on until no unowned voxel touches an owned one."""
-        it = 0
-        while True:
-            os_, od = self.owner[src], self.owner[dst]
-            cand = (os_ >= 0) & (os_ != od)
-            if not cand.any() or (it >= n_iter and not (cand & (od < 0)).any()):
-                return
-            s, v = os_[cand], dst[cand]
-            d = self.distance(s, v)
-            # Best offer per voxel; a voxel changes hands only for a smaller distance.
-            best = np.full(len(self.owner), np.inf)
-            np.minimum.at(best, v, d)
-            win = (d == best[v]) & (d < self.dist[v])
-            self.owner[v[win]] = s[win]
-            self.dist[v[win]] = d[win]
-            self._update_centroids()
-            it += 1
+        then on until no unowned voxel touches an owned one.
 
-    def _update_centroids(self) -> None:
-        owned = np.flatnonzero(self.owner >= 0)
+        Every iteration, each voxel takes the adjacent supervoxel (other than its own)
+        of smallest D when that D is below the one it holds; of equal offers, the one
+        along the last of its incoming edges in ``src -> dst`` order wins.
+        """
+        V, S = len(self.owner), len(self.cx)
+        # Edge ids by target voxel (each target's edges in their order), and for each
+        # source voxel the ids of its edges.
+        order, in_ptr = _stable_order(dst, V)
+        e_src, e_dst = src[order], dst[order]
+        del order
+        out_edge, out_ptr = _stable_order(e_src, V)
+        mean_in = len(e_src) / max(1, np.count_nonzero(np.diff(in_ptr)))
+        # Offer edges: an owned source in another supervoxel than the target's.
+        own = self.owner[e_src]
+        offer = (own >= 0) & (own != self.owner[e_dst])
+        del own
+        x = np.flatnonzero(offer)  # this iteration's offers, by target voxel in edge order
+        it = 0
+        redo = None  # supervoxels whose centroid to recompute (None: all)
+        while True:
+            if len(x) == 0:
+                # Frontier voxels are always re-scored, so there is none left; the
+                # growth would go on only to recompute centroids that no longer move.
+                if it >= n_iter or not offer.any():
+                    return
+                won = x
+            else:
+                v = e_dst[x]
+                if it >= n_iter and not (self.owner[v] < 0).any():
+                    return
+                s = self.owner[e_src[x]]
+                # One score per (voxel, supervoxel); the last of its edges breaks ties.
+                key = v * S + s
+                o = np.argsort(key, kind="stable")  # v is sorted: nearly sorted keys
+                ko = key[o]
+                head = np.flatnonzero(np.r_[True, ko[1:] != ko[:-1]])
+                last = o[np.r_[head[1:], len(o)] - 1]
+                s, v = s[last], v[last]
+                d = self.distance(s, v)
+                head = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])  # one run per voxel
+                best = np.minimum.reduceat(d, head)
+                tied = d == np.repeat(best, np.diff(np.r_[head, len(v)]))
+                pick = np.maximum.reduceat(np.where(tied, np.arange(len(v)), -1), head)
+                take = best < self.dist[v[head]]
+                won = v[head[take]]
+                moved = np.zeros(S + 1, bool)  # [-1]: unowned
+                moved[self.owner[won]] = True  # the losers
+                self.owner[won] = s[pick[take]]
+                self.dist[won] = best[take]
+                moved[self.owner[won]] = True
+                redo = None if redo is None else redo | moved[:-1]
+                # The winners' edges, in and out, are the only offers that can change.
+                e = np.concatenate([_ranges(in_ptr, won), out_edge[_ranges(out_ptr, won)]])
+                own = self.owner[e_src[e]]
+                offer[e] = (own >= 0) & (own != self.owner[e_dst[e]])
+            redo = self._update_centroids(redo)
+            it += 1
+            if len(won) == 0 and not redo.any():
+                return  # a fixed point: every further iteration would be this one
+            # Next: the winners and their out-neighbours, and every voxel offered to by
+            # a supervoxel whose centroid moved (through its members' edges when few
+            # moved, else through all offers).
+            act = np.zeros(V, bool)
+            act[won] = True
+            act[e_dst[out_edge[_ranges(out_ptr, won)]]] = True
+            x = None
+            if redo.sum() * 8 < S:
+                members = np.flatnonzero(np.r_[False, redo][self.owner + 1])
+                e = out_edge[_ranges(out_ptr, members)]
+                act[e_dst[e[offer[e]]]] = True
+            else:
+                x = np.flatnonzero(offer)
+                act[e_dst[x[redo[self.owner[e_src[x]]]]]] = True
+            rows = np.flatnonzero(act)
+            if x is None and len(rows) * mean_in * 4 < len(e_src):
+                x = _ranges(in_ptr, rows)
+                x = x[offer[x]]
+            else:
+                x = np.flatnonzero(offer) if x is None else x
+                x = x[act[e_dst[x]]]
+
+    def _update_centroids(self, redo=None) -> np.ndarray:
+        """Recompute the centroids of the supervoxels flagged in ``redo`` ((S,) bool;
+        None: all), as the means of their voxels; returns (S,) bool, the supervoxels
+        whose centroid (position, colour or normal) changed, bit for bit.
+
+        A supervoxel neither flagged here nor changed the last time keeps its voxels and
+        its centroid, so recomputing it would give it back unchanged (the normal's sign
+        alignment is against the same reference): flagging what changed last is enough.
+        """
+        S = len(self.cx)
+        if redo is None:
+            redo = np.ones(S, bool)
+        owned = np.flatnonzero(np.r_[False, redo][self.owner + 1])
         grp = self.owner[owned]
-        count = np.bincount(grp, minlength=len(self.cx)).astype(np.float64)
-        live = count > 0  # an emptied supervoxel keeps its (now unused) centroid
-        self.cx[live] = _group_mean(self.xyz[owned], grp, count)[live]
-        self.cc[live] = _group_mean(self.rgb[owned], grp, count)[live]
-        self.cn = _aligned_normal(self.nrm[owned], grp, self.cn)
+        count = np.bincount(grp, minlength=S).astype(np.float64)
+        live = redo & (count > 0)  # an emptied supervoxel keeps its (now unused) centroid
+        old = np.hstack([self.cx, self.cc, self.cn])
+        sums = [np.bincount(grp, weights=np.take(c, owned), minlength=S) for c in self._cols]
+        mean = np.stack(sums, 1) / np.maximum(count, 1)[:, None]
+        self.cx[live] = mean[live, :3]
+        self.cc[live] = mean[live, 3:]
+        cn = _aligned_normal(np.take(self.nrm, owned, 0), grp, self.cn)
+        self.cn[redo] = cn[redo]
+        return (np.hstack([self.cx, self.cc, self.cn]) != old).any(1)
 
 
 def _check_inputs(vertices, colors, normals, faces, voxel, seed, weights):
@@ -325,12 +465,11 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     voxel = max(float(voxel), scan_resolution(v))
     seed = float(seed)
 
-    vox, keys, strides = _voxelise(v, voxel)
+    vox, keys, strides, first = _voxelise(v, voxel)
     V = len(keys)
     count = np.bincount(vox, minlength=V).astype(np.float64)
     xyz = _group_mean(v, vox, count)
     rgb = _group_mean(col, vox, count)
-    _, first = np.unique(vox, return_index=True)
     vnrm = _aligned_normal(nrm_in, vox, nrm_in[first])
     edges = _voxel_edges(keys, strides, vox, f)
     src = np.concatenate([edges[:, 0], edges[:, 1]])
@@ -342,7 +481,7 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     # PCL's pruning: a seed needs more than 5 % of the voxels a plane through a ball of
     # radius seed/2 would hold within that ball.
     min_voxels = 0.05 * np.pi * (0.5 * seed) ** 2 / voxel ** 2
-    seeds = _grid_seeds(xyz, np.arange(V), origin, seed)
+    seeds = _grid_seeds(xyz, np.arange(V), origin, seed, tree)
     near = tree.query_ball_point(xyz[seeds], r=0.5 * seed, return_length=True)
     seeds = seeds[near > min_voxels]
     if len(seeds):
@@ -353,8 +492,9 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     _cover_unowned(flow, edges, origin, min_voxels, n_iter)
 
     # Compact the ids (supervoxels whose voxels were all stolen vanish).
-    used, sv_of_voxel = np.unique(flow.owner, return_inverse=True)
-    sv_of_voxel = sv_of_voxel.ravel()
+    present = np.bincount(flow.owner + 1, minlength=len(flow.cx) + 1) > 0
+    used = np.flatnonzero(present) - 1
+    sv_of_voxel = (np.cumsum(present) - 1)[flow.owner + 1]
     labels = sv_of_voxel[vox].astype(np.int64)
     S = len(used)
     sv_edges = _unique_pairs(sv_of_voxel[edges], S)
@@ -377,18 +517,21 @@ def _shift_to_low_gradient(seeds, edges, src, dst, flow: _Flow, V: int) -> np.nd
     surface's rim, which have fewer neighbours). Returns sorted unique seed voxels.
     """
     a, b = edges[:, 0], edges[:, 1]
-    g = flow.wc * np.linalg.norm(flow.rgb[a] - flow.rgb[b], axis=1) \
-        + flow.wn * (1.0 - np.abs(np.einsum("ij,ij->i", flow.nrm[a], flow.nrm[b])))
+    take = np.take
+    g = flow.wc * np.linalg.norm(take(flow.rgb, a, 0) - take(flow.rgb, b, 0), axis=1) \
+        + flow.wn * (1.0 - np.abs(np.einsum("ij,ij->i", take(flow.nrm, a, 0), take(flow.nrm, b, 0))))
     deg = np.bincount(src, minlength=V)
     grad = np.bincount(src, weights=np.concatenate([g, g]), minlength=V)
     grad = np.where(deg > 0, grad / np.maximum(deg, 1), np.inf)
     adj = sparse.csr_matrix((np.ones(len(src), np.float32), (src, dst)), shape=(V, V)) \
         + sparse.identity(V, dtype=np.float32, format="csr")
-    reach = (adj[seeds] @ adj).tocsr()
-    rows = np.repeat(np.arange(len(seeds)), np.diff(reach.indptr))
-    order = np.lexsort((grad[reach.indices], rows))
-    first = np.r_[True, rows[order][1:] != rows[order][:-1]]
-    return np.unique(reach.indices[order][first])
+    reach = (adj[seeds] @ adj).tocsr()  # each row holds its seed: never empty
+    g = grad[reach.indices]
+    head = reach.indptr[:-1]
+    low = np.repeat(np.minimum.reduceat(g, head), np.diff(reach.indptr))
+    # The first voxel of lowest gradient in each row's stored order.
+    pick = np.minimum.reduceat(np.where(g == low, np.arange(len(g)), len(g)), head)
+    return np.unique(reach.indices[pick])
 
 
 def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -> None:
