@@ -264,7 +264,7 @@ class _Flow:
         self.cc = np.zeros((0, 3))
         self.cn = np.zeros((0, 3))
         # Contiguous columns, for the per-supervoxel sums.
-        self._cols = [np.ascontiguousarray(a[:, j]) for a in (xyz, rgb) for j in range(3)]
+        self._cols = [np.ascontiguousarray(a[:, j]) for a in (xyz, rgb, nrm) for j in range(3)]
 
     def add_seeds(self, seeds: np.ndarray) -> None:
         """New supervoxels, one per seed voxel, initialised with that voxel's features."""
@@ -385,12 +385,18 @@ class _Flow:
         count = np.bincount(grp, minlength=S).astype(np.float64)
         live = redo & (count > 0)  # an emptied supervoxel keeps its (now unused) centroid
         old = np.hstack([self.cx, self.cc, self.cn])
-        sums = [np.bincount(grp, weights=np.take(c, owned), minlength=S) for c in self._cols]
+        sums = [np.bincount(grp, weights=np.take(c, owned), minlength=S) for c in self._cols[:6]]
         mean = np.stack(sums, 1) / np.maximum(count, 1)[:, None]
         self.cx[live] = mean[live, :3]
         self.cc[live] = mean[live, 3:]
-        cn = _aligned_normal(np.take(self.nrm, owned, 0), grp, self.cn)
-        self.cn[redo] = cn[redo]
+        # As _aligned_normal(nrm[owned], grp, cn), column by column.
+        flip = np.einsum("ij,ij->i", np.take(self.nrm, owned, 0), np.take(self.cn, grp, 0)) < 0
+        sign = np.where(flip, -1.0, 1.0)
+        acc = np.stack([np.bincount(grp, weights=np.take(c, owned) * sign, minlength=S)
+                        for c in self._cols[6:]], 1)
+        length = np.linalg.norm(acc, axis=1)
+        ok = redo & (length > 1e-12)  # a vanishing sum keeps its normal
+        self.cn[ok] = acc[ok] / length[ok, None]
         return (np.hstack([self.cx, self.cc, self.cn]) != old).any(1)
 
 
