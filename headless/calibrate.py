@@ -12,9 +12,15 @@ benchmark's matching threshold). The coefficients are written as data
 Before the final fit, each run is predicted by a model fitted on the other runs (leave one
 run out) and that held-out reliability is printed: it is what the report seeds can expect.
 
-The operating point is chosen on the same tuning seeds: the highest threshold whose listed
-R@0.25 stays within :data:`RECALL_SLACK` points of the unthresholded R@0.25 on the pooled
-tuning pairs. ``--set-default`` makes it the run's default ``min_confidence``
+The logistic model's probabilities are then re-calibrated by isotonic regression
+(scikit-learn's ``IsotonicRegression``) fitted on those held-out predictions: on the
+tuning seeds the held-out logistic was under-confident between 0.4 and 0.8 and
+over-confident above 0.9, and a monotone map fixes that without reordering detections.
+The map's breakpoints ship with the coefficients.
+
+The operating point is chosen on the same tuning seeds (:func:`operating_point`): the
+lowest threshold at which the no-change pairs and the list's precision are well inside
+the issue's targets. ``--set-default`` makes it the run's default ``min_confidence``
 (``confidence.json``'s ``min_confidence``).
 
 Only tuning seeds go in. Usage::
@@ -38,9 +44,9 @@ if str(ROOT) not in sys.path:
 from addon.core.confidence import DATA_PATH, FEATURE_NAMES, feature_matrix  # noqa: E402
 from headless.benchmark.pooled import load_run  # noqa: E402
 
-#: Listed R@0.25 may fall this many points below the unthresholded R@0.25 (tuning seeds);
-#: the issue's limit is 5 on the report seeds, one point is kept as a margin.
-RECALL_SLACK = 4.0
+#: The operating point's conditions on the pooled tuning pairs (see :func:`operating_point`).
+MAX_FALSE_PER_NOCHANGE = 0.5
+MIN_LIST_PRECISION = 70.0
 #: IoU at which a detection counts as a real change (the benchmark's matching threshold).
 REAL_IOU = 0.25
 #: Inverse L2 regularisation of the logistic fit (scikit-learn's default).
@@ -57,17 +63,20 @@ def with_confidence(pieces: list, confidence: dict, threshold: float) -> list:
 
 
 def operating_point(pieces: list, confidence: dict) -> tuple:
-    """The highest threshold (steps of 0.05) whose listed R@0.25 stays within
-    :data:`RECALL_SLACK` points of the unthresholded R@0.25; returns (threshold, rows of
-    (threshold, pooled.figures))."""
+    """The lowest threshold (steps of 0.05) at which the pooled tuning pairs hold at most
+    :data:`MAX_FALSE_PER_NOCHANGE` listed false changes per no-change pair and the list's
+    precision reaches :data:`MIN_LIST_PRECISION` (each half-way or more inside the issue's
+    targets of 1 and 60 %, a margin for seeds it did not see); the lowest threshold keeps
+    the most recall. Returns (threshold, rows of (threshold, pooled.figures)); threshold
+    None when no step meets both."""
     from headless.benchmark.pooled import figures
 
-    rows, best = [], 0.0
-    base = figures(with_confidence(pieces, confidence, 0.0))["recall@0.25"]
+    rows, best = [], None
     for t in np.round(np.arange(0.0, 0.96, 0.05), 2):
         m = figures(with_confidence(pieces, confidence, float(t)))
         rows.append((float(t), m))
-        if m["list_recall@0.25"] >= base - RECALL_SLACK:
+        quiet = not m["nochange_pairs"] or m["nochange_false_per_pair"] <= MAX_FALSE_PER_NOCHANGE
+        if best is None and quiet and m["list_precision"] >= MIN_LIST_PRECISION:
             best = float(t)
     return best, rows
 
@@ -82,6 +91,15 @@ def fit(objects: list, labels: np.ndarray, C: float = 1.0) -> dict:
     model = LogisticRegression(C=C, max_iter=5000).fit(scaler.transform(X), labels)
     return {"mean": scaler.mean_.tolist(), "scale": scaler.scale_.tolist(),
             "coef": model.coef_[0].tolist(), "intercept": float(model.intercept_[0])}
+
+
+def isotonic_map(p: np.ndarray, y: np.ndarray) -> dict:
+    """{"x", "y"}: the breakpoints of the isotonic regression of ``y`` on held-out
+    probabilities ``p`` (applied by linear interpolation, clipped at the ends)."""
+    from sklearn.isotonic import IsotonicRegression
+
+    iso = IsotonicRegression(out_of_bounds="clip", y_min=0.0, y_max=1.0).fit(p, y.astype(np.float64))
+    return {"x": [float(v) for v in iso.X_thresholds_], "y": [float(v) for v in iso.y_thresholds_]}
 
 
 def main(argv=None) -> int:
@@ -120,10 +138,13 @@ def main(argv=None) -> int:
             m = fit([o for r in train for o in objects[r]], yt, args.C)
             held.update({r: np.array([probability(m, o) for o in objects[r]]) for r in rids})
         if len(held) == len(order):
-            print("held-out (leave one run out) reliability: bin | detections | mean confidence | share real")
+            print("held-out (leave one run out) reliability of the logistic model: "
+                  "bin | detections | mean confidence | share real")
             for lo, hi, n, mp, obs in reliability(with_confidence(pieces, held, 0.0)):
                 print(f"{lo:.1f}-{hi:.1f} | {n} | {mp:.3f} | {obs:.3f}")
     model = fit(X, y, args.C)
+    if len(runs) > 1 and len(held) == len(order):
+        model["isotonic"] = isotonic_map(np.concatenate([held[r] for r in order]), y)
     confidence = {r: np.array([probability(model, o) for o in objects[r]]) for r in order}
     print(f"{args.method}: {len(y)} detections in {len(pieces)} tuning pairs, {int(y.sum())} real")
     print("in-sample reliability: bin | detections | mean confidence | share real")
@@ -136,6 +157,9 @@ def main(argv=None) -> int:
         print(f"{t:.2f} | {m['listed_per_pair']:.1f} | {m['list_precision']:.1f} | {m['list_recall@0.25']:.1f} | "
               f"{m['recall@0.25']:.1f} | {m['ap@0.25']:.1f} | {m['nochange_false_per_pair']:.2f} | "
               f"{m['nochange_cover']:.2f}")
+    if threshold is None:
+        print("no threshold meets the operating point's conditions; nothing is written")
+        return 1
     print(f"operating point: min_confidence {threshold:.2f}")
     for name, w in sorted(zip(FEATURE_NAMES, model["coef"]), key=lambda t: -abs(t[1])):
         print(f"  {name}: {w:+.3f}")

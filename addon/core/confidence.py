@@ -1,10 +1,10 @@
 """A detection's confidence: the estimated probability that it is a real change (issue 24).
 
 A logistic model of the detection's evidence (``addon/core/evidence.py``) and its ranking
-score, fitted per method on the benchmark's
+score, re-calibrated by an isotonic map, fitted per method on the benchmark's
 tuning seeds by ``headless/calibrate.py`` and shipped as data in
 ``addon/core/data/confidence.json`` (``{"version": 2, "min_confidence", "methods":
-{method: {"mean", "scale", "coef", "intercept", "features", "operating_point",
+{method: {"mean", "scale", "coef", "intercept", "isotonic": {"x", "y"}, "features", "operating_point",
 "fitted_on", ...}}}``). A method without a fitted model keeps its ranking score and lists
 every detection.
 """
@@ -56,7 +56,10 @@ def probability(model: dict, obj: dict) -> float:
     """The model's probability in [0, 1] that ``obj`` is a real change."""
     x = (np.asarray(features(obj)) - np.asarray(model["mean"])) / np.asarray(model["scale"])
     z = float(np.dot(model["coef"], x) + model["intercept"])
-    return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+    p = 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+    if "isotonic" in model:  # the monotone re-calibration fitted on held-out predictions
+        p = float(np.interp(p, model["isotonic"]["x"], model["isotonic"]["y"]))
+    return p
 
 
 @functools.lru_cache(maxsize=1)

@@ -23,6 +23,8 @@ from .evaluate import AP_THRESHOLD, SCANS, average_precision, greedy_match, iou_
 
 #: Reliability bins (predicted confidence).
 BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: A reliability row holds at least this many detections (sparser bins are merged).
+MIN_BIN = 20
 #: Bootstrap resamples.
 RESAMPLES = 1000
 
@@ -157,14 +159,25 @@ def bootstrap(pieces: list, resamples: int = RESAMPLES, seed: int = 0) -> dict:
     return out
 
 
-def reliability(pieces: list, bins=BINS) -> list:
+def reliability(pieces: list, bins=BINS, min_count: int = MIN_BIN) -> list:
     """Rows (lo, hi, detections, mean confidence, observed share real) per confidence bin,
-    over every prediction (listed or not); empty bins are left out."""
+    over every prediction (listed or not). A bin holding fewer than ``min_count``
+    detections is merged with the next one (the last with the one before), so no row's
+    share rests on a handful of detections; empty bins are left out."""
     s = np.concatenate([p.scores for p in pieces] or [np.zeros(0)])
     r = np.concatenate([p.real for p in pieces] or [np.zeros(0, bool)])
-    rows = []
+    groups, cur = [], None          # [lo, hi, mask] rows; cur: a row still too short
     for lo, hi in zip(bins[:-1], bins[1:]):
         sel = (s >= lo) & ((s < hi) if hi < bins[-1] else (s <= hi))
-        if sel.any():
-            rows.append((lo, hi, int(sel.sum()), float(s[sel].mean()), float(r[sel].mean())))
-    return rows
+        if cur is None and not sel.any():
+            continue
+        cur = [lo, hi, sel] if cur is None else [cur[0], hi, cur[2] | sel]
+        if cur[2].sum() >= min_count:
+            groups.append(cur)
+            cur = None
+    if cur is not None:             # the short end joins the row before it
+        if groups:
+            groups[-1] = [groups[-1][0], cur[1], groups[-1][2] | cur[2]]
+        else:
+            groups.append(cur)
+    return [(lo, hi, int(m.sum()), float(s[m].mean()), float(r[m].mean())) for lo, hi, m in groups]

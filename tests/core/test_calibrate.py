@@ -36,17 +36,35 @@ def test_fit_is_calibrated_on_data_like_its_own():
     assert p[yt].mean() > 0.8 and p[~yt].mean() < 0.1
 
 
-def test_operating_point_keeps_recall_within_the_slack():
-    # One pair, four objects; predictions 0-3 match them, 4-7 are false. Confidence: the true
-    # ones 0.9, 0.8, 0.6, 0.12; the false ones 0.5, 0.3, 0.1, 0.05.
+def test_operating_point_is_the_lowest_cut_inside_both_margins():
+    # A changed pair: four objects; predictions 0-3 match them, 4-7 are false. Confidence:
+    # the true ones 0.9, 0.8, 0.6, 0.12; the false ones 0.5, 0.3, 0.1, 0.05. A no-change pair
+    # with one detection at 0.4.
     iou = np.zeros((4, 8))
     iou[np.arange(4), np.arange(4)] = 0.9
-    conf = np.array([0.9, 0.8, 0.6, 0.12, 0.5, 0.3, 0.1, 0.05])
-    piece = PairPieces("r", iou, conf, np.ones(8, bool), iou.max(0) >= 0.25,
-                       [("rescan", np.arange(1))] * 8, {"reference": 10, "rescan": 10})
-    t, rows = calibrate.operating_point([piece], {"r": conf})
-    # Any cut above 0.12 loses one of four objects (25 points > the slack): 0.10 is the highest.
-    assert t == 0.1
-    listed = dict(rows)[0.1]
-    assert listed["list_recall@0.25"] == 100.0 and np.isclose(listed["list_precision"], 4 / 7 * 100)
-    assert figures([piece])["recall@0.25"] == 100.0
+    conf = {"r": np.array([0.9, 0.8, 0.6, 0.12, 0.5, 0.3, 0.1, 0.05]), "n": np.array([0.4])}
+    one = [("rescan", np.arange(1))]
+    changed = PairPieces("r", iou, conf["r"], np.ones(8, bool), iou.max(0) >= 0.25, one * 8,
+                         {"reference": 10, "rescan": 10})
+    quiet = PairPieces("n", np.zeros((0, 1)), conf["n"], np.ones(1, bool), np.zeros(1, bool), one,
+                       {"reference": 10, "rescan": 10})
+    # Alone, the changed pair's list reaches 70 % precision at 0.35 (3 of 4 listed are real).
+    assert calibrate.operating_point([changed], {"r": conf["r"]})[0] == 0.35
+    # The no-change pair's false change stays listed up to 0.40: 0.45 is the first quiet cut.
+    t, rows = calibrate.operating_point([changed, quiet], conf)
+    assert t == 0.45
+    at = dict(rows)[0.45]
+    assert at["nochange_false_per_pair"] == 0.0 and at["list_precision"] == 75.0
+    assert at["list_recall@0.25"] == 75.0 and figures([changed])["recall@0.25"] == 100.0
+    # Nothing meets both: no operating point.
+    assert calibrate.operating_point([quiet], {"n": np.array([0.99])})[0] is None
+
+
+def test_isotonic_map_fixes_an_underconfident_model():
+    rng = np.random.default_rng(2)
+    p = rng.uniform(0, 1, 4000)
+    y = rng.uniform(0, 1, 4000) < np.sqrt(p)          # the real rate is sqrt(p) > p
+    iso = calibrate.isotonic_map(p, y)
+    mapped = np.interp([0.25, 0.64], iso["x"], iso["y"])
+    assert np.allclose(mapped, [0.5, 0.8], atol=0.08)
+    assert np.all(np.diff(iso["y"]) >= 0)

@@ -57,7 +57,16 @@ def test_bootstrap_brackets_the_pooled_figure_and_keeps_both_kinds_of_pair():
 
 def test_reliability_bins_by_hand():
     p = _pair("a", [[0.9, 0.0, 0.0, 0.3]], [0.95, 0.85, 0.1, 0.5], [True] * 4)
-    rows = reliability([p])
+    rows = reliability([p], min_count=1)
     assert [(lo, hi, n) for lo, hi, n, _, _ in rows] == [(0.0, 0.2, 1), (0.4, 0.6, 1), (0.8, 1.0, 2)]
     assert np.isclose(rows[-1][3], 0.9) and rows[-1][4] == 0.5     # 0.95 real, 0.85 not
     assert rows[1][4] == 1.0                            # IoU 0.3 >= 0.25: real
+
+
+def test_reliability_merges_sparse_bins():
+    scores = np.r_[np.full(30, 0.05), np.full(5, 0.3), np.full(25, 0.5), np.full(3, 0.9)]
+    p = _pair("a", np.zeros((0, len(scores))), scores, np.ones(len(scores), bool))
+    rows = reliability([p], min_count=20)
+    # 0.2-0.4 (5) joins 0.4-0.6 (25); 0.6-0.8 is empty; 0.8-1.0 (3) is short at the end and
+    # joins the row before it.
+    assert [(lo, hi, n) for lo, hi, n, _, _ in rows] == [(0.0, 0.2, 30), (0.2, 1.0, 33)]
