@@ -255,7 +255,10 @@ def main(argv=None) -> int:
                                                  "moves": moves, "realism": args.realism,
                                                  "seed": args.seed}, indent=1))
     n_gt = next(iter(scores.values()))["n_gt"] if scores else 0
-    text = (f"{TIERS[args.realism]}. {args.pairs} pairs, seed {args.seed}, {n_gt} ground-truth objects, "
+    first = next(iter(scores.values())) if scores else {}
+    n_pairs, n_quiet = first.get("n_rescans", args.pairs), first.get("nochange_pairs", 0)
+    text = (f"{TIERS[args.realism]}. {n_pairs} pairs ({n_quiet} without change), seed {args.seed}, "
+            f"{n_gt} ground-truth objects, "
             f"renderer {args.renderer}; IoU on vertex sets (and on a 10 cm voxel grid), recall pooled "
             f"over objects; a move is paired when both its places are found (IoU >= 0.25) and "
             f"name each other.\n\n" + table(scores, seconds, masks, moves)
