@@ -26,7 +26,12 @@ The algorithm, as in PCL's ``SupervoxelClustering`` but vectorised over voxels:
    [0, 1], i.e. PCL's RGB / 255; distances are not squared, unlike the paper's formula).
    The centroids (mean voxel position, colour and normal) are recomputed after every
    iteration. All supervoxels step at once (PCL steps them one after the other): the
-   result does not depend on the order of the seeds.
+   result does not depend on the order of the seeds. Of equal offers, the one along the
+   voxel's last incoming edge wins (edges sorted by voxel pair, forward then reversed).
+   Each iteration re-scores only the voxels whose offers can have changed and recomputes
+   only the centroids that can have moved (:class:`_Flow`), which gives, bit for bit,
+   the result of scoring every edge every iteration (the implementation before issue 28,
+   kept in tests/core/test_supervoxels_equivalence.py).
 5. Voxels still unowned are dealt with so that **every vertex gets a supervoxel**: the
    growth first continues until no unowned voxel touches an owned one (only needed where
    seeds were pruned); unowned pieces smaller than the seed-pruning threshold then join the
@@ -231,12 +236,11 @@ def _ranges(ptr: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 
 def _stable_order(key: np.ndarray, V: int):
-    """Stable argsort of ``key`` (k,) int64 in [0, V) and the (V + 1,) pointers of its
-    groups: a counting sort (scipy's CSR to CSC conversion)."""
-    k = len(key)
-    csc = sparse.csr_matrix((np.arange(k, dtype=np.int64), key, np.array([0, k])),
-                            shape=(1, V)).tocsc()
-    return csc.data, csc.indptr.astype(np.int64)
+    """Stable argsort of ``key`` (k,) int64 in [0, V) and the (V + 1,) int64 pointers of
+    its groups (CSR rows)."""
+    ptr = np.zeros(V + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key, minlength=V), out=ptr[1:])
+    return np.argsort(key, kind="stable"), ptr
 
 
 class _Flow:
