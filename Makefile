@@ -37,15 +37,14 @@ test-fast: setup
 	$(PY) -m pytest -q tests/core
 
 # The tuning runs and the confidence fit; every choice is made here, on tuning seeds only
-# (hololens seeds 0, 2, 3 and sensor seeds 0, 2). Writes addon/core/data/confidence.json:
-# each method's logistic model and the default min_confidence (headless/calibrate.py).
+# (real-frame seeds 0, 2 and 3). Writes addon/core/data/confidence.json: each method's
+# logistic model, its isotonic re-calibration and the default min_confidence
+# (headless/calibrate.py).
 TUNE_METHODS := sam-depth,seeds
 TUNE_RUNS := out/bench_hololens_seed0:out/bench_hololens_seed0_tune out/bench_hololens_seed2:out/bench_hololens_seed2_tune \
-	out/bench_hololens_seed3:out/bench_hololens_seed3_tune out/bench_sensor_seed0:out/bench_sensor_seed0_tune \
-	out/bench_sensor_seed2:out/bench_sensor_seed2_tune
+	out/bench_hololens_seed3:out/bench_hololens_seed3_tune
 calibrate: setup
 	for s in 0 2 3; do $(PY) headless/run_benchmark.py --realism hololens --seed $$s --root out/bench_hololens_seed$$s --out out/bench_hololens_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
-	for s in 0 2; do $(PY) headless/run_benchmark.py --realism sensor --seed $$s --root out/bench_sensor_seed$$s --out out/bench_sensor_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
 	$(PY) headless/calibrate.py --method sam-depth --set-default --write --runs $(TUNE_RUNS)
 	$(PY) headless/calibrate.py --method seeds --write --runs $(TUNE_RUNS)
 
