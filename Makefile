@@ -51,8 +51,9 @@ calibrate: setup
 # The benchmark: synthetic changing rooms, every method, tables in docs/benchmark.md; the
 # headline in README.md pools the report seeds 1, 4 and 5 (no choice looked at them) of the
 # sensor tier (every scan reconstructed from simulated depth frames) and of the real-frame
-# tier, with 95 % bootstrap intervals. Seeds 4 and 5 run the default method, its seeds-only
-# ablation and the c2c baseline; the exact tier (ray-cast surfaces) is the last table.
+# tier, with 95 % bootstrap intervals. Sensor seeds 4 and 5 and the real-frame tier run the
+# default method, its seeds-only ablation (the two with a fitted confidence) and the c2c
+# baseline; the exact tier (ray-cast surfaces) is the last table.
 REPORT_METHODS := sam-depth,seeds,c2c
 benchmark: setup
 	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme docs/benchmark.md --marker benchmark
@@ -62,7 +63,7 @@ benchmark: setup
 	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme docs/benchmark.md --marker benchmark-tuning
 	$(PY) headless/run_benchmark.py --realism sensor --seed 2 --root out/bench_sensor_seed2 --out out/bench_sensor_seed2_run --readme docs/benchmark.md --marker benchmark-tuning2
 	$(PY) headless/run_benchmark.py --realism sensor --seed 3 --root out/bench_sensor_seed3 --out out/bench_sensor_seed3_run --readme docs/benchmark.md --marker benchmark-tuning3
-	$(PY) headless/run_benchmark.py --realism hololens --root out/bench_hololens --out out/bench_hololens_run --readme docs/benchmark.md --marker benchmark-hololens
+	$(PY) headless/run_benchmark.py --realism hololens --root out/bench_hololens --out out/bench_hololens_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens
 	$(PY) headless/run_benchmark.py --realism hololens --seed 4 --root out/bench_hololens_seed4 --out out/bench_hololens_seed4_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens4
 	$(PY) headless/run_benchmark.py --realism hololens --seed 5 --root out/bench_hololens_seed5 --out out/bench_hololens_seed5_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens5
 	$(PY) headless/pool_seeds.py --methods $(REPORT_METHODS) --readme README.md --marker benchmark-headline-hololens --runs out/bench_hololens:out/bench_hololens_run out/bench_hololens_seed4:out/bench_hololens_seed4_run out/bench_hololens_seed5:out/bench_hololens_seed5_run
