@@ -22,14 +22,9 @@ import traceback
 from pathlib import Path
 
 from .core.errors import InputError
-from .core.pipeline import METHODS, RENDERERS, SEGMENTERS, VIEWPOINTS, DetectParams
+from .core.params import DetectParams, flag, specs
 
 COMMAND = "scan_changes"
-# Flags defined by hand (choices, help); every other DetectParams field gets a generic one.
-_CHOICE_FLAGS = {"method": METHODS, "segmenter": SEGMENTERS, "renderer": RENDERERS,
-                 "viewpoints": VIEWPOINTS}
-_HELP = {"sam_encoder": "SAM/SAM2 encoder ONNX file", "sam_decoder": "SAM/SAM2 decoder ONNX file",
-         "cache_dir": "mask cache folder"}
 
 
 class ArgParser(argparse.ArgumentParser):
@@ -59,25 +54,30 @@ def add_force_arg(p) -> None:
 
 
 def add_detect_args(p) -> None:
-    """``--out``, ``--force`` and one flag per :class:`DetectParams` field.
+    """``--out``, ``--force`` and one flag per :class:`DetectParams` field, made from the
+    field's metadata (:mod:`.core.params`: help, choices, range, default).
 
     Booleans come in pairs (``--pair-moves / --no-pair-moves``): ``type=bool`` would read
-    "False" as True.
+    "False" as True. Ranges are checked by :meth:`DetectParams.validate` (one message).
     """
     p.add_argument("--out", required=True,
                    help="output folder (new, empty, or a previous result; written atomically)")
     add_force_arg(p)
-    d = DetectParams()
+    g = p.add_argument_group("method parameters (addon/DESIGN.md section 4 says where each "
+                             "default came from)")
     for f in dataclasses.fields(DetectParams):
-        flag = "--" + f.name.replace("_", "-")
-        if f.name in _CHOICE_FLAGS:
-            p.add_argument(flag, choices=_CHOICE_FLAGS[f.name], default=f.default)
-        elif isinstance(f.default, bool):
-            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                           help=f"default {'on' if f.default else 'off'}")
-        else:
-            p.add_argument(flag, type=type(f.default), default=getattr(d, f.name),
-                           help=_HELP.get(f.name, f"default {f.default!r}"))
+        s = f.metadata["spec"]
+        if isinstance(f.default, bool):
+            g.add_argument(flag(f.name), action=argparse.BooleanOptionalAction,
+                           default=f.default, help=f"{s.help} (default {'on' if f.default else 'off'})")
+            continue
+        words = [s.help]
+        if s.range_text():
+            words.append("must " + s.range_text())
+        shown = f"{f.default!r}" if not isinstance(f.default, str) else (f.default or "none")
+        help_text = "; ".join(words) + f" (default {shown}" + (f" {s.unit}" if s.unit else "") + ")"
+        kw = {"choices": s.choices} if s.choices else {"type": type(f.default)}
+        g.add_argument(flag(f.name), default=f.default, help=help_text.replace("%", "%%"), **kw)
 
 
 def params_from_args(args) -> DetectParams:

@@ -14,20 +14,21 @@ node-weighted mean of its members' ``y``, i.e. ``0.5 + 0.3 * share`` where ``sha
 the component's node-weighted share of seeded supervoxels.
 
 How "changed" is decided (DESIGN.md §7): a component is changed when its seed share is
-at least ``min_seed_share`` (default 0.2). The plain rule ``value > 0.5`` is wrong twice
+at least ``min_seed_share`` (``DEFAULT_MIN_SEED_SHARE``). The plain rule ``value > 0.5`` is wrong twice
 over: the big background component keeps a handful of seeds the solver did not split off
 (value 0.504 .. 0.508) and would be all "changed"; and one noisy seed that the solver
 leaves inside a floor-sized same-mask region would flood the floor. With the share rule
 the solver's partition says *which* supervoxels belong together and the seeds say
-*whether* that group changed: one seed can complete a run of up to 1/0.2 = 5
-supervoxels, never a floor of hundreds; a floor only floods if a fifth of it is seeded.
+*whether* that group changed: one seed can complete a run of up to 1/share supervoxels
+(5 at 0.2, 10 at 0.1), never a floor of hundreds; a floor only floods if that share of it
+is seeded.
 
 Scale of ``lam``: node weights (e.g. points per supervoxel) are divided by their mean, so
 scaling them all (a denser scan) changes nothing and ``lam`` is measured against the
 fidelity of one average supervoxel; each connected component of the weighted graph is
 solved on its own, so unrelated parts of the scene (a bigger room, more supervoxels
 elsewhere) do not change the result for an object. Landmarks with the default unary and
-smoothing: an isolated seed supervoxel pays 0.19 for joining a large unseeded component;
+smoothing, measured at lam 0.15 and share 0.2 (the solver's defaults until issue 27): an isolated seed supervoxel pays 0.19 for joining a large unseeded component;
 a seeded and an unseeded supervoxel pay 0.10 for merging; a seed patch of n supervoxels
 with seed share t pays about ``n * 0.036`` (t = 0.25) .. ``n * 0.050`` (t = 0.5) for staying
 in one component with the rest of its region. So with ``lam = 0.15`` a lone seed with two
@@ -42,8 +43,8 @@ seeded, 20 runs): lam = 0.15 completed 20 of the 60 objects (14 when 5 % of the
 object-floor edges bleed) and lost none (3 lost at 10 % bleeding); lam = 0.2 completed
 27 but lost 7 at 5 %; lam = 0.1 never completed nor lost one. The cut depends on the
 supervoxel size through the boundary length in edges, so ``lam`` goes with the VCCS seed
-resolution (0.1 m). These landmarks are the solver's own defaults; a run's defaults
-(``DetectParams``: ``lam`` 0.3, ``min_seed_share`` 0.1) were tuned on reconstructed scans
+resolution (0.1 m). The defaults now are the run's (``DetectParams`` names these constants:
+one definition): ``lam`` 0.3, ``min_seed_share`` 0.1, tuned on reconstructed scans
 where seeds are kept (``keep_seeds``) and masks follow rounded creases (DESIGN.md §4);
 with them ``sam-depth``'s AP@0.25 on the tuning seed rose (57.6 -> 62.6), so no floor
 was flooded there.
@@ -82,8 +83,8 @@ supervoxels seeded, along its leading and trailing sides) is split into "its see
 energy whenever few same-mask edges hold the bed to the floor (4 did, on the tuning seed).
 The greedy step never proposes that partition. The refinement proposes it: every
 component the solver left unchanged though it holds seeds gets one exact two-label
-min-cut of the same energy restricted to two values (:func:`exact_binary_cut`'s binary
-model, whose "changed" value is set so that a group is changed exactly when its seed
+min-cut of the same energy restricted to two values (the binary model of
+:func:`_binary_costs`, cross-checked against PyMaxflow in ``tests/core/test_optimise.py``, whose "changed" value is set so that a group is changed exactly when its seed
 share reaches ``min_seed_share``). The parts it labels changed become components of their
 own; a seed-free or changed component is never touched, and a floor of noise seeds stays
 unchanged (its share is below the threshold, so the binary model keeps it whole).
@@ -126,7 +127,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Optional, Sequence, Tuple
+from typing import Optional, Sequence
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -134,12 +135,16 @@ from scipy.sparse.csgraph import connected_components
 
 from .errors import InputError
 
-#: Potts weight of a same-mask edge, in units of one average supervoxel's fidelity.
-DEFAULT_LAM = 0.15
+#: Potts weight of a same-mask edge, in units of one average supervoxel's fidelity
+#: (the run's ``lam``: :class:`~.params.DetectParams` takes its default from here).
+DEFAULT_LAM = 0.3
 #: Smoothing of the KL loss (``loss`` argument of cp_d0_dist, 0 < s < 1).
 DEFAULT_SMOOTHING = 0.01
-#: A component is changed when at least this node-weighted share of it is seeded.
-DEFAULT_MIN_SEED_SHARE = 0.2
+#: A component is changed when at least this node-weighted share of it is seeded (the
+#: run's ``min_seed_share``).
+DEFAULT_MIN_SEED_SHARE = 0.1
+#: P(changed) of a seeded supervoxel (the paper's 0.8; the run's ``unary_seed``).
+DEFAULT_UNARY_SEED = 0.8
 #: Largest connected component cp_d0_dist can take (uint16 component ids).
 MAX_COMPONENT_SIZE = 65534
 #: Offset of the unseeded row away from the exact 0.5 tie (see the module docstring).
@@ -148,7 +153,8 @@ _TIE_BREAK = 1e-6
 #: (library default: the whole component). See "Rare seeds" in the module docstring.
 _KMPP_INITS = 100
 _MAX_SPLIT_SIZE = 256
-#: Largest unchanged region (supervoxels) that :func:`fill_enclaves` fills.
+#: Largest unchanged region (supervoxels) that :func:`fill_enclaves` fills (the run's
+#: ``enclave_max_supervoxels``).
 ENCLAVE_MAX_SUPERVOXELS = 60
 #: Share of a region's enclosing edges the masks must hold for it to be filled.
 ENCLAVE_HELD_SHARE = 0.5
@@ -296,12 +302,17 @@ def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: f
 
 def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
                      node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
-                     unary: Sequence[float] = (0.8, 0.2),
+                     unary: Sequence[float] = (DEFAULT_UNARY_SEED, 1 - DEFAULT_UNARY_SEED),
                      smoothing: float = DEFAULT_SMOOTHING,
                      min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
                      keep_seeds: bool = False, refine: bool = False,
                      trim_share: float = 0.0, log=None) -> OptimisationResult:
     """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
+
+    The numbers default to the run's (:class:`~.params.DetectParams` names the same
+    constants); the switches ``keep_seeds``, ``refine`` and ``trim_share`` are off here,
+    the bare solver, and a run turns them on (its ``keep_seeds``, ``refine_cut``,
+    ``trim_share``).
 
     Parameters
     ----------
@@ -333,8 +344,8 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         absorbed by it and lost (see "Real reconstructions" below).
     refine : bool
         After cut pursuit, every component it left unchanged although it holds seeds gets
-        one exact two-label min-cut of its own (:func:`binary_min_cut`, the energy of
-        :func:`exact_binary_cut`); the parts it labels changed become components of their
+        one exact two-label min-cut of its own (:func:`binary_min_cut` on the binary
+        model of :func:`_binary_costs`); the parts it labels changed become components of their
         own. See "Objects the greedy split misses" in the module docstring.
     trim_share : float in [0, 1)
         Every changed component whose seed share is below it gets one exact two-label
@@ -588,45 +599,6 @@ def _binary_costs(prob: _Problem, smoothing: float, min_seed_share: float):
     y1 = np.where(prob.seeded, prob.p, 0.5)
     return (prob.node_w * _kl_smoothed(y1, 0.5, smoothing),
             prob.node_w * _kl_smoothed(y1, c1, smoothing))
-
-
-def exact_binary_cut(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
-                     node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
-                     unary: Sequence[float] = (0.8, 0.2),
-                     smoothing: float = DEFAULT_SMOOTHING,
-                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE
-                     ) -> Tuple[np.ndarray, float]:
-    """Exact minimiser of the binary version of the energy, by one min-cut (PyMaxflow).
-
-    The same energy as :func:`optimise_changes` with every ``x_v`` restricted to two
-    values: unchanged a = (0.5, 0.5) and changed c (see :func:`_changed_reference`, chosen
-    so that a component is labelled c exactly when its seed share reaches
-    ``min_seed_share``). Two labels with a Potts term are submodular, so the min-cut is
-    the global optimum: a cross-check of the greedy l0 solver.
-
-    Returns
-    -------
-    changed : (S,) bool
-    energy : float
-        The minimum binary energy.
-    """
-    import maxflow  # optional dependency, only needed for this cross-check
-
-    prob = _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
-                    min_seed_share)
-    S = len(prob.seeded)
-    cost_a, cost_c = _binary_costs(prob, smoothing, min_seed_share)
-    g = maxflow.Graph[float]()
-    nodes = g.add_nodes(S)
-    if len(prob.edges):
-        g.add_edges(nodes[prob.edges[:, 0]], nodes[prob.edges[:, 1]], prob.weights,
-                    prob.weights)
-    # A node ending on the sink side has its source edge cut and pays the source
-    # capacity: sink side = changed, paying cost_c.
-    g.add_grid_tedges(nodes, cost_c, cost_a)
-    flow = g.maxflow()
-    changed = g.get_grid_segments(nodes).astype(bool)
-    return changed, float(flow)
 
 
 def fill_enclaves(changed: np.ndarray, edges: np.ndarray, held: np.ndarray,

@@ -21,197 +21,26 @@ Stages (DESIGN.md §1), per scan of the pair:
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from .c2c import TAU as C2C_TAU
-from .confidence import MIN_CONFIDENCE
 from .errors import InputError
-from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_CONCAVE_DEG,
-                      SPLIT_MIN_STANDING, SPLIT_MIN_SUPERVOXELS, SPLIT_SCORE_FACTOR)
-from .optimise import ENCLAVE_MAX_SUPERVOXELS
+# DetectParams and its metadata live in params.py; they are imported from here as well.
+from .params import (MASK_WEIGHTS, MAX_VIEWS, MAX_WIDTH, METHODS,  # noqa: F401
+                     RENDER_BYTES_PER_PIXEL, RENDERERS, SAM_MODES, SEGMENTERS, VIEWPOINTS,
+                     DetectParams, available_memory, check_frame_files, check_render_memory,
+                     flag as _flag)
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
-from .seeds import SEED_MIN_DIFF
 
-METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
-RENDERERS = ("cycles", "embree")
-SEGMENTERS = ("default", "sam")
-VIEWPOINTS = ("frames", "auto", "both")
-SAM_MODES = ("amg", "seeds")
 #: The mask kinds each mask method uses.
 MASK_KINDS = {"sam-color": ("color",), "sam-depth": ("depth",), "sam-both": ("color", "depth")}
-
-
-@dataclass
-class DetectParams:
-    """Every parameter of a run, with the paper's defaults (JSON-ready via ``asdict``).
-
-    The method's parameters follow the paper and its predecessor's public code
-    (DESIGN.md §4); the ones the paper leaves open were chosen on the benchmark's
-    tuning seed (see README, "Parameters").
-    """
-
-    method: str = "sam-depth"
-    segmenter: str = "default"
-    sam_encoder: str = ""
-    sam_decoder: str = ""
-    renderer: str = "cycles"
-    viewpoints: str = "frames"      # frames | auto (coverage viewpoints) | both
-    width: int = 320                # render width, pixels (height keeps the frames' aspect)
-    max_views: int = 40             # poses used, evenly spaced along the sequence
-    refine_alignment: bool = True
-    seed_threshold: float = SEED_MIN_DIFF  # metres of depth difference (predecessor: 0.10)
-    seed_view_share: float = 0.3    # a vertex is a seed when seeded in this share of its views
-    seen_margin: float = 0.05       # a seed needs the other scan's own cameras to have seen
-                                    # free space this far in front of their surface (metres)
-    sv_voxel: float = 0.008         # VCCS voxel (raised to the scan's resolution)
-    sv_seed: float = 0.10           # VCCS seed resolution
-    unary_seed: float = 0.8         # Y of seed supervoxels (others 0.5)
-    lam: float = 0.3                # Potts weight on same-mask edges (per mean supervoxel)
-    mask_weight: str = "majority"   # any (paper: shared in >= 1 image) | fraction of views
-                                    # | majority (shared in >= half the views seeing both)
-    min_seed_share: float = 0.1     # a component is changed when this share of it is seeded
-    keep_seeds: bool = True         # seeded supervoxels stay changed (masks only add to them)
-    refine_cut: bool = True         # a component cut pursuit left unchanged though seeded gets
-                                    # one exact two-label min-cut (objects its greedy split misses)
-    trim_share: float = 0.2         # a changed component seeded below this share loses, by one
-                                    # min-cut at this share, what bleeding masks flooded (0: off)
-    enclave_max_supervoxels: int = ENCLAVE_MAX_SUPERVOXELS  # an unchanged region of at most
-                                    # this size that changed supervoxels enclose and the masks
-                                    # hold to them is changed too (mask methods; 0: off)
-    merge_by_masks: bool = False    # changed pieces a mostly-changed mask covers are one object
-                                    # (measured worse on the tuning seed: off)
-    split_by_masks: bool = True     # a grid object the masks hold in separate parts is split
-    split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS  # ... parts of at least this size
-    split_concave_deg: float = SPLIT_CONCAVE_DEG  # ... and parted at concave creases sharper
-                                    # than this (an object where it stands on another; 0: off)
-    split_min_standing: int = SPLIT_MIN_STANDING  # ... and a part standing on the rest (every
-                                    # edge leaving it goes down) needs only this many (0: off)
-    split_score: float = SPLIT_SCORE_FACTOR  # score factor of objects split from one grid
-                                    # object (half are fragments of one object): rank them lower
-    photo_gamma: float = 15.0       # photoconsistency: gamma / (|ci - cj|^2 + 1), 0..255 colours
-    c2c_tau: float = C2C_TAU        # c2c baseline's distance threshold, metres
-    voxel: float = DEFAULT_VOXEL    # object grid (connected components)
-    min_vertices: int = MIN_OBJECT_VERTICES  # smallest object kept (decimated scans: ~30 per 0.05 m^2)
-    pair_moves: bool = True         # pair old and new places into "moved" objects
-    min_confidence: float = MIN_CONFIDENCE  # objects less likely than this to be a real change
-                                    # are not listed (kept in changes.json; 0: list all)
-    sam_mode: str = "amg"           # amg (paper: automatic mask generator) | seeds (prompts at the seeds)
-    sam_threads: int = 0            # onnxruntime intra-op threads for SAM (0 = its default)
-    cache_dir: str = ""             # mask cache ("" = no cache)
-    max_vertices: int = 3_000_000   # larger scans are refused (decimate them first)
-
-    def validate(self) -> "DetectParams":
-        """Check choices and ranges; raises InputError naming the parameter."""
-        for name, allowed in (("method", METHODS), ("renderer", RENDERERS),
-                              ("mask_weight", ("any", "fraction", "majority")),
-                              ("segmenter", SEGMENTERS), ("viewpoints", VIEWPOINTS),
-                              ("sam_mode", SAM_MODES)):
-            if getattr(self, name) not in allowed:
-                raise InputError(None, f"{_flag(name)} must be one of {', '.join(allowed)}, "
-                                       f"not {getattr(self, name)!r}")
-        for f in dataclasses.fields(self):  # the CLI and the UI hand in any type
-            v = getattr(self, f.name)
-            want = type(f.default)
-            ok = isinstance(v, want) and (want is bool or not isinstance(v, bool))
-            if want is float and isinstance(v, int) and not isinstance(v, bool):
-                ok = True
-            if not ok:
-                raise InputError(None, f"{_flag(f.name)} must be {want.__name__}, not {v!r}")
-        # Every number is checked here, before any work: the solver would refuse lam = 0
-        # only after rendering, seeds and masks.
-        for name in ("seed_threshold", "sv_voxel", "sv_seed", "voxel", "lam", "photo_gamma",
-                     "c2c_tau"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise InputError(None, f"{_flag(name)} must be a positive number, not {v!r}")
-        for name in ("seed_view_share", "min_seed_share"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and 0 < v <= 1):
-                raise InputError(None, f"{_flag(name)} must lie in (0, 1], not {v!r}")
-        if not (np.isfinite(self.seen_margin) and self.seen_margin >= 0):
-            raise InputError(None, f"--seen-margin must be >= 0 metres, not {self.seen_margin!r}")
-        if not 0.5 < self.unary_seed < 1.0:
-            raise InputError(None, f"--unary-seed must lie in (0.5, 1), not {self.unary_seed!r}")
-        if self.sam_threads < 0:
-            raise InputError(None, f"--sam-threads must be >= 0 (0 = onnxruntime's default), not {self.sam_threads}")
-        if not (16 <= self.width <= MAX_WIDTH and 1 <= self.max_views <= MAX_VIEWS):
-            raise InputError(None, f"--width must lie in [16, {MAX_WIDTH}] pixels and --max-views "
-                                   f"in [1, {MAX_VIEWS}], not {self.width} and {self.max_views}")
-        check_render_memory(self.width, self.max_views)
-        if not (np.isfinite(self.min_confidence) and 0 <= self.min_confidence <= 1):
-            raise InputError(None, f"--min-confidence must lie in [0, 1] (0: list every "
-                                   f"detection), not {self.min_confidence!r}")
-        if not (np.isfinite(self.trim_share) and 0 <= self.trim_share < 1):
-            raise InputError(None, f"--trim-share must lie in [0, 1) (0: off), not {self.trim_share!r}")
-        if not (np.isfinite(self.split_score) and 0 < self.split_score <= 1):
-            raise InputError(None, f"--split-score must lie in (0, 1], not {self.split_score!r}")
-        if not (np.isfinite(self.split_concave_deg) and 0 <= self.split_concave_deg < 180):
-            raise InputError(None, f"--split-concave-deg must lie in [0, 180) degrees (0: off), "
-                                   f"not {self.split_concave_deg!r}")
-        if self.split_min_supervoxels < 1:
-            raise InputError(None, f"--split-min-supervoxels must be >= 1, not "
-                                   f"{self.split_min_supervoxels}")
-        if self.enclave_max_supervoxels < 0:
-            raise InputError(None, f"--enclave-max-supervoxels must be >= 0 (0: off), not "
-                                   f"{self.enclave_max_supervoxels}")
-        if self.split_min_standing < 0:
-            raise InputError(None, f"--split-min-standing must be >= 0 (0: off), not "
-                                   f"{self.split_min_standing}")
-        if self.min_vertices < 1 or self.max_vertices < 3:
-            raise InputError(None, f"--min-vertices must be >= 1 and --max-vertices >= 3, not "
-                                   f"{self.min_vertices} and {self.max_vertices}")
-        if self.segmenter == "sam" and not (self.sam_encoder and self.sam_decoder):
-            raise InputError(None, "the SAM segmenter needs --sam-encoder and --sam-decoder ONNX files")
-        return self
-
-
-#: Upper bounds of the render size: beyond them no laptop holds the renders.
-MAX_WIDTH = 8192
-MAX_VIEWS = 2000
-#: Bytes a run holds per rendered pixel and view, both scans together (depth, colour,
-#: normals, triangle ids and the seed maps; a 4:3 image assumed before the frames are read).
-RENDER_BYTES_PER_PIXEL = 64
-
-
-def available_memory() -> int:
-    """Bytes of memory this machine can give a run now (MemAvailable; else all physical)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        return 1 << 62  # unknown: no bound
-
-
-def check_render_memory(width: int, views: int, height: "int | None" = None) -> None:
-    """Refuse a render size whose buffers would not fit in the memory available.
-
-    Raises
-    ------
-    InputError : naming --width and --max-views, the memory they need and what there is.
-    """
-    height = height or max(8, round(width * 0.75))
-    need = width * height * views * RENDER_BYTES_PER_PIXEL
-    have = available_memory()
-    if need > have:
-        raise InputError(None, f"--width {width} with --max-views {views} needs about "
-                               f"{need / 2**30:.1f} GiB for the renders, and this machine has "
-                               f"{have / 2**30:.1f} GiB available: lower --width or --max-views")
-
-
-def _flag(name: str) -> str:
-    """The CLI flag of a DetectParams field (the add-on shows the same words)."""
-    return "--" + name.replace("_", "-")
+#: The stages :meth:`Detection.steps` yields, in order ("align" only with
+#: ``refine_alignment``; "masks" and "optimise" only for the methods that use them).
+STAGES = ("check", "poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
+          "objects", "done")
 
 
 def _float32_positions(scan: Scan) -> Scan:
@@ -296,6 +125,9 @@ class Detection:
         self._mask_labels: dict = {}
         # Per mask method, per scan: (E,) share of views putting each supervoxel edge in one mask.
         self._agreement: dict = {}
+        # The seeds stage's SeedResult (per vertex: views that voted a seed, views that saw
+        # it), read by the objects stage for each object's evidence (confidence.py).
+        self._seed_result = None
 
     # -- helpers ---------------------------------------------------------------------
     def _timed(self, stage, t0):
@@ -374,6 +206,9 @@ class Detection:
 
         # Wrong units, no overlap, degenerate faces, too big: explained before any work.
         report = check_pair(self.reference, self.rescan, max_vertices=p.max_vertices, log=self.log)
+        # Every image the run will read (the parameters' files were checked by validate()).
+        for name, scan in (("reference", self.reference), ("rescan", self.rescan)):
+            check_frame_files(scan.frames, name)
         self.reference, self.rescan = (_float32_positions(s) for s in
                                        report.cleaned(self.reference, self.rescan))
         self.info["input_notes"] = list(report.notes)
@@ -694,13 +529,6 @@ class Detection:
                     heights=s.sv.centroids[:, 2], min_standing=p.split_min_standing)
                 for q, split in zip(pieces, was_split):
                     from_split[q] = split
-            masks = self.mask_labels_for(self._method, s.name) if p.merge_by_masks else []
-            if masks and len(pieces) > 1:
-                # Pieces a mostly-changed mask holds together are one object.
-                from .objects import merge_by_masks
-
-                changed_sv = np.bincount(s.sv.labels, weights=s.changed, minlength=s.sv.n) > 0
-                pieces = merge_by_masks(pieces, s.sv.labels, masks, changed_sv)
             for idx in pieces:
                 if len(idx) < p.min_vertices:
                     continue

@@ -10,9 +10,47 @@ from scipy.spatial import cKDTree
 
 import addon.core.optimise as opt
 from addon.core.errors import InputError
-from addon.core.optimise import exact_binary_cut, fill_enclaves, optimise_changes
+from addon.core.optimise import fill_enclaves, optimise_changes
+from addon.core.params import DetectParams
 
-P, SMOOTH = 0.8, opt.DEFAULT_SMOOTHING
+P, SMOOTH = opt.DEFAULT_UNARY_SEED, opt.DEFAULT_SMOOTHING
+RUN = DetectParams()
+#: The run's solver settings (the solver's own defaults are the same constants, and its
+#: switches are off unless asked for).
+RUN_DEFAULTS = dict(lam=RUN.lam, min_seed_share=RUN.min_seed_share, keep_seeds=RUN.keep_seeds,
+                    refine=RUN.refine_cut)
+#: The values the scenes of several tests below were built and measured at (the solver's
+#: defaults before issue 27): their noise seeds (2-3 %) are set against a share of 0.2.
+MEASURED_AT = dict(lam=0.15, min_seed_share=0.2)
+
+
+def exact_binary_cut(seeded, edges, edge_weights, node_weights=None, lam=opt.DEFAULT_LAM,
+                     unary=(P, 1 - P), smoothing=SMOOTH,
+                     min_seed_share=opt.DEFAULT_MIN_SEED_SHARE):
+    """Exact minimiser of the binary version of the energy, by one min-cut (PyMaxflow).
+
+    The same energy as :func:`optimise_changes` with every ``x_v`` restricted to two
+    values: unchanged a = (0.5, 0.5) and changed c (``opt._changed_reference``, chosen so
+    that a component is labelled c exactly when its seed share reaches
+    ``min_seed_share``). Two labels with a Potts term are submodular, so the min-cut is
+    the global optimum: a cross-check of the greedy l0 solver and of
+    :func:`opt.binary_min_cut`. Returns ``(changed (S,) bool, energy)``.
+    """
+    import maxflow  # PyMaxflow: a development requirement (requirements-dev.txt)
+
+    prob = opt._prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
+                        min_seed_share)
+    cost_a, cost_c = opt._binary_costs(prob, smoothing, min_seed_share)
+    g = maxflow.Graph[float]()
+    nodes = g.add_nodes(len(prob.seeded))
+    if len(prob.edges):
+        g.add_edges(nodes[prob.edges[:, 0]], nodes[prob.edges[:, 1]], prob.weights,
+                    prob.weights)
+    # A node ending on the sink side has its source edge cut and pays the source
+    # capacity: sink side = changed, paying cost_c.
+    g.add_grid_tedges(nodes, cost_c, cost_a)
+    flow = g.maxflow()
+    return g.get_grid_segments(nodes).astype(bool), float(flow)
 
 
 # ---------------------------------------------------------------- helpers (independent code)
@@ -156,15 +194,17 @@ def test_chain_one_seed_fills_its_same_mask_run_and_stops_at_mask_borders():
 
 
 def test_decision_flips_at_the_seed_share_in_both_solvers():
-    n = 20
+    n = 40
+    k0 = round(opt.DEFAULT_MIN_SEED_SHARE * n)              # the default share (the run's)
+    assert k0 / n == RUN.min_seed_share
     e = np.array(list(itertools.combinations(range(n), 2)))    # one clique = one mask
     w = np.ones(len(e))
-    for k in (3, 4, 5):                                     # shares 0.15, 0.2, 0.25
+    for k in (k0 - 1, k0, k0 + 1):
         changed = optimise_changes(np.arange(n) < k, e, w, lam=10.0).changed
-        assert changed.all() if k >= 4 else not changed.any()
-    for k in (3, 5):                    # (at exactly 0.2 the binary model is at a tie)
+        assert changed.all() if k >= k0 else not changed.any()
+    for k in (k0 - 1, k0 + 1):          # (at exactly the share the binary model is at a tie)
         binary, _ = exact_binary_cut(np.arange(n) < k, e, w, lam=10.0)
-        assert binary.all() if k == 5 else not binary.any()
+        assert binary.all() if k > k0 else not binary.any()
 
 
 # -------------------------------------------------------------- invariances and solver quirks
@@ -253,15 +293,15 @@ def test_l0_solver_agrees_with_the_exact_binary_min_cut():
     agree, identical, disagree_lower = [], 0, []
     for _ in range(100):
         seeded, e, w, nw = random_graph(rng)
-        a = optimise_changes(seeded, e, w, nw).changed
-        b, _ = exact_binary_cut(seeded, e, w, nw)
+        a = optimise_changes(seeded, e, w, nw, **MEASURED_AT).changed
+        b, _ = exact_binary_cut(seeded, e, w, nw, **MEASURED_AT)
         agree.append((a == b).mean())
         if np.array_equal(a, b):
             identical += 1
         else:
             # Where they differ, is the greedy solver just worse on its own energy?
-            r = optimise_changes(seeded, e, w, nw)
-            lam = opt.DEFAULT_LAM
+            r = optimise_changes(seeded, e, w, nw, **MEASURED_AT)
+            lam = MEASURED_AT["lam"]
             disagree_lower.append(l0_energy(r.component, seeded, e, w, nw, lam)
                                   <= l0_energy(parts(b, e, w), seeded, e, w, nw, lam) + 1e-12)
     agree = np.array(agree)
@@ -328,7 +368,7 @@ def test_20k_supervoxels_100k_edges_under_two_seconds():
     seeded = rng.random(S) < 0.03
     seeded |= region < 10                                   # ten fully seeded "objects"
     nw = rng.integers(20, 200, S).astype(float)
-    r = optimise_changes(seeded, e, w, nw)
+    r = optimise_changes(seeded, e, w, nw, **MEASURED_AT)
     objects = region < 10
     assert r.changed[objects].mean() > 0.99 and r.changed[~objects].mean() < 0.01
 
@@ -356,14 +396,15 @@ def test_too_big_a_connected_region_is_split_not_refused(monkeypatch):
     s[[3, 4, 5, 12]] = True
     w = np.ones(19)
     w[9] = 0                                                # two regions of 10
-    expected = optimise_changes(s, chain(20), w)
+    expected = optimise_changes(s, chain(20), w, **MEASURED_AT)
     monkeypatch.setattr(opt, "MAX_COMPONENT_SIZE", 10)
-    got = optimise_changes(s, chain(20), w)                 # regions of 10 are fine
+    got = optimise_changes(s, chain(20), w, **MEASURED_AT)  # regions of 10 are fine
     assert got.split_regions == ()
     assert np.array_equal(got.changed, expected.changed)
     assert np.flatnonzero(got.changed).tolist() == [3, 4, 5]
     lines = []
-    cut = optimise_changes(s, chain(20), np.ones(19), log=lines.append)  # one region of 20
+    cut = optimise_changes(s, chain(20), np.ones(19), log=lines.append,
+                           **MEASURED_AT)                   # one region of 20
     assert cut.split_regions == (20,) and len(lines) == 1 and "20 supervoxels" in lines[0]
     # Pieces of at most 10: the chain cut once in the middle, as the zero weight did.
     assert np.array_equal(cut.component[:10] == cut.component[0], np.ones(10, bool)) or \
@@ -398,7 +439,7 @@ def test_region_of_70000_supervoxels_is_solved():
     w[cross[::10]] = 1
     noise = np.random.default_rng(0).choice(np.flatnonzero(~obj), 60, replace=False)
     lines = []
-    r = optimise_changes(seeded | np.isin(ij, noise), e, w, log=lines.append)
+    r = optimise_changes(seeded | np.isin(ij, noise), e, w, log=lines.append, **MEASURED_AT)
     assert r.split_regions == (70000,) and "70000 supervoxels" in lines[0]
     assert np.bincount(r.component).max() <= opt.MAX_COMPONENT_SIZE
     for inside in objects:
@@ -450,10 +491,10 @@ def test_binary_min_cut_reaches_the_exact_binary_optimum():
     rng = np.random.default_rng(3)
     for _ in range(40):
         seeded, e, w, nw = random_graph(rng, n=60)
-        prob = opt._prepare(seeded, e, w, nw, 0.3, (P, 1 - P), SMOOTH, 0.1)
-        ca, cc = opt._binary_costs(prob, SMOOTH, 0.1)
+        prob = opt._prepare(seeded, e, w, nw, RUN.lam, (P, 1 - P), SMOOTH, RUN.min_seed_share)
+        ca, cc = opt._binary_costs(prob, SMOOTH, RUN.min_seed_share)
         mine = opt.binary_min_cut(ca, cc, prob.edges, prob.weights)
-        ref, energy = exact_binary_cut(seeded, e, w, nw, lam=0.3, min_seed_share=0.1)
+        ref, energy = exact_binary_cut(seeded, e, w, nw)
 
         def binary_energy(x):
             cut = (x[prob.edges[:, 0]] != x[prob.edges[:, 1]]) * prob.weights
@@ -467,7 +508,7 @@ def test_binary_min_cut_reaches_the_exact_binary_optimum():
 def test_refine_completes_a_partly_seeded_object_the_greedy_split_leaves_in_the_floor():
     seeded, e, w, nb = bed_on_a_floor()
     nw = np.ones(len(seeded))
-    kw = dict(lam=0.3, min_seed_share=0.1, keep_seeds=True)
+    kw = dict(lam=RUN.lam, min_seed_share=RUN.min_seed_share, keep_seeds=True)
     greedy = optimise_changes(seeded, e, w, nw, **kw)
     refined = optimise_changes(seeded, e, w, nw, refine=True, **kw)
     # The failure this fixes: the seeds are split off, the rest of the bed stays floor.
@@ -477,8 +518,8 @@ def test_refine_completes_a_partly_seeded_object_the_greedy_split_leaves_in_the_
     assert refined.changed[nb:].mean() < 0.05
     assert refined.changed[nb:].sum() <= greedy.changed[nb:].sum() + 5
     # The refined partition has the lower energy: the greedy search missed it.
-    e_greedy = l0_energy(greedy.component, seeded, e, w, nw, 0.3)
-    e_refined = l0_energy(refined.component, seeded, e, w, nw, 0.3)
+    e_greedy = l0_energy(greedy.component, seeded, e, w, nw, RUN.lam)
+    e_refined = l0_energy(refined.component, seeded, e, w, nw, RUN.lam)
     assert e_refined < e_greedy - 1.0
     # Refinement only adds: what the greedy solver called changed stays changed.
     assert refined.changed[greedy.changed].all()
@@ -489,7 +530,7 @@ def test_refine_leaves_a_floor_with_noise_seeds_alone():
     e = grid(60, 60)
     seeded = rng.random(3600) < 0.03
     for lam in (0.15, 0.3, 0.6):
-        r = optimise_changes(seeded, e, np.ones(len(e)), lam=lam, min_seed_share=0.1,
+        r = optimise_changes(seeded, e, np.ones(len(e)), lam=lam, min_seed_share=RUN.min_seed_share,
                              refine=True)
         assert not r.changed.any()
 
@@ -501,9 +542,6 @@ def _benchmark_graph(name):
     d = np.load(Path(__file__).parent / "data" / name)
     return (d["seeded"], d["edges"].astype(np.int64), d["weights"].astype(float),
             d["node_weights"].astype(float), d["object"])
-
-
-RUN_DEFAULTS = dict(lam=0.3, min_seed_share=0.1, keep_seeds=True, refine=True)
 
 
 def test_trim_cuts_a_flood_off_an_added_cabinet():

@@ -10,12 +10,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from addon.core.errors import InputError
-from addon.core.pipeline import METHODS, RENDERERS, SEGMENTERS, VIEWPOINTS, Detection, DetectParams
+from addon.core.params import specs
+from addon.core.pipeline import Detection, DetectParams
 from headless.run import build_parser, params_from_args
 from test_cli import generic_pair, run_cli  # noqa: F401  (the fixture)
 
-CHOICES = {"method": METHODS, "renderer": RENDERERS, "segmenter": SEGMENTERS,
-           "viewpoints": VIEWPOINTS, "mask_weight": ("any", "fraction")}
+# Every field with choices (the metadata's), so the round trip never feeds argparse a
+# value its choices refuse.
+CHOICES = {name: s.choices for name, s in specs().items() if s.choices}
 PAIR = ["--reference", "a.ply", "--rescan-mesh", "b.ply", "--out", "x"]
 
 
@@ -50,6 +52,22 @@ def test_every_detect_param_round_trips_through_the_cli(values):
     got = {f.name: getattr(args, f.name) for f in FIELDS}
     assert got == values
     assert {type(v) for v in got.values()} == {type(v) for v in values.values()}
+
+
+def test_help_shows_every_fields_choices_and_range():
+    """``--sam-mode`` and ``--mask-weight`` list their choices; ranges are in the help."""
+    parser = build_parser()
+    sub = parser._subparsers._group_actions[0].choices["detect"]
+    actions = {a.dest: a for a in sub._actions}
+    for name, s in specs().items():
+        a = actions[name]
+        assert a.help and s.help in a.help.replace("%%", "%"), name
+        if s.choices:
+            assert tuple(a.choices) == s.choices, name
+        if s.range_text():
+            assert s.range_text() in a.help, name
+    text = sub.format_help()
+    assert "--sam-mode {amg,seeds}" in text and "--mask-weight {any,fraction,majority}" in text
 
 
 def test_boolean_flags_both_ways_and_no_bool_from_text():
@@ -87,10 +105,10 @@ def test_boolean_flags_both_ways_and_no_bool_from_text():
 ])
 def test_bad_values_refused_before_any_work(generic_pair, tmp_path, flag, value, needle):  # noqa: F811
     d, _, _ = generic_pair
-    args = build_parser().parse_args(["detect", "--reference", str(d / "ref.ply"),
-                                      "--rescan-mesh", str(d / "rescan.ply"),
-                                      "--out", str(tmp_path / "o"), f"{flag}={value}"])
-    with pytest.raises(InputError) as e:
+    with pytest.raises(InputError) as e:  # a choice at parsing, a range by validate()
+        args = build_parser().parse_args(["detect", "--reference", str(d / "ref.ply"),
+                                          "--rescan-mesh", str(d / "rescan.ply"),
+                                          "--out", str(tmp_path / "o"), f"{flag}={value}"])
         params_from_args(args)
     assert needle in str(e.value)
     with pytest.raises(InputError, match="must be float"):
