@@ -35,7 +35,7 @@ from addon.blender import register_renderers  # noqa: E402
 from addon.core.pipeline import DetectParams, Detection  # noqa: E402
 
 SWEEPABLE = ("lam", "min_seed_share", "mask_weight", "unary_seed", "voxel", "min_vertices",
-             "photo_gamma", "pair_moves", "keep_seeds", "merge_by_masks", "split_by_masks",
+             "photo_gamma", "pair_moves", "keep_seeds", "split_by_masks",
              "split_min_supervoxels", "split_concave_deg", "split_min_standing", "split_score",
              "refine_cut", "trim_share", "enclave_max_supervoxels")
 

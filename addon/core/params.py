@@ -8,8 +8,8 @@ its default came from. Everything else is made from it:
 * the command line's flags (``addon/cli.py``: help, choices, ranges in ``--help``);
 * the Blender panel's properties (``addon/ui/properties.py``: name, tooltip, limits
   from :func:`panel_limits`);
-* DESIGN.md §4's parameter table (:func:`design_table`; ``tests/core/test_params.py``
-  checks the file holds it).
+* DESIGN.md §4's parameter table (``headless/design_table.py`` writes it,
+  ``tests/core/test_params.py`` checks the file holds it).
 
 A default that a stage function also takes (the solver's ``lam``, the object grid's
 ``voxel`` ...) is defined once, as a constant in that stage's module, and named here: the
@@ -459,29 +459,3 @@ def check_render_memory(width: int, views: int, height: "int | None" = None) -> 
         raise InputError(None, f"--width {width} with --max-views {views} needs about "
                                f"{need / 2**30:.1f} GiB for the renders, and this machine has "
                                f"{have / 2**30:.1f} GiB available: lower --width or --max-views")
-
-
-def _shown_default(name: str) -> str:
-    s, v = spec(name), default(name)
-    if s.shown:
-        return s.shown
-    if isinstance(v, bool):
-        return "on" if v else "off"
-    if isinstance(v, str):
-        return f"`{v}`" if v else "—"
-    if isinstance(v, int):
-        text = f"{v:,}"
-    elif s.unit == "m" and round(v, 2) == v:
-        text = f"{v:.2f}"
-    else:
-        text = f"{v:g}"
-    unit = {"degrees": "°"}.get(s.unit, f" {s.unit}" if s.unit else "")
-    return text + unit
-
-
-def design_table() -> str:
-    """DESIGN.md §4's parameter table (between its ``params`` markers), from the specs."""
-    lines = ["| parameter | default | source and why |", "|---|---|---|"]
-    for name, s in specs().items():
-        lines.append(f"| `{name}` | {_shown_default(name)} | {s.source} |")
-    return "\n".join(lines) + "\n"

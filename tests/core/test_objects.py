@@ -115,31 +115,6 @@ def test_object_score_terms():
         object_score(cube, quarter, split_factor=0.0)
 
 
-def test_merge_by_masks_joins_pieces_a_changed_mask_covers_not_a_bleeding_one():
-    from addon.core.objects import merge_by_masks
-
-    # 10 supervoxels, one vertex each: pieces A = sv 0-1, B = sv 3-4, C = sv 7.
-    # sv 0-4 and 7 changed, 5, 6, 8, 9 unchanged (the floor).
-    sv_of_vertex = np.arange(10)
-    changed = np.zeros(10, bool)
-    changed[[0, 1, 2, 3, 4, 7]] = True
-    pieces = [np.array([0, 1]), np.array([3, 4]), np.array([7])]
-    # Image 0: one mask over sv 0-4 (all changed) joins A and B.
-    # Image 1: a floor mask over A, C and the unchanged floor (2 of 6 changed... bleeding).
-    img0 = np.array([0, 0, 0, 0, 0, -1, -1, -1, -1, -1])
-    img1 = np.array([1, 1, -1, -1, -1, 1, 1, 1, 1, 1])
-    merged = merge_by_masks(pieces, sv_of_vertex, [img0, img1], changed)
-    assert [m.tolist() for m in merged] == [[0, 1, 3, 4], [7]]
-    # Without the changed mask nothing is joined.
-    merged = merge_by_masks(pieces, sv_of_vertex, [img1], changed)
-    assert sorted(m.tolist() for m in merged) == [[0, 1], [3, 4], [7]]
-    # A mask touching a piece only at one of its many labelled supervoxels does not join it.
-    big = [np.array([0, 1, 2, 3, 4, 5, 6, 7, 8]), np.array([9])]
-    ch = np.ones(10, bool)
-    lab = np.array([2, 3, 3, 3, 3, 3, 3, 3, 3, 2])
-    assert len(merge_by_masks(big, sv_of_vertex, [lab], ch)) == 2
-
-
 def _row_of_supervoxels(n_sv: int):
     """A row of ``n_sv`` supervoxels, two vertices each, 2.5 cm apart (one grid object):
     (sv_of_vertex (2 n_sv,), vertices (2 n_sv, 3), edges (n_sv - 1, 2), agreement all 1)."""
