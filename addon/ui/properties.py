@@ -1,15 +1,23 @@
 """Scene settings of the add-on (``scene.scan_changes``) and the results list items.
 
-Every method parameter's default comes from :class:`~..core.pipeline.DetectParams` (the
-paper's defaults), so the panel, the headless CLI and the tests cannot drift apart.
+Every method parameter's default, name, tooltip, limits and choices come from
+:class:`~..core.params.DetectParams` and its metadata (:func:`~..core.params.panel_limits`),
+so the panel accepts exactly what the validation does, and the panel, the headless CLI
+and the tests cannot drift apart (``tests/blender/test_panel_limits.py``).
 """
 import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
                        FloatVectorProperty, IntProperty, PointerProperty, StringProperty)
 
-from ..core.pipeline import METHODS, RENDERERS, SAM_MODES, SEGMENTERS, DetectParams
+from ..core.params import DetectParams, panel_limits, spec
 
 _D = DetectParams()
+
+
+def _named(name: str) -> dict:
+    """The panel's name and tooltip of a DetectParams field (its metadata's)."""
+    lim = panel_limits(name)
+    return {"name": lim["name"], "description": lim["description"]}
 
 _METHOD_TEXT = {
     "sam-color": ("Masks on colour", "Seeds spread within 2D masks of the colour images (paper)"),
@@ -83,7 +91,8 @@ def _set_min_confidence(self, value):
     """Moving the slider filters the result in place (no run: :func:`.run.show_confidence`)."""
     from .run import show_confidence
 
-    value = min(1.0, max(0.0, float(value)))
+    lim = panel_limits("min_confidence")
+    value = min(lim["max"], max(lim["min"], float(value)))
     self.min_confidence_value = value
     show_confidence(self.id_data, value)
 
@@ -99,44 +108,37 @@ class ScanChangesSettings(bpy.types.PropertyGroup):
                               description="Where the render viewpoints come from")
     frames_path: StringProperty(name="frames.json", subtype="FILE_PATH",
                                 description="Poses of the rescan (camera-to-world, OpenCV axes)")
-    method: EnumProperty(name="Method", items=_items(METHODS, _METHOD_TEXT), default=_D.method)
-    segmenter: EnumProperty(name="Segmenter", items=_items(SEGMENTERS, _SEGMENTER_TEXT),
-                            default=_D.segmenter)
-    sam_mode: EnumProperty(name="SAM masks", items=_items(SAM_MODES, _SAM_MODE_TEXT),
-                           default=_D.sam_mode)
-    renderer: EnumProperty(name="Renderer", items=_items(RENDERERS, _RENDERER_TEXT),
-                           default=_D.renderer)
-    width: IntProperty(name="Render width", default=_D.width, min=16, soft_max=1280,
-                       subtype="PIXEL", description="Render width; the height keeps the frames' aspect")
-    max_views: IntProperty(name="Views", default=_D.max_views, min=1, soft_max=200,
-                           description="Poses used, evenly spaced along the sequence")
-    refine_alignment: BoolProperty(name="Refine alignment", default=_D.refine_alignment,
-                                   description="Refine the rescan-to-reference alignment (trimmed ICP)")
-    seed_threshold: FloatProperty(name="Seed depth difference", default=_D.seed_threshold,
-                                  min=0.001, soft_max=0.5, unit="LENGTH", precision=3,
-                                  description="Depth difference that makes a pixel a seed")
-    seed_view_share: FloatProperty(name="Seed view share", default=_D.seed_view_share,
-                                   min=0.0, max=1.0, subtype="FACTOR",
-                                   description="Share of its views that must seed a vertex")
-    unary_seed: FloatProperty(name="Seed unary", default=_D.unary_seed, min=0.501, max=0.999,
-                              description="Changed-probability given to seed supervoxels")
-    lam: FloatProperty(name="Potts weight", default=_D.lam, min=0.0, soft_max=1.0, precision=4,
-                       description="Weight of same-mask edges (how far a seed spreads)")
-    voxel: FloatProperty(name="Object grid", default=_D.voxel, min=0.005, soft_max=0.5,
-                         unit="LENGTH", precision=3,
-                         description="Grid of the connected components that form objects")
-    min_vertices: IntProperty(name="Smallest object", default=_D.min_vertices, min=1,
-                              description="Objects with fewer vertices are dropped")
+    method: EnumProperty(items=_items(spec("method").choices, _METHOD_TEXT), default=_D.method,
+                         **_named("method"))
+    segmenter: EnumProperty(items=_items(spec("segmenter").choices, _SEGMENTER_TEXT),
+                            default=_D.segmenter, **_named("segmenter"))
+    sam_mode: EnumProperty(items=_items(spec("sam_mode").choices, _SAM_MODE_TEXT),
+                           default=_D.sam_mode, **_named("sam_mode"))
+    renderer: EnumProperty(items=_items(spec("renderer").choices, _RENDERER_TEXT),
+                           default=_D.renderer, **_named("renderer"))
+    width: IntProperty(default=_D.width, subtype="PIXEL", **panel_limits("width"))
+    max_views: IntProperty(default=_D.max_views, **panel_limits("max_views"))
+    refine_alignment: BoolProperty(default=_D.refine_alignment, **_named("refine_alignment"))
+    seed_threshold: FloatProperty(default=_D.seed_threshold, unit="LENGTH", precision=3,
+                                  **panel_limits("seed_threshold"))
+    seed_view_share: FloatProperty(default=_D.seed_view_share, subtype="FACTOR",
+                                   **panel_limits("seed_view_share"))
+    unary_seed: FloatProperty(default=_D.unary_seed, precision=3, **panel_limits("unary_seed"))
+    lam: FloatProperty(default=_D.lam, precision=4, **panel_limits("lam"))
+    voxel: FloatProperty(default=_D.voxel, unit="LENGTH", precision=3, **panel_limits("voxel"))
+    min_vertices: IntProperty(default=_D.min_vertices, **panel_limits("min_vertices"))
 
     min_confidence: FloatProperty(
-        name="Confidence", min=0.0, max=1.0, subtype="FACTOR", default=_D.min_confidence,
+        subtype="FACTOR", default=_D.min_confidence,
         get=_get_min_confidence, set=_set_min_confidence,
-        description="Show the changes at least this likely to be real. Moving it filters the "
-                    "list, the colours and the collections without running again; a run "
-                    "lists (changes.json) at this value")
-    min_confidence_value: FloatProperty(default=_D.min_confidence, min=0.0, max=1.0,
-                                        options={"HIDDEN"},
-                                        description="The slider's value while no result holds one")
+        **{**panel_limits("min_confidence"),
+           "description": "Show the changes at least this likely to be real. Moving it filters "
+                          "the list, the colours and the collections without running again; "
+                          "a run lists (changes.json) at this value"})
+    min_confidence_value: FloatProperty(
+        default=_D.min_confidence, options={"HIDDEN"},
+        **{**panel_limits("min_confidence"),
+           "description": "The slider's value while no result holds one"})
     run_seconds: FloatProperty(default=0.0, options={"HIDDEN"},
                                description="How long the last run took")
 

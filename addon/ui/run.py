@@ -29,13 +29,11 @@ import numpy as np
 from ..blender.mesh import read_mesh, scan_from_raw
 from ..blender.results import apply_result, original_colors_active, prepare_result, source_arrays
 from ..core.errors import InputError
-from ..core.pipeline import DetectParams, Detection
+from ..core.pipeline import STAGES, DetectParams, Detection  # noqa: F401  (STAGES: progress)
 from .preferences import get_preferences
 from .properties import PARAM_FIELDS
 
-# The pipeline's stages in order, for one overall progress fraction.
-STAGES = ("poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
-          "objects", "done")
+# The pose sources of the panel, as DetectParams.viewpoints.
 _VIEWPOINTS = {"SCAN": "frames", "FILE": "frames", "AUTO": "auto", "BOTH": "both"}
 
 
@@ -53,7 +51,7 @@ def params_from_settings(settings, prefs=None) -> DetectParams:
             raise InputError(None, "the SAM segmenter needs its encoder and decoder ONNX files: "
                                    "set them in Preferences > Add-ons > Scan Changes")
         params.sam_encoder, params.sam_decoder = enc, dec
-    return params.validate()
+    return params.validate(ui=True)  # messages name the panel's labels, not the flags
 
 
 def _frames_from_file(path: str, rescan_obj):
@@ -135,7 +133,8 @@ class DetectionRun:
 
     @property
     def progress(self) -> float:
-        """Overall progress in [0, 1] (stage index plus the fraction within it)."""
+        """Overall progress in [0, 1] (stage index in the pipeline's own
+        :data:`~..core.pipeline.STAGES`, "check" included, plus the fraction within it)."""
         if self.done:
             return 1.0
         k = STAGES.index(self.stage) if self.stage in STAGES else 0

@@ -515,7 +515,11 @@ def test_panels_draw_what_the_issue_asks(scene_with_room):
     from scan_changes.addon.ui.run import params_from_settings
 
     s.sam_mode = "seeds"
-    prefs = type("Prefs", (), {"cache_dir": "", "sam_encoder": "e.onnx", "sam_decoder": "d.onnx"})
+    models = Path(tempfile.mkdtemp(prefix="scan_changes_models_"))
+    for name in ("e.onnx", "d.onnx"):  # the files are checked (an ONNX header) before a run
+        (models / name).write_bytes(b"\x08\x07")
+    prefs = type("Prefs", (), {"cache_dir": "", "sam_encoder": str(models / "e.onnx"),
+                               "sam_decoder": str(models / "d.onnx")})
     assert params_from_settings(s, prefs).sam_mode == "seeds"
     s.segmenter, s.sam_mode = "default", "amg"
     params = _draw(panels.SCANCHANGES_PT_parameters, ctx)
