@@ -36,7 +36,3 @@ class InputError(Exception):
         message = f"{_shorten(self.path, 200)}: {problem}" if self.path else problem
         # One readable line, whatever a file name or a file's contents hold.
         super().__init__(_shorten(message.replace("\r", "\\r").replace("\n", "\\n"), 600))
-
-
-class Cancelled(Exception):
-    """Raised inside a pipeline run when the user cancelled it; nothing was written."""

@@ -1,4 +1,4 @@
-"""Histogram thresholding: Generalized Histogram Thresholding (GHT) and Otsu's method.
+"""Histogram thresholding: Generalized Histogram Thresholding (GHT), as the seeds use it.
 
 GHT is from J. T. Barron, "A Generalization of Otsu's Method and Minimum Error
 Thresholding", ECCV 2020. It scores every split of a histogram into a lower class 0
@@ -126,51 +126,3 @@ def ght(n, x=None, nu: float = 0.0, tau: float = 0.0, kappa: float = 0.0,
     f1 = -d1 / v1 - w1 * np.log(v1) + 2.0 * (w1 + kappa * (1.0 - omega)) * np.log(w1)
     scores = f0 + f1
     return _argmax_mean(xc, scores) + shift, scores
-
-
-def otsu(n, x=None):
-    """Otsu's method on a histogram: maximise the between-class variance.
-
-    Parameters and threshold convention as :func:`ght`. Returns ``(threshold,
-    scores)`` with scores (B-1,) = w0 * w1 * (mu0 - mu1)^2.
-    """
-    n, xc, shift = _histogram(n, x)
-    w0, w1, _, _, mu0, mu1, _, _ = _preliminaries(n, xc)
-    scores = w0 * w1 * (mu0 - mu1) ** 2
-    return _argmax_mean(xc, scores) + shift, scores
-
-
-def threshold_values(values, bins: int = 256, nu: float = 0.0, tau: float = 0.0,
-                     kappa: float = 0.0, omega: float = 0.5) -> float:
-    """GHT threshold of a set of values, via a histogram of ``bins`` equal bins.
-
-    Parameters
-    ----------
-    values : array_like
-        Any shape; non-finite entries are ignored.
-    bins : int >= 2
-        Number of equal-width bins spanning [min, max] of the finite values.
-    nu, tau, kappa, omega
-        As in :func:`ght` (``tau`` in the units of ``values``).
-
-    Returns
-    -------
-    float
-        The split point between the two classes: the upper edge of the last class-0 bin,
-        so ``values >= t`` is exactly the upper class (bins are half-open ``[a, b)``).
-        ``NaN`` when there are no finite values; the single value itself when all values
-        are equal (nothing lies above it).
-    """
-    if int(bins) < 2:
-        raise InputError(None, f"threshold needs at least 2 histogram bins, got {bins}")
-    v = np.asarray(values, dtype=np.float64).ravel()
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return float("nan")
-    lo, hi = float(v.min()), float(v.max())
-    if hi <= lo:
-        return hi
-    counts, edges = np.histogram(v, bins=int(bins), range=(lo, hi))
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    t, _ = ght(counts, centres, nu=nu, tau=tau, kappa=kappa, omega=omega)
-    return float(t + 0.5 * (edges[1] - edges[0]))

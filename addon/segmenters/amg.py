@@ -332,7 +332,7 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
     t_start = time.perf_counter()
     seconds = {"encode": 0.0, "decode": 0.0}
     masks, cboxes, boxes, ious, stabs, pts_out = [], [], [], [], [], []
-    hi, lo = p.mask_threshold + p.stability_score_offset, p.mask_threshold - p.stability_score_offset
+    lo = p.mask_threshold - p.stability_score_offset  # the stability score's loose mask
     for crop, layer in zip(crops, layers):
         x0, y0, x1, y1 = crop
         cw, ch = x1 - x0, y1 - y0
@@ -382,8 +382,8 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
                 win = windows[j]
                 logits = rs.resample(low_res[k], win)
                 stats["resampled_px"] += logits.size
-                union = np.count_nonzero(logits > lo)
-                stab = np.count_nonzero(logits > hi) / union if union else 0.0
+                stab = float(stability_score(logits[None], p.mask_threshold,
+                                             p.stability_score_offset)[0])
                 if stab < p.stability_score_thresh:
                     continue
                 m = logits > p.mask_threshold

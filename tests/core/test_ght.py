@@ -4,7 +4,16 @@ import pytest
 from skimage.filters import threshold_otsu
 
 from addon.core.errors import InputError
-from addon.core.ght import ght, otsu, threshold_values
+from addon.core.ght import _argmax_mean, _histogram, _preliminaries, ght
+
+
+def otsu(n, x=None):
+    """Otsu's method on a histogram, on GHT's own preliminaries: maximise the
+    between-class variance w0 * w1 * (mu0 - mu1)^2. Returns ``(threshold, scores)``."""
+    n, xc, shift = _histogram(n, x)
+    w0, w1, _, _, mu0, mu1, _, _ = _preliminaries(n, xc)
+    scores = w0 * w1 * (mu0 - mu1) ** 2
+    return _argmax_mean(xc, scores) + shift, scores
 
 
 def brute_force_otsu(n, x):
@@ -81,33 +90,17 @@ def test_ght_shift_and_scale_equivariant():
 
 
 def test_predecessor_parameters_land_between_the_modes():
-    # nu=1000, tau=300, kappa=0, omega=0 on a depth-difference-like mixture in millimetres:
-    # a large "unchanged" mode near 0 and a smaller change mode around 350 mm.
+    # nu=1000, tau=300, kappa=0, omega=0 on a depth-difference-like mixture in millimetres,
+    # on 1 mm bins as the seeds build it (core/seeds.py): a large "unchanged" mode near 0
+    # and a smaller change mode around 350 mm.
     rng = np.random.default_rng(1)
     values = np.concatenate([np.abs(rng.normal(0, 10, 60000)), rng.normal(350, 40, 3000)])
-    t = threshold_values(values, bins=256, nu=1000, tau=300, kappa=0, omega=0)
+    counts = np.bincount(np.floor(values).astype(np.int64))
+    t, _ = ght(counts, np.arange(len(counts)) + 0.5, nu=1000, tau=300, kappa=0, omega=0)
+    t += 0.5                                          # the upper edge of the last class-0 bin
     assert 40 < t < 250
     assert np.mean(values[:60000] > t) < 0.001       # the unchanged mode stays below
     assert np.mean(values[60000:] > t) > 0.99        # the change mode stays above
-
-
-def test_threshold_values_split_is_exact_bin_edge():
-    values = np.array([0.0, 0.1, 0.2, 0.9, 1.0])
-    t = threshold_values(values, bins=10, nu=1e60, tau=1e-15)
-    # Otsu splits {0, 0.1, 0.2} from {0.9, 1.0}. Every split in the empty bins between
-    # 0.3 and 0.9 ties; like Barron's code the mean of the tied splits is returned.
-    assert t == pytest.approx(np.mean([0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]))
-    assert np.sum(values > t) == 2
-    # Without ties the split is the upper edge of the last class-0 bin.
-    values = np.array([0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.75, 0.85, 0.9, 1.0])
-    t = threshold_values(values, bins=10, nu=1e60, tau=1e-15)
-    counts, _ = np.histogram(values, bins=10, range=(0, 1))
-    t_centre, _ = otsu(counts, np.arange(10) * 0.1 + 0.05)
-    assert t == pytest.approx(t_centre + 0.05)
-    # np.histogram's bins are half-open [a, b): class 1 is exactly values >= t.
-    assert np.sum(values >= t) == np.sum(counts[np.arange(10) * 0.1 + 0.05 > t_centre])
-    assert np.isnan(threshold_values([np.nan, np.inf]))
-    assert threshold_values([2.0, 2.0, 2.0]) == 2.0
 
 
 def test_bad_histograms_raise_input_error():
