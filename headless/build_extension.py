@@ -9,8 +9,8 @@ Blender's own extension tool does the validating and zipping: it ships inside th
 wheel (``bpy/<ver>/scripts/addons_core/bl_pkg/cli/blender_ext.py``) and runs under plain
 Python, so no Blender executable is needed.
 
-The add-on imports scipy, networkx, trimesh, OpenCV, onnxruntime, pycut-pursuit,
-scikit-image and embreex, which Blender does not ship. One zip per platform holds their
+The add-on imports scipy, trimesh, OpenCV, onnxruntime, pycut-pursuit, scikit-image and
+embreex, which Blender does not ship (networkx comes only as scikit-image's dependency). One zip per platform holds their
 wheels (and their runtime dependencies' wheels, never numpy: Blender ships it) for both
 Pythons Blender has embedded since 4.2: CPython 3.11 (Blender 4.2 to 5.0) and 3.13 (5.1
 on). Blender's installer keeps the wheels whose tags match the running Python.
@@ -57,8 +57,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # What the add-on imports that Blender does not ship (distribution names).
-REQUIRED = ["scipy", "networkx", "trimesh", "opencv-python-headless", "onnxruntime",
-            "pycut-pursuit", "scikit-image", "embreex"]
+REQUIRED = ["scipy", "trimesh", "opencv-python-headless", "onnxruntime", "pycut-pursuit",
+            "scikit-image", "embreex"]
 # Shipped by Blender (numpy) or never needed inside it.
 NEVER_BUNDLE = {"numpy", "bpy"}
 
