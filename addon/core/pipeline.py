@@ -6,8 +6,10 @@ cancel (closing the generator stops the run; nothing is written by this module),
 headless CLI can print progress. When the generator is exhausted ``Detection.result``
 holds the :class:`~addon.core.result.DetectionResult`.
 
-Stages (DESIGN.md §1), per scan of the pair:
+Stages (DESIGN.md §1, :data:`STAGES`), per scan of the pair:
 
+0. check: the pair's sanity (units, overlap, size) and every frame image the run will
+   read (the parameters and their files were checked by ``DetectParams.validate``);
 1. poses: the rescan's frames (already in the reference frame) or coverage viewpoints;
 2. align: refine the rescan→reference alignment on the scans themselves (trimmed ICP);
 3. supervoxels: VCCS on each scan's vertices, with the adjacency graph;
