@@ -50,6 +50,7 @@ def test_zip_holds_exactly_the_package(built):
     expected |= {p.relative_to(ROOT).as_posix() for p in (ROOT / "addon").rglob("*")
                  if p.is_file() and "__pycache__" not in p.parts and not p.name.endswith(".pyc")}
     assert names == expected
+    assert "addon/core/data/confidence.json" in names   # the fitted confidence ships as data
     assert not any(n.startswith(("tests/", "headless/", "assets/", "wheels/")) for n in names)
     # Benchmark-only code (generator, evaluator, tuning, fuzzing) never ships.
     assert not [n for n in names if any(w in n for w in ("synth", "rooms", "evaluat", "fuzz",
