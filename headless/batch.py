@@ -228,8 +228,8 @@ def output_problem(folder, rescan_id: str, params: "dict | None" = None,
 
     Complete means: the tool's manifest says its last write finished, ``changes.json``
     parses, is version 1 and names ``rescan_id``, and ``reference_labels.ply``,
-    ``rescan_labels.ply``, ``report.png`` and every object's ``objects/<id>_<type>.glb``
-    exist and are not empty. Given ``params`` (``asdict(DetectParams)``) and ``inputs``
+    ``rescan_labels.ply``, ``report.png`` and every listed object's
+    ``objects/<id>_<type>.glb`` exist and are not empty. Given ``params`` (``asdict(DetectParams)``) and ``inputs``
     (``io_3rscan.pair_fingerprint``), the result must also have been made with the same
     parameters (but :data:`RESULT_NEUTRAL`) from the same input files.
     """
@@ -251,7 +251,7 @@ def output_problem(folder, rescan_id: str, params: "dict | None" = None,
                                                 for o in objects):
         return "changes.json has no valid objects list"
     needed = ["reference_labels.ply", "rescan_labels.ply", "report.png"]
-    needed += [f"objects/{o['id']}_{o['type']}.glb" for o in objects]
+    needed += [f"objects/{o['id']}_{o['type']}.glb" for o in objects if o.get("listed", True)]
     for name in needed:
         path = folder / name
         if not path.is_file() or path.stat().st_size == 0:

@@ -571,7 +571,7 @@ def test_cli_command_detects_like_the_headless_cli(tmp_path, room):
     assert cli.main(args) == 0
     changes = json.loads((out / "changes.json").read_text())
     assert len(changes["objects"]) >= 1 and (out / "report.png").stat().st_size > 1000
-    for o in changes["objects"]:
+    for o in (o for o in changes["objects"] if o["listed"]):
         (node,) = read_glb(out / "objects" / f"{o['id']}_{o['type']}.glb")
         assert node["extras"]["change_id"] == o["id"] and node["extras"]["type"] == o["type"]
         np.testing.assert_array_equal(node["attributes"]["_SCAN_INDEX"], o["vertex_indices"])

@@ -59,7 +59,8 @@ def test_detect_writes_every_output(generic_pair, tmp_path):
     types = {o["type"] for o in changes["objects"]}
     assert types <= {"added", "removed", "moved"}
     glbs = sorted(p.name for p in (out / "objects").iterdir())
-    assert glbs == sorted(f"{o['id']}_{o['type']}.glb" for o in changes["objects"])
+    # One GLB per listed object; unlisted ones stay in changes.json only.
+    assert glbs == sorted(f"{o['id']}_{o['type']}.glb" for o in changes["objects"] if o["listed"])
     assert (out / "report.png").stat().st_size > 10_000
     # The labelled rescan overlays the user's own rescan file: same vertices, same order.
     props = read_ply_properties(out / "rescan_labels.ply")
