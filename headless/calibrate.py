@@ -9,18 +9,16 @@ its vertex IoU with a ground-truth changed object of its scan is at least 0.25 (
 benchmark's matching threshold). The coefficients are written as data
 (``addon/core/data/confidence.json``, read by ``addon/core/confidence.py``), never code.
 
-Before the final fit, each run is predicted by a model fitted on the other runs (leave one
-run out) and that held-out reliability is printed: it is what the report seeds can expect.
+The model is chosen by leave-one-run-out (each tuning run predicted by a model fitted on
+the others): the regularisation ``C`` (:data:`C_CHOICES`) and whether the logistic
+probabilities are re-calibrated by isotonic regression (scikit-learn's
+``IsotonicRegression`` on the other runs' own held-out predictions; its breakpoints then
+ship with the coefficients), by the lowest held-out log loss. The table of every choice,
+with its held-out AP@0.25 and reliability, is printed: it is what unseen seeds can expect.
 
-The logistic model's probabilities are then re-calibrated by isotonic regression
-(scikit-learn's ``IsotonicRegression``) fitted on those held-out predictions: on the
-tuning seeds the held-out logistic was under-confident between 0.4 and 0.8 and
-over-confident above 0.9, and a monotone map fixes that without reordering detections.
-The map's breakpoints ship with the coefficients.
-
-The operating point is chosen on the same tuning seeds (:func:`operating_point`): the
-lowest threshold at which the no-change pairs and the list's precision are well inside
-the issue's targets. ``--set-default`` makes it the run's default ``min_confidence``
+The operating point is chosen on the same tuning seeds (:func:`operating_point`), from
+the chosen model's held-out predictions: the lowest threshold at which the no-change
+pairs and the list's precision are well inside the issue's targets. ``--set-default`` makes it the run's default ``min_confidence``
 (``confidence.json``'s ``min_confidence``).
 
 Only tuning seeds go in. Usage::
@@ -49,8 +47,8 @@ MAX_FALSE_PER_NOCHANGE = 0.5
 MIN_LIST_PRECISION = 70.0
 #: IoU at which a detection counts as a real change (the benchmark's matching threshold).
 REAL_IOU = 0.25
-#: Inverse L2 regularisation of the logistic fit (scikit-learn's default).
-C_DEFAULT = 1.0
+#: Inverse L2 regularisation strengths tried for the logistic fit (1.0: scikit-learn's default).
+C_CHOICES = (0.03, 0.1, 0.3, 1.0)
 
 
 def with_confidence(pieces: list, confidence: dict, threshold: float) -> list:
@@ -102,19 +100,49 @@ def isotonic_map(p: np.ndarray, y: np.ndarray) -> dict:
     return {"x": [float(v) for v in iso.X_thresholds_], "y": [float(v) for v in iso.y_thresholds_]}
 
 
+def held_out(runs: list, objects: dict, real: dict, C: float, isotonic: bool) -> dict:
+    """{rescan: (P,) confidence}: each run predicted by a model fitted on the other runs
+    (with ``isotonic``, its isotonic map fitted on the other runs' own held-out
+    predictions, one level further in)."""
+    from addon.core.confidence import probability
+
+    out = {}
+    for k, rids in enumerate(runs):
+        rest = [rr for j, rr in enumerate(runs) if j != k]
+        model = fit_runs(rest, objects, real, C, isotonic)
+        out.update({r: np.array([probability(model, o) for o in objects[r]]) for r in rids})
+    return out
+
+
+def fit_runs(runs: list, objects: dict, real: dict, C: float, isotonic: bool) -> dict:
+    """The model fitted on ``runs`` (lists of rescan ids), with an isotonic map of its
+    leave-one-run-out predictions when ``isotonic``."""
+    order = [r for rr in runs for r in rr]
+    y = np.concatenate([real[r] for r in order])
+    model = fit([o for r in order for o in objects[r]], y, C)
+    if isotonic and len(runs) > 1:
+        inner = held_out(runs, objects, real, C, False)
+        model["isotonic"] = isotonic_map(np.concatenate([inner[r] for r in order]), y)
+    return model
+
+
+def log_loss(p: np.ndarray, y: np.ndarray) -> float:
+    p = np.clip(p, 1e-6, 1 - 1e-6)
+    return float(-np.mean(y * np.log(p) + (1 - y) * np.log(1 - p)))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--method", required=True)
     ap.add_argument("--runs", nargs="+", required=True, metavar="ROOT:PRED_DIR",
                     help="tuning-seed benchmark roots and the folder holding <method>/<rescan>/changes.json")
-    ap.add_argument("--C", type=float, default=C_DEFAULT, help="inverse regularisation strength")
     ap.add_argument("--write", action="store_true", help=f"write the model into {DATA_PATH}")
     ap.add_argument("--set-default", action="store_true",
                     help="also make this method's operating point the default min_confidence")
     args = ap.parse_args(argv)
 
     from addon.core.confidence import probability
-    from headless.benchmark.pooled import pair_pieces, reliability
+    from headless.benchmark.pooled import figures, pair_pieces, reliability
 
     runs, pieces, objects = [], [], {}
     for run in args.runs:
@@ -123,35 +151,37 @@ def main(argv=None) -> int:
         runs.append(sorted(ob))
         pieces += pair_pieces(p, pr)
         objects.update(ob)
+    if len(runs) < 2:
+        print("calibrate.py: the model is chosen by leave-one-run-out: give at least two runs", file=sys.stderr)
+        return 2
     real = {pc.rescan: pc.real for pc in pieces}
     order = sorted(objects)
-    X = [o for r in order for o in objects[r]]
-    y = np.concatenate([real[r] for r in order]) if order else np.zeros(0, bool)
-    # Held-out calibration first: each run predicted by a model fitted on the others.
-    if len(runs) > 1:
-        held = {}
-        for k, rids in enumerate(runs):
-            train = [r for j, rr in enumerate(runs) if j != k for r in rr]
-            yt = np.concatenate([real[r] for r in train])
-            if yt.all() or not yt.any():
-                continue
-            m = fit([o for r in train for o in objects[r]], yt, args.C)
-            held.update({r: np.array([probability(m, o) for o in objects[r]]) for r in rids})
-        if len(held) == len(order):
-            print("held-out (leave one run out) reliability of the logistic model: "
-                  "bin | detections | mean confidence | share real")
-            for lo, hi, n, mp, obs in reliability(with_confidence(pieces, held, 0.0)):
-                print(f"{lo:.1f}-{hi:.1f} | {n} | {mp:.3f} | {obs:.3f}")
-    model = fit(X, y, args.C)
-    if len(runs) > 1 and len(held) == len(order):
-        model["isotonic"] = isotonic_map(np.concatenate([held[r] for r in order]), y)
-    confidence = {r: np.array([probability(model, o) for o in objects[r]]) for r in order}
+    y = np.concatenate([real[r] for r in order])
     print(f"{args.method}: {len(y)} detections in {len(pieces)} tuning pairs, {int(y.sum())} real")
+    # The model: the regularisation and whether to re-calibrate, by held-out log loss.
+    print("leave-one-run-out: C | isotonic | log loss | AP@0.25 | reliability (mean confidence / share real / n)")
+    best = None
+    for C in C_CHOICES:
+        for iso in (False, True):
+            held = held_out(runs, objects, real, C, iso)
+            p = np.concatenate([held[r] for r in order])
+            scored = with_confidence(pieces, held, 0.0)
+            ll = log_loss(p, y)
+            rel = " ".join(f"{mp:.2f}/{obs:.2f}/{n}" for _, _, n, mp, obs in reliability(scored))
+            print(f"{C} | {iso} | {ll:.4f} | {figures(scored)['ap@0.25']:.1f} | {rel}")
+            if best is None or ll < best[0]:
+                best = (ll, C, iso, held)
+    _, C, iso, held = best
+    print(f"chosen: C {C}, isotonic {iso}")
+    model = fit_runs(runs, objects, real, C, iso)
+    confidence = {r: np.array([probability(model, o) for o in objects[r]]) for r in order}
     print("in-sample reliability: bin | detections | mean confidence | share real")
     for lo, hi, n, mp, obs in reliability(with_confidence(pieces, confidence, 0.0)):
         print(f"{lo:.1f}-{hi:.1f} | {n} | {mp:.3f} | {obs:.3f}")
-    threshold, rows = operating_point(pieces, confidence)
-    print("threshold | listed per pair | list precision | list R@0.25 | R@0.25 | AP@0.25 | "
+    # The operating point from the held-out predictions: what a seed the model did not see
+    # gets (the in-sample list is cleaner than any new seed's).
+    threshold, rows = operating_point(pieces, held)
+    print("held-out: threshold | listed per pair | list precision | list R@0.25 | R@0.25 | AP@0.25 | "
           "false per no-change pair | their cover %")
     for t, m in rows:
         print(f"{t:.2f} | {m['listed_per_pair']:.1f} | {m['list_precision']:.1f} | {m['list_recall@0.25']:.1f} | "
@@ -168,7 +198,7 @@ def main(argv=None) -> int:
         current.setdefault("version", 2)
         current.setdefault("methods", {})
         current["methods"][args.method] = dict(
-            model, features=list(FEATURE_NAMES), C=args.C, operating_point=threshold,
+            model, features=list(FEATURE_NAMES), C=C, operating_point=threshold,
             fitted_on=[r.split(":")[0] for r in args.runs], n_detections=int(len(y)), n_real=int(y.sum()))
         if args.set_default:
             current["min_confidence"] = threshold

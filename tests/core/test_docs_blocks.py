@@ -90,8 +90,8 @@ def test_every_block_is_in_one_page_once():
     where = {n: p.relative_to(ROOT).as_posix() for n, p in seen.items()}
     assert {n for n in where if n.startswith("benchmark") and "headline" not in n} == {
         "benchmark", "benchmark-tuning", "benchmark-tuning2", "benchmark-tuning3",
-        "benchmark-hololens", "benchmark-exact", "benchmark-report4", "benchmark-report5",
-        "benchmark-hololens4", "benchmark-hololens5"}
+        "benchmark-exact", "benchmark-report4", "benchmark-report5",
+        "benchmark-hololens9", "benchmark-hololens14", "benchmark-hololens18"}
     for name, page in where.items():
         if name.startswith("benchmark-headline"):
             assert page == "README.md"
