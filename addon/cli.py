@@ -144,8 +144,21 @@ def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False
     write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own,
                   report_writer=report_writer, force=force)
     result.timings["write"] = time.perf_counter() - t1
-    counts = {t: sum(o.type == t for o in result.objects) for t in ("added", "removed", "moved")}
-    return run, {"objects": len(result.objects), **counts, "seconds": time.perf_counter() - t0}
+    # What the user is shown: the listed objects (changes.json keeps every detection).
+    listed = [o for o in result.objects if o.listed]
+    counts = {t: sum(o.type == t for o in listed) for t in ("added", "removed", "moved")}
+    return run, {"objects": len(listed), "detections": len(result.objects), **counts,
+                 "min_confidence": params.min_confidence, "seconds": time.perf_counter() - t0}
+
+
+def summary_line(s: dict) -> str:
+    """One line for the user: what is listed, and what changes.json holds beyond it."""
+    line = (f"{s['objects']} changes listed ({s['added']} added, {s['removed']} removed, "
+            f"{s['moved']} moved)")
+    more = s.get("detections", s["objects"]) - s["objects"]
+    if more:
+        line += f"; {more} more detections below --min-confidence {s['min_confidence']:.2f} in changes.json"
+    return line + f", in {s['seconds']:.1f} s"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -176,9 +189,7 @@ def main(argv) -> int:
     try:
         args = build_parser().parse_args(list(argv))
         s = detect(args)
-        print(f"{s['objects']} changed objects ({s['added']} added, {s['removed']} removed, "
-              f"{s['moved']} moved) in {s['seconds']:.1f} s -> {Path(args.out) / 'changes.json'}",
-              flush=True)
+        print(f"{summary_line(s)} -> {Path(args.out) / 'changes.json'}", flush=True)
         return 0
     except InputError as e:
         print(f"error: {e}", file=sys.stderr, flush=True)

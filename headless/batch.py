@@ -283,8 +283,9 @@ def _resume_problem(root: Path, out: Path, rescan_id: str, pdict: dict) -> "str 
 
 
 def _skipped_record(folder: Path, rescan_id: str) -> dict:
-    """The record of a complete pair that is not run again (counts from its changes.json)."""
-    objects = json.loads((folder / "changes.json").read_text())["objects"]
+    """The record of a complete pair that is not run again (counts of the listed objects of
+    its changes.json)."""
+    objects = [o for o in json.loads((folder / "changes.json").read_text())["objects"] if o.get("listed", True)]
     return {"rescan": rescan_id, "status": "skipped", "seconds": 0.0, "objects": len(objects),
             **{t: sum(o["type"] == t for o in objects) for t in TYPES}}
 
@@ -667,5 +668,5 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
         summary.write()
     t = summary.totals
     progress(f"batch finished in {_duration(summary.seconds)}: {t['done']} done, {t['skipped']} skipped, "
-             f"{t['failed']} failed, {t['objects']} changed objects -> {out / SUMMARY_NAME}")
+             f"{t['failed']} failed, {t['objects']} changes listed -> {out / SUMMARY_NAME}")
     return summary

@@ -32,7 +32,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from addon.cli import (ArgParser, add_detect_args, add_force_arg, add_pair_args,  # noqa: E402
-                       load_pairs, params_from_args, run_detection)
+                       load_pairs, params_from_args, run_detection, summary_line)
 from addon.core.errors import InputError  # noqa: E402
 from addon.core.pipeline import RENDERERS, DetectParams  # noqa: E402
 
@@ -174,9 +174,7 @@ def cmd_detect(args) -> int:
     print(f"{name} -> {out}", flush=True)
     summary = detect_one(load(), params, out, args.save_blend, force=args.force,
                          debug_dir=args.debug)
-    print(f"  {summary['objects']} changed objects ({summary['added']} added, "
-          f"{summary['removed']} removed, {summary['moved']} moved) in "
-          f"{summary['seconds']:.1f} s -> {out / 'changes.json'}", flush=True)
+    print(f"  {summary_line(summary)} -> {out / 'changes.json'}", flush=True)
     return 0
 
 

@@ -89,7 +89,8 @@ def test_serial_run_writes_every_pair_and_summary(batch_root, serial_run):
     assert [p["rescan"] for p in saved["pairs"]] == ids
     assert {p["status"] for p in saved["pairs"]} == {"done"}
     assert saved["totals"]["done"] == 4 and saved["totals"]["failed"] == 0
-    assert saved["totals"]["objects"] == sum(len(objects_of(out / i)) for i in ids)
+    # The totals count what a user is shown: the listed objects.
+    assert saved["totals"]["objects"] == sum(sum(o["listed"] for o in objects_of(out / i)) for i in ids)
     assert all(output_problem(out / i, i) is None for i in ids)
     # The moved, removed and added boxes of the changed room show up as objects; the
     # rescan that is the reference itself yields none.
