@@ -186,7 +186,10 @@ DRIVER = textwrap.dedent(r'''
         r = bpy.ops.scan_changes.export(directory=d, combined=False)
         check(r == {"FINISHED"}, f"export returned {r}")
         files = sorted(f for f in os.listdir(d) if f.endswith(".glb"))
-        check(len(files) == len(objs), f"{len(files)} files for {len(objs)} objects")
+        # One GLB per object the Confidence slider shows (listed), whatever the user hid.
+        listed = [o for o in objs if o.get("listed", True)]
+        check(len(listed) >= 1, "no listed change object")
+        check(len(files) == len(listed), f"{len(files)} files for {len(listed)} listed objects")
         out["glb"] = len(files)
     step("export", export)
     def cli():
