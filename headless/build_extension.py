@@ -345,8 +345,11 @@ def build_from_source(name: str, python: str, platform: str, wheels_dir: Path) -
         compat = tmp / "glibc_compat.h"
         compat.write_text("".join(f'__asm__(".symver {s},{s}@GLIBC_2.2.5");\n'
                                   for s in sb.old_symbols))
+        # One compile at a time: the sdist's extensions compile the same C++ sources into the
+        # same object paths, so parallel jobs can link one extension against another's
+        # half-written objects (seen: cp_d0_dist_cpy missing Cp<float,...>::split under load).
         cfg = tmp / "build.cfg"
-        cfg.write_text(f"[build_ext]\nparallel = {max(1, min(4, os.cpu_count() or 1))}\n")
+        cfg.write_text("[build_ext]\nparallel = 1\n")
         env = {**os.environ, "CPPFLAGS": f"-DNPY_TARGET_VERSION={sb.target} -include {compat}",
                "DIST_EXTRA_CONFIG": str(cfg)}
         # The compiled (not yet repaired) wheel is kept in the build venv, keyed by
