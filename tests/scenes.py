@@ -53,6 +53,29 @@ def merge(parts):
     return np.concatenate(verts), np.concatenate(faces), np.concatenate(part)
 
 
+def two_box_room(rng):
+    """The Blender tests' small changing room, as raw arrays.
+
+    Reference: floor + box A (removed, part 1) + box M (moved away, part 2). Rescan: floor +
+    box M 1.5 m along +y (part 1) + box B (added, part 2). 10 cm vertex spacing.
+
+    Returns
+    -------
+    {"reference" | "rescan": (vertices (n, 3), faces (m, 3), colours (n, 3) in [0.2, 0.9],
+    part (n,) int)}
+    """
+    floor = quad((0, 0, 0), (3, 0, 0), (0, 3, 0), 0.1)
+    a = box((0.5, 0.5, 0.2), (0.4, 0.4, 0.4), 0.1)[:2]
+    m_old = box((2.0, 0.6, 0.25), (0.3, 0.5, 0.5), 0.1)[:2]
+    m_new = (m_old[0] + [0.0, 1.5, 0.0], m_old[1])
+    b = box((0.7, 2.3, 0.3), (0.5, 0.3, 0.6), 0.1)[:2]
+    out = {}
+    for name, parts in (("reference", [floor, a, m_old]), ("rescan", [floor, m_new, b])):
+        v, f, part = merge(parts)
+        out[name] = (v, f, rng.uniform(0.2, 0.9, (len(v), 3)), part)
+    return out
+
+
 def changing_room(spacing=0.03, move=(0.9, -0.5, 0.0), seed=0):
     """A 4 x 4 m room (floor, two walls, a table) with a cabinet that moves.
 

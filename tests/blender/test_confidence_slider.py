@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from tests.blender.test_addon import PKG, registered  # noqa: F401  (fixture)
-from tests.scenes import box, merge, quad
+from tests.scenes import two_box_room
 
 from scan_changes.addon.blender import results as R  # noqa: E402
 from scan_changes.addon.blender.mesh import object_from_scan  # noqa: E402
@@ -30,9 +30,11 @@ SCORES = {1: 0.9, 2: 0.9, 3: 0.3, 4: 0.6}
 BITFLAG = 1 << 30  # UIList.bitflag_filter_item
 
 
-def _scan(name, parts, rng):
-    v, f, part = merge(parts)
-    return Scan(name, v, f, rng.uniform(0.2, 0.9, (len(v), 3))), part
+def _scans(seed):
+    """The two-box room's scans and part labels (``tests/scenes.two_box_room``)."""
+    room = two_box_room(np.random.default_rng(seed))
+    (rv, rf, rc, ref_part), (sv, sf, sc, res_part) = room["reference"], room["rescan"]
+    return Scan("ref", rv, rf, rc), ref_part, Scan("res", sv, sf, sc), res_part
 
 
 def _result(ref, ref_part, res, res_part):
@@ -63,14 +65,7 @@ def scene():
     """Both scans in an empty scene with the add-on's settings pointing at them, and the
     full result (every object listed, as a run at min_confidence 0 gives it)."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    rng = np.random.default_rng(3)
-    floor = quad((0, 0, 0), (3, 0, 0), (0, 3, 0), 0.1)
-    a = box((0.5, 0.5, 0.2), (0.4, 0.4, 0.4), 0.1)[:2]
-    m_old = box((2.0, 0.6, 0.25), (0.3, 0.5, 0.5), 0.1)[:2]
-    m_new = (m_old[0] + [0.0, 1.5, 0.0], m_old[1])
-    b = box((0.7, 2.3, 0.3), (0.5, 0.3, 0.6), 0.1)[:2]
-    ref, ref_part = _scan("ref", [floor, a, m_old], rng)
-    res, res_part = _scan("res", [floor, m_new, b], rng)
+    ref, ref_part, res, res_part = _scans(3)
     ref_obj, res_obj = object_from_scan(ref, "reference"), object_from_scan(res, "rescan")
     s = bpy.context.scene.scan_changes
     s.reference, s.rescan = ref_obj, res_obj

@@ -21,12 +21,14 @@ from addon.core.errors import InputError  # noqa: E402
 from addon.core.outputs import TYPE_COLORS  # noqa: E402
 from addon.core.result import ChangeObject, DetectionResult  # noqa: E402
 from addon.core.scan import Scan  # noqa: E402
-from tests.scenes import box, merge, quad  # noqa: E402
+from tests.scenes import two_box_room  # noqa: E402
 
 
-def _scan(name, parts, rng):
-    v, f, part = merge(parts)
-    return Scan(name, v, f, rng.uniform(0.2, 0.9, (len(v), 3))), part
+def _scans(seed):
+    """The two-box room's scans and part labels (``tests/scenes.two_box_room``)."""
+    room = two_box_room(np.random.default_rng(seed))
+    (rv, rf, rc, ref_part), (sv, sf, sc, res_part) = room["reference"], room["rescan"]
+    return Scan("ref", rv, rf, rc), ref_part, Scan("res", sv, sf, sc), res_part
 
 
 @pytest.fixture()
@@ -34,14 +36,7 @@ def pair():
     """Reference: floor + box A (removed, part 1) + box M (moved away, part 2).
     Rescan: floor + box M at its new place (part 1) + box B (added, part 2)."""
     bpy.ops.wm.read_homefile(use_empty=True)
-    rng = np.random.default_rng(1)
-    floor = quad((0, 0, 0), (3, 0, 0), (0, 3, 0), 0.1)
-    a = box((0.5, 0.5, 0.2), (0.4, 0.4, 0.4), 0.1)[:2]
-    m_old = box((2.0, 0.6, 0.25), (0.3, 0.5, 0.5), 0.1)[:2]
-    m_new = (m_old[0] + [0.0, 1.5, 0.0], m_old[1])
-    b = box((0.7, 2.3, 0.3), (0.5, 0.3, 0.6), 0.1)[:2]
-    ref, ref_part = _scan("ref", [floor, a, m_old], rng)
-    res, res_part = _scan("res", [floor, m_new, b], rng)
+    ref, ref_part, res, res_part = _scans(1)
     ref_obj = object_from_scan(ref, "reference")
     res_obj = object_from_scan(res, "rescan")
     res_obj.location = (0.0, 0.0, 0.01)  # a non-identity placement must carry over
