@@ -17,12 +17,16 @@ $(STAMP): requirements.txt requirements-dev.txt
 	# embreex declares numpy>=2 but works with 1.26; --no-deps keeps numpy pinned.
 	$(PY) -m pip install --quiet --no-deps embreex==4.4.0.post1
 	$(PY) -c "import bpy, numpy, embreex, pycut_pursuit, onnxruntime, cv2; assert numpy.__version__.startswith('1.26')"
+	$(PY) -m ruff --version
 	touch $(STAMP)
 
 demo: setup
 	$(PY) headless/run.py demo --out out/demo
 
+# Lint and format check first (ruff, configured in pyproject.toml), then the tests.
 test: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 	$(PY) -m pytest -q tests
 
 # The extension as users get it: the real linux-x64 zip with its cp311 and cp313 wheels,

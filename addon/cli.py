@@ -12,6 +12,7 @@ Example::
     blender -c scan_changes detect --3rscan ROOT --rescan ID --out results/
     blender -c scan_changes detect --reference a.ply --rescan-mesh b.ply --out results/
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,7 +23,7 @@ import traceback
 from pathlib import Path
 
 from .core.errors import InputError
-from .core.params import DetectParams, flag, specs
+from .core.params import DetectParams, flag
 
 COMMAND = "scan_changes"
 
@@ -48,9 +49,12 @@ def add_pair_args(p, batch: bool = False) -> None:
 
 
 def add_force_arg(p) -> None:
-    p.add_argument("--force", action="store_true",
-                   help="write into an existing folder that holds files this tool did not "
-                        "write (they are kept; a file of an output's name is still refused)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into an existing folder that holds files this tool did not "
+        "write (they are kept; a file of an output's name is still refused)",
+    )
 
 
 def add_detect_args(p) -> None:
@@ -60,16 +64,18 @@ def add_detect_args(p) -> None:
     Booleans come in pairs (``--pair-moves / --no-pair-moves``): ``type=bool`` would read
     "False" as True. Ranges are checked by :meth:`DetectParams.validate` (one message).
     """
-    p.add_argument("--out", required=True,
-                   help="output folder (new, empty, or a previous result; written atomically)")
+    p.add_argument("--out", required=True, help="output folder (new, empty, or a previous result; written atomically)")
     add_force_arg(p)
-    g = p.add_argument_group("method parameters (addon/DESIGN.md section 4 says where each "
-                             "default came from)")
+    g = p.add_argument_group("method parameters (addon/DESIGN.md section 4 says where each default came from)")
     for f in dataclasses.fields(DetectParams):
         s = f.metadata["spec"]
         if isinstance(f.default, bool):
-            g.add_argument(flag(f.name), action=argparse.BooleanOptionalAction,
-                           default=f.default, help=f"{s.help} (default {'on' if f.default else 'off'})")
+            g.add_argument(
+                flag(f.name),
+                action=argparse.BooleanOptionalAction,
+                default=f.default,
+                help=f"{s.help} (default {'on' if f.default else 'off'})",
+            )
             continue
         words = [s.help]
         if s.range_text():
@@ -98,18 +104,19 @@ def load_pairs(args) -> list:
         elif args.rescan:
             ids = [args.rescan]
         else:
-            raise InputError(None, "--3rscan needs --rescan ID" +
-                             (" or --all" if hasattr(args, "all") else ""))
+            raise InputError(None, "--3rscan needs --rescan ID" + (" or --all" if hasattr(args, "all") else ""))
         return [(i, (lambda i=i: io_3rscan.load_3rscan_pair(args.root, i))) for i in ids]
     if args.reference and args.rescan_mesh:
-        return [(Path(args.rescan_mesh).stem, lambda: io_3rscan.load_generic_pair(
-            args.reference, args.rescan_mesh, args.transform, args.frames))]
-    raise InputError(None, "name a scan pair: --3rscan ROOT --rescan ID, or "
-                           "--reference A --rescan-mesh B")
+        return [
+            (
+                Path(args.rescan_mesh).stem,
+                lambda: io_3rscan.load_generic_pair(args.reference, args.rescan_mesh, args.transform, args.frames),
+            )
+        ]
+    raise InputError(None, "name a scan pair: --3rscan ROOT --rescan ID, or --reference A --rescan-mesh B")
 
 
-def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False,
-                  report_writer=None, inputs=None):
+def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False, report_writer=None, inputs=None):
     """Detect changes on ``pair`` and write the outputs into ``out_dir`` (atomically).
 
     Prints a line per stage. Returns ``(run, summary)``: the finished
@@ -121,10 +128,8 @@ def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False
     import numpy as np
 
     from .blender import register_renderers
-    from .core.outputs import write_outputs
+    from .core.outputs import check_detect_output, write_outputs
     from .core.pipeline import Detection
-
-    from .core.outputs import check_detect_output
 
     # The loaded scans tell how much the outputs will take: refused now, not after the run.
     check_detect_output(out_dir, force, scans=(pair.reference, pair.rescan))
@@ -141,20 +146,25 @@ def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False
         result.params["inputs"] = inputs
     to_own = np.linalg.inv(run.alignment_correction @ pair.transform)
     t1 = time.perf_counter()
-    write_outputs(out_dir, run.reference, run.rescan, result, rescan_to_own=to_own,
-                  report_writer=report_writer, force=force)
+    write_outputs(
+        out_dir, run.reference, run.rescan, result, rescan_to_own=to_own, report_writer=report_writer, force=force
+    )
     result.timings["write"] = time.perf_counter() - t1
     # What the user is shown: the listed objects (changes.json keeps every detection).
     listed = [o for o in result.objects if o.listed]
     counts = {t: sum(o.type == t for o in listed) for t in ("added", "removed", "moved")}
-    return run, {"objects": len(listed), "detections": len(result.objects), **counts,
-                 "min_confidence": params.min_confidence, "seconds": time.perf_counter() - t0}
+    return run, {
+        "objects": len(listed),
+        "detections": len(result.objects),
+        **counts,
+        "min_confidence": params.min_confidence,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def summary_line(s: dict) -> str:
     """One line for the user: what is listed, and what changes.json holds beyond it."""
-    line = (f"{s['objects']} changes listed ({s['added']} added, {s['removed']} removed, "
-            f"{s['moved']} moved)")
+    line = f"{s['objects']} changes listed ({s['added']} added, {s['removed']} removed, {s['moved']} moved)"
     more = s.get("detections", s["objects"]) - s["objects"]
     if more:
         line += f"; {more} more detections below --min-confidence {s['min_confidence']:.2f} in changes.json"
@@ -163,8 +173,7 @@ def summary_line(s: dict) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser of ``blender -c scan_changes``: ``detect`` with the contract's flags."""
-    parser = ArgParser(prog=f"blender -c {COMMAND}",
-                       description="Scan Changes: find what changed between two scans.")
+    parser = ArgParser(prog=f"blender -c {COMMAND}", description="Scan Changes: find what changed between two scans.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=ArgParser)
     det = sub.add_parser("detect", help="detect changed objects")
     add_pair_args(det)
@@ -180,7 +189,7 @@ def detect(args) -> dict:
     params = params_from_args(args)
     out = Path(args.out)
     check_detect_output(out, args.force)  # refused before any work
-    (_, load), = load_pairs(args)
+    ((_, load),) = load_pairs(args)
     return run_detection(load(), params, out, args.force, report_writer=write_report)[1]
 
 

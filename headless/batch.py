@@ -49,6 +49,7 @@ output / internal for failures, ``seconds``, ``objects`` and counts by type, ``w
 and totals. Exit status (:attr:`BatchSummary.exit_code`): 0 when every pair is done or
 skipped, 1 when any failed with an internal error, else 2 when any failed on bad input.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -57,7 +58,6 @@ import errno
 import glob
 import json
 import os
-import shutil
 import signal
 import socket
 import sys
@@ -99,15 +99,20 @@ def print_line(line: str) -> None:
 def add_batch_arguments(parser) -> None:
     """Add ``--workers N``, ``--scheduler tcp://HOST:PORT`` and ``--resume`` to ``parser``."""
     g = parser.add_argument_group("batch (with --all)")
-    g.add_argument("--workers", type=int, default=1,
-                   help="local worker processes (a Dask LocalCluster when > 1; default 1 = this process)")
-    g.add_argument("--scheduler", default=None,
-                   help="address of a running Dask scheduler (tcp://HOST:PORT) to send the pairs to")
-    g.add_argument("--resume", action="store_true",
-                   help="skip pairs whose output folder is complete and valid")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="local worker processes (a Dask LocalCluster when > 1; default 1 = this process)",
+    )
+    g.add_argument(
+        "--scheduler", default=None, help="address of a running Dask scheduler (tcp://HOST:PORT) to send the pairs to"
+    )
+    g.add_argument("--resume", action="store_true", help="skip pairs whose output folder is complete and valid")
 
 
 # --------------------------------------------------------------------------- one pair
+
 
 def run_pair(root: str, rescan_id: str, params: dict, out: str, force: bool = False) -> dict:
     """Detect the changes of one pair into ``OUT/<rescan_id>/``; the unit of work of a batch.
@@ -143,8 +148,9 @@ def run_pair(root: str, rescan_id: str, params: dict, out: str, force: bool = Fa
             # Once an earlier pair loaded bpy (Cycles, the rendered report), start this
             # one from an empty Blender file, as a fresh process would.
             _reset_blender()
-            summary = detect_one(load_3rscan_pair(root, rescan_id), p, target, force=force,
-                                 inputs=pair_fingerprint(root, rescan_id))
+            summary = detect_one(
+                load_3rscan_pair(root, rescan_id), p, target, force=force, inputs=pair_fingerprint(root, rescan_id)
+            )
         except InputError as e:
             # atomic_dir names OUT itself when it cannot make its temporary folder there.
             where = None if e.path is None else os.path.abspath(e.path)
@@ -153,11 +159,14 @@ def run_pair(root: str, rescan_id: str, params: dict, out: str, force: bool = Fa
         except OSError as e:
             if not _is_write_failure(e, Path(out)):
                 raise
-            record.update(status="failed", error="output", objects=None,
-                          reason=f"{target}: cannot write the outputs ({e.strerror or e})")
+            record.update(
+                status="failed",
+                error="output",
+                objects=None,
+                reason=f"{target}: cannot write the outputs ({e.strerror or e})",
+            )
         else:
-            record.update(status="done", objects=int(summary["objects"]),
-                          **{t: int(summary[t]) for t in TYPES})
+            record.update(status="done", objects=int(summary["objects"]), **{t: int(summary[t]) for t in TYPES})
     record["seconds"] = round(time.perf_counter() - t0, 3)
     return record
 
@@ -210,9 +219,15 @@ def _is_write_failure(e: OSError, out: Path) -> bool:
 
 def _internal_record(rescan_id: str, exc: BaseException, tb) -> dict:
     """The record of a pair that failed with an internal error (exception type and message)."""
-    return {"rescan": rescan_id, "status": "failed", "error": "internal",
-            "reason": f"{type(exc).__name__}: {exc}", "objects": None, "seconds": None,
-            "traceback": "".join(traceback.format_tb(tb)) if tb is not None else ""}
+    return {
+        "rescan": rescan_id,
+        "status": "failed",
+        "error": "internal",
+        "reason": f"{type(exc).__name__}: {exc}",
+        "objects": None,
+        "seconds": None,
+        "traceback": "".join(traceback.format_tb(tb)) if tb is not None else "",
+    }
 
 
 # --------------------------------------------------------------------------- outputs on disk
@@ -222,8 +237,7 @@ def _internal_record(rescan_id: str, exc: BaseException, tb) -> dict:
 RESULT_NEUTRAL = ("cache_dir", "sam_threads")
 
 
-def output_problem(folder, rescan_id: str, params: "dict | None" = None,
-                   inputs: "dict | None" = None) -> "str | None":
+def output_problem(folder, rescan_id: str, params: "dict | None" = None, inputs: "dict | None" = None) -> "str | None":
     """Why ``folder`` is not a complete, valid result of ``rescan_id`` (None when it is).
 
     Complete means: the tool's manifest says its last write finished, ``changes.json``
@@ -247,8 +261,7 @@ def output_problem(folder, rescan_id: str, params: "dict | None" = None,
     if data.get("rescan") != rescan_id:
         return f"changes.json is the result of rescan {data.get('rescan')!r}"
     objects = data.get("objects")
-    if not isinstance(objects, list) or not all(isinstance(o, dict) and "id" in o and "type" in o
-                                                for o in objects):
+    if not isinstance(objects, list) or not all(isinstance(o, dict) and "id" in o and "type" in o for o in objects):
         return "changes.json has no valid objects list"
     needed = ["reference_labels.ply", "rescan_labels.ply", "report.png"]
     needed += [f"objects/{o['id']}_{o['type']}.glb" for o in objects if o.get("listed", True)]
@@ -260,12 +273,13 @@ def output_problem(folder, rescan_id: str, params: "dict | None" = None,
         return "its last write did not finish (the folder's manifest says so)"
     recorded = data.get("params") if isinstance(data.get("params"), dict) else {}
     if params is not None:
-        other = [k for k, v in params.items()
-                 if k not in RESULT_NEUTRAL and (k not in recorded or recorded[k] != v)]
+        other = [k for k, v in params.items() if k not in RESULT_NEUTRAL and (k not in recorded or recorded[k] != v)]
         if other:
             k = other[0]
-            return (f"it was made with other parameters ({len(other)}, e.g. "
-                    f"--{k.replace('_', '-')} {recorded.get(k)!r}, this run {params[k]!r})")
+            return (
+                f"it was made with other parameters ({len(other)}, e.g. "
+                f"--{k.replace('_', '-')} {recorded.get(k)!r}, this run {params[k]!r})"
+            )
     if inputs is not None and recorded.get("inputs") != inputs:
         return "it was made from other input files (meshes, transform or frames differ)"
     return None
@@ -286,8 +300,13 @@ def _skipped_record(folder: Path, rescan_id: str) -> dict:
     """The record of a complete pair that is not run again (counts of the listed objects of
     its changes.json)."""
     objects = [o for o in json.loads((folder / "changes.json").read_text())["objects"] if o.get("listed", True)]
-    return {"rescan": rescan_id, "status": "skipped", "seconds": 0.0, "objects": len(objects),
-            **{t: sum(o["type"] == t for o in objects) for t in TYPES}}
+    return {
+        "rescan": rescan_id,
+        "status": "skipped",
+        "seconds": 0.0,
+        "objects": len(objects),
+        **{t: sum(o["type"] == t for o in objects) for t in TYPES},
+    }
 
 
 def _sweep(out: Path, ids) -> None:
@@ -300,7 +319,7 @@ def _sweep(out: Path, ids) -> None:
     for rid in ids:
         if (out / rid).is_dir() and not (out / rid).is_symlink():
             sweep_staging(out / rid)
-            with contextlib.suppress(OSError):   # a killed worker's new folder, still empty
+            with contextlib.suppress(OSError):  # a killed worker's new folder, still empty
                 (out / rid).rmdir()
     for tmp in glob.glob(glob.escape(str(out / f".{SUMMARY_NAME}.")) + "*.tmp"):
         os.unlink(tmp)
@@ -310,8 +329,7 @@ def _batch_leftover(name: str) -> bool:
     """A hidden entry a batch (or a killed worker) leaves in OUT: staging folders, temp files."""
     from addon.core.outputs import STAGING_PREFIX
 
-    return name.startswith(STAGING_PREFIX) or (name.startswith(f".{SUMMARY_NAME}.")
-                                               and name.endswith(".tmp"))
+    return name.startswith(STAGING_PREFIX) or (name.startswith(f".{SUMMARY_NAME}.") and name.endswith(".tmp"))
 
 
 def _prepare_out(out: Path, force: bool = False) -> None:
@@ -327,17 +345,23 @@ def _prepare_out(out: Path, force: bool = False) -> None:
         for entry in sorted(os.listdir(out)):
             if entry == SUMMARY_NAME:
                 if not _is_batch_summary(out / entry):
-                    raise InputError(out / entry, "is not a batch summary this tool wrote; it "
-                                                  "is not replaced even with --force: move it "
-                                                  "away or pick another folder")
+                    raise InputError(
+                        out / entry,
+                        "is not a batch summary this tool wrote; it "
+                        "is not replaced even with --force: move it "
+                        "away or pick another folder",
+                    )
                 continue
             if _batch_leftover(entry) or force:
                 continue
             if (out / entry).is_dir() and folder_state(out / entry) in ("ours", "empty"):
                 continue
-            raise InputError(out, f"holds {entry!r}, which this tool did not write; name a new "
-                                  f"or empty batch folder (or add --force to write next to it; "
-                                  f"nothing of yours is deleted)")
+            raise InputError(
+                out,
+                f"holds {entry!r}, which this tool did not write; name a new "
+                f"or empty batch folder (or add --force to write next to it; "
+                f"nothing of yours is deleted)",
+            )
     check_output_dir(out, "batch", force=True)  # a file is refused, even with --force
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -354,16 +378,19 @@ def _is_batch_summary(path: Path) -> bool:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
         return False
-    return isinstance(data, dict) and data.get("version") == 1 and \
-        isinstance(data.get("pairs"), list) and isinstance(data.get("totals"), dict)
+    return (
+        isinstance(data, dict)
+        and data.get("version") == 1
+        and isinstance(data.get("pairs"), list)
+        and isinstance(data.get("totals"), dict)
+    )
 
 
 def _check_ids(rescan_ids) -> list:
     """The rescan ids, duplicates dropped (one folder per pair); each must be a folder name."""
     ids = []
     for rid in rescan_ids:
-        if (not isinstance(rid, str) or not rid or Path(rid).name != rid or rid in (".", "..")
-                or rid == SUMMARY_NAME):
+        if not isinstance(rid, str) or not rid or Path(rid).name != rid or rid in (".", "..") or rid == SUMMARY_NAME:
             raise InputError(None, f"rescan id {rid!r} cannot name an output folder")
         if rid not in ids:
             ids.append(rid)
@@ -371,6 +398,7 @@ def _check_ids(rescan_ids) -> list:
 
 
 # --------------------------------------------------------------------------- the batch
+
 
 @dataclass
 class BatchSummary:
@@ -407,10 +435,14 @@ class BatchSummary:
         recs = self.pairs
         status = Counter(r["status"] for r in recs)
         errors = Counter(r["error"] for r in recs if r["status"] == "failed")
-        return {"pairs": len(recs), **{s: status[s] for s in ("done", "skipped", "failed", "pending")},
-                "failed_input": errors["input"] + errors["output"], "failed_internal": errors["internal"],
-                "objects": sum(r["objects"] for r in recs if r["status"] in ("done", "skipped")),
-                "pair_seconds": round(sum(r["seconds"] for r in recs if r["status"] == "done"), 3)}
+        return {
+            "pairs": len(recs),
+            **{s: status[s] for s in ("done", "skipped", "failed", "pending")},
+            "failed_input": errors["input"] + errors["output"],
+            "failed_internal": errors["internal"],
+            "objects": sum(r["objects"] for r in recs if r["status"] in ("done", "skipped")),
+            "pair_seconds": round(sum(r["seconds"] for r in recs if r["status"] == "done"), 3),
+        }
 
     @property
     def exit_code(self) -> int:
@@ -421,10 +453,18 @@ class BatchSummary:
         return 2 if t["failed_input"] else 0
 
     def to_json(self) -> dict:
-        return {"version": 1, "root": self.root, "out": str(self.out), "runner": self.runner,
-                "started": self.started, "seconds": round(self.seconds, 3),
-                "interrupted": self.interrupted, "params": self.params,
-                "totals": self.totals, "pairs": self.pairs}
+        return {
+            "version": 1,
+            "root": self.root,
+            "out": str(self.out),
+            "runner": self.runner,
+            "started": self.started,
+            "seconds": round(self.seconds, 3),
+            "interrupted": self.interrupted,
+            "params": self.params,
+            "totals": self.totals,
+            "pairs": self.pairs,
+        }
 
     def write(self) -> None:
         path = self.out / SUMMARY_NAME
@@ -500,9 +540,11 @@ def bounded_workers(workers: int, progress) -> int:
     cap = max(1, min(cores, int(memory // PAIR_MEMORY)))
     if workers <= cap:
         return workers
-    progress(f"--workers {workers} lowered to {cap}: this machine has {cores} cores and "
-             f"{memory / 2**30:.1f} GiB of memory available, and a pair takes up to "
-             f"{PAIR_MEMORY / 2**30:.1f} GiB")
+    progress(
+        f"--workers {workers} lowered to {cap}: this machine has {cores} cores and "
+        f"{memory / 2**30:.1f} GiB of memory available, and a pair takes up to "
+        f"{PAIR_MEMORY / 2**30:.1f} GiB"
+    )
     return cap
 
 
@@ -519,8 +561,20 @@ def _run_dask(client, root, todo, pdict, out, progress: _Progress, force: bool =
     from distributed import as_completed
 
     batch = uuid.uuid4().hex[:8]
-    futures = {client.submit(run_pair, str(root), rid, pdict, str(out), force, key=f"scan-changes-{rid}-{batch}",
-                             retries=RETRIES, pure=False): rid for rid in todo}
+    futures = {
+        client.submit(
+            run_pair,
+            str(root),
+            rid,
+            pdict,
+            str(out),
+            force,
+            key=f"scan-changes-{rid}-{batch}",
+            retries=RETRIES,
+            pure=False,
+        ): rid
+        for rid in todo
+    }
     try:
         for fut in as_completed(futures):
             rid = futures[fut]
@@ -562,8 +616,17 @@ def _connect(scheduler: str):
         raise InputError(None, f"--scheduler {scheduler}: cannot reach the Dask scheduler ({e})") from None
 
 
-def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, scheduler=None,
-              resume: bool = False, progress=print_line, force: bool = False) -> BatchSummary:
+def run_batch(
+    root,
+    rescan_ids,
+    params: DetectParams,
+    out,
+    workers: int = 1,
+    scheduler=None,
+    resume: bool = False,
+    progress=print_line,
+    force: bool = False,
+) -> BatchSummary:
     """Run every pair of ``rescan_ids`` into ``OUT/<rescan_id>/``; see the module docstring.
 
     Parameters
@@ -615,8 +678,10 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
                         progress(f"{rid}: run again: {why}")
                     summary.records[rid] = {"rescan": rid, "status": "pending", "objects": None, "seconds": None}
                     todo.append(rid)
-            progress(f"{len(ids)} pairs: {len(ids) - len(todo)} complete already (skipped), "
-                     f"{len(todo)} to run in {runner} -> {out}")
+            progress(
+                f"{len(ids)} pairs: {len(ids) - len(todo)} complete already (skipped), "
+                f"{len(todo)} to run in {runner} -> {out}"
+            )
             summary.write()
             tracker = _Progress(summary, len(todo), progress)
             if todo and scheduler:
@@ -636,10 +701,14 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
                 cluster = None
                 try:
                     with signals_deferred():
-                        cluster = LocalCluster(n_workers=workers, processes=True,
-                                               threads_per_worker=1, host="127.0.0.1",
-                                               dashboard_address=None,
-                                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+                        cluster = LocalCluster(
+                            n_workers=workers,
+                            processes=True,
+                            threads_per_worker=1,
+                            host="127.0.0.1",
+                            dashboard_address=None,
+                            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                        )
                     with Client(cluster) as client:
                         _run_dask(client, root, todo, pdict, out, tracker, force)
                 except BaseException:
@@ -667,6 +736,8 @@ def run_batch(root, rescan_ids, params: DetectParams, out, workers: int = 1, sch
         summary.seconds = time.perf_counter() - t0
         summary.write()
     t = summary.totals
-    progress(f"batch finished in {_duration(summary.seconds)}: {t['done']} done, {t['skipped']} skipped, "
-             f"{t['failed']} failed, {t['objects']} changes listed -> {out / SUMMARY_NAME}")
+    progress(
+        f"batch finished in {_duration(summary.seconds)}: {t['done']} done, {t['skipped']} skipped, "
+        f"{t['failed']} failed, {t['objects']} changes listed -> {out / SUMMARY_NAME}"
+    )
     return summary

@@ -14,6 +14,7 @@ Usage::
     .venv/bin/python headless/bench_ui.py demo          # the bundled demo pair
     .venv/bin/python headless/bench_ui.py room --spacing 0.0062   # ~1M vertices per scan
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,7 +34,8 @@ import bpy  # noqa: E402
 
 def load_addon():
     spec = importlib.util.spec_from_file_location(
-        "scan_changes", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+        "scan_changes", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
+    )
     pkg = importlib.util.module_from_spec(spec)
     sys.modules["scan_changes"] = pkg
     spec.loader.exec_module(pkg)
@@ -42,8 +44,9 @@ def load_addon():
 
 
 def scene_demo():
-    r = bpy.ops.scan_changes.import_pair(source="3RSCAN", root=str(ROOT / "assets" / "demo"),
-                                         rescan_id="e25ba4c4-b70f-7fb9-532a-9b4f0cd51606")
+    r = bpy.ops.scan_changes.import_pair(
+        source="3RSCAN", root=str(ROOT / "assets" / "demo"), rescan_id="e25ba4c4-b70f-7fb9-532a-9b4f0cd51606"
+    )
     assert r == {"FINISHED"}, r
 
 
@@ -64,6 +67,7 @@ def drive(renderer: str) -> dict:
     s = bpy.context.scene.scan_changes
     s.renderer, s.pose_source = renderer, "SCAN"
     n_vertices = len(s.reference.data.vertices) + len(s.rescan.data.vertices)
+
     def timed(fn):
         """(wall seconds, main-thread CPU seconds, value): CPU time is what the main
         thread itself spent, whatever else the machine runs."""
@@ -86,17 +90,28 @@ def drive(renderer: str) -> dict:
     finish, finish_cpu, _ = timed(lambda: run.finish(bpy.context))
     total = time.perf_counter() - t_run
     k = max(range(len(ticks)), key=ticks.__getitem__)
-    return {"vertices": n_vertices, "renderer": renderer, "start": start, "finish": finish,
-            "start_cpu": start_cpu, "finish_cpu": finish_cpu, "tick_cpu": max(ticks_cpu),
-            "tick_max": ticks[k], "tick_max_stage": stages[k], "ticks": len(ticks),
-            "total": total, "changes": len(s.results)}
+    return {
+        "vertices": n_vertices,
+        "renderer": renderer,
+        "start": start,
+        "finish": finish,
+        "start_cpu": start_cpu,
+        "finish_cpu": finish_cpu,
+        "tick_cpu": max(ticks_cpu),
+        "tick_max": ticks[k],
+        "tick_max_stage": stages[k],
+        "ticks": len(ticks),
+        "total": total,
+        "changes": len(s.results),
+    }
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("pair", choices=("demo", "room"))
-    ap.add_argument("--spacing", type=float, default=0.0062,
-                    help="room: vertex spacing in metres (0.0062: ~1M vertices per scan)")
+    ap.add_argument(
+        "--spacing", type=float, default=0.0062, help="room: vertex spacing in metres (0.0062: ~1M vertices per scan)"
+    )
     ap.add_argument("--renderer", default="cycles", choices=("cycles", "embree"))
     args = ap.parse_args(argv)
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -104,10 +119,13 @@ def main(argv=None) -> int:
     scene_demo() if args.pair == "demo" else scene_room(args.spacing)
     r = drive(args.renderer)
     ms = lambda x: f"{1000 * x:.0f}"  # noqa: E731
-    print(f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | "
-          f"{ms(r['start'])} ({ms(r['start_cpu'])}) | {ms(r['tick_max'])} ({ms(r['tick_cpu'])}) | "
-          f"{ms(r['finish'])} ({ms(r['finish_cpu'])}) | {r['ticks']} | {r['total']:.1f} | "
-          f"{r['changes']} |", flush=True)
+    print(
+        f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | "
+        f"{ms(r['start'])} ({ms(r['start_cpu'])}) | {ms(r['tick_max'])} ({ms(r['tick_cpu'])}) | "
+        f"{ms(r['finish'])} ({ms(r['finish_cpu'])}) | {r['ticks']} | {r['total']:.1f} | "
+        f"{r['changes']} |",
+        flush=True,
+    )
     return 0
 
 

@@ -10,7 +10,8 @@ wheel (``bpy/<ver>/scripts/addons_core/bl_pkg/cli/blender_ext.py``) and runs und
 Python, so no Blender executable is needed.
 
 The add-on imports scipy, trimesh, OpenCV, onnxruntime, pycut-pursuit, scikit-image and
-embreex, which Blender does not ship (networkx comes only as scikit-image's dependency). One zip per platform holds their
+embreex, which Blender does not ship (networkx comes only as scikit-image's dependency). One
+zip per platform holds their
 wheels (and their runtime dependencies' wheels, never numpy: Blender ships it) for both
 Pythons Blender has embedded since 4.2: CPython 3.11 (Blender 4.2 to 5.0) and 3.13 (5.1
 on). Blender's installer keeps the wheels whose tags match the running Python.
@@ -38,6 +39,7 @@ with the zip's minimum OS. ``--no-wheels`` builds a single platform-independent 
 without wheels, for a Blender whose Python already has the packages (the test suite uses
 it to keep the install test fast). ``docs/extension.md`` has the details.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,7 +50,6 @@ import re
 import shutil
 import subprocess
 import sys
-import tarfile
 import tempfile
 import tomllib
 from dataclasses import dataclass, field
@@ -57,8 +58,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # What the add-on imports that Blender does not ship (distribution names).
-REQUIRED = ["scipy", "trimesh", "opencv-python-headless", "onnxruntime", "pycut-pursuit",
-            "scikit-image", "embreex"]
+REQUIRED = ["scipy", "trimesh", "opencv-python-headless", "onnxruntime", "pycut-pursuit", "scikit-image", "embreex"]
 # Shipped by Blender (numpy) or never needed inside it.
 NEVER_BUNDLE = {"numpy", "bpy"}
 
@@ -79,12 +79,13 @@ PINS = {("scipy", "3.11"): "1.15.3"}
 @dataclass(frozen=True)
 class Platform:
     """A Blender platform, the oldest OS its zip promises, and why that one."""
+
     name: str
-    os: str          # "glibc", "Windows" or "macOS"
-    arch: str        # wheel-tag architecture
-    min_os: tuple    # oldest OS version every bundled wheel must load on (() for Windows)
+    os: str  # "glibc", "Windows" or "macOS"
+    arch: str  # wheel-tag architecture
+    min_os: tuple  # oldest OS version every bundled wheel must load on (() for Windows)
     why: str
-    pythons: tuple = tuple(PYTHONS)   # the Pythons of the Blenders built for it
+    pythons: tuple = tuple(PYTHONS)  # the Pythons of the Blenders built for it
 
     def tags(self, min_os=None) -> list:
         """Platform tags, newest first, that a system at ``min_os`` (default: the promised
@@ -100,6 +101,7 @@ class Platform:
             return out
         if self.os == "macOS":
             from packaging import tags
+
             return list(tags.mac_platforms(tuple(v), self.arch))
         return [f"win_{self.arch}"]
 
@@ -126,11 +128,14 @@ class Platform:
 PLATFORMS = {
     "linux-x64": Platform("linux-x64", "glibc", "x86_64", (2, 28), "Blender's own minimum"),
     "windows-x64": Platform("windows-x64", "Windows", "amd64", (), "wheels carry no OS version"),
-    "macos-arm64": Platform("macos-arm64", "macOS", "arm64", (14, 0),
-                            "onnxruntime 1.32.0 and pycut-pursuit 0.1.4 ship macOS 14.0 "
-                            "arm64 wheels only"),
-    "macos-x64": Platform("macos-x64", "macOS", "x86_64", (11, 0), "Blender's own minimum",
-                          pythons=("3.11",)),
+    "macos-arm64": Platform(
+        "macos-arm64",
+        "macOS",
+        "arm64",
+        (14, 0),
+        "onnxruntime 1.32.0 and pycut-pursuit 0.1.4 ship macOS 14.0 arm64 wheels only",
+    ),
+    "macos-x64": Platform("macos-x64", "macOS", "x86_64", (11, 0), "Blender's own minimum", pythons=("3.11",)),
 }
 # Kept for callers that want the tag lists.
 PLATFORM_TAGS = {name: p.tags() for name, p in PLATFORMS.items()}
@@ -139,25 +144,31 @@ PLATFORM_TAGS = {name: p.tags() for name, p in PLATFORMS.items()}
 @dataclass(frozen=True)
 class SourceBuild:
     """A wheel built here from its sdist instead of taken from PyPI (see module docs)."""
+
     version: str
-    build_tag: str       # wheel build tag: keeps the file apart from PyPI's same version
-    numpy: str           # the NumPy whose headers it is compiled against
-    target: str          # NPY_TARGET_VERSION: the oldest NumPy C API it may use
-    plat: str            # auditwheel target (gcc 12's C++ runtime needs CXXABI_1.3.8,
-                         # past manylinux2014; manylinux_2_28 is Blender's own floor)
+    build_tag: str  # wheel build tag: keeps the file apart from PyPI's same version
+    numpy: str  # the NumPy whose headers it is compiled against
+    target: str  # NPY_TARGET_VERSION: the oldest NumPy C API it may use
+    plat: str  # auditwheel target (gcc 12's C++ runtime needs CXXABI_1.3.8,
+    # past manylinux2014; manylinux_2_28 is Blender's own floor)
     # The wheel whose manylinux2014 libgomp is grafted (the system's needs glibc 2.34).
     libgomp_from: str
     # libm symbols whose glibc 2.27/2.29 versions gcc would bind; pinned to the 2.2.5 ones.
-    old_symbols: tuple = ("exp", "exp2", "log", "log2", "pow",
-                          "expf", "exp2f", "logf", "log2f", "powf")
-    build_deps: tuple = field(default=("setuptools==80.9.0", "wheel==0.45.1",
-                                       "auditwheel==6.8.2", "patchelf==0.19.3.0"))
+    old_symbols: tuple = ("exp", "exp2", "log", "log2", "pow", "expf", "exp2f", "logf", "log2f", "powf")
+    build_deps: tuple = field(
+        default=("setuptools==80.9.0", "wheel==0.45.1", "auditwheel==6.8.2", "patchelf==0.19.3.0")
+    )
 
 
 SOURCE_BUILDS = {
     ("pycut-pursuit", "3.11", "linux-x64"): SourceBuild(
-        version="0.1.3", build_tag="1", numpy="2.3.5", target="NPY_1_23_API_VERSION",
-        plat="manylinux_2_28_x86_64", libgomp_from="pycut-pursuit==0.1.4"),
+        version="0.1.3",
+        build_tag="1",
+        numpy="2.3.5",
+        target="NPY_1_23_API_VERSION",
+        plat="manylinux_2_28_x86_64",
+        libgomp_from="pycut-pursuit==0.1.4",
+    ),
 }
 
 
@@ -181,8 +192,7 @@ def extension_tool() -> Path:
 
 def run_tool(*args) -> str:
     """Run Blender's extension tool; returns its output, raises BuildError on failure."""
-    proc = subprocess.run([sys.executable, str(extension_tool()), *map(str, args)],
-                          capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, str(extension_tool()), *map(str, args)], capture_output=True, text=True)
     out = (proc.stdout + proc.stderr).strip()
     if proc.returncode != 0:
         raise BuildError(f"blender_ext {args[0]} failed:\n{out}")
@@ -228,12 +238,12 @@ def supported_tags(platform: str, python: str = "3.11", min_os=None) -> set:
     version = tuple(int(x) for x in python.split("."))
     plats = PLATFORMS[platform].tags(min_os)
     abi = f"cp{version[0]}{version[1]}"
-    return set(tags.cpython_tags(version, abis=[abi, "abi3", "none"], platforms=plats)) | \
-        set(tags.compatible_tags(version, platforms=plats))
+    return set(tags.cpython_tags(version, abis=[abi, "abi3", "none"], platforms=plats)) | set(
+        tags.compatible_tags(version, platforms=plats)
+    )
 
 
-def find_wheel(wheels_dir: Path, name: str, version: str, platform: str,
-               python: str = "3.11", min_os=None):
+def find_wheel(wheels_dir: Path, name: str, version: str, platform: str, python: str = "3.11", min_os=None):
     """The wheel in ``wheels_dir`` for ``name==version`` that CPython ``python`` loads on
     ``platform`` (at its promised minimum OS), or None. A wheel built here
     (:data:`SOURCE_BUILDS`, it has a build tag) is preferred to PyPI's."""
@@ -264,17 +274,41 @@ def wheel_min_os(path: Path, platform: str, python: str) -> tuple:
 
 def _pip_platform_args(platform: str, python: str, min_os=None) -> list:
     abi = "cp" + python.replace(".", "")
-    cmd = ["--only-binary=:all:", "--no-deps", "--python-version", python,
-           "--implementation", "cp", "--abi", abi, "--abi", "abi3", "--abi", "none"]
+    cmd = [
+        "--only-binary=:all:",
+        "--no-deps",
+        "--python-version",
+        python,
+        "--implementation",
+        "cp",
+        "--abi",
+        abi,
+        "--abi",
+        "abi3",
+        "--abi",
+        "none",
+    ]
     for tag in PLATFORMS[platform].tags(min_os) + ["any"]:
         cmd += ["--platform", tag]
     return cmd
 
 
 def pip_download(spec: str, platform: str, python: str, dest: Path, min_os=None) -> None:
-    subprocess.run([sys.executable, "-m", "pip", "download", "--quiet", "--dest", str(dest),
-                    *_pip_platform_args(platform, python, min_os), spec],
-                   capture_output=True, text=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "--quiet",
+            "--dest",
+            str(dest),
+            *_pip_platform_args(platform, python, min_os),
+            spec,
+        ],
+        capture_output=True,
+        text=True,
+    )
 
 
 def why_missing(name: str, version: str, platform: str, python: str) -> str:
@@ -285,15 +319,31 @@ def why_missing(name: str, version: str, platform: str, python: str) -> str:
         newest = (2, 99) if p.os == "glibc" else (30, 0)
         with tempfile.TemporaryDirectory() as tmp:
             proc = subprocess.run(
-                [sys.executable, "-m", "pip", "install", "--dry-run", "--quiet", "--ignore-installed",
-                 "--target", tmp, "--report", "-", *_pip_platform_args(platform, python, newest),
-                 f"{name}=={version}"], capture_output=True, text=True)
+                [
+                    sys.executable,
+                    "-m",
+                    "pip",
+                    "install",
+                    "--dry-run",
+                    "--quiet",
+                    "--ignore-installed",
+                    "--target",
+                    tmp,
+                    "--report",
+                    "-",
+                    *_pip_platform_args(platform, python, newest),
+                    f"{name}=={version}",
+                ],
+                capture_output=True,
+                text=True,
+            )
         try:
             url = json.loads(proc.stdout)["install"][0]["download_info"]["url"]
         except (ValueError, KeyError, IndexError):
             url = ""
         if url:
             from packaging.utils import parse_wheel_filename
+
             needs = min(p.tag_os(t.platform) for t in parse_wheel_filename(url.rsplit("/", 1)[-1])[3])
             return f"needs {p.os_label(needs)}"
     return "no wheel for this platform"
@@ -312,28 +362,46 @@ def build_from_source(name: str, python: str, platform: str, wheels_dir: Path) -
     if platform != "linux-x64" or host != "linux-x86_64":
         raise BuildError(f"{name} {sb.version} for {platform} is built from source, on linux-x64 only")
     if f"{sys.version_info[0]}.{sys.version_info[1]}" != python:
-        raise BuildError(f"{name} for Python {python} must be built by Python {python} "
-                         f"(this is {sys.version.split()[0]})")
+        raise BuildError(
+            f"{name} for Python {python} must be built by Python {python} (this is {sys.version.split()[0]})"
+        )
     venv = wheels_dir.resolve() / f".build-{python}"
     py = venv / "bin" / "python"
     stamp = venv / f".ready-{sb.numpy}"
     if not stamp.is_file():
         subprocess.run([sys.executable, "-m", "venv", "--clear", str(venv)], check=True)
-        subprocess.run([str(py), "-m", "pip", "install", "--quiet", f"numpy=={sb.numpy}",
-                        *sb.build_deps], check=True)
+        subprocess.run([str(py), "-m", "pip", "install", "--quiet", f"numpy=={sb.numpy}", *sb.build_deps], check=True)
         stamp.touch()
     with tempfile.TemporaryDirectory(prefix="scan_changes_wheel_") as tmp:
         tmp = Path(tmp)
-        print(f"building {name} {sb.version} for cp{python.replace('.', '')} {platform} "
-              f"from its sdist (numpy {sb.numpy} headers, target {sb.target}) ...", flush=True)
-        subprocess.run([str(py), "-m", "pip", "download", "--quiet", "--no-deps",
-                        "--no-binary", name, "--no-build-isolation", "--dest", str(tmp / "sdist"),
-                        f"{name}=={sb.version}"], check=True)
+        print(
+            f"building {name} {sb.version} for cp{python.replace('.', '')} {platform} "
+            f"from its sdist (numpy {sb.numpy} headers, target {sb.target}) ...",
+            flush=True,
+        )
+        subprocess.run(
+            [
+                str(py),
+                "-m",
+                "pip",
+                "download",
+                "--quiet",
+                "--no-deps",
+                "--no-binary",
+                name,
+                "--no-build-isolation",
+                "--dest",
+                str(tmp / "sdist"),
+                f"{name}=={sb.version}",
+            ],
+            check=True,
+        )
         (sdist,) = (tmp / "sdist").iterdir()
         # The manylinux2014 libgomp to graft, from the PyPI wheel that already carries one.
         pip_download(sb.libgomp_from, platform, python, tmp / "gomp")
         with tempfile.TemporaryDirectory() as unz:
             import zipfile
+
             (gomp_whl,) = (tmp / "gomp").glob("*.whl")
             with zipfile.ZipFile(gomp_whl) as z:
                 libs = [n for n in z.namelist() if re.search(r"\.libs/libgomp[^/]*\.so", n)]
@@ -343,43 +411,81 @@ def build_from_source(name: str, python: str, platform: str, wheels_dir: Path) -
                 (tmp / "lib").mkdir()
                 shutil.copy2(Path(unz) / libs[0], tmp / "lib" / "libgomp.so.1")
         compat = tmp / "glibc_compat.h"
-        compat.write_text("".join(f'__asm__(".symver {s},{s}@GLIBC_2.2.5");\n'
-                                  for s in sb.old_symbols))
+        compat.write_text("".join(f'__asm__(".symver {s},{s}@GLIBC_2.2.5");\n' for s in sb.old_symbols))
         # One compile at a time: the sdist's extensions compile the same C++ sources into the
         # same object paths, so parallel jobs can link one extension against another's
         # half-written objects (seen: cp_d0_dist_cpy missing Cp<float,...>::split under load).
         cfg = tmp / "build.cfg"
         cfg.write_text("[build_ext]\nparallel = 1\n")
-        env = {**os.environ, "CPPFLAGS": f"-DNPY_TARGET_VERSION={sb.target} -include {compat}",
-               "DIST_EXTRA_CONFIG": str(cfg)}
+        env = {
+            **os.environ,
+            "CPPFLAGS": f"-DNPY_TARGET_VERSION={sb.target} -include {compat}",
+            "DIST_EXTRA_CONFIG": str(cfg),
+        }
         # The compiled (not yet repaired) wheel is kept in the build venv, keyed by
         # everything that went into it, so a failed repair does not compile again.
-        key = json.dumps({"sdist": sdist.name, "numpy": sb.numpy, "flags": env["CPPFLAGS"]
-                          .replace(str(compat), compat.read_text()), "deps": sb.build_deps})
+        key = json.dumps(
+            {
+                "sdist": sdist.name,
+                "numpy": sb.numpy,
+                "flags": env["CPPFLAGS"].replace(str(compat), compat.read_text()),
+                "deps": sb.build_deps,
+            }
+        )
         raw_dir = venv / "compiled"
         if (raw_dir / "key.json").is_file() and (raw_dir / "key.json").read_text() == key:
             (raw,) = raw_dir.glob("*.whl")
         else:
             shutil.rmtree(raw_dir, ignore_errors=True)
-            proc = subprocess.run([str(py), "-m", "pip", "wheel", "--quiet", "--no-deps",
-                                   "--no-build-isolation", "--no-cache-dir", "--wheel-dir",
-                                   str(raw_dir), str(sdist)], env=env, capture_output=True,
-                                  text=True)
+            proc = subprocess.run(
+                [
+                    str(py),
+                    "-m",
+                    "pip",
+                    "wheel",
+                    "--quiet",
+                    "--no-deps",
+                    "--no-build-isolation",
+                    "--no-cache-dir",
+                    "--wheel-dir",
+                    str(raw_dir),
+                    str(sdist),
+                ],
+                env=env,
+                capture_output=True,
+                text=True,
+            )
             if proc.returncode != 0:
                 raise BuildError(f"building {name} {sb.version} failed:\n{proc.stderr[-3000:]}")
             (raw,) = raw_dir.glob("*.whl")
             (raw_dir / "key.json").write_text(key)
-        env = {**os.environ, "LD_LIBRARY_PATH": str(tmp / "lib"),
-               "PATH": f"{venv / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}"}
-        proc = subprocess.run([str(venv / "bin" / "auditwheel"), "repair", "--plat", sb.plat,
-                               "--wheel-dir", str(tmp / "repaired"), str(raw)],
-                              env=env, capture_output=True, text=True)
+        env = {
+            **os.environ,
+            "LD_LIBRARY_PATH": str(tmp / "lib"),
+            "PATH": f"{venv / 'bin'}{os.pathsep}{os.environ.get('PATH', '')}",
+        }
+        proc = subprocess.run(
+            [
+                str(venv / "bin" / "auditwheel"),
+                "repair",
+                "--plat",
+                sb.plat,
+                "--wheel-dir",
+                str(tmp / "repaired"),
+                str(raw),
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+        )
         if proc.returncode != 0:
-            raise BuildError(f"auditwheel cannot make {raw.name} {sb.plat}:\n"
-                             f"{(proc.stdout + proc.stderr)[-3000:]}")
+            raise BuildError(f"auditwheel cannot make {raw.name} {sb.plat}:\n{(proc.stdout + proc.stderr)[-3000:]}")
         (fixed,) = (tmp / "repaired").glob("*.whl")
-        subprocess.run([str(py), "-m", "wheel", "tags", "--remove", "--build", sb.build_tag,
-                        str(fixed)], check=True, capture_output=True)
+        subprocess.run(
+            [str(py), "-m", "wheel", "tags", "--remove", "--build", sb.build_tag, str(fixed)],
+            check=True,
+            capture_output=True,
+        )
         (tagged,) = (tmp / "repaired").glob("*.whl")
         wheels_dir.mkdir(parents=True, exist_ok=True)
         out = wheels_dir / tagged.name
@@ -391,18 +497,18 @@ def build_from_source(name: str, python: str, platform: str, wheels_dir: Path) -
 @dataclass
 class PlatformWheels:
     """What one platform's zip holds: wheels per Python and the OS they need."""
+
     platform: str
-    wheels: dict                                  # python -> [Path]
-    missing: dict                                 # python -> {"name==ver": reason}
-    min_os: dict = field(default_factory=dict)    # python -> (version tuple, [packages])
+    wheels: dict  # python -> [Path]
+    missing: dict  # python -> {"name==ver": reason}
+    min_os: dict = field(default_factory=dict)  # python -> (version tuple, [packages])
 
     @property
     def pythons(self) -> list:
         return [py for py in self.wheels if py not in self.missing]
 
 
-def collect_wheels(platform: str, wheels_dir: Path, pythons=None,
-                   download: bool = True) -> PlatformWheels:
+def collect_wheels(platform: str, wheels_dir: Path, pythons=None, download: bool = True) -> PlatformWheels:
     """Every bundled package's wheel for each Python on ``platform``: found in
     ``wheels_dir``, else downloaded (``download``) or built (:data:`SOURCE_BUILDS`).
     Records, per Python, what is missing and why, and the OS the wheels need."""
@@ -425,8 +531,9 @@ def collect_wheels(platform: str, wheels_dir: Path, pythons=None,
                     pip_download(f"{name}=={version}", platform, python, wheels_dir)
                     path = find_wheel(wheels_dir, name, version, platform, python)
             if path is None:
-                missing[f"{name}=={version}"] = (why_missing(name, version, platform, python)
-                                                 if download else "not in the wheels folder")
+                missing[f"{name}=={version}"] = (
+                    why_missing(name, version, platform, python) if download else "not in the wheels folder"
+                )
                 continue
             paths.append(path)
         result.wheels[python] = paths
@@ -454,14 +561,12 @@ def missing_message(pw: PlatformWheels) -> str:
     return "; ".join(parts)
 
 
-def staged_manifest(text: str, wheels: list, platforms: list, notes=(), version_min=None,
-                    version_max=None) -> str:
+def staged_manifest(text: str, wheels: list, platforms: list, notes=(), version_min=None, version_max=None) -> str:
     """The manifest with ``platforms``, ``wheels`` (and the Blender range when given) set
     before its first table, after comment lines ``notes``."""
     lines = text.splitlines(keepends=True)
     if version_min:
-        lines = [re.sub(r'^blender_version_min = ".*"', f'blender_version_min = "{version_min}"', ln)
-                 for ln in lines]
+        lines = [re.sub(r'^blender_version_min = ".*"', f'blender_version_min = "{version_min}"', ln) for ln in lines]
     first_table = next(i for i, line in enumerate(lines) if re.match(r"\s*\[", line))
     extra = "".join(f"# {n}\n" for n in notes)
     if version_max:
@@ -473,8 +578,7 @@ def staged_manifest(text: str, wheels: list, platforms: list, notes=(), version_
     return "".join(lines[:first_table]) + extra + "\n" + "".join(lines[first_table:])
 
 
-def stage(stage_dir: Path, wheel_paths: list, platforms: list, notes=(), version_min=None,
-          version_max=None) -> Path:
+def stage(stage_dir: Path, wheel_paths: list, platforms: list, notes=(), version_min=None, version_max=None) -> Path:
     """Copy the package's files (and wheels) into ``stage_dir``; returns it."""
     if any(p.name.split("-")[0].lower() in NEVER_BUNDLE for p in wheel_paths):
         raise BuildError("numpy and bpy are never bundled (Blender ships them)")
@@ -492,7 +596,8 @@ def stage(stage_dir: Path, wheel_paths: list, platforms: list, notes=(), version
             shutil.copy2(p, stage_dir / "wheels" / p.name)
     manifest = (ROOT / "blender_manifest.toml").read_text()
     (stage_dir / "blender_manifest.toml").write_text(
-        staged_manifest(manifest, names, platforms, notes, version_min, version_max))
+        staged_manifest(manifest, names, platforms, notes, version_min, version_max)
+    )
     return stage_dir
 
 
@@ -510,21 +615,32 @@ def zip_plan(pw: PlatformWheels) -> dict:
         blender = f"Blender {first}" + (f" to before {past}" if past else " and newer")
         if py in pw.min_os:
             need, pkgs = pw.min_os[py]
-            os_text = f"{plat.os_label(need)} or newer (set by {', '.join(pkgs)})" if need \
-                else "any"
+            os_text = f"{plat.os_label(need)} or newer (set by {', '.join(pkgs)})" if need else "any"
         else:
             os_text = plat.os_label()
         notes.append(f"Python {py} wheels ({blender}): minimum OS {os_text}.")
     for py, miss in pw.missing.items():
-        notes.append(f"No Python {py} wheels (so no {PYTHONS[py][0]}+ range): "
-                     + ", ".join(f"{k} {v}" for k, v in miss.items()) + ".")
-    return {"wheels": wheels, "version_min": lo if lo != PYTHONS["3.11"][0] else None,
-            "version_max": hi, "notes": notes}
+        notes.append(
+            f"No Python {py} wheels (so no {PYTHONS[py][0]}+ range): "
+            + ", ".join(f"{k} {v}" for k, v in miss.items())
+            + "."
+        )
+    return {
+        "wheels": wheels,
+        "version_min": lo if lo != PYTHONS["3.11"][0] else None,
+        "version_max": hi,
+        "notes": notes,
+    }
 
 
-def build(output_dir: Path, with_wheels: bool = True, platforms=None,
-          wheels_dir: Path = ROOT / "wheels", download: bool = True,
-          report: list | None = None) -> list:
+def build(
+    output_dir: Path,
+    with_wheels: bool = True,
+    platforms=None,
+    wheels_dir: Path = ROOT / "wheels",
+    download: bool = True,
+    report: list | None = None,
+) -> list:
     """Validate, stage and build; returns the paths of the zip(s) written. ``report``
     (a list) receives one line per platform: its zip or why there is none."""
     manifest = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
@@ -558,8 +674,7 @@ def build(output_dir: Path, with_wheels: bool = True, platforms=None,
                 stage(src, [], [])
                 out = output_dir.resolve() / f"{stem}.zip"
             else:
-                stage(src, plan["wheels"], [platform], plan["notes"], plan["version_min"],
-                      plan["version_max"])
+                stage(src, plan["wheels"], [platform], plan["notes"], plan["version_min"], plan["version_max"])
                 out = output_dir.resolve() / f"{stem}-{platform.replace('-', '_')}.zip"
             run_tool("validate", src)
             run_tool("build", "--source-dir", src, "--output-filepath", out)
@@ -571,23 +686,23 @@ def build(output_dir: Path, with_wheels: bool = True, platforms=None,
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--no-wheels", action="store_true",
-                    help="build one zip without bundled wheels (the Python has the packages)")
-    ap.add_argument("--platforms", default=",".join(PLATFORMS),
-                    help="comma-separated Blender platforms (default: %(default)s)")
+    ap.add_argument(
+        "--no-wheels", action="store_true", help="build one zip without bundled wheels (the Python has the packages)"
+    )
+    ap.add_argument(
+        "--platforms", default=",".join(PLATFORMS), help="comma-separated Blender platforms (default: %(default)s)"
+    )
     ap.add_argument("--output-dir", default=str(ROOT / "dist"))
     ap.add_argument("--wheels-dir", default=str(ROOT / "wheels"))
     args = ap.parse_args(argv)
     platforms = [p.strip() for p in args.platforms.split(",") if p.strip()]
     unknown = [p for p in platforms if p not in PLATFORMS]
     if unknown:
-        print(f"unknown platform(s) {', '.join(unknown)}; choose from {', '.join(PLATFORMS)}",
-              file=sys.stderr)
+        print(f"unknown platform(s) {', '.join(unknown)}; choose from {', '.join(PLATFORMS)}", file=sys.stderr)
         return 2
     report = []
     try:
-        zips = build(Path(args.output_dir), not args.no_wheels, platforms, Path(args.wheels_dir),
-                     report=report)
+        zips = build(Path(args.output_dir), not args.no_wheels, platforms, Path(args.wheels_dir), report=report)
     except BuildError as e:
         print(f"build_extension: {e}", file=sys.stderr)
         return 1

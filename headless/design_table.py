@@ -8,6 +8,7 @@ Every :class:`~addon.core.params.DetectParams` field is one row: its default and
 :class:`~addon.core.params.Spec`, where that default came from. ``tests/core/test_params.py``
 checks that the file holds exactly this table.
 """
+
 from __future__ import annotations
 
 import sys

@@ -9,6 +9,7 @@ per change type, and the predecessor's per-scan mean (see ``headless/benchmark/e
 ``--json`` prints every number as one JSON object instead. Exit 0 on success, 2 on bad
 input, 1 on an internal error.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from addon.core.errors import InputError  # noqa: E402
+from addon.core.errors import InputError
 
 
 class _Parser(argparse.ArgumentParser):

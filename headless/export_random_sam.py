@@ -35,6 +35,7 @@ Where the model code comes from (PyPI):
 
 Every file gets the tensor names ``addon/segmenters/sam_onnx.py`` reads.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,10 +52,18 @@ OPSET = 17
 def _export(module, args, path, input_names, output_names, dynamic_axes=None):
     t0 = time.perf_counter()
     with torch.no_grad():
-        torch.onnx.export(module, args, path, input_names=input_names, output_names=output_names,
-                          dynamic_axes=dynamic_axes or {}, opset_version=OPSET, do_constant_folding=True,
-                          dynamo=False)
-    size = os.path.getsize(path) / 2 ** 20
+        torch.onnx.export(
+            module,
+            args,
+            path,
+            input_names=input_names,
+            output_names=output_names,
+            dynamic_axes=dynamic_axes or {},
+            opset_version=OPSET,
+            do_constant_folding=True,
+            dynamo=False,
+        )
+    size = os.path.getsize(path) / 2**20
     print(f"  {os.path.basename(path)}: {size:.0f} MB in {time.perf_counter() - t0:.0f} s", flush=True)
 
 
@@ -88,8 +97,11 @@ class _LowResDecoder(nn.Module):
         sparse = m._embed_points(point_coords, point_labels)
         dense = m._embed_masks(mask_input, has_mask_input)
         masks, scores = m.model.mask_decoder.predict_masks(
-            image_embeddings=image_embeddings, image_pe=m.model.prompt_encoder.get_dense_pe(),
-            sparse_prompt_embeddings=sparse, dense_prompt_embeddings=dense)
+            image_embeddings=image_embeddings,
+            image_pe=m.model.prompt_encoder.get_dense_pe(),
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+        )
         return scores + 0.0 * orig_im_size.sum(), masks
 
 
@@ -97,18 +109,37 @@ def export_sam_like(sam, onnx_model_cls, out_dir, name):
     """Encoder and (batch-dynamic, low-resolution output) decoder of a segment-anything
     style model."""
     sam.eval()
-    _export(_Encoder(sam), (torch.randn(1, 3, 1024, 1024),), os.path.join(out_dir, f"{name}_encoder.onnx"),
-            ["x"], ["image_embeddings"])
+    _export(
+        _Encoder(sam),
+        (torch.randn(1, 3, 1024, 1024),),
+        os.path.join(out_dir, f"{name}_encoder.onnx"),
+        ["x"],
+        ["image_embeddings"],
+    )
     dec = _LowResDecoder(onnx_model_cls(sam, return_single_mask=False))
     b, n = 2, 2
-    args = (torch.randn(1, 256, 64, 64), torch.randint(0, 1024, (b, n, 2)).float(),
-            torch.tensor([[1.0, -1.0]] * b), torch.zeros(b, 1, 256, 256), torch.zeros(1),
-            torch.tensor([768.0, 1024.0]))
-    _export(dec, args, os.path.join(out_dir, f"{name}_decoder.onnx"),
-            ["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"],
-            ["iou_predictions", "low_res_masks"],
-            {"point_coords": {0: "batch", 1: "num_points"}, "point_labels": {0: "batch", 1: "num_points"},
-             "mask_input": {0: "batch"}, "iou_predictions": {0: "batch"}, "low_res_masks": {0: "batch"}})
+    args = (
+        torch.randn(1, 256, 64, 64),
+        torch.randint(0, 1024, (b, n, 2)).float(),
+        torch.tensor([[1.0, -1.0]] * b),
+        torch.zeros(b, 1, 256, 256),
+        torch.zeros(1),
+        torch.tensor([768.0, 1024.0]),
+    )
+    _export(
+        dec,
+        args,
+        os.path.join(out_dir, f"{name}_decoder.onnx"),
+        ["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"],
+        ["iou_predictions", "low_res_masks"],
+        {
+            "point_coords": {0: "batch", 1: "num_points"},
+            "point_labels": {0: "batch", 1: "num_points"},
+            "mask_input": {0: "batch"},
+            "iou_predictions": {0: "batch"},
+            "low_res_masks": {0: "batch"},
+        },
+    )
 
 
 def build_vit_b(out_dir, checkpoint=None):
@@ -152,16 +183,22 @@ class _Sam2Decoder(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, image_embed, high_res_feats_0, high_res_feats_1, point_coords, point_labels,
-                mask_input, has_mask_input):
+    def forward(
+        self, image_embed, high_res_feats_0, high_res_feats_1, point_coords, point_labels, mask_input, has_mask_input
+    ):
         pe = self.model.sam_prompt_encoder
         sparse, _ = pe(points=(point_coords, point_labels), boxes=None, masks=None)
         has = has_mask_input.reshape(-1, 1, 1, 1)
         dense = has * pe.mask_downscaling(mask_input) + (1 - has) * pe.no_mask_embed.weight.reshape(1, -1, 1, 1)
         masks, iou, _, _ = self.model.sam_mask_decoder(
-            image_embeddings=image_embed, image_pe=pe.get_dense_pe(), sparse_prompt_embeddings=sparse,
-            dense_prompt_embeddings=dense, multimask_output=True, repeat_image=True,
-            high_res_features=[high_res_feats_0, high_res_feats_1])
+            image_embeddings=image_embed,
+            image_pe=pe.get_dense_pe(),
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+            multimask_output=True,
+            repeat_image=True,
+            high_res_features=[high_res_feats_0, high_res_feats_1],
+        )
         return masks, iou
 
 
@@ -170,19 +207,46 @@ def build_sam2_t(out_dir, checkpoint=None):
 
     torch.manual_seed(0)
     model = build_sam2("configs/sam2.1/sam2.1_hiera_t.yaml", ckpt_path=checkpoint, device="cpu", mode="eval")
-    _export(_Sam2Encoder(model).eval(), (torch.randn(1, 3, 1024, 1024),),
-            os.path.join(out_dir, "sam2_t_encoder.onnx"), ["image"],
-            ["high_res_feats_0", "high_res_feats_1", "image_embed"])
+    _export(
+        _Sam2Encoder(model).eval(),
+        (torch.randn(1, 3, 1024, 1024),),
+        os.path.join(out_dir, "sam2_t_encoder.onnx"),
+        ["image"],
+        ["high_res_feats_0", "high_res_feats_1", "image_embed"],
+    )
     b, n = 2, 1
-    args = (torch.randn(1, 256, 64, 64), torch.randn(1, 32, 256, 256), torch.randn(1, 64, 128, 128),
-            torch.randint(0, 1024, (b, n, 2)).float(), torch.ones(b, n), torch.zeros(b, 1, 256, 256),
-            torch.zeros(b))
-    _export(_Sam2Decoder(model).eval(), args, os.path.join(out_dir, "sam2_t_decoder.onnx"),
-            ["image_embed", "high_res_feats_0", "high_res_feats_1", "point_coords", "point_labels",
-             "mask_input", "has_mask_input"], ["masks", "iou_predictions"],
-            {"point_coords": {0: "batch", 1: "num_points"}, "point_labels": {0: "batch", 1: "num_points"},
-             "mask_input": {0: "batch"}, "has_mask_input": {0: "batch"}, "masks": {0: "batch"},
-             "iou_predictions": {0: "batch"}})
+    args = (
+        torch.randn(1, 256, 64, 64),
+        torch.randn(1, 32, 256, 256),
+        torch.randn(1, 64, 128, 128),
+        torch.randint(0, 1024, (b, n, 2)).float(),
+        torch.ones(b, n),
+        torch.zeros(b, 1, 256, 256),
+        torch.zeros(b),
+    )
+    _export(
+        _Sam2Decoder(model).eval(),
+        args,
+        os.path.join(out_dir, "sam2_t_decoder.onnx"),
+        [
+            "image_embed",
+            "high_res_feats_0",
+            "high_res_feats_1",
+            "point_coords",
+            "point_labels",
+            "mask_input",
+            "has_mask_input",
+        ],
+        ["masks", "iou_predictions"],
+        {
+            "point_coords": {0: "batch", 1: "num_points"},
+            "point_labels": {0: "batch", 1: "num_points"},
+            "mask_input": {0: "batch"},
+            "has_mask_input": {0: "batch"},
+            "masks": {0: "batch"},
+            "iou_predictions": {0: "batch"},
+        },
+    )
 
 
 BUILDERS = {"vit_b": build_vit_b, "mobile_sam": build_mobile_sam, "sam2_t": build_sam2_t}
@@ -192,9 +256,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("out", help="folder for the .onnx files")
     ap.add_argument("--only", default=",".join(BUILDERS), help="comma-separated: " + ", ".join(BUILDERS))
-    ap.add_argument("--checkpoint", default=None,
-                    help="the official weights (.pth / .pt) of the one model named by --only: the same "
-                         "graphs with real weights (batched, low-resolution decoder)")
+    ap.add_argument(
+        "--checkpoint",
+        default=None,
+        help="the official weights (.pth / .pt) of the one model named by --only: the same "
+        "graphs with real weights (batched, low-resolution decoder)",
+    )
     args = ap.parse_args(argv)
     if args.checkpoint and "," in args.only:
         ap.error("--checkpoint goes with one model in --only")

@@ -30,6 +30,7 @@ Usage::
     .venv/bin/python headless/extension_matrix.py [--versions 4.2.23,5.2.3]
                                                   [--readme docs/extension.md]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,15 +54,14 @@ from headless import build_extension  # noqa: E402
 # The NumPy each Blender bundles (its build_files/build_environment/cmake/versions.cmake;
 # docs/extension.md has the sources): 4.2 and 4.3 1.24.3, 4.4 to 5.0 1.26.4 (their bpy
 # wheels require numpy>=1.26,<2), 5.1 on 2.3.4 (bpy: numpy>=2.2,<3).
-BLENDER_NUMPY = {"4.2": "1.24.3", "4.5": "1.26.4", "5.0": "1.26.4", "5.2": "2.3.4",
-                 "5.3": "2.3.4"}
+BLENDER_NUMPY = {"4.2": "1.24.3", "4.5": "1.26.4", "5.0": "1.26.4", "5.2": "2.3.4", "5.3": "2.3.4"}
 
 
 @dataclass(frozen=True)
 class Env:
-    bpy: str            # the bpy wheel's version (= Blender's)
-    python: str         # the Python it is built for
-    numpy: str | None   # pinned NumPy; None: whatever pip picks (NumPy 2 for bpy 4.2)
+    bpy: str  # the bpy wheel's version (= Blender's)
+    python: str  # the Python it is built for
+    numpy: str | None  # pinned NumPy; None: whatever pip picks (NumPy 2 for bpy 4.2)
 
     @property
     def name(self) -> str:
@@ -69,18 +69,18 @@ class Env:
 
 
 ENVIRONMENTS = (
-    Env("4.2.23", "3.11", BLENDER_NUMPY["4.2"]),   # the newest 4.2 LTS on PyPI
-    Env("4.5.18", "3.11", BLENDER_NUMPY["4.5"]),   # the newest 4.5 LTS
+    Env("4.2.23", "3.11", BLENDER_NUMPY["4.2"]),  # the newest 4.2 LTS on PyPI
+    Env("4.5.18", "3.11", BLENDER_NUMPY["4.5"]),  # the newest 4.5 LTS
     Env("5.0.1", "3.11", BLENDER_NUMPY["5.0"]),
-    Env("5.2.3", "3.13", BLENDER_NUMPY["5.2"]),    # 5.2 LTS
+    Env("5.2.3", "3.13", BLENDER_NUMPY["5.2"]),  # 5.2 LTS
     Env("5.3.1", "3.13", BLENDER_NUMPY["5.3"]),
-    Env("4.2.23", "3.11", None),                   # `pip install bpy==4.2.23`: NumPy 2
+    Env("4.2.23", "3.11", None),  # `pip install bpy==4.2.23`: NumPy 2
 )
 VERSIONS = tuple(dict.fromkeys(e.bpy for e in ENVIRONMENTS))
 WORK = ROOT / "out" / "matrix"
 PYENV_313 = "3.13.0"
 
-DRIVER = textwrap.dedent(r'''
+DRIVER = textwrap.dedent(r"""
     import json, os, sys, time, traceback
     import bpy
     zip_path, demo, work = sys.argv[1:4]
@@ -211,7 +211,7 @@ DRIVER = textwrap.dedent(r'''
     step("clear", clear)
     out["ok"] = True
     print("MATRIX " + json.dumps(out), flush=True)
-''')
+""")
 
 
 def log(msg: str) -> None:
@@ -228,8 +228,7 @@ def find_python(version: str) -> str:
         tried.append(os.environ["PYTHON313"])
     roots = []
     try:
-        roots.append(subprocess.run(["pyenv", "root"], capture_output=True, text=True,
-                                    check=True).stdout.strip())
+        roots.append(subprocess.run(["pyenv", "root"], capture_output=True, text=True, check=True).stdout.strip())
     except (OSError, subprocess.CalledProcessError):
         pass
     roots.append(os.path.expanduser("~/.pyenv"))
@@ -245,7 +244,8 @@ def find_python(version: str) -> str:
     raise SystemExit(
         "extension_matrix: Python 3.13 is needed for the bpy 5.2/5.3 environments (Blender "
         f"5.1+ embeds CPython 3.13) and none was found (tried: {', '.join(tried) or 'nothing'}). "
-        f"Install it with `pyenv install {PYENV_313}` or set PYTHON313=/path/to/python3.13.")
+        f"Install it with `pyenv install {PYENV_313}` or set PYTHON313=/path/to/python3.13."
+    )
 
 
 def clean_venv(env: Env) -> Path:
@@ -256,10 +256,19 @@ def clean_venv(env: Env) -> Path:
     if not stamp.is_file():
         log(f"creating {venv} (bpy=={env.bpy}, numpy {env.numpy or 'as pip picks'})")
         subprocess.run([find_python(env.python), "-m", "venv", "--clear", str(venv)], check=True)
-        subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--upgrade", "pip"],
-                       check=True)
-        subprocess.run([str(python), "-m", "pip", "install", "--quiet", f"bpy=={env.bpy}",
-                        *([f"numpy=={env.numpy}"] if env.numpy else [])], check=True)
+        subprocess.run([str(python), "-m", "pip", "install", "--quiet", "--upgrade", "pip"], check=True)
+        subprocess.run(
+            [
+                str(python),
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                f"bpy=={env.bpy}",
+                *([f"numpy=={env.numpy}"] if env.numpy else []),
+            ],
+            check=True,
+        )
         stamp.touch()
     return python
 
@@ -268,8 +277,9 @@ def build_zip() -> Path:
     """The real linux-x64 zip with its cp311 and cp313 wheels (rebuilt each run: the
     wheels folder keeps the downloads and the wheel built from source)."""
     dist = WORK / "dist"
-    zips = build_extension.build(dist, with_wheels=True, platforms=["linux-x64"],
-                                 wheels_dir=build_extension.ROOT / "wheels")
+    zips = build_extension.build(
+        dist, with_wheels=True, platforms=["linux-x64"], wheels_dir=build_extension.ROOT / "wheels"
+    )
     (z,) = [z for z in zips if "linux_x64" in z.name]
     log(f"built {z.name} ({z.stat().st_size / 1e6:.0f} MB)")
     return z
@@ -282,20 +292,26 @@ def run_env(env: Env, zip_path: Path) -> dict:
         (tmp / "user").mkdir()
         driver = tmp / "driver.py"
         driver.write_text(DRIVER)
-        penv = {k: v for k, v in os.environ.items()
-                if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
+        penv = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
         penv.update(BLENDER_USER_RESOURCES=str(tmp / "user"), PYTHONNOUSERSITE="1")
         t0 = time.perf_counter()
-        proc = subprocess.run([str(python), "-I", str(driver), str(zip_path),
-                               str(ROOT / "assets" / "demo"), str(tmp)],
-                              capture_output=True, text=True, env=penv, cwd=tmp, timeout=1800)
+        proc = subprocess.run(
+            [str(python), "-I", str(driver), str(zip_path), str(ROOT / "assets" / "demo"), str(tmp)],
+            capture_output=True,
+            text=True,
+            env=penv,
+            cwd=tmp,
+            timeout=1800,
+        )
         wall = time.perf_counter() - t0
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("MATRIX ")), None)
     if line is None:
-        return {"error": f"driver exited {proc.returncode}: "
-                + (proc.stderr.strip().splitlines() or ["no output"])[-1], "wall": wall,
-                "log": proc.stdout[-2000:] + proc.stderr[-4000:]}
-    out = json.loads(line[len("MATRIX "):])
+        return {
+            "error": f"driver exited {proc.returncode}: " + (proc.stderr.strip().splitlines() or ["no output"])[-1],
+            "wall": wall,
+            "log": proc.stdout[-2000:] + proc.stderr[-4000:],
+        }
+    out = json.loads(line[len("MATRIX ") :])
     out["wall"] = wall
     if "error" in out:
         out["log"] = proc.stdout[-2000:] + proc.stderr[-4000:]
@@ -311,27 +327,37 @@ def format_line(env: Env, r: dict) -> str:
     label = f"bpy {env.bpy}, Python {env.python}, NumPy {numpy}" + ("" if env.numpy else " (pip)")
     if r.get("ok"):
         b = r["block_ms"]
-        return (f"| {label} (Blender {r['blender']}) | pass | {steps} | "
-                f"{b['start']} / {b['tick']} / {b['finish']} | "
-                f"UI: {r['changes']} changes, {r['glb']} GLB; CLI: {r['cli_glb']} GLB |")
+        return (
+            f"| {label} (Blender {r['blender']}) | pass | {steps} | "
+            f"{b['start']} / {b['tick']} / {b['finish']} | "
+            f"UI: {r['changes']} changes, {r['glb']} GLB; CLI: {r['cli_glb']} GLB |"
+        )
     return f"| {label} | FAIL | {steps} | | {r.get('error', '?')} |"
 
 
 def write_readme(path: Path, lines: list) -> None:
     from headless.readme_blocks import write_between_markers
 
-    table = "\n".join(["| Blender | result | seconds per step | main-thread ms: start / "
-                       "longest tick / apply | output |", "|---|---|---|---|---|", *lines])
+    table = "\n".join(
+        [
+            "| Blender | result | seconds per step | main-thread ms: start / longest tick / apply | output |",
+            "|---|---|---|---|---|",
+            *lines,
+        ]
+    )
     write_between_markers(path, "extension-matrix", table)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--versions", default=",".join(VERSIONS),
-                    help="bpy versions whose environments run (default: all six)")
-    ap.add_argument("--readme", default="",
-                    help="write the table between the extension-matrix markers of this file "
-                         "(docs/extension.md)")
+    ap.add_argument(
+        "--versions", default=",".join(VERSIONS), help="bpy versions whose environments run (default: all six)"
+    )
+    ap.add_argument(
+        "--readme",
+        default="",
+        help="write the table between the extension-matrix markers of this file (docs/extension.md)",
+    )
     args = ap.parse_args(argv)
     wanted = {v.strip() for v in args.versions.split(",") if v.strip()}
     envs = [e for e in ENVIRONMENTS if e.bpy in wanted]
@@ -351,8 +377,7 @@ def main(argv=None) -> int:
         r = run_env(env, zip_path)
         line = format_line(env, r)
         print(line, flush=True)
-        log(f"{env.name}: {time.perf_counter() - t0:.0f} s (venv included); "
-            f"wheels {r.get('wheels', {})}")
+        log(f"{env.name}: {time.perf_counter() - t0:.0f} s (venv included); wheels {r.get('wheels', {})}")
         if not r.get("ok"):
             failed.append(env.name)
             print(r.get("log", ""), file=sys.stderr)

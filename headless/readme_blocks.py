@@ -8,6 +8,7 @@ ablations and oracle masks in ``docs/ablations.md``, speed in ``docs/speed.md``,
 ``docs/sam.md``, the extension matrix in ``docs/extension.md``, the pooled headline
 tables in ``README.md``.
 """
+
 from __future__ import annotations
 
 import os

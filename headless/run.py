@@ -14,6 +14,7 @@ Subcommands:
 Exit codes: 0 success, 2 bad input or arguments (one line on stderr), 1 internal error,
 130 interrupted (no partial output left behind).
 """
+
 from __future__ import annotations
 
 import os
@@ -31,8 +32,16 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from addon.cli import (ArgParser, add_detect_args, add_force_arg, add_pair_args,  # noqa: E402
-                       load_pairs, params_from_args, run_detection, summary_line)
+from addon.cli import (  # noqa: E402
+    ArgParser,
+    add_detect_args,
+    add_force_arg,
+    add_pair_args,
+    load_pairs,
+    params_from_args,
+    run_detection,
+    summary_line,
+)
 from addon.core.errors import InputError  # noqa: E402
 from addon.core.pipeline import RENDERERS, DetectParams  # noqa: E402
 
@@ -43,7 +52,7 @@ def script_argv(argv=None):
     """The script's own arguments: what follows ``--`` under Blender, else ``argv[1:]``."""
     argv = list(sys.argv if argv is None else argv)
     if "--" in argv:
-        return argv[argv.index("--") + 1:]
+        return argv[argv.index("--") + 1 :]
     return argv[1:]
 
 
@@ -56,10 +65,14 @@ def build_parser():
     add_pair_args(det, batch=True)
     add_detect_args(det)
     det.add_argument("--save-blend", default="", help="also save a .blend with the results")
-    det.add_argument("--debug", default="", metavar="DIR",
-                     help="write DIR/debug.json: per changed object and per lost seed cluster, "
-                          "its seeds per view, its optimiser component (size, seed share) and "
-                          "the masks that joined it to the rest (why it was flagged or lost)")
+    det.add_argument(
+        "--debug",
+        default="",
+        metavar="DIR",
+        help="write DIR/debug.json: per changed object and per lost seed cluster, "
+        "its seeds per view, its optimiser component (size, seed share) and "
+        "the masks that joined it to the rest (why it was flagged or lost)",
+    )
     from headless.batch import add_batch_arguments
 
     add_batch_arguments(det)
@@ -96,8 +109,15 @@ def _report_writer():
     return write_report
 
 
-def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
-               force: bool = False, debug_dir: str = "", inputs=None) -> dict:
+def detect_one(
+    pair,
+    params: DetectParams,
+    out_dir: Path,
+    save_blend: str = "",
+    force: bool = False,
+    debug_dir: str = "",
+    inputs=None,
+) -> dict:
     """Run one pair and write its outputs (``force``: see ``write_outputs``); returns a summary dict.
 
     ``save_blend``: also save a .blend with the result there. ``debug_dir``: also write
@@ -108,8 +128,7 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
     """
     from addon.core.outputs import atomic_dir, write_json_atomic
 
-    run, summary = run_detection(pair, params, out_dir, force, report_writer=_report_writer(),
-                                 inputs=inputs)
+    run, summary = run_detection(pair, params, out_dir, force, report_writer=_report_writer(), inputs=inputs)
     if save_blend:
         from addon.blender.results import save_results_blend
 
@@ -120,9 +139,12 @@ def detect_one(pair, params: DetectParams, out_dir: Path, save_blend: str = "",
         from addon.core.explain import explain_run
 
         with atomic_dir(debug_dir, "debug", force) as tmp:
-            write_json_atomic(tmp / "debug.json",
-                              explain_run(run, params.method) if params.method != "c2c"
-                              else {"method": "c2c", "regions": [], "note": "c2c renders nothing"})
+            write_json_atomic(
+                tmp / "debug.json",
+                explain_run(run, params.method)
+                if params.method != "c2c"
+                else {"method": "c2c", "regions": [], "note": "c2c renders nothing"},
+            )
         print(f"  explanations -> {Path(debug_dir) / 'debug.json'}", flush=True)
     return summary
 
@@ -161,25 +183,30 @@ def cmd_detect(args) -> int:
         from addon.core.io_3rscan import list_rescans
         from headless.batch import run_batch
 
-        summary = run_batch(args.root, list_rescans(args.root), params, out,
-                            workers=args.workers, scheduler=args.scheduler, resume=args.resume,
-                            force=args.force)
+        summary = run_batch(
+            args.root,
+            list_rescans(args.root),
+            params,
+            out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            force=args.force,
+        )
         return summary.exit_code
     # Everything is checked before any work: every output path too (refused in one line).
     check_outputs(args)
     if params.renderer == "cycles" or args.save_blend:
         _reset_blender()
     pairs = load_pairs(args)
-    (name, load), = pairs
+    ((name, load),) = pairs
     print(f"{name} -> {out}", flush=True)
-    summary = detect_one(load(), params, out, args.save_blend, force=args.force,
-                         debug_dir=args.debug)
+    summary = detect_one(load(), params, out, args.save_blend, force=args.force, debug_dir=args.debug)
     print(f"  {summary_line(summary)} -> {out / 'changes.json'}", flush=True)
     return 0
 
 
 def cmd_render(args) -> int:
-    import cv2
     import numpy as np
 
     from addon.blender import register_renderers
@@ -187,13 +214,15 @@ def cmd_render(args) -> int:
 
     register_renderers()
     from addon.core.outputs import atomic_dir, check_output_dir
+    from addon.core.pipeline import MAX_VIEWS, MAX_WIDTH, check_render_memory
     from addon.core.viewpoints import coverage_poses, default_intrinsics
 
-    from addon.core.pipeline import MAX_VIEWS, MAX_WIDTH, check_render_memory
-
     if not (16 <= args.width <= MAX_WIDTH and 1 <= args.max_views <= MAX_VIEWS):
-        raise InputError(None, f"--width must lie in [16, {MAX_WIDTH}] pixels and --max-views "
-                               f"in [1, {MAX_VIEWS}], not {args.width} and {args.max_views}")
+        raise InputError(
+            None,
+            f"--width must lie in [16, {MAX_WIDTH}] pixels and --max-views "
+            f"in [1, {MAX_VIEWS}], not {args.width} and {args.max_views}",
+        )
     check_render_memory(args.width, args.max_views)
     out = Path(args.out)
     check_output_dir(out, "render", args.force)
@@ -212,8 +241,14 @@ def cmd_render(args) -> int:
     else:
         intr = default_intrinsics(args.width, round(args.width * 0.75))
         ref, res = pair.reference, pair.rescan
-        poses = coverage_poses(ref.vertices, ref.faces, rescan_vertices=res.vertices,
-                               rescan_faces=res.faces, intrinsics=intr, max_views=args.max_views)
+        poses = coverage_poses(
+            ref.vertices,
+            ref.faces,
+            rescan_vertices=res.vertices,
+            rescan_faces=res.faces,
+            intrinsics=intr,
+            max_views=args.max_views,
+        )
     with atomic_dir(out, "render", args.force) as tmp:
         for name, scan in (("reference", pair.reference), ("rescan", pair.rescan)):
             with make_renderer(args.renderer, scan, intr) as r:
@@ -248,9 +283,10 @@ def cmd_demo(args) -> int:
     from addon.core.io_3rscan import list_rescans
 
     rescan = list_rescans(DEMO_ROOT)[0]
-    ns = build_parser().parse_args(["detect", "--3rscan", str(DEMO_ROOT), "--rescan", rescan,
-                                    "--out", args.out, "--renderer", args.renderer]
-                                   + (["--force"] if args.force else []))
+    ns = build_parser().parse_args(
+        ["detect", "--3rscan", str(DEMO_ROOT), "--rescan", rescan, "--out", args.out, "--renderer", args.renderer]
+        + (["--force"] if args.force else [])
+    )
     code = cmd_detect(ns)
     if code == 0:
         print(f"demo done: open {Path(args.out) / 'report.png'} to see what changed")

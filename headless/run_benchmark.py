@@ -14,6 +14,7 @@
 Parameters are tuned on seed 0 (``--seed 0``) and reported on seed 1 (the default), so the
 README's numbers come from rooms the parameters never saw.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,20 +32,23 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from addon.core.errors import InputError  # noqa: E402
-from addon.core.pipeline import METHODS, DetectParams, Detection  # noqa: E402
+from addon.core.pipeline import METHODS, Detection, DetectParams  # noqa: E402
 
-TIERS = {"sensor": "sensor tier: every scan reconstructed from its own simulated depth frames "
-                   "(TSDF, marching cubes, holes where unseen, 2-5 cm triangles in half the scans)",
-         "exact": "exact tier: ray-cast surfaces, exact depth",
-         "hololens": "hololens tier: real HoloLens RGB-D frames of one unchanging room (hololens-000), "
-                     "reference and rescan fused from alternating chunks of 6-11 frames (each seed its own split); pair 0 has no change "
-                     "(every detection is false), the others synthetic objects rendered into the real frames"}
+TIERS = {
+    "sensor": "sensor tier: every scan reconstructed from its own simulated depth frames "
+    "(TSDF, marching cubes, holes where unseen, 2-5 cm triangles in half the scans)",
+    "exact": "exact tier: ray-cast surfaces, exact depth",
+    "hololens": "hololens tier: real HoloLens RGB-D frames of one unchanging room (hololens-000), "
+    "reference and rescan fused from alternating chunks of 6-11 frames (each seed its own split); pair 0 has no change "
+    "(every detection is false), the others synthetic objects rendered into the real frames",
+}
 
 
 def generator_version(realism: str) -> str:
     """The ``generator`` a set of this tier made by today's code records."""
     if realism == "hololens":
         from headless.benchmark.hololens import GENERATOR
+
         return GENERATOR
     from headless.benchmark import rooms
 
@@ -67,28 +71,54 @@ def generate(root: Path, pairs: int, seed: int, realism: str = "exact") -> None:
             return
         if have == (pairs, seed, realism) and str(truth.get("generator", "")).startswith("scan-changes "):
             # Our own set of this seed, made by an older generator: a cache, made again.
-            print(f"{root}: made by {truth.get('generator')}, not {generator_version(realism)}; "
-                  "generating it again", flush=True)
+            print(
+                f"{root}: made by {truth.get('generator')}, not {generator_version(realism)}; generating it again",
+                flush=True,
+            )
             shutil.rmtree(root)
             return generate(root, pairs, seed, realism)
         if have == (pairs, seed, realism):
-            raise InputError(root, f"holds a benchmark set made by {truth.get('generator')!r}, not by "
-                                   f"this project's generator; choose another --root")
-        raise InputError(root, f"holds another benchmark set ({have[0]} pairs, seed {have[1]}, "
-                               f"{have[2]} tier); pass --pairs {have[0]} --seed {have[1]} "
-                               f"--realism {have[2]}, or another --root")
+            raise InputError(
+                root,
+                f"holds a benchmark set made by {truth.get('generator')!r}, not by "
+                f"this project's generator; choose another --root",
+            )
+        raise InputError(
+            root,
+            f"holds another benchmark set ({have[0]} pairs, seed {have[1]}, "
+            f"{have[2]} tier); pass --pairs {have[0]} --seed {have[1]} "
+            f"--realism {have[2]}, or another --root",
+        )
     if root.exists() and any(root.iterdir()):
         raise InputError(root, "is not empty and holds no benchmark set; choose another --root")
     if realism == "hololens":  # real frames (headless/benchmark/hololens.py), in this process
         from headless.benchmark.hololens import generate_hololens
 
         t0 = time.perf_counter()
-        generate_hololens(root, pairs, seed, progress=lambda done, total: print(
-            f"pair {done}/{total} written ({time.perf_counter() - t0:.0f} s)", flush=True))
+        generate_hololens(
+            root,
+            pairs,
+            seed,
+            progress=lambda done, total: print(
+                f"pair {done}/{total} written ({time.perf_counter() - t0:.0f} s)", flush=True
+            ),
+        )
         print(f"generated {pairs} pairs (seed {seed}, {realism}) in {time.perf_counter() - t0:.0f} s", flush=True)
         return
-    cmd = [sys.executable, str(ROOT / "headless" / "synth.py"), "--out", str(root),
-           "--pairs", str(pairs), "--seed", str(seed), "--jobs", "2", "--realism", realism]
+    cmd = [
+        sys.executable,
+        str(ROOT / "headless" / "synth.py"),
+        "--out",
+        str(root),
+        "--pairs",
+        str(pairs),
+        "--seed",
+        str(seed),
+        "--jobs",
+        "2",
+        "--realism",
+        realism,
+    ]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     print(f"generated {pairs} pairs (seed {seed}, {realism}) in {time.perf_counter() - t0:.0f} s", flush=True)
@@ -107,9 +137,14 @@ def benchmark_params(methods, args) -> DetectParams:
     """The run's DetectParams from the command line, checked before any scan is generated:
     with ``--segmenter sam`` both ONNX files are opened once here, so a missing file or one
     that is no model is reported by name (the SAM loader's own checks)."""
-    params = DetectParams(method=methods[0], renderer=args.renderer, viewpoints=args.viewpoints,
-                          segmenter=args.segmenter, sam_encoder=args.sam_encoder,
-                          sam_decoder=args.sam_decoder).validate()
+    params = DetectParams(
+        method=methods[0],
+        renderer=args.renderer,
+        viewpoints=args.viewpoints,
+        segmenter=args.segmenter,
+        sam_encoder=args.sam_encoder,
+        sam_decoder=args.sam_decoder,
+    ).validate()
     if params.segmenter == "sam":
         from addon.segmenters import make_segmenter
 
@@ -178,13 +213,17 @@ def paired_cell(moves: dict) -> str:
 
 
 def table(scores: dict, seconds: dict, masks: dict, moves: dict) -> str:
-    rows = ["| method | masks | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | paired moves "
-            "(median error) | s / pair |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = [
+        "| method | masks | R@0.20 | R@0.25 | R@0.50 | AP@0.25 | R@0.25 (voxel) | paired moves "
+        "(median error) | s / pair |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
     for m, s in scores.items():
-        rows.append(f"| {m} | {masks[m]} | {s['recall_vertex@0.20']:.1f} | {s['recall_vertex@0.25']:.1f} | "
-                    f"{s['recall_vertex@0.50']:.1f} | {s['ap_vertex@0.25']:.1f} | "
-                    f"{s['recall_voxel@0.25']:.1f} | {paired_cell(moves[m])} | {seconds[m]:.1f} |")
+        rows.append(
+            f"| {m} | {masks[m]} | {s['recall_vertex@0.20']:.1f} | {s['recall_vertex@0.25']:.1f} | "
+            f"{s['recall_vertex@0.50']:.1f} | {s['ap_vertex@0.25']:.1f} | "
+            f"{s['recall_voxel@0.25']:.1f} | {paired_cell(moves[m])} | {seconds[m]:.1f} |"
+        )
     return "\n".join(rows)
 
 
@@ -200,11 +239,12 @@ def list_table(scores: dict) -> str:
         rule += "---:|---:|"
     rows = [head, rule]
     for m, s in scores.items():
-        row = (f"| {m} | {f(s['listed_per_pair'])} | {f(s['list_precision@0.25'])} | "
-               f"{f(s['list_recall_vertex@0.25'])} |")
+        row = f"| {m} | {f(s['listed_per_pair'])} | {f(s['list_precision@0.25'])} | {f(s['list_recall_vertex@0.25'])} |"
         if nochange:
-            row += (f" {f(s['nochange_false_per_pair'])} / {f(s['nochange_false_per_pair_all'])} | "
-                    f"{f(s['nochange_vertex_share'], 2)} |")
+            row += (
+                f" {f(s['nochange_false_per_pair'])} / {f(s['nochange_false_per_pair_all'])} | "
+                f"{f(s['nochange_vertex_share'], 2)} |"
+            )
         rows.append(row)
     return "\n".join(rows)
 
@@ -223,17 +263,26 @@ def main(argv=None) -> int:
     ap.add_argument("--viewpoints", default="frames", choices=("frames", "auto", "both"))
     ap.add_argument("--readme", default="", help="README.md to update with the table")
     ap.add_argument("--jobs", type=int, default=1, help="pairs run in parallel processes")
-    ap.add_argument("--realism", default="exact", choices=tuple(TIERS),
-                    help="benchmark tier to generate (synth.py --realism)")
-    ap.add_argument("--marker", default="benchmark",
-                    help="README markers <!-- NAME:start --> / <!-- NAME:end --> to write between")
-    ap.add_argument("--segmenter", default="default", choices=("default", "sam"),
-                    help="masks of the sam-* methods: the weights-free default segmenter, or "
-                         "SAM from the user's ONNX files (every row names its mask source)")
+    ap.add_argument(
+        "--realism", default="exact", choices=tuple(TIERS), help="benchmark tier to generate (synth.py --realism)"
+    )
+    ap.add_argument(
+        "--marker", default="benchmark", help="README markers <!-- NAME:start --> / <!-- NAME:end --> to write between"
+    )
+    ap.add_argument(
+        "--segmenter",
+        default="default",
+        choices=("default", "sam"),
+        help="masks of the sam-* methods: the weights-free default segmenter, or "
+        "SAM from the user's ONNX files (every row names its mask source)",
+    )
     ap.add_argument("--sam-encoder", default="", help="SAM image encoder (.onnx), with --segmenter sam")
     ap.add_argument("--sam-decoder", default="", help="SAM mask decoder (.onnx), with --segmenter sam")
-    ap.add_argument("--evaluate-only", action="store_true",
-                    help="score the predictions already in --out (seconds from its scores.json)")
+    ap.add_argument(
+        "--evaluate-only",
+        action="store_true",
+        help="score the predictions already in --out (seconds from its scores.json)",
+    )
     args = ap.parse_args(argv)
     if args.pairs is None:
         args.pairs = 6 if args.realism == "hololens" else 12
@@ -251,19 +300,32 @@ def main(argv=None) -> int:
     scores = {m: evaluate_root(root, out / m) for m in methods}
     moves = {m: moves_report(root, out / m) for m in methods}
     masks = {m: mask_source(m, params) for m in methods}
-    (out / "scores.json").write_text(json.dumps({"scores": scores, "seconds": seconds, "masks": masks,
-                                                 "moves": moves, "realism": args.realism,
-                                                 "seed": args.seed}, indent=1))
+    (out / "scores.json").write_text(
+        json.dumps(
+            {
+                "scores": scores,
+                "seconds": seconds,
+                "masks": masks,
+                "moves": moves,
+                "realism": args.realism,
+                "seed": args.seed,
+            },
+            indent=1,
+        )
+    )
     n_gt = next(iter(scores.values()))["n_gt"] if scores else 0
     first = next(iter(scores.values())) if scores else {}
     n_pairs, n_quiet = first.get("n_rescans", args.pairs), first.get("nochange_pairs", 0)
-    text = (f"{TIERS[args.realism]}. {n_pairs} pairs ({n_quiet} without change), seed {args.seed}, "
-            f"{n_gt} ground-truth objects, "
-            f"renderer {args.renderer}; IoU on vertex sets (and on a 10 cm voxel grid), recall pooled "
-            f"over objects; a move is paired when both its places are found (IoU >= 0.25) and "
-            f"name each other.\n\n" + table(scores, seconds, masks, moves)
-            + "\n\nThe list a user gets (listed objects only; precision: the share of them matched to a "
-              "real change at IoU >= 0.25):\n\n" + list_table(scores))
+    text = (
+        f"{TIERS[args.realism]}. {n_pairs} pairs ({n_quiet} without change), seed {args.seed}, "
+        f"{n_gt} ground-truth objects, "
+        f"renderer {args.renderer}; IoU on vertex sets (and on a 10 cm voxel grid), recall pooled "
+        f"over objects; a move is paired when both its places are found (IoU >= 0.25) and "
+        f"name each other.\n\n"
+        + table(scores, seconds, masks, moves)
+        + "\n\nThe list a user gets (listed objects only; precision: the share of them matched to a "
+        "real change at IoU >= 0.25):\n\n" + list_table(scores)
+    )
     print(text)
     if args.readme:
         from headless.readme_blocks import write_between_markers

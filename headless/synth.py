@@ -16,6 +16,7 @@ reference state scanned again along another path; ``"no_change": true`` in
 ``--pairs``, ``--seed``, ``--rescans-per-room`` and ``--realism``. Exit 0 on
 success, 2 on bad arguments, 1 on an internal error.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,7 +26,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from addon.core.errors import InputError  # noqa: E402
+from addon.core.errors import InputError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -37,13 +38,21 @@ class _Parser(argparse.ArgumentParser):
 def main(argv=None) -> int:
     p = _Parser(description=__doc__.split("\n")[0])
     p.add_argument("--out", required=True, help="benchmark root folder to write")
-    p.add_argument("--pairs", type=int, default=12,
-                   help="reference/rescan pairs with changes (default 12; the sensor tier adds 1 unchanged)")
+    p.add_argument(
+        "--pairs",
+        type=int,
+        default=12,
+        help="reference/rescan pairs with changes (default 12; the sensor tier adds 1 unchanged)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rescans-per-room", type=int, default=2)
     p.add_argument("--jobs", type=int, default=1, help="rooms generated in parallel processes")
-    p.add_argument("--realism", default="exact", choices=("exact", "sensor"),
-                   help="exact ray-cast surfaces, or scans reconstructed from simulated sensor frames")
+    p.add_argument(
+        "--realism",
+        default="exact",
+        choices=("exact", "sensor"),
+        help="exact ray-cast surfaces, or scans reconstructed from simulated sensor frames",
+    )
     a = p.parse_args(argv)
     from headless.benchmark.rooms import generate_benchmark
 
@@ -51,9 +60,17 @@ def main(argv=None) -> int:
 
     def progress(done, total):
         print(f"room {done}/{total} written ({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+
     try:
-        truth = generate_benchmark(a.out, pairs=a.pairs, seed=a.seed, rescans_per_room=a.rescans_per_room,
-                                   jobs=max(1, a.jobs), progress=progress, realism=a.realism)
+        truth = generate_benchmark(
+            a.out,
+            pairs=a.pairs,
+            seed=a.seed,
+            rescans_per_room=a.rescans_per_room,
+            jobs=max(1, a.jobs),
+            progress=progress,
+            realism=a.realism,
+        )
     except InputError as e:
         print(f"synth.py: {e}", file=sys.stderr)
         return 2
@@ -61,8 +78,9 @@ def main(argv=None) -> int:
     n_changes = sum(len(s["changes"]) for s in rescans)
     n_same = sum(bool(s.get("no_change")) for s in rescans)
     same = f", {n_same} without change" if n_same else ""
-    print(f"wrote {len(rescans)} pairs ({n_changes} object changes{same}) to {a.out} "
-          f"in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"wrote {len(rescans)} pairs ({n_changes} object changes{same}) to {a.out} in {time.perf_counter() - t0:.1f} s"
+    )
     return 0
 
 

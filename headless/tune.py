@@ -16,6 +16,7 @@ share one preparation.
 ``--masks oracle`` replaces the segmenter's masks by the ground truth's instances
 (``headless/benchmark/oracle.py``): what perfect masks would give, all else as it is.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,12 +33,27 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from addon.blender import register_renderers  # noqa: E402
-from addon.core.pipeline import DetectParams, Detection  # noqa: E402
+from addon.core.pipeline import Detection, DetectParams  # noqa: E402
 
-SWEEPABLE = ("lam", "min_seed_share", "mask_weight", "unary_seed", "voxel", "min_vertices",
-             "photo_gamma", "pair_moves", "keep_seeds", "split_by_masks",
-             "split_min_supervoxels", "split_concave_deg", "split_min_standing", "split_score",
-             "refine_cut", "trim_share", "enclave_max_supervoxels")
+SWEEPABLE = (
+    "lam",
+    "min_seed_share",
+    "mask_weight",
+    "unary_seed",
+    "voxel",
+    "min_vertices",
+    "photo_gamma",
+    "pair_moves",
+    "keep_seeds",
+    "split_by_masks",
+    "split_min_supervoxels",
+    "split_concave_deg",
+    "split_min_standing",
+    "split_score",
+    "refine_cut",
+    "trim_share",
+    "enclave_max_supervoxels",
+)
 
 
 def parse_grid(items):
@@ -78,8 +94,7 @@ def prepare_runs(root, methods, renderer: str, cache: str = "") -> dict:
     runs = {}
     for rid in list_rescans(root):
         pair = load_3rscan_pair(root, rid)
-        run = Detection(pair.reference, pair.rescan, DetectParams(renderer=renderer),
-                        methods=methods, log=_quiet)
+        run = Detection(pair.reference, pair.rescan, DetectParams(renderer=renderer), methods=methods, log=_quiet)
         for _ in run.steps():
             pass
         run.segmenter = None  # rebuilt on demand; not needed to re-run the optimisation
@@ -88,8 +103,7 @@ def prepare_runs(root, methods, renderer: str, cache: str = "") -> dict:
     if cache:
         tmp = Path(str(cache) + ".tmp")
         with open(tmp, "wb") as f:
-            pickle.dump({"key": key, "methods": list(methods), "runs": runs}, f,
-                        protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump({"key": key, "methods": list(methods), "runs": runs}, f, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(tmp, cache)
     return runs
 
@@ -103,15 +117,18 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="embree")
     ap.add_argument("--readme", default="", help="Markdown file to write the table into (docs/ablations.md)")
     ap.add_argument("--marker", default="ablation", help="block name in that file (<!-- NAME:start -->)")
-    ap.add_argument("--masks", choices=("segmenter", "oracle"), default="segmenter",
-                    help="oracle: ground-truth instances replace the segmenter's masks "
-                         "(a diagnostic upper bound, headless/benchmark/oracle.py)")
-    ap.add_argument("--prepared", default="",
-                    help="pickle to keep the prepared runs in and reuse (module docstring)")
+    ap.add_argument(
+        "--masks",
+        choices=("segmenter", "oracle"),
+        default="segmenter",
+        help="oracle: ground-truth instances replace the segmenter's masks "
+        "(a diagnostic upper bound, headless/benchmark/oracle.py)",
+    )
+    ap.add_argument("--prepared", default="", help="pickle to keep the prepared runs in and reuse (module docstring)")
     args = ap.parse_args(argv)
 
-    from headless.benchmark.evaluate import evaluate_root
     from addon.core.outputs import write_json_atomic
+    from headless.benchmark.evaluate import evaluate_root
 
     methods = args.methods.split(",")
     grid = parse_grid(args.grid)
@@ -123,8 +140,7 @@ def main(argv=None) -> int:
             apply_oracle_masks(run, args.root, rid)
     names = list(grid)
     cols = ["method", "R@0.20", "R@0.25", "R@0.50", "AP@0.25", "R@0.25 vox"]
-    lines = ["| " + " | ".join(names + cols) + " |",
-             "|" + "---|" * len(names) + "---|" + "---:|" * (len(cols) - 1)]
+    lines = ["| " + " | ".join(names + cols) + " |", "|" + "---|" * len(names) + "---|" + "---:|" * (len(cols) - 1)]
     print("\n".join(lines), flush=True)
     for values in itertools.product(*(grid[n] for n in names)):
         with tempfile.TemporaryDirectory() as tmp:
@@ -142,19 +158,35 @@ def main(argv=None) -> int:
             for m in methods:
                 s = evaluate_root(args.root, Path(tmp) / m)
                 n_gt = s["n_gt"]
-                lines.append("| " + " | ".join([str(v) for v in values] + [m] + [
-                    f"{s[k]:.1f}" for k in ("recall_vertex@0.20", "recall_vertex@0.25",
-                                            "recall_vertex@0.50", "ap_vertex@0.25",
-                                            "recall_voxel@0.25")]) + " |")
+                lines.append(
+                    "| "
+                    + " | ".join(
+                        [str(v) for v in values]
+                        + [m]
+                        + [
+                            f"{s[k]:.1f}"
+                            for k in (
+                                "recall_vertex@0.20",
+                                "recall_vertex@0.25",
+                                "recall_vertex@0.50",
+                                "ap_vertex@0.25",
+                                "recall_voxel@0.25",
+                            )
+                        ]
+                    )
+                    + " |"
+                )
                 print(lines[-1], flush=True)
     if args.readme:
         from headless.readme_blocks import write_between_markers
 
         grid_arg = f" --grid {' '.join(args.grid)}" if args.grid else ""
         masks_arg = " --masks oracle" if args.masks == "oracle" else ""
-        head = (f"`headless/tune.py --root {args.root} --methods {args.methods}{grid_arg}"
-                f"{masks_arg}`: {len(runs)} pairs, {n_gt} ground-truth objects, "
-                f"renderer {args.renderer}, every other parameter at its default.")
+        head = (
+            f"`headless/tune.py --root {args.root} --methods {args.methods}{grid_arg}"
+            f"{masks_arg}`: {len(runs)} pairs, {n_gt} ground-truth objects, "
+            f"renderer {args.renderer}, every other parameter at its default."
+        )
         write_between_markers(args.readme, args.marker, head + "\n\n" + "\n".join(lines))
     return 0
 

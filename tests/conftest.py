@@ -1,4 +1,5 @@
 """Shared test setup: the repo root and tests/ on sys.path (for ``scenes`` and fixtures)."""
+
 import os
 import sys
 import tempfile

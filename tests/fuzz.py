@@ -28,6 +28,7 @@ function it came from) is shrunk by Hypothesis and saved as a regression case un
 multi-file cases); ``tests/core/test_fuzz_regressions.py`` replays them. Corpus naming:
 ``valid-*`` must load, ``broken-*`` must raise InputError, ``found-*`` may do either.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,8 +47,8 @@ import sys
 import tempfile
 import threading
 import time
-import tracemalloc
 import traceback
+import tracemalloc
 import warnings
 import zipfile
 import zlib
@@ -57,9 +58,16 @@ from typing import Callable, Optional
 
 os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")  # broken images are the point: no log spam
 
-import numpy as np  # noqa: E402
-from hypothesis import HealthCheck, Phase, Verbosity, given, seed as hypothesis_seed, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
+import numpy as np
+from hypothesis import (
+    HealthCheck,
+    Phase,
+    Verbosity,
+    given,
+    seed as hypothesis_seed,
+    settings,
+    strategies as st,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 if __package__ in (None, ""):  # run as a script: make the repo root importable
@@ -67,21 +75,29 @@ if __package__ in (None, ""):  # run as a script: make the repo root importable
 
 from addon.core.errors import InputError  # noqa: E402
 from addon.core.geometry import is_rigid  # noqa: E402
-from addon.core.io_3rscan import (ScanPair, find_rescan, load_3rscan_pair, load_frames,  # noqa: E402
-                                  read_3rscan_index, read_frames_json, read_transform_file)
+from addon.core.io_3rscan import (  # noqa: E402
+    ScanPair,
+    find_rescan,
+    load_3rscan_pair,
+    load_frames,
+    read_3rscan_index,
+    read_frames_json,
+    read_transform_file,
+)
 from addon.core.io_mesh import read_mesh, read_ply_properties  # noqa: E402
 from addon.core.scan import Frames, Intrinsics, Scan  # noqa: E402
 
 CORPUS = REPO / "tests" / "core" / "fuzz_corpus"
-HANG_SECONDS = 5.0            # a reader working longer than this on a tiny input hangs
-MEMORY_LIMIT = 256 << 20      # bytes traced during one read; inputs are < 100 kB
-MAX_IMAGE_SIDE = 1 << 16      # intrinsics wider or taller than this are nonsense (renders would not fit)
-MAX_MESSAGE = 1000            # characters: an InputError is one readable line
+HANG_SECONDS = 5.0  # a reader working longer than this on a tiny input hangs
+MEMORY_LIMIT = 256 << 20  # bytes traced during one read; inputs are < 100 kB
+MAX_IMAGE_SIDE = 1 << 16  # intrinsics wider or taller than this are nonsense (renders would not fit)
+MAX_MESSAGE = 1000  # characters: an InputError is one readable line
 
 Tree = dict  # relative posix path -> bytes (a file) or None (an empty folder)
 
 
 # =========================================================================== failures
+
 
 class InvalidValue(Exception):
     """A reader returned a value that breaks its contract (``key`` names the check)."""
@@ -121,21 +137,27 @@ def expect(condition, key: str, detail: str) -> None:
 
 # =========================================================================== value checks
 
+
 def check_scan(scan) -> None:
     """A mesh reader's value: finite (n>=1, 3) float64 vertices, (m, 3) int64 faces in
     0..n-1, (n, 3) float32 colours in [0, 1]."""
     expect(isinstance(scan, Scan), "scan.type", f"not a Scan: {type(scan).__name__}")
     v, f, c = scan.vertices, scan.faces, scan.colors
-    expect(isinstance(v, np.ndarray) and v.dtype == np.float64 and v.ndim == 2 and v.shape[1] == 3,
-           "scan.vertices-shape", f"vertices {getattr(v, 'shape', None)} {getattr(v, 'dtype', None)}")
+    expect(
+        isinstance(v, np.ndarray) and v.dtype == np.float64 and v.ndim == 2 and v.shape[1] == 3,
+        "scan.vertices-shape",
+        f"vertices {getattr(v, 'shape', None)} {getattr(v, 'dtype', None)}",
+    )
     n = len(v)
     expect(n >= 1, "scan.empty", "a mesh without vertices was accepted")
     expect(bool(np.isfinite(v).all()), "scan.vertices-finite", "non-finite vertex coordinates")
-    expect(f.dtype == np.int64 and f.ndim == 2 and f.shape[1] == 3, "scan.faces-shape",
-           f"faces {f.shape} {f.dtype}")
+    expect(f.dtype == np.int64 and f.ndim == 2 and f.shape[1] == 3, "scan.faces-shape", f"faces {f.shape} {f.dtype}")
     if len(f):
-        expect(int(f.min()) >= 0 and int(f.max()) < n, "scan.faces-range",
-               f"face indices {int(f.min())}..{int(f.max())} for {n} vertices")
+        expect(
+            int(f.min()) >= 0 and int(f.max()) < n,
+            "scan.faces-range",
+            f"face indices {int(f.min())}..{int(f.max())} for {n} vertices",
+        )
     expect(c.dtype == np.float32 and c.shape == (n, 3), "scan.colors-shape", f"colours {c.shape} {c.dtype}")
     expect(bool(np.isfinite(c).all()), "scan.colors-finite", "NaN or infinite vertex colours")
     expect(bool((c >= 0).all() and (c <= 1).all()), "scan.colors-range", "colours outside [0, 1]")
@@ -147,26 +169,38 @@ def check_ply_properties(props, scan: Optional[Scan]) -> None:
     expect(isinstance(props, dict), "ply-props.type", f"not a dict: {type(props).__name__}")
     lengths = set()
     for name, values in props.items():
-        expect(isinstance(name, str) and isinstance(values, np.ndarray) and values.ndim == 1,
-               "ply-props.arrays", f"property {name!r} is not a 1-D array")
+        expect(
+            isinstance(name, str) and isinstance(values, np.ndarray) and values.ndim == 1,
+            "ply-props.arrays",
+            f"property {name!r} is not a 1-D array",
+        )
         lengths.add(len(values))
     expect(len(lengths) <= 1, "ply-props.lengths", f"properties of different lengths {sorted(lengths)}")
     if scan is not None:
         for axis, name in enumerate("xyz"):
-            expect(name in props and np.array_equal(props[name].astype(np.float64), scan.vertices[:, axis]),
-                   "ply-props.consistent", f"property {name} differs from read_mesh's vertices")
+            expect(
+                name in props and np.array_equal(props[name].astype(np.float64), scan.vertices[:, axis]),
+                "ply-props.consistent",
+                f"property {name} differs from read_mesh's vertices",
+            )
 
 
 def check_intrinsics(intr, key: str) -> None:
     """Positive finite focal lengths, finite principal point, 1..MAX_IMAGE_SIDE pixels."""
     expect(isinstance(intr, Intrinsics), f"{key}.type", f"not Intrinsics: {type(intr).__name__}")
     numbers = (intr.fx, intr.fy, intr.cx, intr.cy)
-    expect(all(isinstance(x, (int, float, np.floating)) and math.isfinite(x) for x in numbers),
-           f"{key}.finite", f"non-finite intrinsics {numbers}")
+    expect(
+        all(isinstance(x, (int, float, np.floating)) and math.isfinite(x) for x in numbers),
+        f"{key}.finite",
+        f"non-finite intrinsics {numbers}",
+    )
     expect(intr.fx > 0 and intr.fy > 0, f"{key}.focal", f"focal lengths {intr.fx}, {intr.fy}")
     for side in (intr.width, intr.height):
-        expect(isinstance(side, (int, np.integer)) and 1 <= side <= MAX_IMAGE_SIDE, f"{key}.size",
-               f"image size {intr.width} x {intr.height}")
+        expect(
+            isinstance(side, (int, np.integer)) and 1 <= side <= MAX_IMAGE_SIDE,
+            f"{key}.size",
+            f"image size {intr.width} x {intr.height}",
+        )
 
 
 def check_frames(frames) -> None:
@@ -177,25 +211,43 @@ def check_frames(frames) -> None:
     if frames.depth_intrinsics is not None:
         check_intrinsics(frames.depth_intrinsics, "frames.depth-intrinsics")
     poses = frames.poses
-    expect(poses.dtype == np.float64 and poses.ndim == 3 and poses.shape[1:] == (4, 4) and len(poses) >= 1,
-           "frames.poses-shape", f"poses {poses.shape}")
+    expect(
+        poses.dtype == np.float64 and poses.ndim == 3 and poses.shape[1:] == (4, 4) and len(poses) >= 1,
+        "frames.poses-shape",
+        f"poses {poses.shape}",
+    )
     expect(all(is_rigid(p) for p in poses), "frames.poses-rigid", "a pose is not rigid or not finite")
-    expect(len(frames.names) == len(poses) and all(isinstance(n, str) for n in frames.names),
-           "frames.names", f"{len(frames.names)} names for {len(poses)} poses")
+    expect(
+        len(frames.names) == len(poses) and all(isinstance(n, str) for n in frames.names),
+        "frames.names",
+        f"{len(frames.names)} names for {len(poses)} poses",
+    )
     for kind, paths in (("color", frames.color_paths), ("depth", frames.depth_paths)):
         if paths is not None:
-            expect(isinstance(paths, list) and len(paths) == len(poses), f"frames.{kind}-paths",
-                   f"{kind} paths do not match the poses")
-            expect(all(isinstance(p, str) and os.path.isfile(p) for p in paths), f"frames.{kind}-files",
-                   f"a {kind} path is not an existing file")
-    expect(isinstance(frames.depth_shift, float) and math.isfinite(frames.depth_shift)
-           and frames.depth_shift > 0, "frames.depth-shift", f"depth shift {frames.depth_shift!r}")
+            expect(
+                isinstance(paths, list) and len(paths) == len(poses),
+                f"frames.{kind}-paths",
+                f"{kind} paths do not match the poses",
+            )
+            expect(
+                all(isinstance(p, str) and os.path.isfile(p) for p in paths),
+                f"frames.{kind}-files",
+                f"a {kind} path is not an existing file",
+            )
+    expect(
+        isinstance(frames.depth_shift, float) and math.isfinite(frames.depth_shift) and frames.depth_shift > 0,
+        "frames.depth-shift",
+        f"depth shift {frames.depth_shift!r}",
+    )
 
 
 def check_transform(T) -> None:
     """A (4, 4) float64 rigid, finite transform."""
-    expect(isinstance(T, np.ndarray) and T.dtype == np.float64 and T.shape == (4, 4),
-           "transform.shape", f"transform {getattr(T, 'shape', None)}")
+    expect(
+        isinstance(T, np.ndarray) and T.dtype == np.float64 and T.shape == (4, 4),
+        "transform.shape",
+        f"transform {getattr(T, 'shape', None)}",
+    )
     expect(is_rigid(T), "transform.rigid", "the transform is not rigid or not finite")
 
 
@@ -207,17 +259,26 @@ def check_index(entries) -> None:
     """``read_3rscan_index``: a list of entries with string ids; transforms 16 finite numbers."""
     expect(isinstance(entries, list), "index.type", f"not a list: {type(entries).__name__}")
     for e in entries:
-        expect(isinstance(e, dict) and isinstance(e.get("reference"), str), "index.reference-id",
-               f"an entry's 'reference' is not a string id: {str(e)[:80]}")
+        expect(
+            isinstance(e, dict) and isinstance(e.get("reference"), str),
+            "index.reference-id",
+            f"an entry's 'reference' is not a string id: {str(e)[:80]}",
+        )
         scans = e.get("scans", [])
         expect(isinstance(scans, list), "index.scans", "'scans' is not a list")
         for s in scans:
-            expect(isinstance(s, dict) and isinstance(s.get("reference"), str), "index.rescan-id",
-                   f"a rescan's 'reference' is not a string id: {str(s)[:80]}")
+            expect(
+                isinstance(s, dict) and isinstance(s.get("reference"), str),
+                "index.rescan-id",
+                f"a rescan's 'reference' is not a string id: {str(s)[:80]}",
+            )
             if "transform" in s:
                 t = s["transform"]
-                expect(isinstance(t, list) and len(t) == 16 and all(_is_real(x) for x in t),
-                       "index.transform", "a transform that is not 16 finite numbers was accepted")
+                expect(
+                    isinstance(t, list) and len(t) == 16 and all(_is_real(x) for x in t),
+                    "index.transform",
+                    "a transform that is not 16 finite numbers was accepted",
+                )
 
 
 def check_found(found, query: str) -> None:
@@ -225,8 +286,11 @@ def check_found(found, query: str) -> None:
     expect(isinstance(found, tuple) and len(found) == 2, "find.type", f"not a pair: {found!r}"[:120])
     ref_id, entry = found
     expect(isinstance(ref_id, str), "find.reference-id", f"reference id {ref_id!r}"[:120])
-    expect(isinstance(entry, dict) and entry.get("reference") == query, "find.entry",
-           "the returned entry is not the one asked for")
+    expect(
+        isinstance(entry, dict) and entry.get("reference") == query,
+        "find.entry",
+        "the returned entry is not the one asked for",
+    )
 
 
 def check_pair(pair) -> None:
@@ -245,11 +309,15 @@ def check_message(error: InputError) -> None:
     text = str(error)
     expect(bool(error.path), "inputerror.path", f"no file named: {text[:120]!r}")
     expect("\n" not in text and "\r" not in text, "inputerror.one-line", f"multi-line message {text[:200]!r}")
-    expect(len(error.problem) <= MAX_MESSAGE, "inputerror.length",
-           f"a {len(error.problem)}-character problem: {error.problem[:120]!r}")
+    expect(
+        len(error.problem) <= MAX_MESSAGE,
+        "inputerror.length",
+        f"a {len(error.problem)}-character problem: {error.problem[:120]!r}",
+    )
 
 
 # =========================================================================== trees and cases
+
 
 def tree_hash(tree: Tree) -> str:
     """8 hex digits identifying a tree's content."""
@@ -350,8 +418,9 @@ def _crash_signature(exc: BaseException):
     return f"crash:{name}@{func}:{line}", re.sub(r"[^A-Za-z0-9_]+", "-", f"{name}-{func}").strip("-")
 
 
-def run_case(target: "Target", tree: Tree, time_limit: float = HANG_SECONDS,
-             memory_limit: int = MEMORY_LIMIT) -> Outcome:
+def run_case(
+    target: "Target", tree: Tree, time_limit: float = HANG_SECONDS, memory_limit: int = MEMORY_LIMIT
+) -> Outcome:
     """Write ``tree`` to a fresh folder, run ``target``'s readers on it and check them.
 
     Returns the :class:`Outcome` when the property holds; raises :class:`Failure`
@@ -372,11 +441,9 @@ def run_case(target: "Target", tree: Tree, time_limit: float = HANG_SECONDS,
         try:
             outcome = target.run(root)
         except _Hang:
-            failure = Failure("hang", f"hang:{target.name}", "hang",
-                              f"still working after {time_limit:g} s")
+            failure = Failure("hang", f"hang:{target.name}", "hang", f"still working after {time_limit:g} s")
         except InvalidValue as exc:
-            failure = Failure("invalid", f"invalid:{exc.key}", "invalid-" + exc.key.replace(".", "-"),
-                              exc.detail)
+            failure = Failure("invalid", f"invalid:{exc.key}", "invalid-" + exc.key.replace(".", "-"), exc.detail)
         except Exception as exc:  # noqa: BLE001 -- any other exception is the failure we look for
             signature, slug = _crash_signature(exc)
             # Raised here so its __context__ is the reader's exception: Hypothesis then
@@ -391,8 +458,12 @@ def run_case(target: "Target", tree: Tree, time_limit: float = HANG_SECONDS,
     if failure is None and elapsed > time_limit:  # a stall inside C code the alarm could not break
         failure = Failure("hang", f"hang:{target.name}", "hang", f"took {elapsed:.1f} s")
     if failure is None and peak > memory_limit:
-        failure = Failure("memory", f"memory:{target.name}", "memory",
-                          f"allocated {peak / 2**20:.0f} MiB reading a {_tree_size(tree)}-byte input")
+        failure = Failure(
+            "memory",
+            f"memory:{target.name}",
+            "memory",
+            f"allocated {peak / 2**20:.0f} MiB reading a {_tree_size(tree)}-byte input",
+        )
     if failure is not None:
         raise failure
     return outcome
@@ -425,16 +496,84 @@ def _disarm_alarm(previous) -> None:
 
 # Number tokens that break parsers: type limits, overflow, NaN/inf spellings, forms that
 # Python's int()/float() accept but C parsers do not (and the reverse).
-NUMBERS = [b"0", b"-0", b"1", b"-1", b"2", b"3", b"-5", b"255", b"256", b"-129", b"65535", b"65536",
-           b"2147483647", b"2147483648", b"-2147483649", b"4294967295", b"4294967296",
-           b"9223372036854775807", b"9223372036854775808", b"99999999999999999999", b"9" * 400,
-           b"9" * 5000, b"1e308", b"1e309", b"-1e309", b"4e-320", b"nan", b"NaN", b"-nan", b"inf",
-           b"-inf", b"Infinity", b"-Infinity", b"0x1A", b"1_000", "\u0661".encode(), b"1.5", b".5",
-           b"5.", b"+3", b"3.0", b"1e5", b"1e-5"]
+NUMBERS = [
+    b"0",
+    b"-0",
+    b"1",
+    b"-1",
+    b"2",
+    b"3",
+    b"-5",
+    b"255",
+    b"256",
+    b"-129",
+    b"65535",
+    b"65536",
+    b"2147483647",
+    b"2147483648",
+    b"-2147483649",
+    b"4294967295",
+    b"4294967296",
+    b"9223372036854775807",
+    b"9223372036854775808",
+    b"99999999999999999999",
+    b"9" * 400,
+    b"9" * 5000,
+    b"1e308",
+    b"1e309",
+    b"-1e309",
+    b"4e-320",
+    b"nan",
+    b"NaN",
+    b"-nan",
+    b"inf",
+    b"-inf",
+    b"Infinity",
+    b"-Infinity",
+    b"0x1A",
+    b"1_000",
+    "\u0661".encode(),
+    b"1.5",
+    b".5",
+    b"5.",
+    b"+3",
+    b"3.0",
+    b"1e5",
+    b"1e-5",
+]
 # Bytes and short strings: separators, control bytes, invalid or odd UTF-8, syntax characters.
-JUNK = [b" ", b"\t", b"\n", b"\r\n", b"\r", b"\x00", b"\x0b", b"\x0c", b"\x1f", b"\x7f", b"\xff",
-        b"\xfe\xff", b"\xef\xbb\xbf", "\u00e9".encode(), "\u2028".encode(), b"\xc3", b"#", b"/", b"//",
-        b"-", b"=", b",", b"[", b"]", b"{", b"}", b'"', b"\\", b":", b"a" * 300]
+JUNK = [
+    b" ",
+    b"\t",
+    b"\n",
+    b"\r\n",
+    b"\r",
+    b"\x00",
+    b"\x0b",
+    b"\x0c",
+    b"\x1f",
+    b"\x7f",
+    b"\xff",
+    b"\xfe\xff",
+    b"\xef\xbb\xbf",
+    "\u00e9".encode(),
+    "\u2028".encode(),
+    b"\xc3",
+    b"#",
+    b"/",
+    b"//",
+    b"-",
+    b"=",
+    b",",
+    b"[",
+    b"]",
+    b"{",
+    b"}",
+    b'"',
+    b"\\",
+    b":",
+    b"a" * 300,
+]
 _NUMBER = re.compile(rb"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 _INTERESTING_BYTES = [0, 9, 10, 13, 32, 0x2D, 0x30, 0x39, 0x7F, 0x80, 0xFF]
 
@@ -452,8 +591,11 @@ def mutated(draw, data: bytes, lines=(), max_ops: int = 4) -> bytes:
     tokens = NUMBERS + JUNK
     # Few edits most of the time: an input broken in one place reaches deeper code.
     for _ in range(draw(st.sampled_from([0, 0, 1, 1, 2, 3, max_ops]))):
-        op = draw(st.sampled_from(["flip", "set", "insert", "delete", "truncate", "duplicate",
-                                   "number", "number", "line", "line"]))
+        op = draw(
+            st.sampled_from(
+                ["flip", "set", "insert", "delete", "truncate", "duplicate", "number", "number", "line", "line"]
+            )
+        )
         pos = draw(st.integers(0, len(buf)))
         if op == "flip" and buf:
             buf[min(pos, len(buf) - 1)] ^= 1 << draw(st.integers(0, 7))
@@ -463,18 +605,18 @@ def mutated(draw, data: bytes, lines=(), max_ops: int = 4) -> bytes:
             token = draw(st.sampled_from(tokens) | st.binary(min_size=1, max_size=8))
             buf[pos:pos] = token
         elif op == "delete":
-            del buf[pos:pos + draw(st.integers(1, 16))]
+            del buf[pos : pos + draw(st.integers(1, 16))]
         elif op == "truncate":
             del buf[pos:]
         elif op == "duplicate":
-            chunk = buf[pos:pos + draw(st.integers(1, 32))]
+            chunk = buf[pos : pos + draw(st.integers(1, 32))]
             at = draw(st.integers(0, len(buf)))
             buf[at:at] = chunk
         elif op == "number":
             found = list(_NUMBER.finditer(bytes(buf)))
             if found:
                 m = found[draw(st.integers(0, len(found) - 1))]
-                buf[m.start():m.end()] = draw(st.sampled_from(NUMBERS))
+                buf[m.start() : m.end()] = draw(st.sampled_from(NUMBERS))
         elif op == "line":
             starts = _line_starts(buf)
             i = draw(st.integers(0, len(starts) - 1))
@@ -482,18 +624,18 @@ def mutated(draw, data: bytes, lines=(), max_ops: int = 4) -> bytes:
             action = draw(st.sampled_from(["insert", "insert", "delete", "duplicate", "swap"]))
             if action == "insert":
                 line = draw(st.sampled_from(list(lines) + [b"", b"# junk", b"\xff\xfe junk"]))
-                buf[starts[i]:starts[i]] = line + b"\n"
+                buf[starts[i] : starts[i]] = line + b"\n"
             elif action == "delete":
-                del buf[starts[i]:end]
+                del buf[starts[i] : end]
             elif action == "duplicate":
-                buf[starts[i]:starts[i]] = buf[starts[i]:end]
+                buf[starts[i] : starts[i]] = buf[starts[i] : end]
             else:
                 j = draw(st.integers(0, len(starts) - 1))
                 end_j = starts[j + 1] if j + 1 < len(starts) else len(buf)
                 if j > i and end <= starts[j]:
-                    a, b = bytes(buf[starts[i]:end]), bytes(buf[starts[j]:end_j])
-                    buf[starts[j]:end_j] = a
-                    buf[starts[i]:end] = b
+                    a, b = bytes(buf[starts[i] : end]), bytes(buf[starts[j] : end_j])
+                    buf[starts[j] : end_j] = a
+                    buf[starts[i] : end] = b
     return bytes(buf)
 
 
@@ -522,6 +664,7 @@ def corpus_trees(target: "Target") -> list:
 
 # =========================================================================== shared pieces
 
+
 def _fmt(x, type_name: Optional[str] = None) -> str:
     """A number as a file would write it: ints plainly, floats by repr (nan, inf, 1e+300);
     a finite value of an integer PLY ``type_name`` as the integer it is stored as."""
@@ -532,8 +675,9 @@ def _fmt(x, type_name: Optional[str] = None) -> str:
     return repr(float(x))
 
 
-special_floats = st.sampled_from([float("nan"), float("inf"), float("-inf"), 1e300, -1e300, 1e-310,
-                                  -0.0, 3.4e38, 3.5e38])
+special_floats = st.sampled_from(
+    [float("nan"), float("inf"), float("-inf"), 1e300, -1e300, 1e-310, -0.0, 3.4e38, 3.5e38]
+)
 
 
 coordinates = st.floats(-100, 100, allow_nan=False, width=32)  # metres, exact in float32
@@ -555,9 +699,13 @@ def rotations(draw) -> np.ndarray:
     if norm < 1e-3:
         return np.eye(3)
     w, x, y, z = q / norm
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 @st.composite
@@ -573,8 +721,11 @@ def rigid_transforms(draw) -> np.ndarray:
 def broken_matrices(draw, T: np.ndarray) -> list:
     """16 values (usually the rigid ``T`` row-major) with a drawn defect, or none."""
     values = T.reshape(-1).tolist()
-    defect = draw(st.sampled_from(["none", "none", "none", "scale", "reflect", "nan", "inf", "huge",
-                                   "short", "long", "bottom", "zeros"]))
+    defect = draw(
+        st.sampled_from(
+            ["none", "none", "none", "scale", "reflect", "nan", "inf", "huge", "short", "long", "bottom", "zeros"]
+        )
+    )
     if defect == "scale":
         values = (T @ np.diag([1.01, 1, 1, 1])).reshape(-1).tolist()
     elif defect == "reflect":
@@ -582,7 +733,7 @@ def broken_matrices(draw, T: np.ndarray) -> list:
     elif defect in ("nan", "inf", "huge"):
         values[draw(st.integers(0, 15))] = {"nan": float("nan"), "inf": float("inf"), "huge": 1e300}[defect]
     elif defect == "short":
-        values = values[:draw(st.integers(0, 15))]
+        values = values[: draw(st.integers(0, 15))]
     elif defect == "long":
         values = values + [0.0] * draw(st.integers(1, 4))
     elif defect == "bottom":
@@ -595,7 +746,8 @@ def broken_matrices(draw, T: np.ndarray) -> list:
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=6),
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
-    max_leaves=6)
+    max_leaves=6,
+)
 
 
 def _json_bytes(obj, indent=None) -> bytes:
@@ -605,17 +757,39 @@ def _json_bytes(obj, indent=None) -> bytes:
 
 def _json_oddities():
     """Whole documents that trip JSON parsers: deep nesting, too many digits, BOM, ..."""
-    return st.sampled_from([b"[" * 3000, b"{\"a\":" * 3000, b"[" + b"1" * 5000 + b"]",
-                            b"\xef\xbb\xbf[]", b"[1e999]", b"[NaN]", b"\"\\ud800\"", b"[\"\\u0000\"]",
-                            b"", b"null", b"{}", b"[]", b"[[]]", b"[{}]", b"{\"a\": 1, \"a\": 2}"])
+    return st.sampled_from(
+        [
+            b"[" * 3000,
+            b'{"a":' * 3000,
+            b"[" + b"1" * 5000 + b"]",
+            b"\xef\xbb\xbf[]",
+            b"[1e999]",
+            b"[NaN]",
+            b'"\\ud800"',
+            b'["\\u0000"]',
+            b"",
+            b"null",
+            b"{}",
+            b"[]",
+            b"[[]]",
+            b"[{}]",
+            b'{"a": 1, "a": 2}',
+        ]
+    )
 
 
 def _png(w: int, h: int, idat: bytes) -> bytes:
     """A PNG claiming ``w`` x ``h`` RGB pixels with the given IDAT payload (valid CRCs)."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", idat)
+        + chunk(b"IEND", b"")
+    )
 
 
 def _encode_image(ext: str, w: int, h: int, depth: bool = False) -> bytes:
@@ -650,16 +824,50 @@ def image_files(draw, ext: str, w: int, h: int, depth: bool = False) -> Optional
 
 # =========================================================================== PLY
 
-_PLY_SCALARS = {"char": "b", "int8": "b", "uchar": "B", "uint8": "B", "short": "h", "int16": "h",
-                "ushort": "H", "uint16": "H", "int": "i", "int32": "i", "uint": "I", "uint32": "I",
-                "float": "f", "float32": "f", "double": "d", "float64": "d"}
-PLY_LINES = [b"element vertex 1000000000", b"element face 99999999999999999999", b"element vertex 0",
-             b"element empty 5", b"element vertex 3", b"property float x", b"property uchar red",
-             b"property list uchar int vertex_indices", b"property list int float vertex_indices",
-             b"property list uint double junk", b"property list char int vertex_index",
-             b"end_header", b"format ascii 1.0", b"format binary_little_endian 1.0",
-             b"format binary_big_endian 1.0", b"comment \xc3\xa9", b"obj_info x", b"ply",
-             b"0 0 0", b"nan nan nan", b"3 0 1 2", b"4294967295 0 1 2", b"-5", b"nan 0 1 2"]
+_PLY_SCALARS = {
+    "char": "b",
+    "int8": "b",
+    "uchar": "B",
+    "uint8": "B",
+    "short": "h",
+    "int16": "h",
+    "ushort": "H",
+    "uint16": "H",
+    "int": "i",
+    "int32": "i",
+    "uint": "I",
+    "uint32": "I",
+    "float": "f",
+    "float32": "f",
+    "double": "d",
+    "float64": "d",
+}
+PLY_LINES = [
+    b"element vertex 1000000000",
+    b"element face 99999999999999999999",
+    b"element vertex 0",
+    b"element empty 5",
+    b"element vertex 3",
+    b"property float x",
+    b"property uchar red",
+    b"property list uchar int vertex_indices",
+    b"property list int float vertex_indices",
+    b"property list uint double junk",
+    b"property list char int vertex_index",
+    b"end_header",
+    b"format ascii 1.0",
+    b"format binary_little_endian 1.0",
+    b"format binary_big_endian 1.0",
+    b"comment \xc3\xa9",
+    b"obj_info x",
+    b"ply",
+    b"0 0 0",
+    b"nan nan nan",
+    b"3 0 1 2",
+    b"4294967295 0 1 2",
+    b"-5",
+    b"nan 0 1 2",
+]
 
 
 def _pack(value, type_name: str, endian: str) -> bytes:
@@ -705,8 +913,9 @@ def encode_ply(fmt: str, elements, comments=(), newline: bytes = b"\n") -> bytes
             if fmt == "ascii":
                 words = []
                 for p, value in zip(props, row):
-                    words += ([str(len(value))] + [_fmt(x, p[2]) for x in value] if p[0] == "list"
-                              else [_fmt(value, p[0])])
+                    words += (
+                        [str(len(value))] + [_fmt(x, p[2]) for x in value] if p[0] == "list" else [_fmt(value, p[0])]
+                    )
                 out.append(" ".join(words).encode() + newline)
             else:
                 for p, value in zip(props, row):
@@ -734,9 +943,12 @@ def ply_documents(draw, clean: bool = False):
     vprops = [(coord_t, "x"), (coord_t, "y"), (coord_t, "z")]
     if not clean and draw(st.integers(0, 9)) == 0:
         vprops = draw(st.permutations(vprops))[: draw(st.integers(1, 3))]
-    rows = [list(v[:len(vprops)]) for v in vertices]
-    names = draw(st.sampled_from([None, ("red", "green", "blue"), ("r", "g", "b"),
-                                  ("diffuse_red", "diffuse_green", "diffuse_blue")]))
+    rows = [list(v[: len(vprops)]) for v in vertices]
+    names = draw(
+        st.sampled_from(
+            [None, ("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")]
+        )
+    )
     if names:
         color_t = draw(st.sampled_from(["uchar", "uchar", "ushort", "float", "double"] + ([] if clean else ["char"])))
         if color_t in ("float", "double"):
@@ -766,8 +978,9 @@ def ply_documents(draw, clean: bool = False):
     index_t = draw(st.sampled_from(["int", "int", "uint", "short"] + ([] if clean else ["uchar", "char", "float"])))
     list_name = draw(st.sampled_from(["vertex_indices", "vertex_index"] + ([] if clean else ["indices"])))
     in_range = st.integers(0, max(n - 1, 0))
-    index = spiced(draw, clean, in_range, st.integers(-3, n + 3)
-                   | st.sampled_from([2**31 - 1, 2**32 - 1, -2**31, 65535]))
+    index = spiced(
+        draw, clean, in_range, st.integers(-3, n + 3) | st.sampled_from([2**31 - 1, 2**32 - 1, -(2**31), 65535])
+    )
     corners = st.integers(3, 5) if clean else st.one_of(st.just(3), st.integers(0, 6))
     polys = [[draw(index) for _ in range(draw(corners))] for _ in range(m)]
     if m or draw(st.booleans()):
@@ -786,8 +999,18 @@ def ply_documents(draw, clean: bool = False):
             name, count, props, rws = elements[i]
             count = count + int(lie) if isinstance(lie, str) else lie
             elements[i] = (name, max(count, 0), props, rws)
-    comments = [] if clean else draw(st.lists(st.sampled_from(
-        [b"comment made by fuzz", b"obj_info generated", b"comment \xc3\xa9t\xc3\xa9", b"comment"]), max_size=2))
+    comments = (
+        []
+        if clean
+        else draw(
+            st.lists(
+                st.sampled_from(
+                    [b"comment made by fuzz", b"obj_info generated", b"comment \xc3\xa9t\xc3\xa9", b"comment"]
+                ),
+                max_size=2,
+            )
+        )
+    )
     newline = draw(st.sampled_from([b"\n", b"\r\n"]))
     data = encode_ply(fmt, elements, comments, newline)
     expected = None
@@ -813,8 +1036,13 @@ def _run_ply(root: Path) -> Outcome:
 def _ply_strategy(target: "Target"):
     structured = ply_documents().flatmap(lambda d: mutated(d[0], PLY_LINES))
     seeds = [t["mesh.ply"] for t in corpus_trees(target) if t.get("mesh.ply") is not None]
-    parts = [structured, structured, structured, st.binary(max_size=300).map(lambda b: b"ply\n" + b),
-             st.binary(max_size=200)]
+    parts = [
+        structured,
+        structured,
+        structured,
+        st.binary(max_size=300).map(lambda b: b"ply\n" + b),
+        st.binary(max_size=200),
+    ]
     if seeds:
         parts.append(st.sampled_from(seeds).flatmap(lambda b: mutated(b, PLY_LINES)))
     return st.one_of(parts).map(lambda b: {"mesh.ply": b})
@@ -822,18 +1050,65 @@ def _ply_strategy(target: "Target"):
 
 # =========================================================================== OBJ
 
-OBJ_LINES = [b"v 0 0 0", b"v 1 2", b"v nan 0 0", b"v 1 1 1 2 2 2", b"v 1 1 1 nan nan nan", b"vt 0.5 0.5",
-             b"vt nan inf", b"vt", b"vn 0 0 1", b"f 1 2 3", b"f 1/1 2/2 3/3", b"f 1//1 2//1 3//1",
-             b"f -1 -2 -3", b"f 0 1 2", b"f 1 2 99999999999999999999", b"f 1/1/1/1 2 3", b"f 1 2",
-             b"f 1/a 2 3", b"f 1 2/1 3//1", b"mtllib mesh.mtl", b"mtllib missing.mtl",
-             b"mtllib " + b"x" * 300 + b".mtl", b"mtllib .", b"usemtl m", b"usemtl none", b"usemtl",
-             b"o thing", b"g group", b"s off", b"l 1 2", b"# \xc3\xa9", b"\tv 0 0 0", b"  f 1 2 3"]
-MTL_LINES = [b"newmtl m", b"newmtl", b"map_Kd tex.png", b"map_Kd missing.png", b"map_Kd -s 1 1 1 tex.png",
-             b"map_Kd " + b"t" * 300 + b".png", b"map_Kd .", b"map_Kd sub\\tex.png", b"Kd 1 1 1"]
-_MTL_NAMES = ["mesh.mtl", "mesh.mtl", "mesh.mtl", "missing.mtl", "a b.mtl", "mesh.mtl extra.mtl",
-              "x" * 300 + ".mtl", "sub/mesh.mtl", "\u00e9.mtl", "."]
-_TEX_NAMES = ["tex.png", "tex.png", "tex.png", "missing.png", "t e x.png", "t" * 300 + ".png",
-              "sub\\tex.png", "."]
+OBJ_LINES = [
+    b"v 0 0 0",
+    b"v 1 2",
+    b"v nan 0 0",
+    b"v 1 1 1 2 2 2",
+    b"v 1 1 1 nan nan nan",
+    b"vt 0.5 0.5",
+    b"vt nan inf",
+    b"vt",
+    b"vn 0 0 1",
+    b"f 1 2 3",
+    b"f 1/1 2/2 3/3",
+    b"f 1//1 2//1 3//1",
+    b"f -1 -2 -3",
+    b"f 0 1 2",
+    b"f 1 2 99999999999999999999",
+    b"f 1/1/1/1 2 3",
+    b"f 1 2",
+    b"f 1/a 2 3",
+    b"f 1 2/1 3//1",
+    b"mtllib mesh.mtl",
+    b"mtllib missing.mtl",
+    b"mtllib " + b"x" * 300 + b".mtl",
+    b"mtllib .",
+    b"usemtl m",
+    b"usemtl none",
+    b"usemtl",
+    b"o thing",
+    b"g group",
+    b"s off",
+    b"l 1 2",
+    b"# \xc3\xa9",
+    b"\tv 0 0 0",
+    b"  f 1 2 3",
+]
+MTL_LINES = [
+    b"newmtl m",
+    b"newmtl",
+    b"map_Kd tex.png",
+    b"map_Kd missing.png",
+    b"map_Kd -s 1 1 1 tex.png",
+    b"map_Kd " + b"t" * 300 + b".png",
+    b"map_Kd .",
+    b"map_Kd sub\\tex.png",
+    b"Kd 1 1 1",
+]
+_MTL_NAMES = [
+    "mesh.mtl",
+    "mesh.mtl",
+    "mesh.mtl",
+    "missing.mtl",
+    "a b.mtl",
+    "mesh.mtl extra.mtl",
+    "x" * 300 + ".mtl",
+    "sub/mesh.mtl",
+    "\u00e9.mtl",
+    ".",
+]
+_TEX_NAMES = ["tex.png", "tex.png", "tex.png", "missing.png", "t e x.png", "t" * 300 + ".png", "sub\\tex.png", "."]
 
 
 @st.composite
@@ -884,8 +1159,9 @@ def obj_trees(draw, clean: bool = False):
         lines.append("usemtl " + draw(st.sampled_from(["m", "m", "plain"] + ([] if clean else ["none", "m extra"]))))
     m = draw(st.integers(0, 6))
     good_v = st.integers(1, max(n, 1))
-    v_index = spiced(draw, clean, good_v, st.integers(-n - 2, -1) | st.just(0) | st.integers(n + 1, n + 3)
-                     | st.just(10**20))
+    v_index = spiced(
+        draw, clean, good_v, st.integers(-n - 2, -1) | st.just(0) | st.integers(n + 1, n + 3) | st.just(10**20)
+    )
     t_index = st.integers(1, max(n_vt, 1)) if n_vt else st.just(1)
     forms = ["v", "v/t", "v/t/n", "v//n"] + ([] if clean else ["mixed", "mixed"])
     for _ in range(m):
@@ -897,8 +1173,12 @@ def obj_trees(draw, clean: bool = False):
             corners.append({"v": f"{a}", "v/t": f"{a}/{t}", "v/t/n": f"{a}/{t}/1", "v//n": f"{a}//1"}[f])
         lines.append("f " + " ".join(corners))
     if not clean:
-        for extra in draw(st.lists(st.sampled_from(["o thing", "g group", "s off", "# comment \u00e9",
-                                                    "l 1 2", "p 1", "", "   "]), max_size=3)):
+        for extra in draw(
+            st.lists(
+                st.sampled_from(["o thing", "g group", "s off", "# comment \u00e9", "l 1 2", "p 1", "", "   "]),
+                max_size=3,
+            )
+        ):
             lines.insert(draw(st.integers(0, len(lines))), extra)
         if draw(st.integers(0, 5)) == 0:
             lines = ["  " + ln if i % 2 else ln for i, ln in enumerate(lines)]
@@ -917,26 +1197,55 @@ def _run_obj(root: Path) -> Outcome:
 
 
 def _obj_strategy(target: "Target"):
-    structured = obj_trees().flatmap(lambda d: st.one_of(
-        mutated_tree(d[0], ["mesh.obj"], OBJ_LINES), mutated_tree(d[0], ["mesh.obj", "mesh.mtl"], MTL_LINES)))
+    structured = obj_trees().flatmap(
+        lambda d: st.one_of(
+            mutated_tree(d[0], ["mesh.obj"], OBJ_LINES), mutated_tree(d[0], ["mesh.obj", "mesh.mtl"], MTL_LINES)
+        )
+    )
     seeds = [t for t in corpus_trees(target) if t.get("mesh.obj") is not None]
-    parts = [structured, structured, structured,
-             st.binary(max_size=200).map(lambda b: {"mesh.obj": b"v 0 0 0\n" + b})]
+    parts = [structured, structured, structured, st.binary(max_size=200).map(lambda b: {"mesh.obj": b"v 0 0 0\n" + b})]
     if seeds:
-        parts.append(st.sampled_from(seeds).flatmap(
-            lambda t: mutated_tree(t, ["mesh.obj", "mesh.mtl"], OBJ_LINES + MTL_LINES)))
+        parts.append(
+            st.sampled_from(seeds).flatmap(lambda t: mutated_tree(t, ["mesh.obj", "mesh.mtl"], OBJ_LINES + MTL_LINES))
+        )
     return st.one_of(parts)
 
 
 # =========================================================================== sequences (_info.txt, poses)
 
-INFO_LINES = [b"m_colorWidth = 0", b"m_colorWidth = inf", b"m_colorHeight = nan", b"m_depthShift = 0",
-              b"m_depthShift = nan", b"m_frames.size = nan", b"m_frames.size = inf", b"m_frames.size = -1",
-              b"m_calibrationColorIntrinsic = 1 0 0 0", b"m_calibrationColorIntrinsic = nan 0 nan 0 0 nan nan 0 0 0 1 0 0 0 0 1",
-              b"m_calibrationDepthIntrinsic = 10 0 1 0 0 10 1 0 0 0 1", b"m_depthWidth = 1e300",
-              b"m_colorWidth = 0.5", b"m_sensorName = \xc3\xa9", b"= 5", b"m_colorWidth =", b"=", b"m_colorWidth"]
-POSE_LINES = [b"1 0 0 0", b"0 0 0 1", b"nan nan nan nan", b"inf 0 0 0", b"1,0,0,0", b"\xff\xfe", b"\xef\xbb\xbf1 0 0 0",
-              b"1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "\u0661 0 0 0".encode(), b"1e309 0 0 0", b"0x1 0 0 0"]
+INFO_LINES = [
+    b"m_colorWidth = 0",
+    b"m_colorWidth = inf",
+    b"m_colorHeight = nan",
+    b"m_depthShift = 0",
+    b"m_depthShift = nan",
+    b"m_frames.size = nan",
+    b"m_frames.size = inf",
+    b"m_frames.size = -1",
+    b"m_calibrationColorIntrinsic = 1 0 0 0",
+    b"m_calibrationColorIntrinsic = nan 0 nan 0 0 nan nan 0 0 0 1 0 0 0 0 1",
+    b"m_calibrationDepthIntrinsic = 10 0 1 0 0 10 1 0 0 0 1",
+    b"m_depthWidth = 1e300",
+    b"m_colorWidth = 0.5",
+    b"m_sensorName = \xc3\xa9",
+    b"= 5",
+    b"m_colorWidth =",
+    b"=",
+    b"m_colorWidth",
+]
+POSE_LINES = [
+    b"1 0 0 0",
+    b"0 0 0 1",
+    b"nan nan nan nan",
+    b"inf 0 0 0",
+    b"1,0,0,0",
+    b"\xff\xfe",
+    b"\xef\xbb\xbf1 0 0 0",
+    b"1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1",
+    "\u0661 0 0 0".encode(),
+    b"1e309 0 0 0",
+    b"0x1 0 0 0",
+]
 
 
 def _info_text(values: dict) -> bytes:
@@ -960,30 +1269,48 @@ def sequence_trees(draw, focus: str = "info", clean: bool = False) -> Tree:
     w, h = draw(st.integers(1, 12)), draw(st.integers(1, 12))
     dw, dh = draw(st.sampled_from([(w, h), (max(1, w // 2), max(1, h // 2))]))
     fx = draw(st.floats(1, 100, allow_nan=False))
-    info = {"m_versionNumber": 4, "m_sensorName": "StructureIO", "m_colorWidth": w, "m_colorHeight": h,
-            "m_depthWidth": dw, "m_depthHeight": dh, "m_depthShift": 1000,
-            "m_calibrationColorIntrinsic": _intrinsic_numbers(fx, fx, (w - 1) / 2, (h - 1) / 2),
-            "m_calibrationColorExtrinsic": np.eye(4).reshape(-1).tolist(),
-            "m_calibrationDepthIntrinsic": _intrinsic_numbers(fx * dw / w, fx * dh / h, (dw - 1) / 2, (dh - 1) / 2),
-            "m_calibrationDepthExtrinsic": np.eye(4).reshape(-1).tolist()}
+    info = {
+        "m_versionNumber": 4,
+        "m_sensorName": "StructureIO",
+        "m_colorWidth": w,
+        "m_colorHeight": h,
+        "m_depthWidth": dw,
+        "m_depthHeight": dh,
+        "m_depthShift": 1000,
+        "m_calibrationColorIntrinsic": _intrinsic_numbers(fx, fx, (w - 1) / 2, (h - 1) / 2),
+        "m_calibrationColorExtrinsic": np.eye(4).reshape(-1).tolist(),
+        "m_calibrationDepthIntrinsic": _intrinsic_numbers(fx * dw / w, fx * dh / h, (dw - 1) / 2, (dh - 1) / 2),
+        "m_calibrationDepthExtrinsic": np.eye(4).reshape(-1).tolist(),
+    }
     n = draw(st.integers(1, 3))
     info["m_frames.size"] = n
     spoil_info, spoil_pose = (0, 0) if clean else ((3, 1) if focus == "info" else (1, 3))
     for _ in range(draw(st.integers(0, spoil_info))):
         key = draw(st.sampled_from(sorted(info) + ["m_extra"]))
-        info[key] = draw(st.sampled_from(["nan", "inf", "-inf", "0", "-1", "0.5", "1e300", "abc", "",
-                                          "4 4", "1 2 3 4 5 6 7 8 9", "\u0661"]))
+        info[key] = draw(
+            st.sampled_from(
+                ["nan", "inf", "-inf", "0", "-1", "0.5", "1e300", "abc", "", "4 4", "1 2 3 4 5 6 7 8 9", "\u0661"]
+            )
+        )
         if draw(st.integers(0, 3)) == 0:
             info.pop(key, None)
-    info_bytes = _info_text({k: " ".join(_fmt(x) for x in v) if isinstance(v, list) else
-                             (v if isinstance(v, str) else _fmt(v)) for k, v in info.items()})
+    info_bytes = _info_text(
+        {
+            k: " ".join(_fmt(x) for x in v) if isinstance(v, list) else (v if isinstance(v, str) else _fmt(v))
+            for k, v in info.items()
+        }
+    )
     files = {"_info.txt": info_bytes}
     numbers = list(range(n)) if clean else sorted(draw(st.sets(st.integers(0, 12), min_size=n, max_size=n)))
     stems = []
     for i in numbers:
         style = draw(st.sampled_from(["six"] * 6 + ([] if clean else ["plain", "seven", "arabic"])))
-        stem = {"six": f"frame-{i:06d}", "plain": f"frame-{i}", "seven": f"frame-{i:07d}",
-                "arabic": "frame-" + "".join(chr(0x660 + int(c)) for c in str(i))}[style]
+        stem = {
+            "six": f"frame-{i:06d}",
+            "plain": f"frame-{i}",
+            "seven": f"frame-{i:07d}",
+            "arabic": "frame-" + "".join(chr(0x660 + int(c)) for c in str(i)),
+        }[style]
         stems.append(stem)
         pose = draw(rigid_transforms())
         values = pose.reshape(-1).tolist()
@@ -992,7 +1319,7 @@ def sequence_trees(draw, focus: str = "info", clean: bool = False) -> Tree:
         layout = draw(st.sampled_from(["rows", "rows", "line"] + ([] if clean else ["commas", "tabs"])))
         words = [_fmt(x) if layout != "rows" or clean else f"{x:.6f}" for x in values]
         if layout == "rows":
-            text = "".join(" ".join(words[r:r + 4]) + "\n" for r in range(0, len(words), 4))
+            text = "".join(" ".join(words[r : r + 4]) + "\n" for r in range(0, len(words), 4))
         else:
             text = {"line": " ", "commas": ",", "tabs": "\t"}[layout].join(words) + "\n"
         files[f"{stem}.pose.txt"] = text.encode()
@@ -1025,8 +1352,9 @@ def _zip(files: Tree) -> bytes:
         for name, data in sorted(files.items()):
             if data is not None:  # the extractor skips folder entries: nothing to write for them
                 # A fixed timestamp: the same files give the same zip bytes (a stable corpus).
-                zf.writestr(zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0)), data,
-                            compress_type=zipfile.ZIP_DEFLATED)
+                zf.writestr(
+                    zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0)), data, compress_type=zipfile.ZIP_DEFLATED
+                )
     return out.getvalue()
 
 
@@ -1043,8 +1371,11 @@ def _sequence_strategy(target: "Target", focus: str):
     seeds = corpus_trees(target)
     parts = [sequence_trees(focus)] * 4
     if seeds:
-        parts.append(st.sampled_from(seeds).flatmap(
-            lambda t: mutated_tree(t, [k for k in t if k.endswith((".txt", ".zip"))], spoil)))
+        parts.append(
+            st.sampled_from(seeds).flatmap(
+                lambda t: mutated_tree(t, [k for k in t if k.endswith((".txt", ".zip"))], spoil)
+            )
+        )
     return st.one_of(parts)
 
 
@@ -1068,9 +1399,18 @@ ID_CHOICES = ["rescan"] * 6 + ["reference", "other", "", "int", "null", "list", 
 
 
 def _scan_id(choice: str, info: dict):
-    return {"rescan": info["rescan_id"], "reference": info["reference_id"], "other": "no-such-scan",
-            "": "", "int": 5, "null": None, "list": [info["rescan_id"]], "dict": {"id": 1},
-            "dots": "../" + info["reference_id"], "unicode": "\u00e9\u0661"}[choice]
+    return {
+        "rescan": info["rescan_id"],
+        "reference": info["reference_id"],
+        "other": "no-such-scan",
+        "": "",
+        "int": 5,
+        "null": None,
+        "list": [info["rescan_id"]],
+        "dict": {"id": 1},
+        "dots": "../" + info["reference_id"],
+        "unicode": "\u00e9\u0661",
+    }[choice]
 
 
 @st.composite
@@ -1087,8 +1427,9 @@ def index_documents(draw) -> bytes:
         return good if not spoil else draw(st.sampled_from([good] * 3 + list(bad)))
 
     def transform():
-        kind = choose("ok", "rowmajor", "short", "long", "nan", "inf", "bigint", "strings", "nested",
-                      "bool", "any", "scaled")
+        kind = choose(
+            "ok", "rowmajor", "short", "long", "nan", "inf", "bigint", "strings", "nested", "bool", "any", "scaled"
+        )
         values = T.T.reshape(-1).tolist()
         if kind == "rowmajor":
             values = T.reshape(-1).tolist()
@@ -1097,8 +1438,12 @@ def index_documents(draw) -> bytes:
         elif kind == "long":
             values = values + [0.0]
         elif kind in ("nan", "inf", "bigint", "bool"):
-            values[draw(st.integers(0, 15))] = {"nan": float("nan"), "inf": float("inf"),
-                                                "bigint": 10**400, "bool": True}[kind]
+            values[draw(st.integers(0, 15))] = {
+                "nan": float("nan"),
+                "inf": float("inf"),
+                "bigint": 10**400,
+                "bool": True,
+            }[kind]
         elif kind == "strings":
             values = [str(x) for x in values]
         elif kind == "nested":
@@ -1110,9 +1455,13 @@ def index_documents(draw) -> bytes:
         return values
 
     def scan():
-        s = {"reference": _scan_id(choose(*ID_CHOICES), info), "transform": transform(),
-             "rigid": [{"instance_reference": 7, "instance_rescan": 7, "transform": np.eye(4).reshape(-1).tolist()}],
-             "removed": [8], "nonrigid": []}
+        s = {
+            "reference": _scan_id(choose(*ID_CHOICES), info),
+            "transform": transform(),
+            "rigid": [{"instance_reference": 7, "instance_rescan": 7, "transform": np.eye(4).reshape(-1).tolist()}],
+            "removed": [8],
+            "nonrigid": [],
+        }
         if choose(False, True):
             s.pop(draw(st.sampled_from(sorted(s))))
         if choose(False, True):
@@ -1121,8 +1470,11 @@ def index_documents(draw) -> bytes:
 
     entries = []
     for i in range(draw(st.integers(1, 3))):
-        e = {"reference": _scan_id(choose(*["reference"] + ID_CHOICES[6:]), info), "type": "validation",
-             "scans": [scan() for _ in range(draw(st.integers(1 if i == 0 else 0, 2)))]}
+        e = {
+            "reference": _scan_id(choose(*["reference"] + ID_CHOICES[6:]), info),
+            "type": "validation",
+            "scans": [scan() for _ in range(draw(st.integers(1 if i == 0 else 0, 2)))],
+        }
         if choose(False, True):
             e["scans"] = draw(json_values)
         if choose(False, True):
@@ -1148,21 +1500,42 @@ def _run_3rscan(root: Path) -> Outcome:
             found, found_ok = _attempt(calls, f"find_rescan({q[:40]!r})", find_rescan, root, q)
             if found_ok:
                 check_found(found, q)
-    pair, pair_ok = _attempt(calls, "load_3rscan_pair", load_3rscan_pair, root, info["rescan_id"],
-                             with_frames=True, cache_dir=root / ".cache")
+    pair, pair_ok = _attempt(
+        calls,
+        "load_3rscan_pair",
+        load_3rscan_pair,
+        root,
+        info["rescan_id"],
+        with_frames=True,
+        cache_dir=root / ".cache",
+    )
     if pair_ok:
         check_pair(pair)
     return Outcome("ok" if pair_ok else "input_error", calls)
 
 
-JSON_LINES = [b"[", b"]", b"{", b"}", b"NaN", b"Infinity", b"-Infinity", b"null", b"true", b"\"\\ud800\"",
-              b"\"reference\": 5,", b"\"transform\": [1e999],", b"\"scans\": {},", b"1" * 5000, b"[" * 2000]
+JSON_LINES = [
+    b"[",
+    b"]",
+    b"{",
+    b"}",
+    b"NaN",
+    b"Infinity",
+    b"-Infinity",
+    b"null",
+    b"true",
+    b'"\\ud800"',
+    b'"reference": 5,',
+    b'"transform": [1e999],',
+    b'"scans": {},',
+    b"1" * 5000,
+    b"[" * 2000,
+]
 
 
 def _json_strategy(target: "Target", documents, entry: str):
     seeds = [t[entry] for t in corpus_trees(target) if t.get(entry) is not None]
-    parts = [documents.flatmap(lambda b: mutated(b, JSON_LINES))] * 4 + [_json_oddities(),
-                                                                          json_values.map(_json_bytes)]
+    parts = [documents.flatmap(lambda b: mutated(b, JSON_LINES))] * 4 + [_json_oddities(), json_values.map(_json_bytes)]
     if seeds:
         parts.append(st.sampled_from(seeds).flatmap(lambda b: mutated(b, JSON_LINES)))
     return st.one_of(parts)
@@ -1173,6 +1546,7 @@ def _index_strategy(target: "Target"):
 
 
 # =========================================================================== frames.json
+
 
 @st.composite
 def frames_trees(draw) -> Tree:
@@ -1193,8 +1567,9 @@ def frames_trees(draw) -> Tree:
         if draw(st.integers(0, 4)) == 0:
             del intr[key]
         else:
-            intr[key] = draw(st.sampled_from([float("nan"), float("inf"), -1, 0, 1e300, 10**400, "40", True,
-                                              None, [40], 0.5, 2.5]))
+            intr[key] = draw(
+                st.sampled_from([float("nan"), float("inf"), -1, 0, 1e300, 10**400, "40", True, None, [40], 0.5, 2.5])
+            )
     tree, frames = {}, []
     kinds = {k: draw(st.sampled_from(["none", "img", "img"])) for k in ("color", "depth")}
     for i in range(draw(st.integers(1, 3)) if not spoil else draw(st.integers(0, 3))):
@@ -1217,12 +1592,16 @@ def frames_trees(draw) -> Tree:
         for kind, mode in kinds.items():
             if mode == "none":
                 continue
-            choice = choose("img", "missing.png", "/nonexistent/x.png", "", "a\u0000b.png", "sub/../img",
-                            5, None, ["a"], {"a": 1})
+            choice = choose(
+                "img", "missing.png", "/nonexistent/x.png", "", "a\u0000b.png", "sub/../img", 5, None, ["a"], {"a": 1}
+            )
             if choice == "img":
                 name = f"{kind[0]}{i}.png"
-                data = (draw(image_files(".png", w, h, depth=kind == "depth")) if spoil
-                        else _encode_image(".png", w, h, depth=kind == "depth"))
+                data = (
+                    draw(image_files(".png", w, h, depth=kind == "depth"))
+                    if spoil
+                    else _encode_image(".png", w, h, depth=kind == "depth")
+                )
                 if data is not None:
                     tree[name] = data
                 choice = name
@@ -1275,17 +1654,26 @@ def transform_trees(draw) -> Tree:
     rows, one line, commas or tabs; JSON objects, flat or nested lists; spoiled values."""
     T = draw(rigid_transforms())
     values = draw(broken_matrices(T))
-    style = draw(st.sampled_from(["rows", "line", "commas", "tabs", "obj-flat", "obj-nested", "flat",
-                                  "nested", "other-key", "any"]))
+    style = draw(
+        st.sampled_from(
+            ["rows", "line", "commas", "tabs", "obj-flat", "obj-nested", "flat", "nested", "other-key", "any"]
+        )
+    )
     words = [_fmt(x) for x in values]
     if style == "rows":
-        data = "".join(" ".join(words[r:r + 4]) + "\n" for r in range(0, len(words), 4)).encode()
+        data = "".join(" ".join(words[r : r + 4]) + "\n" for r in range(0, len(words), 4)).encode()
     elif style in ("line", "commas", "tabs"):
         data = ({"line": " ", "commas": ", ", "tabs": "\t"}[style].join(words) + "\n").encode()
     else:
         nested = np.reshape(values, (4, 4)).tolist() if len(values) == 16 else [values]
-        obj = {"obj-flat": {"transform": values}, "obj-nested": {"transform": nested}, "flat": values,
-               "nested": nested, "other-key": {"matrix": values}, "any": draw(json_values)}[style]
+        obj = {
+            "obj-flat": {"transform": values},
+            "obj-nested": {"transform": nested},
+            "flat": values,
+            "nested": nested,
+            "other-key": {"matrix": values},
+            "any": draw(json_values),
+        }[style]
         data = _json_bytes(obj)
     suffix = draw(st.sampled_from(TRANSFORM_SUFFIXES))
     return {"transform" + suffix: data}
@@ -1304,14 +1692,18 @@ def _transform_strategy(target: "Target"):
     lines = JSON_LINES + [b"1 0 0 0", b"0 0 0 1", b"nan 0 0 0", b"1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1"]
     structured = transform_trees().flatmap(lambda t: mutated_tree(t, list(t), lines))
     seeds = [t for t in corpus_trees(target) if len(t) == 1]
-    parts = [structured] * 4 + [st.tuples(st.sampled_from(TRANSFORM_SUFFIXES), st.one_of(
-        st.binary(max_size=200), _json_oddities())).map(lambda p: {"transform" + p[0]: p[1]})]
+    parts = [structured] * 4 + [
+        st.tuples(st.sampled_from(TRANSFORM_SUFFIXES), st.one_of(st.binary(max_size=200), _json_oddities())).map(
+            lambda p: {"transform" + p[0]: p[1]}
+        )
+    ]
     if seeds:
         parts.append(st.sampled_from(seeds).flatmap(lambda t: mutated_tree(t, list(t), lines)))
     return st.one_of(parts)
 
 
 # =========================================================================== targets
+
 
 @dataclass(frozen=True)
 class Target:
@@ -1354,7 +1746,7 @@ class Target:
         folder = Path(folder or CORPUS / self.name)
         folder.mkdir(parents=True, exist_ok=True)
         if len(tree) == 1:
-            (key, data), = tree.items()
+            ((key, data),) = tree.items()
             suffix = Path(key).suffix
             if data is not None and key == self.entry_for(suffix):
                 path = folder / (name + suffix)
@@ -1366,18 +1758,22 @@ class Target:
         return path
 
 
-TARGETS = {t.name: t for t in [
-    Target("ply", "mesh.ply", _run_ply, _ply_strategy),
-    Target("obj", "mesh.obj", _run_obj, _obj_strategy),
-    Target("info", None, _run_sequence, lambda t: _sequence_strategy(t, "info")),
-    Target("pose", None, _run_sequence, lambda t: _sequence_strategy(t, "pose")),
-    Target("3rscan", "3RScan.json", _run_3rscan, _index_strategy),
-    Target("frames", "frames.json", _run_frames, _frames_strategy),
-    Target("transform", "transform.txt", _run_transform, _transform_strategy),
-]}
+TARGETS = {
+    t.name: t
+    for t in [
+        Target("ply", "mesh.ply", _run_ply, _ply_strategy),
+        Target("obj", "mesh.obj", _run_obj, _obj_strategy),
+        Target("info", None, _run_sequence, lambda t: _sequence_strategy(t, "info")),
+        Target("pose", None, _run_sequence, lambda t: _sequence_strategy(t, "pose")),
+        Target("3rscan", "3RScan.json", _run_3rscan, _index_strategy),
+        Target("frames", "frames.json", _run_frames, _frames_strategy),
+        Target("transform", "transform.txt", _run_transform, _transform_strategy),
+    ]
+}
 
 
 # =========================================================================== seed corpus
+
 
 def seed_cases() -> dict:
     """reader -> {case name: tree}: small valid and broken inputs, deterministic."""
@@ -1389,8 +1785,7 @@ def seed_cases() -> dict:
     vrows = [v + c for v, c in zip(tri, rgb)]
     mesh = [("vertex", 4, xyz + col, vrows), ("face", 2, face, [[[0, 1, 2]], [[1, 3, 2]]])]
     quads = [("vertex", 4, xyz, [list(v) for v in tri]), ("face", 2, face, [[[0, 1, 3, 2]], [[0, 1, 2]]])]
-    labelled = [("vertex", 4, xyz + [("ushort", "objectId")], [v + [7] for v in tri]),
-                ("face", 1, face, [[[0, 1, 2]]])]
+    labelled = [("vertex", 4, xyz + [("ushort", "objectId")], [v + [7] for v in tri]), ("face", 1, face, [[[0, 1, 2]]])]
     binary = encode_ply("binary_little_endian", mesh)
     ply = {
         "valid-ascii-colours": encode_ply("ascii", mesh),
@@ -1409,12 +1804,14 @@ def seed_cases() -> dict:
     }
     tex = _encode_image(".png", 2, 2)
     obj_v = "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 0 1 0 0 0 1\nv 1 1 0.5 0.5 0.5 0.5\n"
-    textured = ("mtllib mesh.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0.25 0.25\nvt 0.75 0.75\nusemtl m\n"
-                "f 1/1 2/2 3/1\n")
+    textured = "mtllib mesh.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0.25 0.25\nvt 0.75 0.75\nusemtl m\nf 1/1 2/2 3/1\n"
     obj = {
         "valid-vertex-colours": {"mesh.obj": (obj_v + "f 1 2 3\nf 2 4 3\n").encode()},
-        "valid-textured": {"mesh.obj": textured.encode(), "tex.png": tex,
-                           "mesh.mtl": b"newmtl m\nKd 1 1 1\nmap_Kd tex.png\n"},
+        "valid-textured": {
+            "mesh.obj": textured.encode(),
+            "tex.png": tex,
+            "mesh.mtl": b"newmtl m\nKd 1 1 1\nmap_Kd tex.png\n",
+        },
         "valid-missing-library": {"mesh.obj": textured.replace("mesh.mtl", "gone.mtl").encode()},
         "valid-relative-indices-crlf": {"mesh.obj": b"v 0 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nf -3 -2 -1\r\n"},
         "valid-quads-normals": {"mesh.obj": (obj_v + "vn 0 0 1\nf 1//1 2//1 4//1 3//1\n").encode()},
@@ -1423,21 +1820,35 @@ def seed_cases() -> dict:
         "broken-past-end": {"mesh.obj": (obj_v + "f 1 2 5\n").encode()},
         "broken-malformed-vertex": {"mesh.obj": b"v 0 0 zero\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"},
         "broken-binary": {"mesh.obj": b"v 0 0 0\n\x00\x01\x02\xff"},
-        "broken-texture-unreadable": {"mesh.obj": textured.encode(), "tex.png": tex[:20],
-                                      "mesh.mtl": b"newmtl m\nmap_Kd tex.png\n"},
+        "broken-texture-unreadable": {
+            "mesh.obj": textured.encode(),
+            "tex.png": tex[:20],
+            "mesh.mtl": b"newmtl m\nmap_Kd tex.png\n",
+        },
     }
     rot = np.eye(4)
     rot[:3, 3] = [0.5, 1.0, 1.5]
     pose_text = "".join(" ".join(_fmt(x) for x in row) + "\n" for row in rot.tolist()).encode()
     w, h = 4, 3
-    info = {"m_colorWidth": w, "m_colorHeight": h, "m_depthWidth": w, "m_depthHeight": h, "m_depthShift": 1000,
-            "m_calibrationColorIntrinsic": " ".join(_fmt(x) for x in _intrinsic_numbers(3.0, 3.0, 1.5, 1.0)),
-            "m_calibrationDepthIntrinsic": " ".join(_fmt(x) for x in _intrinsic_numbers(3.0, 3.0, 1.5, 1.0)),
-            "m_frames.size": 2}
-    seq = {"_info.txt": _info_text(info), "frame-000000.pose.txt": pose_text, "frame-000001.pose.txt": pose_text,
-           "frame-000000.color.jpg": _encode_image(".jpg", w, h), "frame-000001.color.jpg": _encode_image(".jpg", w, h),
-           "frame-000000.depth.pgm": _encode_image(".pgm", w, h, True),
-           "frame-000001.depth.pgm": _encode_image(".pgm", w, h, True)}
+    info = {
+        "m_colorWidth": w,
+        "m_colorHeight": h,
+        "m_depthWidth": w,
+        "m_depthHeight": h,
+        "m_depthShift": 1000,
+        "m_calibrationColorIntrinsic": " ".join(_fmt(x) for x in _intrinsic_numbers(3.0, 3.0, 1.5, 1.0)),
+        "m_calibrationDepthIntrinsic": " ".join(_fmt(x) for x in _intrinsic_numbers(3.0, 3.0, 1.5, 1.0)),
+        "m_frames.size": 2,
+    }
+    seq = {
+        "_info.txt": _info_text(info),
+        "frame-000000.pose.txt": pose_text,
+        "frame-000001.pose.txt": pose_text,
+        "frame-000000.color.jpg": _encode_image(".jpg", w, h),
+        "frame-000001.color.jpg": _encode_image(".jpg", w, h),
+        "frame-000000.depth.pgm": _encode_image(".pgm", w, h, True),
+        "frame-000001.depth.pgm": _encode_image(".pgm", w, h, True),
+    }
     poses_only = {k: v for k, v in seq.items() if not k.endswith((".jpg", ".pgm"))}
 
     def in_seq(files):
@@ -1458,8 +1869,12 @@ def seed_cases() -> dict:
     pose_cases = {
         "valid-two-frames": in_seq(poses_only),
         "valid-one-line-pose": in_seq(dict(poses_only, **{"frame-000001.pose.txt": b" ".join(pose_text.split())})),
-        "broken-non-rigid": in_seq(dict(poses_only, **{"frame-000001.pose.txt": "\n".join(
-            " ".join(_fmt(x) for x in r) for r in scaled).encode()})),
+        "broken-non-rigid": in_seq(
+            dict(
+                poses_only,
+                **{"frame-000001.pose.txt": "\n".join(" ".join(_fmt(x) for x in r) for r in scaled).encode()},
+            )
+        ),
         "broken-15-numbers": in_seq(dict(poses_only, **{"frame-000000.pose.txt": b" ".join(pose_text.split()[:15])})),
         "broken-words": in_seq(dict(poses_only, **{"frame-000000.pose.txt": b"identity\n"})),
         "broken-nan": in_seq(dict(poses_only, **{"frame-000000.pose.txt": pose_text.replace(b"0.5", b"nan")})),
@@ -1467,8 +1882,15 @@ def seed_cases() -> dict:
     }
     fx = fixture_3rscan()
     T = fx["transform"]
-    good_index = [{"reference": fx["reference_id"], "type": "validation", "scans": [{
-        "reference": fx["rescan_id"], "transform": T.T.reshape(-1).tolist(), "removed": [8], "nonrigid": []}]}]
+    good_index = [
+        {
+            "reference": fx["reference_id"],
+            "type": "validation",
+            "scans": [
+                {"reference": fx["rescan_id"], "transform": T.T.reshape(-1).tolist(), "removed": [8], "nonrigid": []}
+            ],
+        }
+    ]
 
     def with_transform(values):
         doc = json.loads(json.dumps(good_index))
@@ -1477,8 +1899,9 @@ def seed_cases() -> dict:
 
     index_cases = {
         "valid-fixture": _json_bytes(good_index, 1),
-        "valid-two-entries": _json_bytes([{"reference": "another-scan", "scans": [], "comment": "\u00e9"}]
-                                         + good_index),
+        "valid-two-entries": _json_bytes(
+            [{"reference": "another-scan", "scans": [], "comment": "\u00e9"}] + good_index
+        ),
         "broken-not-a-list": _json_bytes({"scans": good_index}),
         "broken-malformed": _json_bytes(good_index)[:-3],
         "broken-transform-15-numbers": with_transform(T.T.reshape(-1).tolist()[:15]),
@@ -1490,18 +1913,31 @@ def seed_cases() -> dict:
     intr = {"fx": 3.0, "fy": 3.0, "cx": 1.5, "cy": 1.0, "width": w, "height": h}
     frames = {
         "valid-poses": {"frames.json": _json_bytes({"intrinsics": intr, "frames": [{"pose": pose}, {"pose": pose}]})},
-        "valid-images": {"frames.json": _json_bytes({"intrinsics": intr, "depth_shift": 4000, "frames": [
-            {"pose": rot.tolist(), "color": "c0.png", "depth": "d0.png"}]}),
-            "c0.png": _encode_image(".png", w, h), "d0.png": _encode_image(".png", w, h, True)},
-        "broken-missing-image": {"frames.json": _json_bytes({"intrinsics": intr, "frames": [
-            {"pose": pose, "color": "gone.png"}]})},
-        "broken-non-rigid": {"frames.json": _json_bytes({"intrinsics": intr, "frames": [
-            {"pose": (2 * rot).reshape(-1).tolist()}]})},
+        "valid-images": {
+            "frames.json": _json_bytes(
+                {
+                    "intrinsics": intr,
+                    "depth_shift": 4000,
+                    "frames": [{"pose": rot.tolist(), "color": "c0.png", "depth": "d0.png"}],
+                }
+            ),
+            "c0.png": _encode_image(".png", w, h),
+            "d0.png": _encode_image(".png", w, h, True),
+        },
+        "broken-missing-image": {
+            "frames.json": _json_bytes({"intrinsics": intr, "frames": [{"pose": pose, "color": "gone.png"}]})
+        },
+        "broken-non-rigid": {
+            "frames.json": _json_bytes({"intrinsics": intr, "frames": [{"pose": (2 * rot).reshape(-1).tolist()}]})
+        },
         "broken-empty-frames": {"frames.json": _json_bytes({"intrinsics": intr, "frames": []})},
-        "broken-image-size": {"frames.json": _json_bytes({"intrinsics": intr, "frames": [
-            {"pose": pose, "color": "c0.png"}]}), "c0.png": _encode_image(".png", w + 1, h)},
-        "broken-nan-intrinsics": {"frames.json": _json_bytes({"intrinsics": dict(intr, fx=float("nan")),
-                                                              "frames": [{"pose": pose}]})},
+        "broken-image-size": {
+            "frames.json": _json_bytes({"intrinsics": intr, "frames": [{"pose": pose, "color": "c0.png"}]}),
+            "c0.png": _encode_image(".png", w + 1, h),
+        },
+        "broken-nan-intrinsics": {
+            "frames.json": _json_bytes({"intrinsics": dict(intr, fx=float("nan")), "frames": [{"pose": pose}]})
+        },
     }
     rows = "".join(" ".join(_fmt(x) for x in r) + "\n" for r in rot.tolist()).encode()
     transform = {
@@ -1515,9 +1951,15 @@ def seed_cases() -> dict:
         "broken-words": {"transform.txt": b"identity"},
         "broken-no-key": {"transform.json": _json_bytes({"matrix": pose})},
     }
-    return {"ply": {k: {"mesh.ply": v} for k, v in ply.items()}, "obj": obj, "info": info_cases,
-            "pose": pose_cases, "3rscan": {k: {"3RScan.json": v} for k, v in index_cases.items()},
-            "frames": frames, "transform": transform}
+    return {
+        "ply": {k: {"mesh.ply": v} for k, v in ply.items()},
+        "obj": obj,
+        "info": info_cases,
+        "pose": pose_cases,
+        "3rscan": {k: {"3RScan.json": v} for k, v in index_cases.items()},
+        "frames": frames,
+        "transform": transform,
+    }
 
 
 def write_seeds(corpus: Path = CORPUS) -> list:
@@ -1559,6 +2001,7 @@ def replay(target: Target, corpus: Path = CORPUS):
 
 # =========================================================================== the long run
 
+
 class _Watchdog(threading.Thread):
     """Saves the input being read and ends the process when one example stalls inside C
     code for longer than the alarm can catch (``4 * HANG_SECONDS``)."""
@@ -1573,13 +2016,22 @@ class _Watchdog(threading.Thread):
         while not self.done.wait(1.0):
             tree, started = self.tree, self.started
             if tree is not None and time.perf_counter() - started > 4 * HANG_SECONDS:
-                path = self.target.save_case(tree, f"found-hang-stuck-{tree_hash(tree)}", self.corpus / self.target.name)
+                path = self.target.save_case(
+                    tree, f"found-hang-stuck-{tree_hash(tree)}", self.corpus / self.target.name
+                )
                 print(f"fuzz: {self.target.name}: an example stalled; saved {path}", file=sys.stderr, flush=True)
                 os._exit(3)
 
 
-def fuzz(target: Target, examples: Optional[int], seconds: Optional[float], seed: Optional[int] = None,
-         corpus: Path = CORPUS, chunk: int = 500, progress_every: float = 60.0) -> dict:
+def fuzz(
+    target: Target,
+    examples: Optional[int],
+    seconds: Optional[float],
+    seed: Optional[int] = None,
+    corpus: Path = CORPUS,
+    chunk: int = 500,
+    progress_every: float = 60.0,
+) -> dict:
     """Run ``target`` on generated inputs until ``examples`` calls or ``seconds`` passed.
 
     Hypothesis generates in chunks of ``chunk`` examples; a failure whose signature is
@@ -1620,9 +2072,15 @@ def fuzz(target: Target, examples: Optional[int], seconds: Optional[float], seed
         if (examples is not None and stats["examples"] >= examples) or (seconds is not None and elapsed >= seconds):
             break
         size = chunk if examples is None else max(1, min(chunk, examples - stats["examples"]))
-        test = settings(max_examples=size, deadline=None, database=None, derandomize=False,
-                        verbosity=Verbosity.quiet, phases=[Phase.generate, Phase.shrink],
-                        suppress_health_check=list(HealthCheck))(given(target.strategy())(body))
+        test = settings(
+            max_examples=size,
+            deadline=None,
+            database=None,
+            derandomize=False,
+            verbosity=Verbosity.quiet,
+            phases=[Phase.generate, Phase.shrink],
+            suppress_health_check=list(HealthCheck),
+        )(given(target.strategy())(body))
         if seed is not None:
             test = hypothesis_seed(seed * 100003 + round_no)(test)
         round_no += 1
@@ -1642,19 +2100,31 @@ def fuzz(target: Target, examples: Optional[int], seconds: Optional[float], seed
         now = time.perf_counter()
         if now - last_report >= progress_every:
             last_report = now
-            print(f"fuzz: {target.name}: {stats['examples']} examples in {now - start:.0f} s "
-                  f"({stats['examples'] / (now - start):.1f}/s), ok {stats['ok']}, "
-                  f"InputError {stats['input_error']}, failures {stats['failures']}", flush=True)
+            print(
+                f"fuzz: {target.name}: {stats['examples']} examples in {now - start:.0f} s "
+                f"({stats['examples'] / (now - start):.1f}/s), ok {stats['ok']}, "
+                f"InputError {stats['input_error']}, failures {stats['failures']}",
+                flush=True,
+            )
     watchdog.done.set()
     total = time.perf_counter() - start
-    return dict(stats, seconds=round(total, 1), per_second=round(stats["examples"] / max(total, 1e-9), 1),
-                known=sorted(known), new=new)
+    return dict(
+        stats,
+        seconds=round(total, 1),
+        per_second=round(stats["examples"] / max(total, 1e-9), 1),
+        known=sorted(known),
+        new=new,
+    )
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--reader", choices=sorted(TARGETS), action="append",
-                        help="reader to fuzz or replay (repeatable; default: all for --replay)")
+    parser.add_argument(
+        "--reader",
+        choices=sorted(TARGETS),
+        action="append",
+        help="reader to fuzz or replay (repeatable; default: all for --replay)",
+    )
     parser.add_argument("--minutes", type=float, help="run this long")
     parser.add_argument("--examples", type=int, help="run this many examples")
     parser.add_argument("--seed", type=int, help="make the run reproducible")
@@ -1662,8 +2132,11 @@ def main(argv=None) -> int:
     parser.add_argument("--stats", type=Path, help="also write the run's statistics here (JSON)")
     parser.add_argument("--replay", action="store_true", help="replay the corpus and report each case")
     parser.add_argument("--write-seeds", action="store_true", help="rewrite the valid-/broken- seed cases")
-    parser.add_argument("--filesystem", action="store_true",
-                        help="fuzz the output folders instead (tests/fuzz_outputs.py), --examples of them")
+    parser.add_argument(
+        "--filesystem",
+        action="store_true",
+        help="fuzz the output folders instead (tests/fuzz_outputs.py), --examples of them",
+    )
     args = parser.parse_args(argv)
     if args.filesystem:
         from tests import fuzz_outputs
@@ -1687,7 +2160,9 @@ def main(argv=None) -> int:
                     print(f"FAIL {path.relative_to(args.corpus)}: {outcome}")
                 elif want is not None and outcome.status != want:
                     bad += 1
-                    print(f"FAIL {path.relative_to(args.corpus)}: expected {want}, got {outcome.status} {outcome.calls}")
+                    print(
+                        f"FAIL {path.relative_to(args.corpus)}: expected {want}, got {outcome.status} {outcome.calls}"
+                    )
                 else:
                     print(f"ok   {path.relative_to(args.corpus)}: {outcome.status}")
         return 1 if bad else 0
@@ -1699,8 +2174,9 @@ def main(argv=None) -> int:
     corpus_root = args.corpus
     target = TARGETS[args.reader[0]]
     with address_space_cap():
-        result = fuzz(target, args.examples, None if args.minutes is None else args.minutes * 60.0,
-                      args.seed, args.corpus)
+        result = fuzz(
+            target, args.examples, None if args.minutes is None else args.minutes * 60.0, args.seed, args.corpus
+        )
     print(json.dumps(dict(result, reader=target.name), indent=1))
     if args.stats:
         args.stats.write_text(json.dumps(dict(result, reader=target.name), indent=1))

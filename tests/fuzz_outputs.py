@@ -22,6 +22,7 @@ Usage::
 
 ``tests/core/test_fuzz_outputs.py`` runs a short round of it in ``make test``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,13 +31,11 @@ import errno
 import hashlib
 import json
 import os
-import shutil
 import sys
 import tempfile
 from pathlib import Path
 
-from hypothesis import HealthCheck, given, settings, seed as hypothesis_seed
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, seed as hypothesis_seed, settings, strategies as st
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -45,10 +44,30 @@ if str(REPO) not in sys.path:
 from addon.core import outputs  # noqa: E402
 from addon.core.errors import InputError  # noqa: E402
 
-NAMES = ["changes.json", "report.png", "reference_labels.ply", "objects/1_added.glb",
-         "objects/2_moved.glb", "notes.txt", "objects/mine.txt"]
-STATES = ["missing", "empty", "users", "ours", "ours+users", "hostile", "old-manifest",
-          "edited", "file", "symlink-folder", "symlink-inside", "staging", "readonly-file"]
+NAMES = [
+    "changes.json",
+    "report.png",
+    "reference_labels.ply",
+    "objects/1_added.glb",
+    "objects/2_moved.glb",
+    "notes.txt",
+    "objects/mine.txt",
+]
+STATES = [
+    "missing",
+    "empty",
+    "users",
+    "ours",
+    "ours+users",
+    "hostile",
+    "old-manifest",
+    "edited",
+    "file",
+    "symlink-folder",
+    "symlink-inside",
+    "staging",
+    "readonly-file",
+]
 FAULTS = ["none", "writer-enospc", "writer-interrupt", "commit-crash"]
 
 
@@ -96,12 +115,14 @@ def build(base: Path, state: str, names: list, salt: int):
         # It records the victims' real sizes and hashes: only the path check stops it.
         digest = hashlib.sha256(victim.read_bytes()).hexdigest()
         entry = {"kind": "detect", "size": victim.stat().st_size, "sha256": digest}
-        (out / outputs.MANIFEST).write_text(json.dumps({"tool": outputs.TOOL, "version": 2, "files": {
-            "../outside/victim.txt": entry, str(victim): entry}}))
+        (out / outputs.MANIFEST).write_text(
+            json.dumps(
+                {"tool": outputs.TOOL, "version": 2, "files": {"../outside/victim.txt": entry, str(victim): entry}}
+            )
+        )
     if state == "old-manifest":
         _write(out / "changes.json", b"old tool's")
-        (out / outputs.MANIFEST).write_text(json.dumps({"tool": outputs.TOOL,
-                                                        "files": {"changes.json": "detect"}}))
+        (out / outputs.MANIFEST).write_text(json.dumps({"tool": outputs.TOOL, "files": {"changes.json": "detect"}}))
     if state == "symlink-inside":
         (out / "objects").symlink_to(base / "outside")
     if state == "staging":
@@ -119,8 +140,7 @@ def snapshot(base: Path) -> dict:
         for name in dirnames + filenames:
             p = Path(dirpath) / name
             rel = p.relative_to(base).as_posix()
-            shot[rel] = ("link", os.readlink(p)) if p.is_symlink() else \
-                (p.read_bytes() if p.is_file() else None)
+            shot[rel] = ("link", os.readlink(p)) if p.is_symlink() else (p.read_bytes() if p.is_file() else None)
     return shot
 
 
@@ -133,9 +153,13 @@ def _users(out_rel: str, before: dict, ours: set) -> dict:
         if not inside:
             keep[rel] = v
             continue
-        sub = rel[len(out_rel) + 1:]
-        if sub == outputs.MANIFEST or sub.startswith(outputs.STAGING_PREFIX) or sub in ours \
-                or (sub.endswith("objects") and v is None):
+        sub = rel[len(out_rel) + 1 :]
+        if (
+            sub == outputs.MANIFEST
+            or sub.startswith(outputs.STAGING_PREFIX)
+            or sub in ours
+            or (sub.endswith("objects") and v is None)
+        ):
             continue
         keep[rel] = v
     return keep
@@ -186,8 +210,9 @@ def check_case(case: dict) -> str:
             # Nothing was committed: the folder is as it was (a missing one is missing again).
             assert after == before, f"{case}: {outcome} but the folder changed"
         if outcome != "crashed" and folder.is_dir():
-            leftover = [n for n in os.listdir(folder) if n.startswith(outputs.STAGING_PREFIX)
-                        and case["state"] != "staging"]
+            leftover = [
+                n for n in os.listdir(folder) if n.startswith(outputs.STAGING_PREFIX) and case["state"] != "staging"
+            ]
             assert not leftover, f"{case}: staging left: {leftover}"
         if outcome == "ok":
             files, pending = outputs.read_manifest(folder)
@@ -195,32 +220,34 @@ def check_case(case: dict) -> str:
             for n in case["new"]:
                 assert (folder / n).read_bytes() == b"new " + n.encode(), f"{case}: {n}"
                 assert outputs._is_ours(folder, n, files[n])
-            stale = [r for r, e in files.items() if not r.endswith("/") and r not in case["new"]
-                     and e["kind"] == "detect"]
+            stale = [
+                r for r, e in files.items() if not r.endswith("/") and r not in case["new"] and e["kind"] == "detect"
+            ]
             assert not stale, f"{case}: stale files still recorded: {stale}"
         if outcome == "crashed" and folder.is_dir():
-            outputs.folder_state(folder)   # the folder can still be read (no exception)
+            outputs.folder_state(folder)  # the folder can still be read (no exception)
         return outcome
 
 
 @st.composite
 def cases(draw) -> dict:
     plain = [n for n in NAMES if n not in ("notes.txt", "objects/mine.txt")]
-    return {"state": draw(st.sampled_from(STATES)),
-            "old": draw(st.lists(st.sampled_from(plain), unique=True, max_size=4)),
-            "new": draw(st.lists(st.sampled_from(NAMES), unique=True, min_size=1, max_size=5)),
-            "force": draw(st.booleans()),
-            "fault": draw(st.sampled_from(FAULTS)),
-            "crash_at": draw(st.integers(1, 6)),
-            "salt": draw(st.integers(0, 9))}
+    return {
+        "state": draw(st.sampled_from(STATES)),
+        "old": draw(st.lists(st.sampled_from(plain), unique=True, max_size=4)),
+        "new": draw(st.lists(st.sampled_from(NAMES), unique=True, min_size=1, max_size=5)),
+        "force": draw(st.booleans()),
+        "fault": draw(st.sampled_from(FAULTS)),
+        "crash_at": draw(st.integers(1, 6)),
+        "salt": draw(st.integers(0, 9)),
+    }
 
 
 def run(examples: int, seed: "int | None" = None) -> dict:
     """Fuzz ``examples`` cases; returns the count of each outcome. Raises on a failure."""
     counts: dict = {}
 
-    @settings(max_examples=examples, deadline=None, database=None,
-              suppress_health_check=list(HealthCheck))
+    @settings(max_examples=examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))
     @given(cases())
     def body(case):
         outcome = check_case(case)

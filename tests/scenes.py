@@ -2,6 +2,7 @@
 
 Every builder returns plain arrays so both bpy-free and Blender tests can use them.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,11 +33,11 @@ def box(center, size, spacing):
     lo = c - s / 2
     x, y, z = np.diag(s)
     parts = [
-        quad(lo + z, x, y, spacing),             # top (+z)
-        quad(lo, z, y, spacing),                 # -x
-        quad(lo + x, y, z, spacing),             # +x
-        quad(lo, x, z, spacing),                 # -y
-        quad(lo + y, z, x, spacing),             # +y
+        quad(lo + z, x, y, spacing),  # top (+z)
+        quad(lo, z, y, spacing),  # -x
+        quad(lo + x, y, z, spacing),  # +x
+        quad(lo, x, z, spacing),  # -y
+        quad(lo + y, z, x, spacing),  # +y
     ]
     return merge(parts)
 

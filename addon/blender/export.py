@@ -9,6 +9,7 @@ The data is read straight from each object's mesh, so what is hidden, excluded f
 view layer or unselectable does not matter, the selection is never touched, and Blender's
 glTF add-on (and so the user's add-on preferences) is not involved.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -69,11 +70,16 @@ def glb_object(obj) -> GlbObject:
         else:  # corner colours: each vertex takes the colour of one of its corners
             colors[loops] = rgba
     fields = {k: (v.to_list() if hasattr(v, "to_list") else v) for k, v in obj.items()}
-    return GlbObject(name=f"{int(obj[CHANGE_ID_PROP]):03d}_{obj['type']}", vertices=world, faces=faces, colors=colors,
-                     change_id=int(obj[CHANGE_ID_PROP]),
-                     scores=_point_values(mesh, CHANGE_SCORE, np.float32),
-                     scan_index=_point_values(mesh, SCAN_INDEX, np.int32),
-                     extras=change_extras(fields))
+    return GlbObject(
+        name=f"{int(obj[CHANGE_ID_PROP]):03d}_{obj['type']}",
+        vertices=world,
+        faces=faces,
+        colors=colors,
+        change_id=int(obj[CHANGE_ID_PROP]),
+        scores=_point_values(mesh, CHANGE_SCORE, np.float32),
+        scan_index=_point_values(mesh, SCAN_INDEX, np.int32),
+        extras=change_extras(fields),
+    )
 
 
 def export_changes(objects, directory, combined: bool = False, replace: bool = False) -> list:
@@ -122,11 +128,13 @@ def export_changes(objects, directory, combined: bool = False, replace: bool = F
     for name in names:  # every name is checked before anything is written
         target = directory / name
         if target.is_dir():
-            raise InputError(target, "is a folder, so no file of that name can be written; "
-                                     "move it away or choose another folder")
+            raise InputError(
+                target, "is a folder, so no file of that name can be written; move it away or choose another folder"
+            )
         if (target.exists() or target.is_symlink()) and not replace:
-            raise InputError(target, 'already exists; tick "Replace existing files" to '
-                                     "overwrite it, or choose another folder")
+            raise InputError(
+                target, 'already exists; tick "Replace existing files" to overwrite it, or choose another folder'
+            )
     items = [glb_object(o) for o in objects]  # read everything before writing anything
     groups = [items] if combined else [[item] for item in items]
     try:
@@ -138,8 +146,9 @@ def export_changes(objects, directory, combined: bool = False, replace: bool = F
         try:
             write_glb(directory / name, group)
         except OSError as e:
-            raise InputError(directory / name, f"cannot be written ({e.strerror or e}); "
-                                               f"{len(written)} of {len(names)} files were "
-                                               "written before it") from None
+            raise InputError(
+                directory / name,
+                f"cannot be written ({e.strerror or e}); {len(written)} of {len(names)} files were written before it",
+            ) from None
         written.append(directory / name)
     return written

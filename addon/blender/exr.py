@@ -15,6 +15,7 @@ order (alphabetical), each as ``width`` samples.
 
 This module does not import bpy.
 """
+
 from __future__ import annotations
 
 import struct
@@ -45,8 +46,9 @@ def _parse_header(buf: bytes, path):
     if version & 0xFF != 2:
         raise InputError(path, f"unsupported OpenEXR version {version & 0xFF}")
     if version & (_TILED | _NON_IMAGE | _MULTIPART):
-        raise InputError(path, "only single-part scanline EXR files can be read "
-                               "(this one is tiled, deep or multi-part)")
+        raise InputError(
+            path, "only single-part scanline EXR files can be read (this one is tiled, deep or multi-part)"
+        )
     attrs, pos = {}, 8
     while True:
         name, pos = _cstring(buf, pos, path)
@@ -59,7 +61,7 @@ def _parse_header(buf: bytes, path):
         pos += 4
         if size < 0 or pos + size > len(buf):
             raise InputError(path, f"EXR attribute {name!r} runs past the end of the file")
-        attrs[name] = (kind, buf[pos:pos + size])
+        attrs[name] = (kind, buf[pos : pos + size])
         pos += size
 
 
@@ -131,7 +133,7 @@ def read_exr(path) -> dict:
         if size != row_bytes or not 0 <= y < height or seen[y]:
             raise InputError(path, "EXR scanlines are malformed (sizes or y coordinates)")
         seen[y] = True
-        rows[y] = data[off + 8:off + 8 + row_bytes]
+        rows[y] = data[off + 8 : off + 8 + row_bytes]
 
     out, start = {}, 0
     for name, dt in channels:

@@ -17,6 +17,7 @@ the viewport and ``scan_from_object`` returns the original values to ~1e-7 (Blen
 
 bpy is imported inside the functions that need it, so this module imports without it.
 """
+
 from __future__ import annotations
 
 import json
@@ -24,7 +25,7 @@ from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 
-from ..core.colors import linear_to_srgb, srgb_to_linear  # noqa: F401 (re-exported)
+from ..core.colors import linear_to_srgb, srgb_to_linear
 from ..core.errors import InputError
 from ..core.geometry import is_rigid
 from ..core.scan import Frames, Intrinsics, Scan
@@ -60,14 +61,19 @@ def corner_vertices(mesh) -> np.ndarray:
 
 
 def _intrinsics_dict(intr: Intrinsics) -> dict:
-    return {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
-            "width": intr.width, "height": intr.height}
+    return {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy, "width": intr.width, "height": intr.height}
 
 
 def _intrinsics_from(d, where: str) -> Intrinsics:
     try:
-        return Intrinsics(fx=float(d["fx"]), fy=float(d["fy"]), cx=float(d["cx"]),
-                          cy=float(d["cy"]), width=int(d["width"]), height=int(d["height"]))
+        return Intrinsics(
+            fx=float(d["fx"]),
+            fy=float(d["fy"]),
+            cx=float(d["cx"]),
+            cy=float(d["cy"]),
+            width=int(d["width"]),
+            height=int(d["height"]),
+        )
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(where, f"frames JSON has bad intrinsics ({e!r})") from e
 
@@ -88,8 +94,11 @@ def frames_to_json(frames: Frames) -> str:
         if frames.depth_paths is not None:
             item["depth"] = frames.depth_paths[i]
         out_frames.append(item)
-    doc = {"intrinsics": _intrinsics_dict(frames.intrinsics), "frames": out_frames,
-           "depth_shift": float(frames.depth_shift)}
+    doc = {
+        "intrinsics": _intrinsics_dict(frames.intrinsics),
+        "frames": out_frames,
+        "depth_shift": float(frames.depth_shift),
+    }
     if frames.depth_intrinsics is not None:
         doc["depth_intrinsics"] = _intrinsics_dict(frames.depth_intrinsics)
     return json.dumps(doc)
@@ -124,15 +133,18 @@ def frames_from_json(text: str, where: str = FRAMES_PROPERTY) -> Frames:
 
     names = [item.get("name", f"frame-{i:06d}") for i, item in enumerate(items)]
     depth_intr = doc.get("depth_intrinsics")
-    return Frames(intrinsics=intr, poses=poses.reshape(-1, 4, 4),
-                  color_paths=paths("color"), depth_paths=paths("depth"),
-                  depth_intrinsics=None if depth_intr is None
-                  else _intrinsics_from(depth_intr, where),
-                  depth_shift=float(doc.get("depth_shift", 1000.0)), names=names)
+    return Frames(
+        intrinsics=intr,
+        poses=poses.reshape(-1, 4, 4),
+        color_paths=paths("color"),
+        depth_paths=paths("depth"),
+        depth_intrinsics=None if depth_intr is None else _intrinsics_from(depth_intr, where),
+        depth_shift=float(doc.get("depth_shift", 1000.0)),
+        names=names,
+    )
 
 
-def object_from_scan(scan: Scan, name: str, collection=None,
-                     color_attribute: str = "Col") -> "bpy.types.Object":
+def object_from_scan(scan: Scan, name: str, collection=None, color_attribute: str = "Col") -> "bpy.types.Object":
     """A new mesh object holding ``scan``'s triangles, vertex order unchanged.
 
     Parameters
@@ -182,8 +194,7 @@ def object_from_scan(scan: Scan, name: str, collection=None,
     return obj
 
 
-def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None,
-                     world: bool = True) -> Scan:
+def scan_from_object(obj: "bpy.types.Object", scan_id: Optional[str] = None, world: bool = True) -> Scan:
     """The mesh of ``obj`` as a :class:`Scan`, vertex order unchanged.
 
     Parameters
@@ -226,10 +237,16 @@ def read_mesh(obj: "bpy.types.Object") -> dict:
         rgba = np.empty(4 * len(attr.data), dtype=np.float32)
         attr.data.foreach_get("color", rgba)  # linear, also for BYTE_COLOR attributes
         domain = attr.domain
-    return {"name": obj.name, "positions": positions(mesh), "corner_vertex": corner_vertex,
-            "tris": tris, "rgba": rgba, "color_domain": domain,
-            "frames": str(obj[FRAMES_PROPERTY]) if FRAMES_PROPERTY in obj.keys() else None,
-            "matrix": np.array(obj.matrix_world, dtype=np.float64)}
+    return {
+        "name": obj.name,
+        "positions": positions(mesh),
+        "corner_vertex": corner_vertex,
+        "tris": tris,
+        "rgba": rgba,
+        "color_domain": domain,
+        "frames": str(obj[FRAMES_PROPERTY]) if FRAMES_PROPERTY in obj.keys() else None,
+        "matrix": np.array(obj.matrix_world, dtype=np.float64),
+    }
 
 
 def scan_from_raw(raw: dict, scan_id: Optional[str] = None, world: bool = True) -> Scan:
@@ -251,12 +268,16 @@ def scan_from_raw(raw: dict, scan_id: Optional[str] = None, world: bool = True) 
     frames = None
     if raw["frames"] is not None:
         frames = frames_from_json(raw["frames"], f"{raw['name']}[{FRAMES_PROPERTY}]")
-    scan = Scan(id=scan_id or raw["name"], vertices=vertices, faces=raw["tris"].reshape(-1, 3),
-                colors=colors, frames=frames)
+    scan = Scan(
+        id=scan_id or raw["name"], vertices=vertices, faces=raw["tris"].reshape(-1, 3), colors=colors, frames=frames
+    )
     matrix = raw["matrix"]
     if world and not np.array_equal(matrix, np.eye(4)):
         if frames is not None and not is_rigid(matrix):
-            raise InputError(None, f"object {raw['name']!r} is scaled or sheared: its stored "
-                                   "camera poses cannot follow it (apply the scale first)")
+            raise InputError(
+                None,
+                f"object {raw['name']!r} is scaled or sheared: its stored "
+                "camera poses cannot follow it (apply the scale first)",
+            )
         scan = scan.transformed(matrix)
     return scan

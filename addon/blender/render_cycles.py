@@ -27,6 +27,7 @@ Camera: Blender's camera looks down -Z with +Y up; OpenCV's looks down +Z with +
 down, so ``matrix_world = c2w @ diag(1, -1, -1, 1)``. Intrinsics map to a horizontal
 sensor fit (see :func:`camera_settings`).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -41,8 +42,15 @@ import numpy as np
 from mathutils import Matrix
 
 from ..core.errors import InputError
-from ..core.rendering import (RenderedView, Renderer, check_intrinsics, check_pose, check_scan,
-                              colors_to_uint8, register_backend)
+from ..core.rendering import (
+    RenderedView,
+    Renderer,
+    check_intrinsics,
+    check_pose,
+    check_scan,
+    colors_to_uint8,
+    register_backend,
+)
 from ..core.scan import Intrinsics, Scan
 from .exr import read_exr
 from .mesh import linear_to_srgb, object_from_scan
@@ -53,7 +61,7 @@ _SENSOR_WIDTH = 36.0  # mm; any value works, lens is scaled with it
 _COLOR_ATTRIBUTE = "Col"
 _FACE_ATTRIBUTE = "scan_changes_face"  # face index + 1 per face (0 in the AOV: a miss)
 _FACE_AOV = "face"
-_MAX_FACES = 2 ** 24 - 1  # float32 integers are exact up to 2**24
+_MAX_FACES = 2**24 - 1  # float32 integers are exact up to 2**24
 _LAYER = "ViewLayer"
 
 
@@ -81,11 +89,14 @@ def camera_settings(intr: Intrinsics) -> dict:
     ratio = intr.fy / intr.fx
     aspect_x, aspect_y = (ratio, 1.0) if ratio >= 1.0 else (1.0, 1.0 / ratio)
     return {
-        "lens": lens, "sensor_width": _SENSOR_WIDTH,
+        "lens": lens,
+        "sensor_width": _SENSOR_WIDTH,
         "shift_x": (w / 2 - (intr.cx + 0.5)) / w,
         "shift_y": ((intr.cy + 0.5) - h / 2) / w * (aspect_y / aspect_x),
-        "pixel_aspect_x": aspect_x, "pixel_aspect_y": aspect_y,
-        "resolution_x": w, "resolution_y": h,
+        "pixel_aspect_x": aspect_x,
+        "pixel_aspect_y": aspect_y,
+        "resolution_x": w,
+        "resolution_y": h,
     }
 
 
@@ -140,12 +151,18 @@ class CyclesRenderer(Renderer):
         scene.render.filepath = self._path
 
         # The frames are not needed by the render mesh; skip storing them on it.
-        obj = object_from_scan(dataclasses.replace(scan, frames=None), "ScanChanges Render Mesh",
-                               collection=scene.collection, color_attribute=_COLOR_ATTRIBUTE)
+        obj = object_from_scan(
+            dataclasses.replace(scan, frames=None),
+            "ScanChanges Render Mesh",
+            collection=scene.collection,
+            color_attribute=_COLOR_ATTRIBUTE,
+        )
         self._mesh_obj, self._mesh = obj, obj.data
         if len(scan.faces) > _MAX_FACES:
-            raise InputError(scan.path or scan.id, f"{len(scan.faces)} faces: the Cycles "
-                             f"renderer handles at most {_MAX_FACES} (decimate the mesh)")
+            raise InputError(
+                scan.path or scan.id,
+                f"{len(scan.faces)} faces: the Cycles renderer handles at most {_MAX_FACES} (decimate the mesh)",
+            )
         face_id = self._mesh.attributes.new(_FACE_ATTRIBUTE, "FLOAT", "FACE")
         face_id.data.foreach_set("value", np.arange(1, len(scan.faces) + 1, dtype=np.float32))
         self._material = self._emission_material()
@@ -224,8 +241,7 @@ class CyclesRenderer(Renderer):
         face.attribute_type, face.attribute_name = "GEOMETRY", _FACE_ATTRIBUTE
         aov = nodes.new("ShaderNodeOutputAOV")
         aov.aov_name = _FACE_AOV
-        links.new(face.outputs["Fac"] if "Fac" in face.outputs else face.outputs["Factor"],
-                  aov.inputs["Value"])
+        links.new(face.outputs["Fac"] if "Fac" in face.outputs else face.outputs["Factor"], aov.inputs["Value"])
         return material
 
     def render(self, pose_c2w: np.ndarray) -> RenderedView:
@@ -260,10 +276,12 @@ class CyclesRenderer(Renderer):
         for obj in (self._camera, self._mesh_obj):
             if obj is not None:
                 bpy.data.objects.remove(obj)
-        for collection, item in ((bpy.data.cameras, self._camera_data),
-                                 (bpy.data.meshes, self._mesh),
-                                 (bpy.data.materials, self._material),
-                                 (bpy.data.scenes, self._scene)):
+        for collection, item in (
+            (bpy.data.cameras, self._camera_data),
+            (bpy.data.meshes, self._mesh),
+            (bpy.data.materials, self._material),
+            (bpy.data.scenes, self._scene),
+        ):
             if item is not None:
                 collection.remove(item)
         self._scene = self._camera = self._camera_data = None

@@ -11,6 +11,7 @@ attribute and comes out black on the white background.
 Rooms usually have a ceiling: geometry higher than :data:`CUT_HEIGHT` above the floor
 (the 1st percentile of the vertex heights) is cut away by the camera's clip plane.
 """
+
 from __future__ import annotations
 
 import re
@@ -105,10 +106,15 @@ class _Temp:
         return datablock
 
     def remove(self):
-        collections = {bpy.types.Object: bpy.data.objects, bpy.types.Mesh: bpy.data.meshes,
-                       bpy.types.Curve: bpy.data.curves, bpy.types.Camera: bpy.data.cameras,
-                       bpy.types.Material: bpy.data.materials, bpy.types.World: bpy.data.worlds,
-                       bpy.types.Scene: bpy.data.scenes}
+        collections = {
+            bpy.types.Object: bpy.data.objects,
+            bpy.types.Mesh: bpy.data.meshes,
+            bpy.types.Curve: bpy.data.curves,
+            bpy.types.Camera: bpy.data.cameras,
+            bpy.types.Material: bpy.data.materials,
+            bpy.types.World: bpy.data.worlds,
+            bpy.types.Scene: bpy.data.scenes,
+        }
         for block in reversed(self.ids):  # objects before their data, the scene last
             for kind, store in collections.items():
                 if isinstance(block, kind):
@@ -132,8 +138,7 @@ def _swatch(temp, scene, rgb, x, y, z, size):
     """A square of colour ``rgb`` (sRGB) centred at (x, y, z), via the Changes attribute."""
     mesh = temp.add(bpy.data.meshes.new("report_swatch"))
     h = size / 2
-    mesh.from_pydata([(x - h, y - h, z), (x + h, y - h, z), (x + h, y + h, z), (x - h, y + h, z)],
-                     [], [(0, 1, 2, 3)])
+    mesh.from_pydata([(x - h, y - h, z), (x + h, y - h, z), (x + h, y + h, z), (x - h, y + h, z)], [], [(0, 1, 2, 3)])
     attr = mesh.color_attributes.new(COLOR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
     attr.data.foreach_set("color_srgb", np.tile([*rgb, 1.0], 4).astype(np.float32))
     obj = temp.add(bpy.data.objects.new("report_swatch", mesh))
@@ -153,16 +158,25 @@ def report_path(path) -> Path:
 def _sample_progress(progress, start: float, end: float):
     """A ``render_stats`` handler mapping Cycles' "Sample k/n" onto [start, end] of
     ``progress``."""
+
     def handler(stats, *_):
         m = re.search(r"Sample (\d+)/(\d+)", str(stats))
         if m and int(m.group(2)) > 0:
             progress(start + (end - start) * min(1.0, int(m.group(1)) / int(m.group(2))))
+
     return handler
 
 
-def render_report(path, reference_obj, rescan_obj, result: DetectionResult,
-                  width: int = 1600, samples: int = 4, labels: bool = True,
-                  progress=None) -> ReportLayout:
+def render_report(
+    path,
+    reference_obj,
+    rescan_obj,
+    result: DetectionResult,
+    width: int = 1600,
+    samples: int = 4,
+    labels: bool = True,
+    progress=None,
+) -> ReportLayout:
     """Render ``path`` (PNG) for a result applied with :func:`.results.apply_result`.
 
     Parameters
@@ -189,8 +203,9 @@ def render_report(path, reference_obj, rescan_obj, result: DetectionResult,
     objs = {"reference": reference_obj, "rescan": rescan_obj}
     for name, obj in objs.items():
         if obj is None or obj.type != "MESH" or COLOR_ATTRIBUTE not in obj.data.color_attributes:
-            raise InputError(None, f"the {name} {getattr(obj, 'name', obj)!r} holds no results; "
-                                   "run Detect changes first")
+            raise InputError(
+                None, f"the {name} {getattr(obj, 'name', obj)!r} holds no results; run Detect changes first"
+            )
     if width < 64 or samples < 1:
         raise InputError(None, "the report needs width >= 64 pixels and samples >= 1")
     path = report_path(path)
@@ -217,8 +232,9 @@ def render_report(path, reference_obj, rescan_obj, result: DetectionResult,
     px_per_m = width / world_w
     cx = lo[0] - margin + world_w / 2
     cy = lo[1] - margin - legend_h + (height / px_per_m) / 2
-    layout = ReportLayout(width, height, px_per_m, left=cx - world_w / 2,
-                          top=cy + (height / px_per_m) / 2, offsets=offsets)
+    layout = ReportLayout(
+        width, height, px_per_m, left=cx - world_w / 2, top=cy + (height / px_per_m) / 2, offsets=offsets
+    )
 
     temp = _Temp()
     try:
@@ -251,19 +267,18 @@ def render_report(path, reference_obj, rescan_obj, result: DetectionResult,
         title_y = hi[1] + title_h / 2
         for name in SCANS:
             scan_id = result.reference_id if name == "reference" else result.rescan_id
-            _text(temp, scene, f"{name}: {scan_id}", lo[0] + offsets[name] + panel_w / 2,
-                  title_y, z_text, 0.45 * title_h)
+            _text(
+                temp, scene, f"{name}: {scan_id}", lo[0] + offsets[name] + panel_w / 2, title_y, z_text, 0.45 * title_h
+            )
         if labels:
             for o in result.objects:
-                _text(temp, scene, str(o.id), o.centroid[0] + offsets[o.scan], o.centroid[1],
-                      z_text, 0.05 * span)
+                _text(temp, scene, str(o.id), o.centroid[0] + offsets[o.scan], o.centroid[1], z_text, 0.05 * span)
         legend_y = lo[1] - legend_h / 2
         x = lo[0]
         for typ in TYPES:
             n = sum(o.type == typ for o in result.objects)
             _swatch(temp, scene, TYPE_COLORS[typ], x + 0.2 * legend_h, legend_y, z_text, 0.4 * legend_h)
-            _text(temp, scene, f"{typ} ({n})", x + 0.55 * legend_h, legend_y, z_text,
-                  0.4 * legend_h, align="LEFT")
+            _text(temp, scene, f"{typ} ({n})", x + 0.55 * legend_h, legend_y, z_text, 0.4 * legend_h, align="LEFT")
             x += (world_w - 2 * margin) / 3
 
         cam_data = temp.add(bpy.data.cameras.new("report_camera"))
@@ -303,8 +318,10 @@ def write_report(path, reference, rescan, result: DetectionResult, **kw) -> None
     scene = bpy.context.scene
     made = []
     try:
-        made = [object_from_scan(reference, f"report reference {reference.id}", scene.collection),
-                object_from_scan(rescan, f"report rescan {rescan.id}", scene.collection)]
+        made = [
+            object_from_scan(reference, f"report reference {reference.id}", scene.collection),
+            object_from_scan(rescan, f"report rescan {rescan.id}", scene.collection),
+        ]
         apply_result(result, *made, scene=scene)
         render_report(path, *made, result, **kw)
     finally:

@@ -30,6 +30,7 @@ meshes it was computed on). Scenes that share the scan objects share their meshe
 mesh holds one set of result attributes: those of the last result applied to it. They
 stay while any scene's result still uses the mesh (see :func:`clear_results`).
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -38,10 +39,10 @@ import dataclasses
 import bpy
 import numpy as np
 
+from ..core.colors import linear_to_srgb, srgb_to_linear
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, change_colors
 from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
-from ..core.colors import linear_to_srgb, srgb_to_linear
 from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"
@@ -92,8 +93,7 @@ def change_objects(scene=None) -> list:
 
 def _scene_roots(scene) -> list:
     """The root ``Changes`` collections linked (at any depth) in ``scene``."""
-    return [c for c in _owned_collections()
-            if c.get(OWNED) == "root" and c in scene.collection.children_recursive]
+    return [c for c in _owned_collections() if c.get(OWNED) == "root" and c in scene.collection.children_recursive]
 
 
 def _root_meshes(root) -> set:
@@ -155,8 +155,7 @@ def clear_results(scene=None) -> None:
     mine = _scene_roots(scene)
     meshes = set(result_meshes(scene)).union(*(_root_meshes(r) for r in mine))
     for root in mine:
-        elsewhere = any(root in s.collection.children_recursive
-                        for s in bpy.data.scenes if s != scene)
+        elsewhere = any(root in s.collection.children_recursive for s in bpy.data.scenes if s != scene)
         if not elsewhere:
             _remove_root(root)
         elif root.name in scene.collection.children:
@@ -193,8 +192,11 @@ def original_colors_active(obj):
 def _check_vertex_count(obj, name: str, n_labels: int):
     n = len(obj.data.vertices)
     if n != n_labels:
-        raise InputError(None, f"{obj.name!r} has {n} vertices but the {name} result labels "
-                               f"{n_labels}; was the mesh edited after detection?")
+        raise InputError(
+            None,
+            f"{obj.name!r} has {n} vertices but the {name} result labels "
+            f"{n_labels}; was the mesh edited after detection?",
+        )
 
 
 def _select_only(view_layer, objects, active) -> None:
@@ -236,8 +238,7 @@ def out_of_edit_mode(objects):
     try:
         stuck = [o.name for o in objects if o.mode == "EDIT"]
         if stuck:
-            raise InputError(None, f"{stuck[0]!r} is in Edit Mode in another view layer; "
-                                   "leave Edit Mode there first")
+            raise InputError(None, f"{stuck[0]!r} is in Edit Mode in another view layer; leave Edit Mode there first")
         yield
     finally:
         back = [o for o in editing if o.name in view_layer.objects]
@@ -245,8 +246,11 @@ def out_of_edit_mode(objects):
             lead = active if active in back else back[0]
             _select_only(view_layer, back, lead)
             bpy.ops.object.mode_set(mode="EDIT")
-            _select_only(view_layer, [o for o in selected if o.name in view_layer.objects],
-                         active if active is None or active.name in view_layer.objects else lead)
+            _select_only(
+                view_layer,
+                [o for o in selected if o.name in view_layer.objects],
+                active if active is None or active.name in view_layer.objects else lead,
+            )
 
 
 def _base_colors(obj) -> np.ndarray:
@@ -263,8 +267,7 @@ def _set_point_attribute(mesh, name: str, kind: str, values: np.ndarray):
     return attr
 
 
-def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict,
-                           rgba: np.ndarray = None) -> None:
+def _write_scan_attributes(obj, labels: np.ndarray, scores: np.ndarray, types: dict, rgba: np.ndarray = None) -> None:
     """``rgba``: the (n, 4) linear colours of the ``Changes`` attribute, if computed."""
     mesh = obj.data
     if PREVIOUS_COLOR in mesh.keys():  # another scene's result on this (shared) mesh
@@ -301,8 +304,7 @@ def source_arrays(mesh) -> dict:
         values = np.empty(4 * len(src.data), dtype=np.float32)
         src.data.foreach_get("color", values)
         colors[src.name] = (src.data_type, src.domain, values.reshape(-1, 4))
-    return {"corner_vert": corner_vert, "loop_start": loop_start,
-            "positions": positions(mesh), "colors": colors}
+    return {"corner_vert": corner_vert, "loop_start": loop_start, "positions": positions(mesh), "colors": colors}
 
 
 def _corner_index(arrays: dict) -> dict:
@@ -315,8 +317,11 @@ def _corner_index(arrays: dict) -> dict:
         order = np.argsort(corner_vert, kind="stable")
         starts = np.searchsorted(corner_vert[order], np.arange(len(arrays["positions"]) + 1))
         index = arrays["_corner_index"] = {
-            "sizes": sizes, "poly": np.repeat(np.arange(len(loop_start)), sizes),
-            "order": order, "starts": starts}
+            "sizes": sizes,
+            "poly": np.repeat(np.arange(len(loop_start)), sizes),
+            "order": order,
+            "starts": starts,
+        }
     return index
 
 
@@ -352,9 +357,11 @@ def _cut(arrays: dict, vertex_indices: np.ndarray) -> dict:
     return {
         "positions": arrays["positions"][idx],
         "corners": pos[corner_keep].astype(np.int32),
-        "starts": np.concatenate([[0], np.cumsum(kept)[:-1]]).astype(np.int32)[:len(kept)],
-        "colors": {name: (data_type, domain, values[idx if domain == "POINT" else corners[corner_keep]])
-                   for name, (data_type, domain, values) in arrays["colors"].items()},
+        "starts": np.concatenate([[0], np.cumsum(kept)[:-1]]).astype(np.int32)[: len(kept)],
+        "colors": {
+            name: (data_type, domain, values[idx if domain == "POINT" else corners[corner_keep]])
+            for name, (data_type, domain, values) in arrays["colors"].items()
+        },
     }
 
 
@@ -394,8 +401,7 @@ def cut_mesh(source_mesh, vertex_indices: np.ndarray, name: str, arrays: dict = 
     are copied (POINT or CORNER), the active one stays active. ``arrays``: the source's
     :func:`source_arrays`, when several cuts share it. Returns the mesh.
     """
-    return _mesh_from_cut(source_mesh, _cut(arrays or source_arrays(source_mesh), vertex_indices),
-                          name)
+    return _mesh_from_cut(source_mesh, _cut(arrays or source_arrays(source_mesh), vertex_indices), name)
 
 
 def prepare_result(result: DetectionResult, arrays: dict, colors: dict) -> dict:
@@ -409,11 +415,9 @@ def prepare_result(result: DetectionResult, arrays: dict, colors: dict) -> dict:
     rgba = {}
     for name in SCANS:
         values = np.ones((len(shown.labels[name]), 4), dtype=np.float32)
-        values[:, :3] = srgb_to_linear(change_colors(colors[name], np.asarray(shown.labels[name]),
-                                                     types))
+        values[:, :3] = srgb_to_linear(change_colors(colors[name], np.asarray(shown.labels[name]), types))
         rgba[name] = values
-    cuts = {o.id: _cut(arrays[o.scan], np.unique(np.asarray(o.vertex_indices, dtype=np.int64)))
-            for o in result.objects}
+    cuts = {o.id: _cut(arrays[o.scan], np.unique(np.asarray(o.vertex_indices, dtype=np.int64))) for o in result.objects}
     return {"result": result, "rgba": rgba, "cuts": cuts}
 
 
@@ -432,8 +436,9 @@ def _ensure_collections(scene, scan_objects: dict):
     return root, children
 
 
-def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
-                 prepared: dict = None, threshold: float = None) -> dict:
+def apply_result(
+    result: DetectionResult, reference_obj, rescan_obj, scene=None, prepared: dict = None, threshold: float = None
+) -> dict:
     """Write ``result`` into Blender, replacing any earlier result.
 
     Parameters
@@ -480,8 +485,9 @@ def apply_result(result: DetectionResult, reference_obj, rescan_obj, scene=None,
         for o in result.objects:
             if o.scan not in objs or o.type not in TYPES:
                 raise InputError(None, f"change {o.id} has scan {o.scan!r} / type {o.type!r}")
-            if len(o.vertex_indices) and (np.min(o.vertex_indices) < 0 or
-                                          np.max(o.vertex_indices) >= len(result.labels[o.scan])):
+            if len(o.vertex_indices) and (
+                np.min(o.vertex_indices) < 0 or np.max(o.vertex_indices) >= len(result.labels[o.scan])
+            ):
                 raise InputError(None, f"change {o.id} indexes vertices outside the {o.scan}")
         if threshold is None:
             threshold = (result.params or {}).get("min_confidence")
@@ -527,9 +533,13 @@ def _write_result(result: DetectionResult, objs: dict, scene, prepared, threshol
     shown = result.listed_only()
     types = {o.id: o.type for o in shown.objects}
     for name in SCANS:
-        _write_scan_attributes(objs[name], np.asarray(shown.labels[name]),
-                               np.asarray(shown.scores[name]), types,
-                               None if prepared is None else prepared["rgba"][name])
+        _write_scan_attributes(
+            objs[name],
+            np.asarray(shown.labels[name]),
+            np.asarray(shown.scores[name]),
+            types,
+            None if prepared is None else prepared["rgba"][name],
+        )
     root, children = _ensure_collections(scene, objs)
     if threshold is not None:
         root[THRESHOLD_PROP] = float(threshold)
@@ -548,8 +558,7 @@ def _write_result(result: DetectionResult, objs: dict, scene, prepared, threshol
                 arrays[o.scan] = source_arrays(source.data)
             mesh = cut_mesh(source.data, idx, name, arrays[o.scan])
         _set_point_attribute(mesh, CHANGE_ID, "INT", np.full(len(idx), o.id, dtype=np.int32))
-        _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT",
-                             np.asarray(result.scores[o.scan], dtype=np.float32)[idx])
+        _set_point_attribute(mesh, CHANGE_SCORE, "FLOAT", np.asarray(result.scores[o.scan], dtype=np.float32)[idx])
         _set_point_attribute(mesh, SCAN_INDEX, "INT", idx.astype(np.int32))
         obj = bpy.data.objects.new(name, mesh)
         # Same placement as its scan: the cut overlays the scan exactly.
@@ -602,10 +611,8 @@ def result_scans(scene=None) -> dict:
     out = {}
     for name, prop in SCAN_MESH_PROPS.items():
         mesh = root.get(prop)
-        sources = [bpy.data.objects.get(str(o.get("source"))) for o in changes
-                   if o.get("scan") == name]
-        found = [o for o in sources if o is not None and o.type == "MESH"
-                 and (mesh is None or o.data == mesh)]
+        sources = [bpy.data.objects.get(str(o.get("source"))) for o in changes if o.get("scan") == name]
+        found = [o for o in sources if o is not None and o.type == "MESH" and (mesh is None or o.data == mesh)]
         if not found and mesh is not None:
             found = [o for o in scene.objects if o.type == "MESH" and o.data == mesh]
         if not found:
@@ -643,10 +650,8 @@ def filter_results(threshold: float, scene=None) -> DetectionResult:
             was_listed = [cid for cid, (listed, _) in before.items() if listed]
             changed = [o for o in full.objects if after[o.id] != before.get(o.id)]
             for name in SCANS:
-                if not _update_scan_attributes(objs[name], full.labels[name], shown, name,
-                                               was_listed, changed, types):
-                    _write_scan_attributes(objs[name], shown.labels[name], shown.scores[name],
-                                           types)
+                if not _update_scan_attributes(objs[name], full.labels[name], shown, name, was_listed, changed, types):
+                    _write_scan_attributes(objs[name], shown.labels[name], shown.scores[name], types)
             children = _type_collections(root)
             for o in full.objects:
                 _show_object(changes[o.id], o, shown_by_id.get(o.id), children)
@@ -654,8 +659,9 @@ def filter_results(threshold: float, scene=None) -> DetectionResult:
     return full
 
 
-def _update_scan_attributes(obj, labels: np.ndarray, shown: DetectionResult, name: str,
-                            was_listed: list, changed: list, types: dict) -> bool:
+def _update_scan_attributes(
+    obj, labels: np.ndarray, shown: DetectionResult, name: str, was_listed: list, changed: list, types: dict
+) -> bool:
     """:func:`filter_results`'s fast path: rewrite a scan's attributes in place, the
     colours only on the vertices of the ``changed`` objects (the slider stays live on
     scans of millions of vertices). The same values as :func:`_write_scan_attributes`.
@@ -666,9 +672,17 @@ def _update_scan_attributes(obj, labels: np.ndarray, shown: DetectionResult, nam
     color = mesh.color_attributes.get(COLOR_ATTRIBUTE)
     own = mesh.color_attributes.get(str(mesh.get(PREVIOUS_COLOR, "")) or "\0")
     n = len(labels)
-    if (ids_attr is None or score_attr is None or color is None or own is None
-            or own.name == COLOR_ATTRIBUTE or own.domain != "POINT" or color.domain != "POINT"
-            or color.data_type != "FLOAT_COLOR" or len(mesh.vertices) != n):
+    if (
+        ids_attr is None
+        or score_attr is None
+        or color is None
+        or own is None
+        or own.name == COLOR_ATTRIBUTE
+        or own.domain != "POINT"
+        or color.domain != "POINT"
+        or color.data_type != "FLOAT_COLOR"
+        or len(mesh.vertices) != n
+    ):
         return False
     current = np.empty(n, dtype=np.int32)
     ids_attr.data.foreach_get("value", current)
@@ -728,12 +742,18 @@ def result_from_scene(reference_obj, rescan_obj, scene=None) -> DetectionResult:
     for obj in change_objects(scene):
         scan = str(obj["scan"])
         if scan not in objs or obj.get("source") != objs[scan].name:
-            raise InputError(None, f"change object {obj.name!r} was cut from {obj.get('source')!r}, "
-                                   "not from the chosen scans; run Detect changes again")
+            raise InputError(
+                None,
+                f"change object {obj.name!r} was cut from {obj.get('source')!r}, "
+                "not from the chosen scans; run Detect changes again",
+            )
         idx = _read_point_attribute(obj.data, SCAN_INDEX, np.int32).astype(np.int64)
         if len(idx) and (idx.min() < 0 or idx.max() >= len(labels[scan])):
-            raise InputError(None, f"change object {obj.name!r} indexes vertices outside "
-                                   f"{objs[scan].name!r}; was the mesh edited after detection?")
+            raise InputError(
+                None,
+                f"change object {obj.name!r} indexes vertices outside "
+                f"{objs[scan].name!r}; was the mesh edited after detection?",
+            )
         keys = obj.keys()
         cid = int(obj[CHANGE_ID_PROP])
         labels[scan][idx] = cid
@@ -744,16 +764,22 @@ def result_from_scene(reference_obj, rescan_obj, scene=None) -> DetectionResult:
         match = obj.get(DETECTED_MATCH if detected else "match")
         transform = obj.get(DETECTED_TRANSFORM if detected else "transform")
         evidence = obj.get("evidence")
-        objects.append(ChangeObject(
-            id=cid, scan=scan, type=str(obj.get(DETECTED_TYPE, obj["type"])), vertex_indices=idx,
-            score=float(obj["score"]), bbox_min=np.array(obj["bbox_min"], dtype=np.float64),
-            bbox_max=np.array(obj["bbox_max"], dtype=np.float64),
-            centroid=np.array(obj["centroid"], dtype=np.float64),
-            match=None if match is None else int(match),
-            transform=None if transform is None else
-            np.array(transform, dtype=np.float64).reshape(4, 4),
-            evidence=None if evidence is None else dict(evidence.to_dict()),
-            listed=bool(obj.get(LISTED_PROP, True))))
+        objects.append(
+            ChangeObject(
+                id=cid,
+                scan=scan,
+                type=str(obj.get(DETECTED_TYPE, obj["type"])),
+                vertex_indices=idx,
+                score=float(obj["score"]),
+                bbox_min=np.array(obj["bbox_min"], dtype=np.float64),
+                bbox_max=np.array(obj["bbox_max"], dtype=np.float64),
+                centroid=np.array(obj["centroid"], dtype=np.float64),
+                match=None if match is None else int(match),
+                transform=None if transform is None else np.array(transform, dtype=np.float64).reshape(4, 4),
+                evidence=None if evidence is None else dict(evidence.to_dict()),
+                listed=bool(obj.get(LISTED_PROP, True)),
+            )
+        )
     return DetectionResult(reference_obj.name, rescan_obj.name, objects, labels, scores)
 
 

@@ -20,6 +20,7 @@ trimmed point-to-plane ICP of the (already roughly aligned) rescan onto the refe
   False`` with a ``reason``) when it is implausibly large, when the fit got worse, or when
   there are too few correspondences.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,10 +30,10 @@ from scipy.spatial.transform import Rotation
 from .errors import InputError
 from .geometry import transform_points
 
-_STAGES = 3            # search radii from max_dist to min_dist
-_STEP_TOL = 1e-5       # metres / radians: a stage has converged
-_EIG_REL = 1e-4        # relative eigenvalue below which a direction is unconstrained
-_MIN_PAIRS = 50        # fewer correspondences than this: do not trust any update
+_STAGES = 3  # search radii from max_dist to min_dist
+_STEP_TOL = 1e-5  # metres / radians: a stage has converged
+_EIG_REL = 1e-4  # relative eigenvalue below which a direction is unconstrained
+_MIN_PAIRS = 50  # fewer correspondences than this: do not trust any update
 
 
 def _points(name: str, a, cols: int = 3) -> np.ndarray:
@@ -42,8 +43,7 @@ def _points(name: str, a, cols: int = 3) -> np.ndarray:
     return a
 
 
-def _pairs(tree: cKDTree, normals: np.ndarray, ref: np.ndarray, pts: np.ndarray,
-           radius: float, trim: float):
+def _pairs(tree: cKDTree, normals: np.ndarray, ref: np.ndarray, pts: np.ndarray, radius: float, trim: float):
     """Trimmed point-to-plane correspondences of ``pts`` (k, 3) within ``radius``.
 
     Returns (index into pts, signed residuals n.(p - q), normals), for the ``trim``
@@ -67,10 +67,19 @@ def _fit_quality(tree, normals, ref, pts, radius, trim, inlier_radius):
     return rmse, float(np.isfinite(dist).mean())
 
 
-def refine_alignment(ref_points, ref_normals, mov_points, max_iter: int = 30,
-                     max_dist: float = 0.10, trim: float = 0.7, subsample: int = 20000,
-                     seed: int = 0, min_dist: float = 0.03,
-                     max_translation: float = 0.2, max_rotation_deg: float = 5.0):
+def refine_alignment(
+    ref_points,
+    ref_normals,
+    mov_points,
+    max_iter: int = 30,
+    max_dist: float = 0.10,
+    trim: float = 0.7,
+    subsample: int = 20000,
+    seed: int = 0,
+    min_dist: float = 0.03,
+    max_translation: float = 0.2,
+    max_rotation_deg: float = 5.0,
+):
     """Correction that moves ``mov_points`` onto the reference surface.
 
     Parameters
@@ -121,10 +130,20 @@ def refine_alignment(ref_points, ref_normals, mov_points, max_iter: int = 30,
     ref, nrm = ref[good], nrm[good] / length[good, None]
     mov = mov[np.isfinite(mov).all(1)]
 
-    stats = dict(rmse_before=float("inf"), rmse_after=float("inf"), inlier_fraction=0.0,
-                 inlier_fraction_before=0.0, rotation_deg=0.0, translation_m=0.0,
-                 centroid_shift_m=0.0, iterations=0, n_pairs=0, degenerate_dims=0,
-                 accepted=False, reason="")
+    stats = dict(
+        rmse_before=float("inf"),
+        rmse_after=float("inf"),
+        inlier_fraction=0.0,
+        inlier_fraction_before=0.0,
+        rotation_deg=0.0,
+        translation_m=0.0,
+        centroid_shift_m=0.0,
+        iterations=0,
+        n_pairs=0,
+        degenerate_dims=0,
+        accepted=False,
+        reason="",
+    )
     if len(ref) < _MIN_PAIRS or len(mov) < _MIN_PAIRS:
         stats["reason"] = f"too few points ({len(ref)} reference, {len(mov)} rescan)"
         return np.eye(4), stats
@@ -171,17 +190,16 @@ def refine_alignment(ref_points, ref_normals, mov_points, max_iter: int = 30,
 
     rot = float(np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude()))
     shift = float(np.linalg.norm(transform_points(T, centre[None])[0] - centre))
-    stats.update(rotation_deg=rot, translation_m=float(np.linalg.norm(T[:3, 3])),
-                 centroid_shift_m=shift)
+    stats.update(rotation_deg=rot, translation_m=float(np.linalg.norm(T[:3, 3])), centroid_shift_m=shift)
     rmse1, inl1 = quality(transform_points(T, sample))
     if stats["n_pairs"] < _MIN_PAIRS:
         reason = f"too few correspondences ({stats['n_pairs']}) within {radii[stage]:.3f} m"
     elif shift > max_translation or rot > max_rotation_deg:
-        reason = (f"correction too large ({shift:.3f} m, {rot:.2f} deg; limits "
-                  f"{max_translation} m, {max_rotation_deg} deg)")
+        reason = (
+            f"correction too large ({shift:.3f} m, {rot:.2f} deg; limits {max_translation} m, {max_rotation_deg} deg)"
+        )
     elif rmse1 > rmse0 or inl1 < inl0:
-        reason = (f"fit got worse (rmse {rmse0:.4f} -> {rmse1:.4f} m, inliers "
-                  f"{inl0:.3f} -> {inl1:.3f})")
+        reason = f"fit got worse (rmse {rmse0:.4f} -> {rmse1:.4f} m, inliers {inl0:.3f} -> {inl1:.3f})"
     else:
         stats.update(rmse_after=rmse1, inlier_fraction=inl1, accepted=True)
         return T, stats

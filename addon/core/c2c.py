@@ -18,6 +18,7 @@ that only one scan saw (the upper walls a sensor held at chest height misses).
 The score of an object is size-based, ``1 - exp(-n / 500)`` for ``n`` vertices: a large
 cluster of unexplained vertices is more likely a real object than a few stray ones.
 """
+
 from __future__ import annotations
 
 import time
@@ -81,8 +82,14 @@ def voxel_components(points: np.ndarray, voxel: float) -> np.ndarray:
     return lab[tuple(ijk.T)].astype(np.int64) - 1
 
 
-def detect_c2c(reference: Scan, rescan: Scan, tau: float = TAU, voxel: float = DEFAULT_VOXEL,
-               min_vertices: int = MIN_OBJECT_VERTICES, crop: bool = True) -> DetectionResult:
+def detect_c2c(
+    reference: Scan,
+    rescan: Scan,
+    tau: float = TAU,
+    voxel: float = DEFAULT_VOXEL,
+    min_vertices: int = MIN_OBJECT_VERTICES,
+    crop: bool = True,
+) -> DetectionResult:
     """Cloud-to-cloud change detection (see the module docstring).
 
     Parameters
@@ -125,17 +132,30 @@ def detect_c2c(reference: Scan, rescan: Scan, tau: float = TAU, voxel: float = D
             for c in np.argsort(-sizes, kind="stable"):  # big first: ids follow confidence
                 if sizes[c] < min_vertices:
                     break
-                idx = np.sort(changed[order[starts[c]:starts[c] + sizes[c]]])
+                idx = np.sort(changed[order[starts[c] : starts[c] + sizes[c]]])
                 score = float(1.0 - np.exp(-sizes[c] / SCORE_SCALE))
                 p = pts[idx]
-                obj = ChangeObject(id=len(objects) + 1, scan=scan, type=typ, vertex_indices=idx,
-                                   score=score, bbox_min=p.min(0), bbox_max=p.max(0), centroid=p.mean(0))
+                obj = ChangeObject(
+                    id=len(objects) + 1,
+                    scan=scan,
+                    type=typ,
+                    vertex_indices=idx,
+                    score=score,
+                    bbox_min=p.min(0),
+                    bbox_max=p.max(0),
+                    centroid=p.mean(0),
+                )
                 objects.append(obj)
                 labels[scan][idx] = obj.id
                 scores[scan][idx] = score
         timings[f"c2c_{scan}"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
-    return DetectionResult(reference.id, rescan.id, objects, labels, scores,
-                           params={"method": "c2c", "tau": tau, "voxel": voxel,
-                                   "min_vertices": min_vertices, "crop": bool(crop)},
-                           timings=timings)
+    return DetectionResult(
+        reference.id,
+        rescan.id,
+        objects,
+        labels,
+        scores,
+        params={"method": "c2c", "tau": tau, "voxel": voxel, "min_vertices": min_vertices, "crop": bool(crop)},
+        timings=timings,
+    )

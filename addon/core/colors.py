@@ -1,4 +1,5 @@
 """The sRGB transfer function: scans store sRGB colours, Blender and glTF linear ones."""
+
 from __future__ import annotations
 
 import numpy as np

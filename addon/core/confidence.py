@@ -8,6 +8,7 @@ tuning seeds by ``headless/calibrate.py`` and shipped as data in
 "fitted_on", ...}}}``). A method without a fitted model keeps its ranking score and lists
 every detection.
 """
+
 from __future__ import annotations
 
 import functools
@@ -29,9 +30,21 @@ def _data() -> dict:
 #: from the data file (0: list everything, when there is none).
 MIN_CONFIDENCE = float(_data().get("min_confidence", 0.0))
 #: The model's inputs, in order (see :func:`features`).
-FEATURE_NAMES = ("log_vertices", "log_voxels", "log_extent", "log_thickness", "log_other_distance",
-                 "seed_share", "vote_share", "log_seen_views", "border_share", "long_edge_share",
-                 "mask_agreement", "has_masks", "rank_score")
+FEATURE_NAMES = (
+    "log_vertices",
+    "log_voxels",
+    "log_extent",
+    "log_thickness",
+    "log_other_distance",
+    "seed_share",
+    "vote_share",
+    "log_seen_views",
+    "border_share",
+    "long_edge_share",
+    "mask_agreement",
+    "has_masks",
+    "rank_score",
+)
 
 
 def features(obj: dict) -> list:
@@ -40,11 +53,21 @@ def features(obj: dict) -> list:
     input: only places confident on their own are paired (``pipeline``)."""
     e = obj["evidence"]
     has_masks = e["mask_agreement"] >= 0
-    return [math.log1p(e["n_vertices"]), math.log1p(e["voxels"]), math.log(e["extent_m"] + 0.01),
-            math.log(e["thickness_m"] + 0.005), math.log(e["other_distance_m"] + 0.005),
-            e["seed_share"], e["vote_share"], math.log1p(e["seen_views"]), e["border_share"],
-            e["long_edge_share"], e["mask_agreement"] if has_masks else 0.0, float(has_masks),
-            float(e["rank_score"] if "rank_score" in e else obj["score"])]
+    return [
+        math.log1p(e["n_vertices"]),
+        math.log1p(e["voxels"]),
+        math.log(e["extent_m"] + 0.01),
+        math.log(e["thickness_m"] + 0.005),
+        math.log(e["other_distance_m"] + 0.005),
+        e["seed_share"],
+        e["vote_share"],
+        math.log1p(e["seen_views"]),
+        e["border_share"],
+        e["long_edge_share"],
+        e["mask_agreement"] if has_masks else 0.0,
+        float(has_masks),
+        float(e["rank_score"] if "rank_score" in e else obj["score"]),
+    ]
 
 
 def feature_matrix(objects: list) -> np.ndarray:
@@ -67,8 +90,9 @@ def _models() -> dict:
     models = _data().get("methods", {})
     for name, m in models.items():
         if m.get("features", list(FEATURE_NAMES)) != list(FEATURE_NAMES):
-            raise RuntimeError(f"{DATA_PATH}: the {name} model was fitted on other features; "
-                               "refit it with headless/calibrate.py")
+            raise RuntimeError(
+                f"{DATA_PATH}: the {name} model was fitted on other features; refit it with headless/calibrate.py"
+            )
     return models
 
 

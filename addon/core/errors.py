@@ -5,6 +5,7 @@ missing file, a malformed header, NaN vertices, a pose that is not rigid ...). T
 prints ``str(error)`` on one line and exits with code 2; the Blender operators pass it
 to ``self.report({'ERROR'}, ...)``. Internal bugs stay ordinary exceptions (exit 1).
 """
+
 from __future__ import annotations
 
 import os

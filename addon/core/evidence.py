@@ -10,14 +10,26 @@ views), how well the masks hold it together, its size, and whether it was paired
 Every function takes numpy arrays and returns numpy arrays or plain dicts; nothing here
 imports bpy.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 #: The evidence of one object, in the order ``changes.json`` lists it.
-FEATURES = ("n_vertices", "voxels", "extent_m", "thickness_m", "other_distance_m", "seed_share",
-            "vote_share", "seen_views", "border_share", "long_edge_share", "mask_agreement",
-            "rank_score")
+FEATURES = (
+    "n_vertices",
+    "voxels",
+    "extent_m",
+    "thickness_m",
+    "other_distance_m",
+    "seed_share",
+    "vote_share",
+    "seen_views",
+    "border_share",
+    "long_edge_share",
+    "mask_agreement",
+    "rank_score",
+)
 #: Distances to the other scan are clipped here (metres): beyond it, "far" is all it says.
 MAX_OTHER_DISTANCE = 0.5
 #: An edge longer than this many times the scan's median edge is a "long triangle" edge
@@ -50,8 +62,7 @@ def border_vertices(n_vertices: int, faces: np.ndarray) -> np.ndarray:
     return out
 
 
-def long_edge_vertices(vertices: np.ndarray, faces: np.ndarray,
-                       factor: float = LONG_EDGE_FACTOR) -> np.ndarray:
+def long_edge_vertices(vertices: np.ndarray, faces: np.ndarray, factor: float = LONG_EDGE_FACTOR) -> np.ndarray:
     """(n,) bool: vertices of a face with an edge over ``factor`` times the median edge.
 
     Parameters
@@ -62,7 +73,7 @@ def long_edge_vertices(vertices: np.ndarray, faces: np.ndarray,
     out = np.zeros(len(vertices), bool)
     if len(faces) == 0:
         return out
-    v = np.asarray(vertices, np.float32)   # lengths to well under a micrometre: plenty
+    v = np.asarray(vertices, np.float32)  # lengths to well under a micrometre: plenty
     sq = np.empty((len(faces), 3), np.float32)
     for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
         d = v[faces[:, a]] - v[faces[:, b]]
@@ -84,11 +95,20 @@ def thickness(points: np.ndarray) -> float:
     return float(4.0 * np.sqrt(max(float(ev[0]), 0.0)))
 
 
-def object_evidence(idx: np.ndarray, vertices: np.ndarray, seed: np.ndarray, votes: np.ndarray,
-                    seen: np.ndarray, border: np.ndarray, long_edge: np.ndarray, voxel: float,
-                    sv_labels: "np.ndarray | None" = None, edges: "np.ndarray | None" = None,
-                    agreement: "np.ndarray | None" = None,
-                    other_distance: "np.ndarray | None" = None) -> dict:
+def object_evidence(
+    idx: np.ndarray,
+    vertices: np.ndarray,
+    seed: np.ndarray,
+    votes: np.ndarray,
+    seen: np.ndarray,
+    border: np.ndarray,
+    long_edge: np.ndarray,
+    voxel: float,
+    sv_labels: "np.ndarray | None" = None,
+    edges: "np.ndarray | None" = None,
+    agreement: "np.ndarray | None" = None,
+    other_distance: "np.ndarray | None" = None,
+) -> dict:
     """The evidence of one object (see :data:`FEATURES`).
 
     Parameters
@@ -130,12 +150,16 @@ def object_evidence(idx: np.ndarray, vertices: np.ndarray, seed: np.ndarray, vot
     far = 0.0
     if other_distance is not None and len(other_distance):
         far = float(min(np.median(other_distance), MAX_OTHER_DISTANCE))
-    return {"n_vertices": float(len(idx)), "voxels": float(len(cells)),
-            "extent_m": float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(idx) else 0.0,
-            "thickness_m": thickness(pts), "other_distance_m": far,
-            "seed_share": float(seed[idx].mean()) if len(idx) else 0.0,
-            "vote_share": float(np.mean(votes[idx][looked] / s[looked])) if looked.any() else 0.0,
-            "seen_views": float(np.median(s)) if len(idx) else 0.0,
-            "border_share": float(border[idx].mean()) if len(idx) else 0.0,
-            "long_edge_share": float(long_edge[idx].mean()) if len(idx) else 0.0,
-            "mask_agreement": inner}
+    return {
+        "n_vertices": float(len(idx)),
+        "voxels": float(len(cells)),
+        "extent_m": float(np.linalg.norm(pts.max(0) - pts.min(0))) if len(idx) else 0.0,
+        "thickness_m": thickness(pts),
+        "other_distance_m": far,
+        "seed_share": float(seed[idx].mean()) if len(idx) else 0.0,
+        "vote_share": float(np.mean(votes[idx][looked] / s[looked])) if looked.any() else 0.0,
+        "seen_views": float(np.median(s)) if len(idx) else 0.0,
+        "border_share": float(border[idx].mean()) if len(idx) else 0.0,
+        "long_edge_share": float(long_edge[idx].mean()) if len(idx) else 0.0,
+        "mask_agreement": inner,
+    }

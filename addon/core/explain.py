@@ -24,6 +24,7 @@ with what decided its fate:
 :func:`explain_region` does the same for any vertex set (e.g. a ground-truth object).
 Everything is plain JSON-ready Python. No bpy.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -48,8 +49,7 @@ def _seed_pixels(det, side_name: str):
     return out
 
 
-def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
-                   max_masks: int = 8) -> dict:
+def explain_region(det, method: str, side_name: str, vertices, _pixels=None, max_masks: int = 8) -> dict:
     """Explain one vertex set of one scan under ``method`` (see the module docstring).
 
     Parameters
@@ -66,9 +66,12 @@ def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
     idx = np.unique(np.asarray(vertices, dtype=np.int64))
     in_region = np.zeros(side.scan.n_vertices, dtype=bool)
     in_region[idx] = True
-    out = {"scan": side_name, "vertices": int(len(idx)),
-           "seeded_vertices": int(side.seed[idx].sum()),
-           "seed_share_vertices": float(side.seed[idx].mean()) if len(idx) else 0.0}
+    out = {
+        "scan": side_name,
+        "vertices": int(len(idx)),
+        "seeded_vertices": int(side.seed[idx].sum()),
+        "seed_share_vertices": float(side.seed[idx].mean()) if len(idx) else 0.0,
+    }
     if side.seed_unseen is not None:
         out["unseen_seed_vertices"] = int(in_region[side.seed_unseen].sum())
     if len(idx):
@@ -83,9 +86,14 @@ def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
         shows = (pv >= 0) & in_region[np.maximum(pv, 0)]
         n_show = int(shows.sum())
         if n_show:
-            per_view.append({"view": k, "pixels": n_show,
-                             "comparable": int((shows & comparable).sum()),
-                             "seed_pixels": int((shows & seed).sum())})
+            per_view.append(
+                {
+                    "view": k,
+                    "pixels": n_show,
+                    "comparable": int((shows & comparable).sum()),
+                    "seed_pixels": int((shows & seed).sum()),
+                }
+            )
     out["seed_pixels_per_view"] = per_view
 
     opt = det.optimisations.get(method, {}).get(side_name)
@@ -99,10 +107,16 @@ def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
     sizes_v = np.bincount(comp[labels], minlength=len(sizes_sv))
     for c in np.unique(comp[sv]):
         members = np.flatnonzero(comp == c)
-        comps.append({"component": int(c), "region_supervoxels": int(np.isin(sv, members).sum()),
-                      "supervoxels": int(sizes_sv[c]), "vertices": int(sizes_v[c]),
-                      "seed_share": round(float(opt.seed_share[members[0]]), 4),
-                      "changed": bool(opt.seed_share[members[0]] >= det.params.min_seed_share - 1e-12)})
+        comps.append(
+            {
+                "component": int(c),
+                "region_supervoxels": int(np.isin(sv, members).sum()),
+                "supervoxels": int(sizes_sv[c]),
+                "vertices": int(sizes_v[c]),
+                "seed_share": round(float(opt.seed_share[members[0]]), 4),
+                "changed": bool(opt.seed_share[members[0]] >= det.params.min_seed_share - 1e-12),
+            }
+        )
     comps.sort(key=lambda d: -d["region_supervoxels"])
     out["components"] = comps
     out["min_seed_share"] = det.params.min_seed_share
@@ -131,9 +145,15 @@ def explain_region(det, method: str, side_name: str, vertices, _pixels=None,
             if not same.any():
                 continue
             for m, n in zip(*np.unique(a[same], return_counts=True)):
-                joins.append({"image": k, "mask": int(m), "boundary_edges": int(n),
-                              "mask_supervoxels": int((lab == m).sum()),
-                              "mask_supervoxels_in_region": int(((lab == m) & region_sv).sum())})
+                joins.append(
+                    {
+                        "image": k,
+                        "mask": int(m),
+                        "boundary_edges": int(n),
+                        "mask_supervoxels": int((lab == m).sum()),
+                        "mask_supervoxels_in_region": int(((lab == m) & region_sv).sum()),
+                    }
+                )
         joins.sort(key=lambda d: -d["boundary_edges"])
         out["boundary_edges_in_component"] = int(len(e))
         out["joining_masks"] = joins[:max_masks]
@@ -176,7 +196,9 @@ def explain_run(det, method: str, min_lost_vertices: int = 20) -> dict:
             r = explain_region(det, method, side.name, lost[comp], _pixels=pixels)
             r.update(kind="lost")
             regions.append(r)
-    return {"method": method, "seed_threshold_m": det.info.get("seed_threshold_m"),
-            "info": {k: det.info[k] for k in ("seed_vertices", "seeds_dropped_unseen", "views")
-                     if k in det.info},
-            "regions": regions}
+    return {
+        "method": method,
+        "seed_threshold_m": det.info.get("seed_threshold_m"),
+        "info": {k: det.info[k] for k in ("seed_vertices", "seeds_dropped_unseen", "views") if k in det.info},
+        "regions": regions,
+    }

@@ -2,6 +2,7 @@
 
 All poses are camera-to-world 4x4 matrices in OpenCV axes (see :mod:`addon.core.scan`).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,8 +21,7 @@ def rigidity_error(T: np.ndarray) -> float:
     """How far the 4x4 ``T`` is from a rigid motion: max |R^T R - I|, |det R - 1|, bottom row."""
     T = np.asarray(T, dtype=np.float64)
     R = T[:3, :3]
-    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0),
-                     np.abs(T[3] - [0, 0, 0, 1]).max()))
+    return float(max(np.abs(R.T @ R - np.eye(3)).max(), abs(np.linalg.det(R) - 1.0), np.abs(T[3] - [0, 0, 0, 1]).max()))
 
 
 def is_rigid(T: np.ndarray, tol: float = 1e-3) -> bool:

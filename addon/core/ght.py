@@ -19,6 +19,7 @@ The threshold is reported like Barron's reference code: the bin centre ``x[i]`` 
 last bin of class 0 (the mean of such centres when several splits tie), so class 0 is
 ``x <= threshold`` on the bin centres.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -86,8 +87,7 @@ def _preliminaries(n: np.ndarray, x: np.ndarray):
     return w0, w1, p0, p1, mu0, mu1, d0, d1
 
 
-def ght(n, x=None, nu: float = 0.0, tau: float = 0.0, kappa: float = 0.0,
-        omega: float = 0.5):
+def ght(n, x=None, nu: float = 0.0, tau: float = 0.0, kappa: float = 0.0, omega: float = 0.5):
     """Generalized Histogram Thresholding.
 
     Parameters
@@ -120,8 +120,8 @@ def ght(n, x=None, nu: float = 0.0, tau: float = 0.0, kappa: float = 0.0,
     n, xc, shift = _histogram(n, x)
     w0, w1, p0, p1, _, _, d0, d1 = _preliminaries(n, xc)
     # Posterior-mode variances under the scaled inverse chi-squared prior.
-    v0 = _clip((p0 * nu * tau ** 2 + d0) / (p0 * nu + w0))
-    v1 = _clip((p1 * nu * tau ** 2 + d1) / (p1 * nu + w1))
+    v0 = _clip((p0 * nu * tau**2 + d0) / (p0 * nu + w0))
+    v1 = _clip((p1 * nu * tau**2 + d1) / (p1 * nu + w1))
     f0 = -d0 / v0 - w0 * np.log(v0) + 2.0 * (w0 + kappa * omega) * np.log(w0)
     f1 = -d1 / v1 - w1 * np.log(v1) + 2.0 * (w1 + kappa * (1.0 - omega)) * np.log(w1)
     scores = f0 + f1

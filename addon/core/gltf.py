@@ -23,6 +23,7 @@ A change object becomes one glTF node with one mesh:
 No normals, materials or textures. :func:`read_glb` reads such a file back (tests, tools),
 positions and extras in the scan's Z-up frame again.
 """
+
 from __future__ import annotations
 
 import json
@@ -64,8 +65,7 @@ class GlbObject:
 def change_extras(fields: dict) -> dict:
     """Node extras of a change from its ``changes.json`` fields (``ChangeObject.to_json()``
     or the add-on's custom properties): the id as ``change_id``, no vertex list."""
-    keys = ("type", "scan", "n_vertices", "bbox_min", "bbox_max", "centroid", "score",
-            "match", "transform")
+    keys = ("type", "scan", "n_vertices", "bbox_min", "bbox_max", "centroid", "score", "match", "transform")
     out = {"change_id": int(fields["change_id"] if "change_id" in fields else fields["id"])}
     for k in keys:
         if k in fields:
@@ -129,11 +129,14 @@ def glb_bytes(objects: list) -> bytes:
 
     def add(array: np.ndarray, kind: str, target: int, bounds=False) -> int:
         array = np.ascontiguousarray(array)
-        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": array.nbytes,
-                      "target": target})
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": array.nbytes, "target": target})
         blob.extend(_pad(array.tobytes(), b"\0"))
-        acc = {"bufferView": len(views) - 1, "count": int(len(array)), "type": kind,
-               "componentType": _UINT if array.dtype == np.uint32 else _FLOAT}
+        acc = {
+            "bufferView": len(views) - 1,
+            "count": int(len(array)),
+            "type": kind,
+            "componentType": _UINT if array.dtype == np.uint32 else _FLOAT,
+        }
         if bounds:  # POSITION must carry its bounds
             acc["min"] = array.min(0).tolist()
             acc["max"] = array.max(0).tolist()
@@ -156,30 +159,50 @@ def glb_bytes(objects: list) -> bytes:
         }
         per_vertex = (np.full(n, obj.change_id), obj.scores, obj.scan_index)
         for name, values in zip(ATTRIBUTES, per_vertex):
-            attrs[name] = add(np.asarray(values, dtype=np.float32).reshape(n), "SCALAR",
-                              _ARRAY_BUFFER)
+            attrs[name] = add(np.asarray(values, dtype=np.float32).reshape(n), "SCALAR", _ARRAY_BUFFER)
         prims = []
         if len(faces):
-            prims.append({"attributes": attrs, "mode": _TRIANGLES,
-                          "indices": add(faces.astype(np.uint32).reshape(-1), "SCALAR",
-                                         _ELEMENT_ARRAY_BUFFER)})
+            prims.append(
+                {
+                    "attributes": attrs,
+                    "mode": _TRIANGLES,
+                    "indices": add(faces.astype(np.uint32).reshape(-1), "SCALAR", _ELEMENT_ARRAY_BUFFER),
+                }
+            )
         loose = np.setdiff1d(np.arange(n), faces.reshape(-1))
         if len(loose):
-            prims.append({"attributes": attrs, "mode": _POINTS,
-                          "indices": add(loose.astype(np.uint32), "SCALAR", _ELEMENT_ARRAY_BUFFER)})
+            prims.append(
+                {
+                    "attributes": attrs,
+                    "mode": _POINTS,
+                    "indices": add(loose.astype(np.uint32), "SCALAR", _ELEMENT_ARRAY_BUFFER),
+                }
+            )
         meshes.append({"name": obj.name, "primitives": prims})
-        nodes.append({"name": obj.name, "mesh": len(meshes) - 1,
-                      "extras": _json_safe(_extras_frame(obj.extras, Z_UP_TO_Y_UP))})
+        nodes.append(
+            {"name": obj.name, "mesh": len(meshes) - 1, "extras": _json_safe(_extras_frame(obj.extras, Z_UP_TO_Y_UP))}
+        )
 
-    doc = {"asset": {"version": "2.0", "generator": "Scan Changes"},
-           "scene": 0, "scenes": [{"nodes": list(range(len(nodes)))}],
-           "nodes": nodes, "meshes": meshes, "accessors": accessors,
-           "bufferViews": views, "buffers": [{"byteLength": len(blob)}]}
+    doc = {
+        "asset": {"version": "2.0", "generator": "Scan Changes"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(nodes)))}],
+        "nodes": nodes,
+        "meshes": meshes,
+        "accessors": accessors,
+        "bufferViews": views,
+        "buffers": [{"byteLength": len(blob)}],
+    }
     js = _pad(json.dumps(doc, separators=(",", ":"), allow_nan=False).encode(), b" ")
     bin_ = bytes(blob)
     total = 12 + 8 + len(js) + 8 + len(bin_)
-    return (struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON") + js
-            + struct.pack("<I4s", len(bin_), b"BIN\0") + bin_)
+    return (
+        struct.pack("<4sII", b"glTF", 2, total)
+        + struct.pack("<I4s", len(js), b"JSON")
+        + js
+        + struct.pack("<I4s", len(bin_), b"BIN\0")
+        + bin_
+    )
 
 
 def write_glb(path, objects: list) -> None:
@@ -204,9 +227,9 @@ def read_glb(path) -> list:
     if magic != b"glTF":
         raise ValueError(f"{path} is not a GLB file")
     jlen, _ = struct.unpack_from("<I4s", data, 12)
-    doc = json.loads(data[20:20 + jlen])
+    doc = json.loads(data[20 : 20 + jlen])
     blen, _ = struct.unpack_from("<I4s", data, 20 + jlen)
-    blob = data[28 + jlen:28 + jlen + blen]
+    blob = data[28 + jlen : 28 + jlen + blen]
     comps = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
     types = {_FLOAT: np.float32, _UINT: np.uint32, 5123: np.uint16, 5121: np.uint8}
 
@@ -227,9 +250,13 @@ def read_glb(path) -> list:
         extras = node.get("extras", {})
         if isinstance(extras, dict):
             extras = _json_safe(_extras_frame(extras, Z_UP_TO_Y_UP.T))
-        item = {"name": node.get("name", ""), "extras": extras,
-                "attributes": {}, "triangles": np.zeros((0, 3), np.int64),
-                "points": np.zeros(0, np.int64)}
+        item = {
+            "name": node.get("name", ""),
+            "extras": extras,
+            "attributes": {},
+            "triangles": np.zeros((0, 3), np.int64),
+            "points": np.zeros(0, np.int64),
+        }
         for prim in mesh["primitives"]:
             for name, idx in prim["attributes"].items():
                 item["attributes"].setdefault(name, accessor(idx))

@@ -8,6 +8,7 @@ Potts weight in :func:`addon.core.optimise.optimise_changes`; all other edges ge
 
 :func:`photo_weights` is the photoconsistency baseline of Taneja et al. (paper eq. 5).
 """
+
 from __future__ import annotations
 
 from typing import Iterable, Tuple
@@ -21,9 +22,13 @@ import numpy as np
 DEFAULT_MIN_SHARE = 0.3
 
 
-def mask_labels_per_supervoxel(sv_of_vertex: np.ndarray, pixel_vertex: np.ndarray,
-                               label_map: np.ndarray, n_supervoxels: int,
-                               min_share: float = DEFAULT_MIN_SHARE) -> np.ndarray:
+def mask_labels_per_supervoxel(
+    sv_of_vertex: np.ndarray,
+    pixel_vertex: np.ndarray,
+    label_map: np.ndarray,
+    n_supervoxels: int,
+    min_share: float = DEFAULT_MIN_SHARE,
+) -> np.ndarray:
     """Each supervoxel's mask label in one image.
 
     Parameters
@@ -51,8 +56,9 @@ def mask_labels_per_supervoxel(sv_of_vertex: np.ndarray, pixel_vertex: np.ndarra
     pixel_vertex = np.asarray(pixel_vertex)
     label_map = np.asarray(label_map)
     if pixel_vertex.shape != label_map.shape or pixel_vertex.ndim != 2:
-        raise ValueError(f"pixel_vertex {pixel_vertex.shape} and label_map {label_map.shape} "
-                         "must be the same (H, W) image")
+        raise ValueError(
+            f"pixel_vertex {pixel_vertex.shape} and label_map {label_map.shape} must be the same (H, W) image"
+        )
     if not 0.0 <= min_share <= 1.0:
         raise ValueError(f"min_share must lie in [0, 1], got {min_share}")
     S = int(n_supervoxels)
@@ -61,8 +67,7 @@ def mask_labels_per_supervoxel(sv_of_vertex: np.ndarray, pixel_vertex: np.ndarra
     pv = pixel_vertex.ravel()
     seen = pv >= 0
     if seen.any() and pv.max() >= len(sv_of_vertex):
-        raise ValueError(f"pixel_vertex holds vertex {pv.max()} but there are only "
-                         f"{len(sv_of_vertex)} vertices")
+        raise ValueError(f"pixel_vertex holds vertex {pv.max()} but there are only {len(sv_of_vertex)} vertices")
     sv = sv_of_vertex[pv[seen]].astype(np.int64)
     lab = label_map.ravel()[seen].astype(np.int64)
     in_sv = sv >= 0
@@ -99,8 +104,7 @@ def _check_edges(edges: np.ndarray, n_nodes: int) -> np.ndarray:
     return edges
 
 
-def mask_agreement(edges: np.ndarray, per_image_labels: Iterable[np.ndarray]
-                   ) -> Tuple[np.ndarray, np.ndarray]:
+def mask_agreement(edges: np.ndarray, per_image_labels: Iterable[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
     """In how many images each edge's ends share a mask, and in how many both are labelled.
 
     Parameters
@@ -155,8 +159,7 @@ def same_mask_edges(edges: np.ndarray, per_image_labels: Iterable[np.ndarray]) -
     return same > 0
 
 
-def concave_edges(edges: np.ndarray, centroids: np.ndarray, normals: np.ndarray,
-                  min_angle_deg: float) -> np.ndarray:
+def concave_edges(edges: np.ndarray, centroids: np.ndarray, normals: np.ndarray, min_angle_deg: float) -> np.ndarray:
     """Which supervoxel edges cross a concave crease sharper than ``min_angle_deg``.
 
     The local-convexity test of Stein et al. (LCCP, CVPR 2014) on the supervoxel graph:
@@ -186,8 +189,7 @@ def concave_edges(edges: np.ndarray, centroids: np.ndarray, normals: np.ndarray,
     centroids = np.asarray(centroids, dtype=np.float64)
     normals = np.asarray(normals, dtype=np.float64)
     if centroids.shape != normals.shape or centroids.ndim != 2 or centroids.shape[1] != 3:
-        raise ValueError(f"centroids and normals must both be (S, 3), got {centroids.shape} "
-                         f"and {normals.shape}")
+        raise ValueError(f"centroids and normals must both be (S, 3), got {centroids.shape} and {normals.shape}")
     edges = _check_edges(edges, len(centroids))
     i, j = edges[:, 0], edges[:, 1]
     cos = np.einsum("ij,ij->i", normals[i], normals[j])

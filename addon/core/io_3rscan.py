@@ -10,6 +10,7 @@ each reference entry of ``3RScan.json`` lists its rescans with the rescan->refer
 A :class:`ScanPair` always holds the rescan **already mapped into the reference
 frame** (vertices and frame poses; vertex order untouched) plus the transform applied.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -55,6 +56,7 @@ class ScanPair:
 
 # --------------------------------------------------------------------------- 3RScan.json
 
+
 def read_3rscan_index(root) -> list:
     """Parse and check ``ROOT/3RScan.json``.
 
@@ -95,23 +97,33 @@ def read_3rscan_index(root) -> list:
             rid = scan["reference"]
             _check_scan_id(index_path, rid, f"{where}: scan {j}")
             if rid in seen:
-                raise InputError(index_path, f"rescan {rid} is listed twice (under reference "
-                                             f"{seen[rid]} and {entry['reference']}); keep one")
+                raise InputError(
+                    index_path,
+                    f"rescan {rid} is listed twice (under reference {seen[rid]} and {entry['reference']}); keep one",
+                )
             seen[rid] = entry["reference"]
             if "transform" in scan:
                 t = scan["transform"]
                 if not (isinstance(t, list) and len(t) == 16 and all(_is_number(x) for x in t)):
-                    raise InputError(index_path, f"{where}: rescan {rid} has a 'transform' "
-                                                 "that is not 16 finite numbers")
+                    raise InputError(
+                        index_path, f"{where}: rescan {rid} has a 'transform' that is not 16 finite numbers"
+                    )
     return entries
 
 
 def _check_scan_id(index_path: Path, scan_id, where: str) -> None:
     """A scan id names a folder directly inside the 3RScan root: a plain folder name."""
-    if not (isinstance(scan_id, str) and scan_id and scan_id not in (".", "..")
-            and "/" not in scan_id and "\\" not in scan_id and "\0" not in scan_id):
-        raise InputError(index_path, f"{where}: scan id {scan_id!r} is not a plain folder name "
-                                     "inside the 3RScan folder")
+    if not (
+        isinstance(scan_id, str)
+        and scan_id
+        and scan_id not in (".", "..")
+        and "/" not in scan_id
+        and "\\" not in scan_id
+        and "\0" not in scan_id
+    ):
+        raise InputError(
+            index_path, f"{where}: scan id {scan_id!r} is not a plain folder name inside the 3RScan folder"
+        )
 
 
 def list_rescans(root) -> list:
@@ -134,12 +146,14 @@ def find_rescan(root, rescan_id: str):
                 return e["reference"], s
     index_path = Path(root) / INDEX_NAME
     if any(e["reference"] == rescan_id for e in entries):
-        raise InputError(index_path, f"'{rescan_id}' is a reference scan, not a rescan; "
-                                     "name one of its rescans")
+        raise InputError(index_path, f"'{rescan_id}' is a reference scan, not a rescan; name one of its rescans")
     ids = [s["reference"] for e in entries for s in e.get("scans", [])]
     some = ", ".join(ids[:3]) + (", ..." if len(ids) > 3 else "")
-    raise InputError(index_path, f"rescan id '{rescan_id}' is not listed; the file lists "
-                                 f"{len(ids)} rescan ids" + (f" (e.g. {some})" if ids else ""))
+    raise InputError(
+        index_path,
+        f"rescan id '{rescan_id}' is not listed; the file lists "
+        f"{len(ids)} rescan ids" + (f" (e.g. {some})" if ids else ""),
+    )
 
 
 def column_major_transform(values) -> np.ndarray:
@@ -148,6 +162,7 @@ def column_major_transform(values) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- frames
+
 
 def load_frames(scan_dir, cache_dir=None) -> "Frames | None":
     """The posed RGB-D sequence of a 3RScan scan folder, or None when it has none.
@@ -184,15 +199,15 @@ def load_frames(scan_dir, cache_dir=None) -> "Frames | None":
     shown_info = _user_path(info_path, folder, archive)
     color, depth = _intrinsics(shown_info, info, "Color"), None
     if color is None:
-        raise InputError(shown_info, "no m_calibrationColorIntrinsic (with m_colorWidth, "
-                                     "m_colorHeight): cannot place the frames")
+        raise InputError(
+            shown_info, "no m_calibrationColorIntrinsic (with m_colorWidth, m_colorHeight): cannot place the frames"
+        )
     numbered = sorted((int(m.group(1)), p.name) for p in seq.iterdir() if (m := _FRAME.match(p.name)))
     if not numbered:
         raise InputError(_user_path(seq, folder, archive), "the sequence has no frame-NNNNNN.pose.txt files")
     declared = info.get("m_frames.size")
     if declared and declared[0] != len(numbered):
-        log.warning("%s: m_frames.size = %d but %d pose files were found", shown_info,
-                    int(declared[0]), len(numbered))
+        log.warning("%s: m_frames.size = %d but %d pose files were found", shown_info, int(declared[0]), len(numbered))
     poses, names, colors, depths = [], [], [], []
     for _, pose_name in numbered:
         stem = pose_name[: -len(".pose.txt")]
@@ -205,14 +220,23 @@ def load_frames(scan_dir, cache_dir=None) -> "Frames | None":
     if depth_paths is not None:
         depth = _intrinsics(shown_info, info, "Depth")
         if depth is None:
-            raise InputError(shown_info, "depth images exist but there is no "
-                                         "m_calibrationDepthIntrinsic with m_depthWidth/m_depthHeight")
+            raise InputError(
+                shown_info,
+                "depth images exist but there is no m_calibrationDepthIntrinsic with m_depthWidth/m_depthHeight",
+            )
         _check_image_size(depth_paths[0], depth, _user_path(Path(depth_paths[0]), folder, archive))
     if color_paths is not None:
         _check_image_size(color_paths[0], color, _user_path(Path(color_paths[0]), folder, archive))
     shift = float(info["m_depthShift"][0]) if info.get("m_depthShift") else 1000.0
-    return Frames(intrinsics=color, poses=np.stack(poses), color_paths=color_paths,
-                  depth_paths=depth_paths, depth_intrinsics=depth, depth_shift=shift, names=names)
+    return Frames(
+        intrinsics=color,
+        poses=np.stack(poses),
+        color_paths=color_paths,
+        depth_paths=depth_paths,
+        depth_intrinsics=depth,
+        depth_shift=shift,
+        names=names,
+    )
 
 
 def _default_cache() -> Path:
@@ -303,8 +327,10 @@ def _read_pose(path: Path, shown) -> np.ndarray:
         raise InputError(shown, f"the pose has {values.size} numbers, expected 16 (a 4x4 matrix)")
     pose = values.reshape(4, 4)
     if not is_rigid(pose):
-        raise InputError(shown, "the pose is not a rigid transform (rotation error "
-                                f"{rigidity_error(pose):.3g}, or non-finite values)")
+        raise InputError(
+            shown,
+            f"the pose is not a rigid transform (rotation error {rigidity_error(pose):.3g}, or non-finite values)",
+        )
     return pose
 
 
@@ -315,8 +341,10 @@ def _image_list(paths, folder: Path, archive: Path):
         return None
     if not all(exists):
         missing = paths[exists.index(False)]
-        raise InputError(_user_path(missing, folder, archive),
-                         f"missing: {sum(exists)} of {len(paths)} frames have this kind of image")
+        raise InputError(
+            _user_path(missing, folder, archive),
+            f"missing: {sum(exists)} of {len(paths)} frames have this kind of image",
+        )
     return [str(p) for p in paths]
 
 
@@ -333,6 +361,7 @@ def _check_image_size(path: str, intr: Intrinsics, shown, source: str = "_info.t
 
 
 # --------------------------------------------------------------------------- pairs
+
 
 def load_3rscan_pair(root, rescan_id: str, with_frames: bool = True, cache_dir=None) -> ScanPair:
     """Load a rescan and its reference from a 3RScan folder.
@@ -358,8 +387,10 @@ def load_3rscan_pair(root, rescan_id: str, with_frames: bool = True, cache_dir=N
         raise InputError(root / INDEX_NAME, f"rescan {rescan_id} has no 'transform' key")
     T = column_major_transform(entry["transform"])
     if not is_rigid(T):
-        raise InputError(root / INDEX_NAME, f"the transform of rescan {rescan_id} is not rigid "
-                                            f"(error {rigidity_error(T):.3g}; expected column-major)")
+        raise InputError(
+            root / INDEX_NAME,
+            f"the transform of rescan {rescan_id} is not rigid (error {rigidity_error(T):.3g}; expected column-major)",
+        )
     reference = _read_scan_mesh(root, ref_id)
     rescan = _read_scan_mesh(root, rescan_id)
     if with_frames:
@@ -416,8 +447,10 @@ def _read_scan_mesh(root: Path, scan_id: str) -> Scan:
 def _check_mesh_for_frames(scan: Scan) -> None:
     """Frames are checked against the mesh's extent: a mesh without one is the problem."""
     if scan.n_vertices < 3 or len(scan.faces) == 0:
-        raise InputError(scan.path, f"the mesh has {scan.n_vertices} vertices and "
-                                    f"{len(scan.faces)} faces: it is not a scan of a room")
+        raise InputError(
+            scan.path,
+            f"the mesh has {scan.n_vertices} vertices and {len(scan.faces)} faces: it is not a scan of a room",
+        )
 
 
 def _check_pose_units(frames: Frames, scan: Scan, where) -> Frames:
@@ -448,10 +481,13 @@ def _check_pose_units(frames: Frames, scan: Scan, where) -> Frames:
         poses[:, :3, 3] /= 1000.0
         return replace(frames, poses=poses)
     med = np.median(centres, axis=0)
-    raise InputError(where, f"the camera positions (median {np.round(med, 2).tolist()}) lie outside "
-                            f"the mesh's bounding box {np.round(lo, 2).tolist()}..{np.round(hi, 2).tolist()} "
-                            f"(margin {margin:.2f} m), also if read as millimetres: the poses do not "
-                            "belong to this mesh or use other units")
+    raise InputError(
+        where,
+        f"the camera positions (median {np.round(med, 2).tolist()}) lie outside "
+        f"the mesh's bounding box {np.round(lo, 2).tolist()}..{np.round(hi, 2).tolist()} "
+        f"(margin {margin:.2f} m), also if read as millimetres: the poses do not "
+        "belong to this mesh or use other units",
+    )
 
 
 def read_transform_file(path) -> np.ndarray:
@@ -488,8 +524,11 @@ def read_transform_file(path) -> np.ndarray:
     if not np.isfinite(T).all():
         raise InputError(path, "the transform holds NaN or infinite numbers")
     if not is_rigid(T):
-        raise InputError(path, f"the transform is not rigid (error {rigidity_error(T):.3g}): "
-                               "expected a rotation plus translation, row-major")
+        raise InputError(
+            path,
+            f"the transform is not rigid (error {rigidity_error(T):.3g}): "
+            "expected a rotation plus translation, row-major",
+        )
     return T
 
 
@@ -522,8 +561,14 @@ def read_frames_json(path) -> Frames:
             raise InputError(path, f"missing key 'intrinsics.{key}'")
         if not _is_number(intr[key]):
             raise InputError(path, f"'intrinsics.{key}' is not a number")
-    intrinsics = Intrinsics(fx=float(intr["fx"]), fy=float(intr["fy"]), cx=float(intr["cx"]),
-                            cy=float(intr["cy"]), width=int(intr["width"]), height=int(intr["height"]))
+    intrinsics = Intrinsics(
+        fx=float(intr["fx"]),
+        fy=float(intr["fy"]),
+        cx=float(intr["cx"]),
+        cy=float(intr["cy"]),
+        width=int(intr["width"]),
+        height=int(intr["height"]),
+    )
     if min(intrinsics.fx, intrinsics.fy, intrinsics.width, intrinsics.height) <= 0:
         raise InputError(path, "intrinsics fx, fy, width and height must be positive")
     frames = obj["frames"]
@@ -538,8 +583,7 @@ def read_frames_json(path) -> Frames:
             raise InputError(path, f"'frames[{i}].pose' must be 16 numbers (row-major 4x4)")
         pose = values.reshape(4, 4)
         if not is_rigid(pose):
-            raise InputError(path, f"'frames[{i}].pose' is not a rigid transform "
-                                   f"(error {rigidity_error(pose):.3g})")
+            raise InputError(path, f"'frames[{i}].pose' is not a rigid transform (error {rigidity_error(pose):.3g})")
         poses.append(pose)
         for kind in images:
             images[kind].append(f.get(kind))
@@ -562,8 +606,13 @@ def read_frames_json(path) -> Frames:
     shift = obj.get("depth_shift", 1000.0)
     if not _is_number(shift) or shift <= 0:
         raise InputError(path, "'depth_shift' must be a positive number")
-    return Frames(intrinsics=intrinsics, poses=np.stack(poses), color_paths=paths["color"],
-                  depth_paths=paths["depth"], depth_shift=float(shift))
+    return Frames(
+        intrinsics=intrinsics,
+        poses=np.stack(poses),
+        color_paths=paths["color"],
+        depth_paths=paths["depth"],
+        depth_shift=float(shift),
+    )
 
 
 def load_generic_pair(reference_path, rescan_path, transform_path=None, frames_path=None) -> ScanPair:
@@ -589,6 +638,7 @@ def load_generic_pair(reference_path, rescan_path, transform_path=None, frames_p
 
 
 # --------------------------------------------------------------------------- helpers
+
 
 def _load_json(path: Path):
     try:

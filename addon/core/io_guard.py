@@ -9,6 +9,7 @@ returned value is checked against the reader's contract (finite vertices, faces 
 colours in [0, 1], sane intrinsics, rigid poses ...). Genuine bugs still surface, as a
 message naming the file and the exception, instead of a traceback from deep inside numpy.
 """
+
 from __future__ import annotations
 
 import functools
@@ -21,14 +22,29 @@ import numpy as np
 from .errors import InputError
 from .geometry import is_rigid
 
-MAX_MESSAGE = 300           # characters: an InputError stays one readable line
-MAX_IMAGE_SIDE = 1 << 16    # pixels: wider or taller images are nonsense
+MAX_MESSAGE = 300  # characters: an InputError stays one readable line
+MAX_IMAGE_SIDE = 1 << 16  # pixels: wider or taller images are nonsense
 
 # What a malformed file can make a parser raise. MemoryError too: a header that claims
 # billions of elements must fail as bad input, not take the tool down.
-_FILE_ERRORS = (ValueError, TypeError, IndexError, KeyError, OverflowError, OSError,
-                UnicodeError, RecursionError, NotImplementedError, RuntimeError, EOFError,
-                AttributeError, MemoryError, zipfile.BadZipFile, zlib.error, ZeroDivisionError)
+_FILE_ERRORS = (
+    ValueError,
+    TypeError,
+    IndexError,
+    KeyError,
+    OverflowError,
+    OSError,
+    UnicodeError,
+    RecursionError,
+    NotImplementedError,
+    RuntimeError,
+    EOFError,
+    AttributeError,
+    MemoryError,
+    zipfile.BadZipFile,
+    zlib.error,
+    ZeroDivisionError,
+)
 
 
 def _one_line(message: str) -> str:
@@ -41,6 +57,7 @@ def guarded(check=None):
 
     ``check(value, path)`` validates the returned value and raises InputError.
     """
+
     def wrap(fn):
         @functools.wraps(fn)
         def reader(path, *args, **kwargs):
@@ -56,16 +73,18 @@ def guarded(check=None):
                     raise InputError(e.path, _one_line(e.problem)) from None
                 raise
             except _FILE_ERRORS as e:
-                what = "too large to read" if isinstance(e, MemoryError) else \
-                    f"cannot be read ({type(e).__name__}: {e})"
+                what = (
+                    "too large to read" if isinstance(e, MemoryError) else f"cannot be read ({type(e).__name__}: {e})"
+                )
                 raise InputError(path, _one_line(what)) from None
+
         return reader
+
     return wrap
 
 
 def _finite(x) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) \
-        and math.isfinite(x)
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def check_scan(scan, path) -> None:
@@ -85,12 +104,15 @@ def check_scan(scan, path) -> None:
 
 def check_intrinsics(intr, path, what="intrinsics") -> None:
     if not all(_finite(x) for x in (intr.fx, intr.fy, intr.cx, intr.cy)) or intr.fx <= 0 or intr.fy <= 0:
-        raise InputError(path, f"{what} must be finite with positive focal lengths "
-                               f"(fx={intr.fx}, fy={intr.fy}, cx={intr.cx}, cy={intr.cy})")
-    if not all(isinstance(s, (int, np.integer)) and 1 <= s <= MAX_IMAGE_SIDE
-               for s in (intr.width, intr.height)):
-        raise InputError(path, f"{what}: image size {intr.width} x {intr.height} is not a size "
-                               f"of 1..{MAX_IMAGE_SIDE} pixels")
+        raise InputError(
+            path,
+            f"{what} must be finite with positive focal lengths "
+            f"(fx={intr.fx}, fy={intr.fy}, cx={intr.cx}, cy={intr.cy})",
+        )
+    if not all(isinstance(s, (int, np.integer)) and 1 <= s <= MAX_IMAGE_SIDE for s in (intr.width, intr.height)):
+        raise InputError(
+            path, f"{what}: image size {intr.width} x {intr.height} is not a size of 1..{MAX_IMAGE_SIDE} pixels"
+        )
 
 
 def check_frames(frames, path) -> None:

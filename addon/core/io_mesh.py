@@ -10,6 +10,7 @@ The PLY and OBJ parsers are our own and vectorised (numpy structured dtypes for 
 PLY, ``np.fromstring`` on joined text blocks for ASCII PLY and OBJ), so a scan of a
 million vertices loads in about a second. glTF goes through trimesh (``process=False``).
 """
+
 from __future__ import annotations
 
 import logging
@@ -29,18 +30,39 @@ GREY = 0.5  # colour of vertices whose file gives none
 
 # PLY scalar type names (both spellings of the spec) -> numpy type code.
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 # numpy dtype -> PLY type name, for writing.
-_PLY_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int",
-              "u4": "uint", "f4": "float", "f8": "double"}
+_PLY_NAMES = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 _FACE_LISTS = ("vertex_indices", "vertex_index")
 
 
 # --------------------------------------------------------------------------- public API
+
 
 def read_mesh(path) -> Scan:
     """Read a mesh file into a :class:`Scan`, dispatching on the extension.
@@ -72,8 +94,7 @@ def read_mesh(path) -> Scan:
     _validate_mesh(path, vertices, faces)
     if colors is None:
         colors = np.full((len(vertices), 3), GREY, np.float32)
-    return Scan(id=path.stem, vertices=vertices, faces=faces,
-                colors=_unit_colors(path, colors), path=str(path))
+    return Scan(id=path.stem, vertices=vertices, faces=faces, colors=_unit_colors(path, colors), path=str(path))
 
 
 def _unit_colors(path, colors: np.ndarray) -> np.ndarray:
@@ -90,14 +111,15 @@ def _unit_colors(path, colors: np.ndarray) -> np.ndarray:
         raise InputError(path, "vertex colours hold NaN or infinite values")
     lo, hi = float(c.min()), float(c.max())
     if lo < 0.0:
-        raise InputError(path, f"vertex colours hold negative values (down to {lo:g}); "
-                               f"colours must be 0-1 or 0-255")
+        raise InputError(path, f"vertex colours hold negative values (down to {lo:g}); colours must be 0-1 or 0-255")
     if hi > 1.0:
         if hi <= 255.0 and np.array_equal(c, np.round(c)):
             c = c / 255.0
         else:
-            raise InputError(path, f"vertex colours go up to {hi:g}, which is neither 0-1 nor "
-                                   f"whole numbers 0-255; rescale them to 0-1")
+            raise InputError(
+                path,
+                f"vertex colours go up to {hi:g}, which is neither 0-1 nor whole numbers 0-255; rescale them to 0-1",
+            )
     return c.astype(np.float32)
 
 
@@ -161,8 +183,7 @@ def write_ply(path, vertices, faces=None, colors=None, vertex_properties=None) -
     for (name, _), col in zip(fields, columns):
         vdata[name] = col
 
-    header = ["ply", "format binary_little_endian 1.0", "comment written by Scan Changes",
-              f"element vertex {n}"]
+    header = ["ply", "format binary_little_endian 1.0", "comment written by Scan Changes", f"element vertex {n}"]
     header += [f"property {_PLY_NAMES[np.dtype(t).str[1:]]} {name}" for name, t in fields]
     fdata = None
     if faces is not None:
@@ -222,20 +243,25 @@ def write_obj(path, vertices, faces, colors=None, decimals=None) -> None:
 
 # --------------------------------------------------------------------------- validation
 
+
 def _validate_mesh(path, vertices: np.ndarray, faces: np.ndarray) -> None:
     """InputError for an empty mesh, non-finite vertices or out-of-range faces."""
     if len(vertices) == 0:
         raise InputError(path, "the mesh is empty (no vertices)")
     bad = ~np.isfinite(vertices).all(axis=1)
     if bad.any():
-        raise InputError(path, f"{int(bad.sum())} vertices have NaN or infinite coordinates "
-                               f"(first: vertex {int(np.argmax(bad))})")
+        raise InputError(
+            path, f"{int(bad.sum())} vertices have NaN or infinite coordinates (first: vertex {int(np.argmax(bad))})"
+        )
     if len(faces):
         lo, hi = int(faces.min()), int(faces.max())
         if lo < 0 or hi >= len(vertices):
             worst = lo if lo < 0 else hi
-            raise InputError(path, f"a face refers to vertex {worst} but the mesh has "
-                                   f"{len(vertices)} vertices (valid: 0..{len(vertices) - 1})")
+            raise InputError(
+                path,
+                f"a face refers to vertex {worst} but the mesh has "
+                f"{len(vertices)} vertices (valid: 0..{len(vertices) - 1})",
+            )
 
 
 def _face_array(faces) -> np.ndarray:
@@ -330,7 +356,7 @@ class _TextLines:
 
     def text(self, i: int) -> bytes:
         """Line ``i`` without its newline."""
-        return self.buf[self.start[i]:self.end[i]].tobytes()
+        return self.buf[self.start[i] : self.end[i]].tobytes()
 
     def head(self, i: int) -> np.ndarray:
         """(L,) uint8, byte ``i`` of every line (0 past a line's end)."""
@@ -342,8 +368,7 @@ class _TextLines:
         if self._ntok is None:
             # Every line holds at least its newline, so the reduceat segments are never empty.
             # (int32 accumulation: measured several times faster here than int64.)
-            self._ntok = np.add.reduceat(_token_starts(self.buf), self.start,
-                                         dtype=np.int32).astype(np.int64)
+            self._ntok = np.add.reduceat(_token_starts(self.buf), self.start, dtype=np.int32).astype(np.int64)
         return self._ntok
 
     def block(self, index: np.ndarray, skip: int = 0) -> np.ndarray:
@@ -359,8 +384,9 @@ class _TextLines:
         breaks = np.flatnonzero(np.diff(index) != 1) + 1
         run_first = np.concatenate([[0], breaks])
         run_last = np.concatenate([breaks - 1, [len(index) - 1]])
-        block = np.concatenate([self.buf[self.start[index[f]]:self.end[index[l]] + 1]
-                                for f, l in zip(run_first, run_last)])
+        block = np.concatenate(
+            [self.buf[self.start[index[a]] : self.end[index[b]] + 1] for a, b in zip(run_first, run_last)]
+        )
         if skip:
             lengths = self.end[index] - self.start[index] + 1
             offsets = np.cumsum(lengths) - lengths
@@ -376,6 +402,7 @@ class _TextLines:
 
 
 # --------------------------------------------------------------------------- PLY
+
 
 class _PlyProp:
     """One property of a PLY element: a scalar, or a list with a count type."""
@@ -399,11 +426,11 @@ def _parse_ply_header(path, data: bytes):
     """
     if not data.startswith(b"ply"):
         raise InputError(path, "not a PLY file (it does not start with 'ply')")
-    m = re.search(rb"end_header[ \t]*\r?\n", data[:1 << 20])
+    m = re.search(rb"end_header[ \t]*\r?\n", data[: 1 << 20])
     if m is None:
         raise InputError(path, "malformed PLY header: no 'end_header' line")
     try:
-        lines = data[:m.start()].decode("ascii").splitlines()
+        lines = data[: m.start()].decode("ascii").splitlines()
     except UnicodeDecodeError:
         raise InputError(path, "malformed PLY header: it is not ASCII text") from None
     fmt, elements = None, []
@@ -462,9 +489,8 @@ def _read_ply(path, wanted=("vertex", "face")) -> dict:
             if all(w in out for w in wanted):
                 break
             if row + count > len(rows):
-                raise InputError(path, f"truncated PLY: element '{name}' needs {count} lines, "
-                                       f"{len(rows) - row} left")
-            out[name] = _ply_ascii_element(path, name, text, rows[row:row + count], props)
+                raise InputError(path, f"truncated PLY: element '{name}' needs {count} lines, {len(rows) - row} left")
+            out[name] = _ply_ascii_element(path, name, text, rows[row : row + count], props)
             row += count
     else:
         endian = "<" if fmt == "binary_little_endian" else ">"
@@ -477,16 +503,17 @@ def _read_ply(path, wanted=("vertex", "face")) -> dict:
 
 def _ply_binary_element(path, name, data, offset, count, props, endian):
     """Decode one binary element; returns (property dict, offset after it)."""
+
     def dt(code):
         return np.dtype(endian + code) if code not in ("i1", "u1") else np.dtype(code)
 
     def truncated():
-        return InputError(path, f"truncated PLY: binary data ends inside element '{name}' "
-                                f"({count} expected)")
+        return InputError(path, f"truncated PLY: binary data ends inside element '{name}' ({count} expected)")
 
     if count == 0:
-        return {p.name: (np.zeros(0, p.dtype), np.zeros(0, np.int64)) if p.is_list
-                else np.zeros(0, p.dtype) for p in props}, offset
+        return {
+            p.name: (np.zeros(0, p.dtype), np.zeros(0, np.int64)) if p.is_list else np.zeros(0, p.dtype) for p in props
+        }, offset
     # A header may claim any count: each element needs at least this many bytes, so a
     # count the file cannot hold fails here instead of allocating gigabytes.
     min_record = sum(dt(p.count_dtype if p.is_list else p.dtype).itemsize for p in props)
@@ -559,8 +586,9 @@ def _ply_ascii_element(path, name, text: _TextLines, rows: np.ndarray, props) ->
         return InputError(path, f"malformed PLY data in element '{name}': {detail}")
 
     if count == 0:
-        return {p.name: (np.zeros(0, p.dtype), np.zeros(0, np.int64)) if p.is_list
-                else np.zeros(0, p.dtype) for p in props}
+        return {
+            p.name: (np.zeros(0, p.dtype), np.zeros(0, np.int64)) if p.is_list else np.zeros(0, p.dtype) for p in props
+        }
     ntok = text.ntok()[rows]
     flat = None
     if all(np.dtype(p.dtype).kind in "iu" for p in props):
@@ -571,8 +599,7 @@ def _ply_ascii_element(path, name, text: _TextLines, rows: np.ndarray, props) ->
         raise malformed("a value is not a number")
     if not any(p.is_list for p in props):
         if (ntok != len(props)).any():
-            raise malformed(f"record {int(np.argmax(ntok != len(props)))} does not have "
-                            f"{len(props)} values")
+            raise malformed(f"record {int(np.argmax(ntok != len(props)))} does not have {len(props)} values")
         table = flat.reshape(count, len(props))
         return {p.name: table[:, i].astype(p.dtype) for i, p in enumerate(props)}
     # Layout of the first record: where each property starts and how long its list is.
@@ -590,34 +617,41 @@ def _ply_ascii_element(path, name, text: _TextLines, rows: np.ndarray, props) ->
     if (ntok == pos).all():
         table = flat.reshape(count, pos)
         if all((table[:, s - 1] == k).all() for (s, k), p in zip(layout, props) if p.is_list):
-            return {p.name: (table[:, s:s + k].astype(p.dtype).reshape(-1), np.full(count, k, np.int64))
-                    if p.is_list else table[:, s].astype(p.dtype) for (s, k), p in zip(layout, props)}
+            return {
+                p.name: (table[:, s : s + k].astype(p.dtype).reshape(-1), np.full(count, k, np.int64))
+                if p.is_list
+                else table[:, s].astype(p.dtype)
+                for (s, k), p in zip(layout, props)
+            }
     # Mixed list lengths: walk each record's numbers.
     starts = np.cumsum(ntok) - ntok
     values = {p.name: [] for p in props}
     counts = {p.name: np.zeros(count, np.int64) for p in props if p.is_list}
     for r in range(count):
-        rec = flat[starts[r]:starts[r] + ntok[r]]
+        rec = flat[starts[r] : starts[r] + ntok[r]]
         pos = 0
         for p in props:
             k = int(rec[pos]) if p.is_list and pos < len(rec) else 0
             if pos + (1 + k if p.is_list else 1) > len(rec):
                 raise malformed(f"record {r} is too short")
             if p.is_list:
-                values[p.name].append(rec[pos + 1:pos + 1 + k])
+                values[p.name].append(rec[pos + 1 : pos + 1 + k])
                 counts[p.name][r] = k
                 pos += 1 + k
             else:
-                values[p.name].append(rec[pos:pos + 1])
+                values[p.name].append(rec[pos : pos + 1])
                 pos += 1
-    return {p.name: (np.concatenate(values[p.name]).astype(p.dtype), counts[p.name]) if p.is_list
-            else np.concatenate(values[p.name]).astype(p.dtype) for p in props}
+    return {
+        p.name: (np.concatenate(values[p.name]).astype(p.dtype), counts[p.name])
+        if p.is_list
+        else np.concatenate(values[p.name]).astype(p.dtype)
+        for p in props
+    }
 
 
 def _color_channels(props: dict):
     """(n, 3) float32 colours in [0, 1] from red/green/blue-like properties, or None."""
-    for names in (("red", "green", "blue"), ("r", "g", "b"),
-                  ("diffuse_red", "diffuse_green", "diffuse_blue")):
+    for names in (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue")):
         if all(n in props and isinstance(props[n], np.ndarray) for n in names):
             chans = [props[n] for n in names]
             kind = chans[0].dtype
@@ -651,6 +685,7 @@ def _read_ply_mesh(path):
 
 
 # --------------------------------------------------------------------------- OBJ
+
 
 def _first_bad_line(path, text: _TextLines, index, what: str, min_numbers: int) -> InputError:
     """InputError naming the first of lines ``index`` that is not ``min_numbers`` numbers."""
@@ -695,8 +730,11 @@ def _face_corners(path, text: _TextLines, f_index):
     # Fast path: every corner has the slash form of the first one ("a", "a/b", "a/b/c",
     # "a//c"); checked exactly by counting the slashes of each token.
     token_pos = np.flatnonzero(_token_starts(block))
-    slashes = (np.add.reduceat(block == ord("/"), token_pos, dtype=np.int32)
-               if len(token_pos) == total and total else np.zeros(0, np.int64))
+    slashes = (
+        np.add.reduceat(block == ord("/"), token_pos, dtype=np.int32)
+        if len(token_pos) == total and total
+        else np.zeros(0, np.int64)
+    )
     if len(slashes) and (slashes == slashes[0]).all() and slashes[0] <= 2:
         nfield = int(slashes[0]) + 1
         flat = _parse_numbers(block.tobytes().replace(b"//", b"/0/").replace(b"/", b" "), np.int64)
@@ -712,9 +750,10 @@ def _face_corners(path, text: _TextLines, f_index):
                 if len(parts) > 3:
                     raise ValueError
             except ValueError:
-                raise InputError(path, f"line {i + 1}: malformed face corner "
-                                       f"'{word.decode(errors='replace')}'") from None
-            corners[c, :len(parts)] = parts
+                raise InputError(
+                    path, f"line {i + 1}: malformed face corner '{word.decode(errors='replace')}'"
+                ) from None
+            corners[c, : len(parts)] = parts
             c += 1
     return corners, ncorner
 
@@ -827,8 +866,7 @@ def _read_obj(path: Path):
         log.warning("%s: skipped %d faces with fewer than 3 corners", path, int((ncorner < 3).sum()))
     faces = fan_triangulate(corner_v, ncorner)
 
-    textured = _texture_colors(path, data, text, vt_index, corners, corner_v, line_of_corner,
-                               len(vertices))
+    textured = _texture_colors(path, data, text, vt_index, corners, corner_v, line_of_corner, len(vertices))
     if textured is not None:
         tex_rgb, has_tex = textured
         if colors is None:
@@ -841,8 +879,10 @@ def _keyword_lines(data: bytes, text: _TextLines, keyword: bytes):
     """(line numbers, rest-of-line strings) of the lines starting with ``keyword``."""
     if keyword not in data:  # a C substring search; the regex below is slower
         return np.zeros(0, np.int64), []
-    found = [(m.start(), m.group(1).decode(errors="replace").strip())
-             for m in re.finditer(rb"^" + keyword + rb"[ \t]+([^\r\n]*)", data, re.M)]
+    found = [
+        (m.start(), m.group(1).decode(errors="replace").strip())
+        for m in re.finditer(rb"^" + keyword + rb"[ \t]+([^\r\n]*)", data, re.M)
+    ]
     lines = np.searchsorted(text.start, [f[0] for f in found], side="right") - 1
     return lines.astype(np.int64), [f[1] for f in found]
 
@@ -935,8 +975,7 @@ def _read_gltf(path: Path):
         cols.append(np.full((len(v), 3), GREY, np.float32) if rgb is None else rgb)
     if not verts:
         raise InputError(path, "the mesh is empty (no triangle geometry in this glTF file)")
-    return (np.concatenate(verts), np.concatenate(faces),
-            np.concatenate(cols) if any_color else None)
+    return (np.concatenate(verts), np.concatenate(faces), np.concatenate(cols) if any_color else None)
 
 
 def _gltf_vertex_colors(mesh):

@@ -17,6 +17,7 @@ centre of the cloud's bounding box, which points into the room for floors, walls
 ceilings of an indoor scan. Consumers that only need the normal's line (VCCS uses
 ``1 - |n1 . n2|``) are unaffected by the sign.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,8 +46,7 @@ def check_faces(faces, n: int) -> np.ndarray:
         raise InputError(None, f"faces must be an (m, 3) integer array, got {f.dtype} {f.shape}")
     f = f.astype(np.int64, copy=False)
     if f.min() < 0 or f.max() >= n:
-        raise InputError(None, f"faces index vertices outside [0, {n}): "
-                               f"min {f.min()}, max {f.max()}")
+        raise InputError(None, f"faces index vertices outside [0, {n}): min {f.min()}, max {f.max()}")
     return f
 
 
@@ -72,8 +72,9 @@ def face_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([np.bincount(corners, weights=w[:, k], minlength=n) for k in range(3)], 1)
 
 
-def pca_normals(vertices: np.ndarray, query: np.ndarray, radius: float, max_nn: int,
-                tree: cKDTree | None = None) -> np.ndarray:
+def pca_normals(
+    vertices: np.ndarray, query: np.ndarray, radius: float, max_nn: int, tree: cKDTree | None = None
+) -> np.ndarray:
     """Unsigned PCA normals of the vertices ``query`` indexes.
 
     Parameters
@@ -95,7 +96,7 @@ def pca_normals(vertices: np.ndarray, query: np.ndarray, radius: float, max_nn: 
     k = int(min(max_nn, n))
     out = np.empty((len(query), 3))
     for start in range(0, len(query), _PCA_CHUNK):
-        q = query[start:start + _PCA_CHUNK]
+        q = query[start : start + _PCA_CHUNK]
         _, idx = tree.query(vertices[q], k=k, distance_upper_bound=radius)
         idx = idx.reshape(len(q), k)
         valid = idx < n  # missing neighbours come back as index n
@@ -105,7 +106,7 @@ def pca_normals(vertices: np.ndarray, query: np.ndarray, radius: float, max_nn: 
         centred = (pts - mean[:, None]) * w
         cov = np.einsum("cki,ckj->cij", centred, centred)
         _, vec = np.linalg.eigh(cov)  # eigenvalues ascending: column 0 is the normal
-        out[start:start + len(q)] = vec[:, :, 0]
+        out[start : start + len(q)] = vec[:, :, 0]
     return out
 
 
@@ -137,8 +138,7 @@ def vertex_normals(vertices, faces=None, radius: float = 0.1, max_nn: int = 30) 
     v = check_vertices(vertices)
     n = len(v)
     if not (np.isfinite(radius) and radius > 0) or int(max_nn) < 1:
-        raise InputError(None, f"normal estimation needs radius > 0 and max_nn >= 1, "
-                               f"got {radius} and {max_nn}")
+        raise InputError(None, f"normal estimation needs radius > 0 and max_nn >= 1, got {radius} and {max_nn}")
     out = np.zeros((n, 3))
     if n == 0:
         return out

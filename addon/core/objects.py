@@ -8,6 +8,7 @@ points bridge them); in between it depends on where the grid lines fall. The gri
 sparse (sorted keys of occupied voxels), so memory grows with the number of points, not
 with the room's extent.
 """
+
 from __future__ import annotations
 
 from typing import List, Optional, Tuple
@@ -30,7 +31,7 @@ SCORE_FULL_SEED_SHARE = 0.5
 #: Points at which the point-count term of the score is 0.5.
 SCORE_HALF_POINTS = 500.0
 
-_BITS = 21                   # bits per axis in a voxel key: 2^21 voxels = 209 km at 10 cm
+_BITS = 21  # bits per axis in a voxel key: 2^21 voxels = 209 km at 10 cm
 
 
 def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -48,8 +49,9 @@ def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
 
 
-def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
-                      min_points: int = MIN_OBJECT_VERTICES) -> List[np.ndarray]:
+def connected_objects(
+    points: np.ndarray, voxel: float = DEFAULT_VOXEL, min_points: int = MIN_OBJECT_VERTICES
+) -> List[np.ndarray]:
     """Group points into objects by 26-connectivity of their occupied voxels.
 
     Parameters
@@ -71,12 +73,13 @@ def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
     if len(points) == 0:
         return []
     keys = _voxel_keys(points, voxel)
-    vox, point_voxel = np.unique(keys, return_inverse=True)     # vox is sorted
+    vox, point_voxel = np.unique(keys, return_inverse=True)  # vox is sorted
     point_voxel = point_voxel.ravel()
 
     # 13 of the 26 neighbour offsets: each undirected voxel pair is found once.
-    d = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
-                  if (a, b, c) > (0, 0, 0)], dtype=np.int64)
+    d = np.array(
+        [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) > (0, 0, 0)], dtype=np.int64
+    )
     offsets = (d[:, 0] << (2 * _BITS)) + (d[:, 1] << _BITS) + d[:, 2]
     src, dst = [], []
     for off in offsets:
@@ -92,7 +95,7 @@ def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
     _, vox_label = connected_components(graph, directed=False)
 
     label = vox_label[point_voxel]
-    order = np.argsort(label, kind="stable")                    # indices sorted per label
+    order = np.argsort(label, kind="stable")  # indices sorted per label
     counts = np.bincount(label)
     groups = np.split(order, np.cumsum(counts)[:-1])
     groups = [g.astype(np.int64) for g in groups if len(g) >= min_points]
@@ -100,8 +103,9 @@ def connected_objects(points: np.ndarray, voxel: float = DEFAULT_VOXEL,
     return groups
 
 
-def object_score(points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_VOXEL,
-                 split_factor: float = 1.0) -> float:
+def object_score(
+    points: np.ndarray, seeded: np.ndarray, voxel: float = DEFAULT_VOXEL, split_factor: float = 1.0
+) -> float:
     """Confidence in [0, 1] used to rank detections (AP).
 
     ``score = size_term * seed_term * point_term * split_factor`` with
@@ -187,13 +191,17 @@ STANDING_DROP = 0.01
 SPLIT_SCORE_FACTOR = 0.15
 
 
-def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np.ndarray,
-                   agreement: np.ndarray, vertices: np.ndarray,
-                   min_supervoxels: int = SPLIT_MIN_SUPERVOXELS,
-                   apart: Optional[np.ndarray] = None,
-                   heights: Optional[np.ndarray] = None,
-                   min_standing: int = SPLIT_MIN_STANDING
-                   ) -> Tuple[List[np.ndarray], np.ndarray]:
+def split_by_masks(
+    pieces: List[np.ndarray],
+    sv_of_vertex: np.ndarray,
+    edges: np.ndarray,
+    agreement: np.ndarray,
+    vertices: np.ndarray,
+    min_supervoxels: int = SPLIT_MIN_SUPERVOXELS,
+    apart: Optional[np.ndarray] = None,
+    heights: Optional[np.ndarray] = None,
+    min_standing: int = SPLIT_MIN_STANDING,
+) -> Tuple[List[np.ndarray], np.ndarray]:
     """Split grid objects that the masks see as several objects (touching changed objects).
 
     The 10 cm grid joins everything that touches: a pillow on a moved bed, a box on a moved
@@ -260,8 +268,9 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     if apart.shape != (len(edges),):
         raise ValueError(f"apart must be ({len(edges)},), got {apart.shape}")
     if min_supervoxels < 1 or min_standing < 0:
-        raise ValueError(f"min_supervoxels must be >= 1 and min_standing >= 0, got "
-                         f"{min_supervoxels} and {min_standing}")
+        raise ValueError(
+            f"min_supervoxels must be >= 1 and min_standing >= 0, got {min_supervoxels} and {min_standing}"
+        )
     n_sv = int(max(sv_of_vertex.max(initial=-1), edges.max(initial=-1))) + 1
     if heights is not None:
         heights = np.asarray(heights, dtype=np.float64)
@@ -271,11 +280,11 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
     in_piece = np.zeros(n_sv + 1, dtype=bool)
     for idx in pieces:
         in_piece[sv_of_vertex[np.asarray(idx, dtype=np.int64)]] = True
-    in_piece[-1] = False                                # sv -1 (no supervoxel) is no member
+    in_piece[-1] = False  # sv -1 (no supervoxel) is no member
     keep = in_piece[edges[:, 0]] & in_piece[edges[:, 1]]
     edges, apart = edges[keep], apart[keep]
     joined = (agreement[keep] >= 0.5) & ~apart
-    local = np.full(n_sv + 1, -1, dtype=np.int64)       # supervoxel -> index in the piece
+    local = np.full(n_sv + 1, -1, dtype=np.int64)  # supervoxel -> index in the piece
     out, split = [], []
     for idx in pieces:
         idx = np.sort(np.asarray(idx, dtype=np.int64))
@@ -290,15 +299,13 @@ def split_by_masks(pieces: List[np.ndarray], sv_of_vertex: np.ndarray, edges: np
         local[members] = -1
         inside = (a >= 0) & (b >= 0)
         join = inside & joined
-        graph = coo_matrix((np.ones(int(join.sum())), (a[join], b[join])),
-                           shape=(len(members), len(members)))
+        graph = coo_matrix((np.ones(int(join.sum())), (a[join], b[join])), shape=(len(members), len(members)))
         n_parts, part = connected_components(graph, directed=False)
         size = np.bincount(part, minlength=n_parts)
         big = size >= min_supervoxels
         standing = np.zeros(n_parts, dtype=bool)
         if heights is not None and min_standing > 0 and big.any():
-            standing = _standing(part, a[inside], b[inside], heights[members]) & \
-                (size >= min_standing)
+            standing = _standing(part, a[inside], b[inside], heights[members]) & (size >= min_standing)
             big |= standing
         if big.sum() < 2:
             out.append(idx)

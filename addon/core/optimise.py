@@ -28,7 +28,8 @@ scaling them all (a denser scan) changes nothing and ``lam`` is measured against
 fidelity of one average supervoxel; each connected component of the weighted graph is
 solved on its own, so unrelated parts of the scene (a bigger room, more supervoxels
 elsewhere) do not change the result for an object. Landmarks with the default unary and
-smoothing, measured at lam 0.15 and share 0.2 (the solver's defaults until issue 27): an isolated seed supervoxel pays 0.19 for joining a large unseeded component;
+smoothing, measured at lam 0.15 and share 0.2 (the solver's defaults until issue 27): an
+isolated seed supervoxel pays 0.19 for joining a large unseeded component;
 a seeded and an unseeded supervoxel pay 0.10 for merging; a seed patch of n supervoxels
 with seed share t pays about ``n * 0.036`` (t = 0.25) .. ``n * 0.050`` (t = 0.5) for staying
 in one component with the rest of its region. So with ``lam = 0.15`` a lone seed with two
@@ -54,7 +55,8 @@ tests): Y is D x V, Fortran order; the graph is a forward star listing each undi
 edge once (listing both directions doubles its weight); component ids are uint16 and the
 library calls ``exit()`` past 65535 components, so one connected component may hold at
 most 65534 supervoxels (a larger one -- about 650 m² of floor and walls in one same-mask
-region -- is cut into pieces along a breadth-first order, see :func:`_split_large`); its k-means initialisation compares cross-entropies with the
+region -- is cut into pieces along a breadth-first order, see :func:`_split_large`); its
+k-means initialisation compares cross-entropies with the
 centroid first, which ties exactly on the uniform (0.5, 0.5) row and then lets a seed
 centroid swallow every unseeded supervoxel (a chain of 10 with one seed in the middle was
 never split, even at lam = 0.001): unseeded rows are offset by 1e-6 to break that tie (the
@@ -84,7 +86,8 @@ energy whenever few same-mask edges hold the bed to the floor (4 did, on the tun
 The greedy step never proposes that partition. The refinement proposes it: every
 component the solver left unchanged though it holds seeds gets one exact two-label
 min-cut of the same energy restricted to two values (the binary model of
-:func:`_binary_costs`, cross-checked against PyMaxflow in ``tests/core/test_optimise.py``, whose "changed" value is set so that a group is changed exactly when its seed
+:func:`_binary_costs`, cross-checked against PyMaxflow in ``tests/core/test_optimise.py``,
+whose "changed" value is set so that a group is changed exactly when its seed
 share reaches ``min_seed_share``). The parts it labels changed become components of their
 own; a seed-free or changed component is never touched, and a floor of noise seeds stays
 unchanged (its share is below the threshold, so the binary model keeps it whole).
@@ -123,6 +126,7 @@ filled in one benchmark pair), so the size is capped (DESIGN.md §8: 60 supervox
 about 0.6 m² at the 10 cm VCCS seed resolution, chosen on the tuning seeds; 30 gained
 less AP@0.25, 100 lost an object on one of them).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -193,15 +197,14 @@ class OptimisationResult:
 
 @dataclass(frozen=True)
 class _Problem:
-    seeded: np.ndarray       # (S,) bool
-    edges: np.ndarray        # (E', 2) int64, i < j, unique, weight > 0
-    weights: np.ndarray      # (E',) float64, lam * edge weight
-    node_w: np.ndarray       # (S,) float64, mean 1
-    p: float                 # P(changed) of a seeded supervoxel
+    seeded: np.ndarray  # (S,) bool
+    edges: np.ndarray  # (E', 2) int64, i < j, unique, weight > 0
+    weights: np.ndarray  # (E',) float64, lam * edge weight
+    node_w: np.ndarray  # (S,) float64, mean 1
+    p: float  # P(changed) of a seeded supervoxel
 
 
-def _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
-             min_seed_share) -> _Problem:
+def _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing, min_seed_share) -> _Problem:
     """Validate and normalise the inputs shared by both solvers."""
     seeded = np.asarray(seeded)
     if seeded.ndim != 1 or seeded.dtype != bool:
@@ -269,7 +272,7 @@ def _split_large(graph, cc: np.ndarray, limit: int):
     big = np.flatnonzero(sizes > limit)
     if not len(big):
         return graph, cc, ()
-    piece = np.zeros(len(cc), dtype=np.int64)      # (S,) piece id inside its region
+    piece = np.zeros(len(cc), dtype=np.int64)  # (S,) piece id inside its region
     csr = graph.tocsr()
     for b in big:
         start = int(np.flatnonzero(cc == b)[0])
@@ -284,8 +287,9 @@ def _split_large(graph, cc: np.ndarray, limit: int):
     return graph, cc, tuple(int(sizes[b]) for b in big)
 
 
-def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: float,
-                        split_regions: tuple = (), keep_seeds: bool = False) -> OptimisationResult:
+def _components_summary(
+    component: np.ndarray, prob: _Problem, min_seed_share: float, split_regions: tuple = (), keep_seeds: bool = False
+) -> OptimisationResult:
     n = int(component.max()) + 1 if len(component) else 0
     mass = np.bincount(component, weights=prob.node_w, minlength=n)
     seed_mass = np.bincount(component, weights=prob.node_w * prob.seeded, minlength=n)
@@ -300,13 +304,20 @@ def _components_summary(component: np.ndarray, prob: _Problem, min_seed_share: f
     return OptimisationResult(changed, value, component.astype(np.int64), share, split_regions)
 
 
-def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.ndarray,
-                     node_weights: Optional[np.ndarray] = None, lam: float = DEFAULT_LAM,
-                     unary: Sequence[float] = (DEFAULT_UNARY_SEED, 1 - DEFAULT_UNARY_SEED),
-                     smoothing: float = DEFAULT_SMOOTHING,
-                     min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
-                     keep_seeds: bool = False, refine: bool = False,
-                     trim_share: float = 0.0, log=None) -> OptimisationResult:
+def optimise_changes(
+    seeded: np.ndarray,
+    edges: np.ndarray,
+    edge_weights: np.ndarray,
+    node_weights: Optional[np.ndarray] = None,
+    lam: float = DEFAULT_LAM,
+    unary: Sequence[float] = (DEFAULT_UNARY_SEED, 1 - DEFAULT_UNARY_SEED),
+    smoothing: float = DEFAULT_SMOOTHING,
+    min_seed_share: float = DEFAULT_MIN_SEED_SHARE,
+    keep_seeds: bool = False,
+    refine: bool = False,
+    trim_share: float = 0.0,
+    log=None,
+) -> OptimisationResult:
     """Label supervoxels changed / unchanged by l0 cut pursuit with KL fidelity.
 
     The numbers default to the run's (:class:`~.params.DetectParams` names the same
@@ -362,15 +373,13 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
     """
     from pycut_pursuit.cp_d0_dist import cp_d0_dist  # compiled extension: import on use
 
-    prob = _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
-                    min_seed_share)
+    prob = _prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing, min_seed_share)
     S = len(prob.seeded)
     component = np.empty(S, dtype=np.int64)
     if S == 0:
         return _components_summary(component, prob, min_seed_share, keep_seeds=keep_seeds)
 
-    graph = coo_matrix((np.ones(len(prob.edges)), (prob.edges[:, 0], prob.edges[:, 1])),
-                       shape=(S, S))
+    graph = coo_matrix((np.ones(len(prob.edges)), (prob.edges[:, 0], prob.edges[:, 1])), shape=(S, S))
     _, cc = connected_components(graph, directed=False)
     graph, cc, split = _split_large(graph, cc, MAX_COMPONENT_SIZE)
     if split:
@@ -378,19 +387,21 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
         inside = cc[prob.edges[:, 0]] == cc[prob.edges[:, 1]]
         prob = dataclasses.replace(prob, edges=prob.edges[inside], weights=prob.weights[inside])
         if log is not None:
-            log(f"optimise: {len(split)} same-mask region(s) of {', '.join(map(str, split))} "
+            log(
+                f"optimise: {len(split)} same-mask region(s) of {', '.join(map(str, split))} "
                 f"supervoxels exceed the solver's {MAX_COMPONENT_SIZE}; cut into pieces "
-                f"of at most {MAX_COMPONENT_SIZE}")
+                f"of at most {MAX_COMPONENT_SIZE}"
+            )
     n_cc = int(cc.max()) + 1
     sizes = np.bincount(cc, minlength=n_cc)
 
     # Renumber supervoxels so that each connected component is a contiguous block; then
     # every block's forward star is a slice of one global forward star.
-    perm = np.argsort(cc, kind="stable")            # new index -> old index
+    perm = np.argsort(cc, kind="stable")  # new index -> old index
     rank = np.empty(S, dtype=np.int64)
-    rank[perm] = np.arange(S)                       # old index -> new index
+    rank[perm] = np.arange(S)  # old index -> new index
     src, dst = rank[prob.edges[:, 0]], rank[prob.edges[:, 1]]
-    swap = src > dst                                # source = smaller new index
+    swap = src > dst  # source = smaller new index
     src, dst = np.where(swap, dst, src), np.where(swap, src, dst)
     order = np.argsort(src, kind="stable")
     src, dst, w = src[order], dst[order], prob.weights[order]
@@ -413,12 +424,19 @@ def optimise_changes(seeded: np.ndarray, edges: np.ndarray, edge_weights: np.nda
             continue
         e_lo, e_hi = first_edge[lo], first_edge[hi]
         comp, _ = cp_d0_dist(
-            smoothing, y[:, lo:hi], (first_edge[lo:hi + 1] - e_lo).astype(np.uint32),
-            (dst[e_lo:e_hi] - lo).astype(np.uint32), w[e_lo:e_hi],
-            vert_weights=np.ascontiguousarray(node_w[lo:hi]), verbose=False,
+            smoothing,
+            y[:, lo:hi],
+            (first_edge[lo : hi + 1] - e_lo).astype(np.uint32),
+            (dst[e_lo:e_hi] - lo).astype(np.uint32),
+            w[e_lo:e_hi],
+            vert_weights=np.ascontiguousarray(node_w[lo:hi]),
+            verbose=False,
             # One thread and no balanced split: the same partition on any machine.
-            max_num_threads=1, balance_parallel_split=False,
-            kmpp_init_num=_KMPP_INITS, max_split_size=_MAX_SPLIT_SIZE)
+            max_num_threads=1,
+            balance_parallel_split=False,
+            kmpp_init_num=_KMPP_INITS,
+            max_split_size=_MAX_SPLIT_SIZE,
+        )
         comp_new[lo:hi] = comp.astype(np.int64) + next_id
         next_id += int(comp.max()) + 1
     component[perm] = comp_new
@@ -436,8 +454,9 @@ def _component_shares(component: np.ndarray, prob: _Problem):
     return seed_mass / mass, seed_mass, np.bincount(component, minlength=n)
 
 
-def _cut_components(component: np.ndarray, prob: _Problem, todo: np.ndarray,
-                    cost_a: np.ndarray, cost_c: np.ndarray, moving_side: bool) -> np.ndarray:
+def _cut_components(
+    component: np.ndarray, prob: _Problem, todo: np.ndarray, cost_a: np.ndarray, cost_c: np.ndarray, moving_side: bool
+) -> np.ndarray:
     """One exact two-label min-cut (:func:`binary_min_cut`) inside each component of
     ``todo``, on the edges inside it. The supervoxels the cut puts on ``moving_side``
     (True: changed) leave their component, each connected part of them a component of
@@ -456,15 +475,14 @@ def _cut_components(component: np.ndarray, prob: _Problem, todo: np.ndarray,
     out = component.copy()
     next_id = n
     for c in todo:
-        nodes = node_order[node_start[c]:node_start[c + 1]]     # sorted (stable argsort)
-        sel = edge_order[edge_start[c]:edge_start[c + 1]]
-        ec = np.searchsorted(nodes, e[sel])                       # local node indices
+        nodes = node_order[node_start[c] : node_start[c + 1]]  # sorted (stable argsort)
+        sel = edge_order[edge_start[c] : edge_start[c + 1]]
+        ec = np.searchsorted(nodes, e[sel])  # local node indices
         moving = binary_min_cut(cost_a[nodes], cost_c[nodes], ec, w[sel]) == moving_side
         if moving.all() or not moving.any():
             continue
         both = moving[ec].all(axis=1)
-        g = coo_matrix((np.ones(int(both.sum())), (ec[both, 0], ec[both, 1])),
-                       shape=(len(nodes), len(nodes)))
+        g = coo_matrix((np.ones(int(both.sum())), (ec[both, 0], ec[both, 1])), shape=(len(nodes), len(nodes)))
         _, parts = connected_components(g, directed=False)
         ids, parts = np.unique(parts[moving], return_inverse=True)
         out[nodes[moving]] = parts + next_id
@@ -472,8 +490,7 @@ def _cut_components(component: np.ndarray, prob: _Problem, todo: np.ndarray,
     return out
 
 
-def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: float,
-                          min_seed_share: float) -> np.ndarray:
+def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: float, min_seed_share: float) -> np.ndarray:
     """Give every component the greedy solver left unchanged, though seeded, one exact
     two-label min-cut of its own (see "Objects the greedy split misses" in the module
     docstring). Returns the new (S,) component ids: each connected part the cut labels
@@ -487,27 +504,28 @@ def _refine_by_binary_cut(component: np.ndarray, prob: _Problem, smoothing: floa
     return _cut_components(component, prob, todo, cost_a, cost_c, moving_side=True)
 
 
-def _trim_floods(component: np.ndarray, prob: _Problem, smoothing: float,
-                 min_seed_share: float, trim_share: float) -> np.ndarray:
+def _trim_floods(
+    component: np.ndarray, prob: _Problem, smoothing: float, min_seed_share: float, trim_share: float
+) -> np.ndarray:
     """Cut the flood off every changed component whose seed share is below
     ``trim_share`` (see "Floods" in the module docstring): one exact two-label min-cut of
     the binary model set at ``trim_share``; the supervoxels it labels unchanged leave,
     each connected part of them a component of its own. Returns the new (S,) ids."""
     if not 0.0 <= trim_share < 1.0:
         raise InputError(None, f"trim share must lie in [0, 1), got {trim_share}")
-    if trim_share <= min_seed_share:       # every changed component is above it: nothing to do
+    if trim_share <= min_seed_share:  # every changed component is above it: nothing to do
         return component
     share, _, size = _component_shares(component, prob)
-    todo = np.flatnonzero((share >= min_seed_share - 1e-12) & (share < trim_share)
-                          & (size > 1))
+    todo = np.flatnonzero((share >= min_seed_share - 1e-12) & (share < trim_share) & (size > 1))
     if not len(todo):
         return component
     cost_a, cost_c = _binary_costs(prob, smoothing, trim_share)
     return _cut_components(component, prob, todo, cost_a, cost_c, moving_side=False)
 
 
-def binary_min_cut(cost_a: np.ndarray, cost_c: np.ndarray, edges: np.ndarray,
-                   weights: np.ndarray, scale: float = 1e4) -> np.ndarray:
+def binary_min_cut(
+    cost_a: np.ndarray, cost_c: np.ndarray, edges: np.ndarray, weights: np.ndarray, scale: float = 1e4
+) -> np.ndarray:
     """Exact minimiser of a two-label energy with a Potts term, by one s-t min-cut.
 
     ``E(x) = sum_v [x_v ? cost_c : cost_a]_v + sum_(u,v) weights_uv [x_u != x_v]``.
@@ -536,16 +554,15 @@ def binary_min_cut(cost_a: np.ndarray, cost_c: np.ndarray, edges: np.ndarray,
     d = np.rint((np.asarray(cost_c, float) - np.asarray(cost_a, float)) * scale).astype(np.int64)
     wi = np.rint(np.asarray(weights, float) * scale).astype(np.int64)
     src, snk = n, n + 1
-    to_c = d < 0        # node prefers c: a source -> node edge
+    to_c = d < 0  # node prefers c: a source -> node edge
     nodes = np.arange(n)
     rows = np.r_[edges[:, 0], edges[:, 1], np.full(int(to_c.sum()), src), nodes[~to_c]]
     cols = np.r_[edges[:, 1], edges[:, 0], nodes[to_c], np.full(int((~to_c).sum()), snk)]
     caps = np.r_[wi, wi, -d[to_c], d[~to_c]]
     keep = caps > 0
-    if caps.max(initial=0) >= 2 ** 31:
+    if caps.max(initial=0) >= 2**31:
         raise ValueError("binary_min_cut: a capacity overflows int32; lower the scale")
-    graph = csr_matrix((caps[keep].astype(np.int32), (rows[keep], cols[keep])),
-                       shape=(n + 2, n + 2))
+    graph = csr_matrix((caps[keep].astype(np.int32), (rows[keep], cols[keep])), shape=(n + 2, n + 2))
     graph.sum_duplicates()
     flow = maximum_flow(graph, src, snk, method="dinic").flow
     residual = (graph - flow).tocsr()
@@ -570,19 +587,18 @@ def _changed_reference(p: float, smoothing: float, min_seed_share: float) -> flo
     the way :func:`optimise_changes` decides a component.
     """
     s = smoothing
-    beta = (1.0 - s) * (p - 0.5)                    # smoothed seeded row: 0.5 + beta
+    beta = (1.0 - s) * (p - 0.5)  # smoothed seeded row: 0.5 + beta
 
     def g(d):
         return -0.5 * np.log1p(-4 * d * d) / (beta * np.log((1 + 2 * d) / (1 - 2 * d)))
 
-    lo, hi = 1e-9, (1.0 - s) / 2 - 1e-12            # smoothed c stays inside the simplex
+    lo, hi = 1e-9, (1.0 - s) / 2 - 1e-12  # smoothed c stays inside the simplex
     if not g(hi) > min_seed_share:
-        raise InputError(None, f"min seed share {min_seed_share} is out of reach of the "
-                               f"binary model with unary p={p}")
-    for _ in range(100):                           # g is increasing in delta
+        raise InputError(None, f"min seed share {min_seed_share} is out of reach of the binary model with unary p={p}")
+    for _ in range(100):  # g is increasing in delta
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if g(mid) < min_seed_share else (lo, mid)
-    return 0.5 + (0.5 * (lo + hi)) / (1.0 - s)     # un-smooth: c1 = 0.5 + delta / (1 - s)
+    return 0.5 + (0.5 * (lo + hi)) / (1.0 - s)  # un-smooth: c1 = 0.5 + delta / (1 - s)
 
 
 def _kl_smoothed(y1: np.ndarray, x1: float, s: float) -> np.ndarray:
@@ -597,13 +613,16 @@ def _binary_costs(prob: _Problem, smoothing: float, min_seed_share: float):
     "changed" (:func:`_changed_reference`): two (S,) float64 arrays."""
     c1 = _changed_reference(prob.p, smoothing, min_seed_share)
     y1 = np.where(prob.seeded, prob.p, 0.5)
-    return (prob.node_w * _kl_smoothed(y1, 0.5, smoothing),
-            prob.node_w * _kl_smoothed(y1, c1, smoothing))
+    return (prob.node_w * _kl_smoothed(y1, 0.5, smoothing), prob.node_w * _kl_smoothed(y1, c1, smoothing))
 
 
-def fill_enclaves(changed: np.ndarray, edges: np.ndarray, held: np.ndarray,
-                  max_supervoxels: int = ENCLAVE_MAX_SUPERVOXELS,
-                  min_held_share: float = ENCLAVE_HELD_SHARE) -> np.ndarray:
+def fill_enclaves(
+    changed: np.ndarray,
+    edges: np.ndarray,
+    held: np.ndarray,
+    max_supervoxels: int = ENCLAVE_MAX_SUPERVOXELS,
+    min_held_share: float = ENCLAVE_HELD_SHARE,
+) -> np.ndarray:
     """Unchanged regions that changed supervoxels enclose and the masks hold to them.
 
     A region is a connected set of unchanged supervoxels (over every adjacency edge,
@@ -638,14 +657,14 @@ def fill_enclaves(changed: np.ndarray, edges: np.ndarray, held: np.ndarray,
     if len(edges) and (edges.min() < 0 or edges.max() >= S):
         raise ValueError(f"edges index supervoxels outside [0, {S})")
     if max_supervoxels < 1 or not 0 <= min_held_share <= 1:
-        raise ValueError(f"max_supervoxels must be >= 1 and min_held_share in [0, 1], got "
-                         f"{max_supervoxels} and {min_held_share}")
+        raise ValueError(
+            f"max_supervoxels must be >= 1 and min_held_share in [0, 1], got {max_supervoxels} and {min_held_share}"
+        )
     out = np.zeros(S, dtype=bool)
     un = ~changed
     a_un, b_un = un[edges[:, 0]], un[edges[:, 1]]
     inner = a_un & b_un
-    graph = coo_matrix((np.ones(int(inner.sum())), (edges[inner, 0], edges[inner, 1])),
-                       shape=(S, S))
+    graph = coo_matrix((np.ones(int(inner.sum())), (edges[inner, 0], edges[inner, 1])), shape=(S, S))
     n, region = connected_components(graph, directed=False)
     leaving = a_un != b_un
     if not leaving.any():

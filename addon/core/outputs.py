@@ -30,6 +30,7 @@ still equal the record counts as the tool's. So:
 can be written, and with ``need_bytes`` that it has room). Files are created 0666 and
 folders 0777 less the user's umask: colleagues and web servers read results.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -43,12 +44,16 @@ import signal
 import tempfile
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import InputError
 from .result import ChangeObject, DetectionResult
 from .scan import Scan
+
+if TYPE_CHECKING:  # imported where used: writing GLBs is the only use
+    from .gltf import GlbObject
 
 # Colours by change type (RGB in [0, 1]); unchanged vertices keep a dimmed grey of their own.
 TYPE_COLORS = {
@@ -64,8 +69,7 @@ MANIFEST_VERSION = 2
 #: Hidden staging folders inside an output folder: ``.scan-changes-staging-<pid>-<random>``.
 STAGING_PREFIX = ".scan-changes-staging-"
 #: The names ``detect`` writes whatever the result (``objects/<id>_<type>.glb`` besides).
-DETECT_FILES = ("changes.json", "reference_labels.ply", "rescan_labels.ply", "report.png",
-                "objects/")
+DETECT_FILES = ("changes.json", "reference_labels.ply", "rescan_labels.ply", "report.png", "objects/")
 _OBJECT_FILE = re.compile(r"\d+_(added|removed|moved)\.glb")
 # errno values that mean "this folder cannot take our files", whatever the path.
 WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
@@ -114,10 +118,10 @@ def _entries(folder: Path) -> set:
         rel = Path(dirpath).relative_to(folder)
         if rel == Path("."):
             dirnames[:] = [d for d in dirnames if not d.startswith(STAGING_PREFIX)]
-        out.update((rel / name).as_posix() + "/" for name in dirnames
-                   if not os.path.islink(os.path.join(dirpath, name)))
-        out.update((rel / name).as_posix() for name in dirnames
-                   if os.path.islink(os.path.join(dirpath, name)))
+        out.update(
+            (rel / name).as_posix() + "/" for name in dirnames if not os.path.islink(os.path.join(dirpath, name))
+        )
+        out.update((rel / name).as_posix() for name in dirnames if os.path.islink(os.path.join(dirpath, name)))
         out.update((rel / name).as_posix() for name in filenames)
     out.discard(MANIFEST)
     return out
@@ -135,18 +139,20 @@ def read_manifest(folder) -> tuple:
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError):
-        return {}, {}   # none, or not ours to read: the folder counts as the user's
+        return {}, {}  # none, or not ours to read: the folder counts as the user's
     if not isinstance(data, dict) or data.get("tool") != TOOL:
         return {}, {}
     files, pending = data.get("files"), data.get("pending", {})
-    if data.get("version") != MANIFEST_VERSION or not isinstance(files, dict) \
-            or not isinstance(pending, dict):
-        return {}, {}   # an older tool's manifest recorded no hashes: nothing is proven ours
+    if data.get("version") != MANIFEST_VERSION or not isinstance(files, dict) or not isinstance(pending, dict):
+        return {}, {}  # an older tool's manifest recorded no hashes: nothing is proven ours
     for rel, entry in [*files.items(), *pending.items()]:
         if not _plain(rel) or not isinstance(entry, dict) or not isinstance(entry.get("kind"), str):
-            raise InputError(path, f"lists {rel!r}, which is not a plain name inside the folder; "
-                                   f"this tool does not trust it: remove {MANIFEST} or pick "
-                                   f"another folder")
+            raise InputError(
+                path,
+                f"lists {rel!r}, which is not a plain name inside the folder; "
+                f"this tool does not trust it: remove {MANIFEST} or pick "
+                f"another folder",
+            )
     return files, pending
 
 
@@ -166,8 +172,7 @@ def _is_ours(folder: Path, rel: str, entry: dict) -> bool:
     if rel.endswith("/"):
         return path.is_dir() and "size" not in entry
     try:
-        return (path.is_file() and path.stat().st_size == entry.get("size")
-                and file_sha256(path) == entry.get("sha256"))
+        return path.is_file() and path.stat().st_size == entry.get("size") and file_sha256(path) == entry.get("sha256")
     except OSError:
         return False
 
@@ -192,7 +197,7 @@ def folder_state(out_dir) -> str:
         return "missing"
     if not out_dir.is_dir():
         return "not-a-folder"
-    ours = _ours(out_dir)   # reads (and so checks) the manifest, even beside no files
+    ours = _ours(out_dir)  # reads (and so checks) the manifest, even beside no files
     entries = _entries(out_dir)
     if not entries:
         return "empty"
@@ -213,12 +218,10 @@ def _probe_writable(folder: Path, target: Path) -> None:
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise InputError(target, f"cannot be written: {folder} refuses new files "
-                                 f"({e.strerror or e})") from None
+        raise InputError(target, f"cannot be written: {folder} refuses new files ({e.strerror or e})") from None
 
 
-def check_output_dir(out_dir, kind: str = "detect", force: bool = False, new_files=(),
-                     need_bytes: int = 0) -> str:
+def check_output_dir(out_dir, kind: str = "detect", force: bool = False, new_files=(), need_bytes: int = 0) -> str:
     """Refuse ``out_dir`` early (before any work) when an output of ``kind`` may not go there.
 
     Parameters
@@ -247,17 +250,21 @@ def check_output_dir(out_dir, kind: str = "detect", force: bool = False, new_fil
     if state == "not-a-folder":
         raise InputError(out_dir, "exists and is not a folder; name a new or empty output folder")
     if state == "users" and not force:
-        raise InputError(out_dir, "is a folder holding files this tool did not write; name "
-                                  "a new or empty output folder (or add --force to write "
-                                  "next to them; nothing of yours is deleted)")
+        raise InputError(
+            out_dir,
+            "is a folder holding files this tool did not write; name "
+            "a new or empty output folder (or add --force to write "
+            "next to them; nothing of yours is deleted)",
+        )
     if state in ("users", "ours"):
         _refuse_collisions(out_dir, new_files)
     _probe_writable(ancestor, out_dir)
     if need_bytes:
         free = shutil.disk_usage(ancestor).free
         if free < need_bytes:
-            raise InputError(out_dir, f"has {free / 2**20:.1f} MiB free, and the outputs need "
-                                      f"about {need_bytes / 2**20:.1f} MiB")
+            raise InputError(
+                out_dir, f"has {free / 2**20:.1f} MiB free, and the outputs need about {need_bytes / 2**20:.1f} MiB"
+            )
     return state
 
 
@@ -270,8 +277,11 @@ def _refuse_collisions(out_dir: Path, new_files) -> None:
             continue
         if rel.endswith("/") and target.is_dir() and not target.is_symlink():
             continue  # a folder the new files go into (its own files are checked)
-        raise InputError(target, "exists and was not written by this tool; it is not "
-                                 "replaced even with --force: move it away or pick another folder")
+        raise InputError(
+            target,
+            "exists and was not written by this tool; it is not "
+            "replaced even with --force: move it away or pick another folder",
+        )
 
 
 def detect_collisions(out_dir) -> list:
@@ -317,8 +327,7 @@ def _fsync(path) -> None:
 
 
 def _write_error(out_dir: Path, e: OSError) -> InputError:
-    return InputError(out_dir, f"cannot write the outputs ({e.strerror or e}); "
-                               f"the folder was left as it was")
+    return InputError(out_dir, f"cannot write the outputs ({e.strerror or e}); the folder was left as it was")
 
 
 @contextlib.contextmanager
@@ -390,7 +399,7 @@ def _commit(tmp: Path, out_dir: Path, kind: str, new: dict) -> None:
     folders = sorted(r for r in new if r.endswith("/"))
     order = [r for r in sorted(new) if not r.endswith("/") and r != "changes.json"]
     order += [r for r in new if r == "changes.json"]
-    for rel in folders:                          # folders before their files
+    for rel in folders:  # folders before their files
         target = out_dir / rel
         if not target.is_dir():
             target.mkdir(mode=0o777 & ~mask)
@@ -398,10 +407,10 @@ def _commit(tmp: Path, out_dir: Path, kind: str, new: dict) -> None:
     for rel in order:
         os.chmod(tmp / rel, 0o666 & ~mask)
         os.replace(tmp / rel, out_dir / rel)
-    for rel in sorted(old, reverse=True):        # files before the folders holding them
+    for rel in sorted(old, reverse=True):  # files before the folders holding them
         if old[rel]["kind"] == kind and rel not in new:
             path = out_dir / rel
-            with contextlib.suppress(OSError):   # a folder still holding others' files stays
+            with contextlib.suppress(OSError):  # a folder still holding others' files stays
                 if rel.endswith("/"):
                     path.rmdir()
                 elif _is_ours(out_dir, rel, old[rel]):
@@ -411,8 +420,12 @@ def _commit(tmp: Path, out_dir: Path, kind: str, new: dict) -> None:
 
 
 def _write_manifest(folder: Path, files: dict, pending=None) -> None:
-    data = {"tool": TOOL, "version": MANIFEST_VERSION, "complete": pending is None,
-            "files": dict(sorted(files.items()))}
+    data = {
+        "tool": TOOL,
+        "version": MANIFEST_VERSION,
+        "complete": pending is None,
+        "files": dict(sorted(files.items())),
+    }
     if pending is not None:
         # The new files' records, for a file that was renamed in before a crash.
         data["pending"] = dict(sorted(pending.items()))
@@ -489,12 +502,20 @@ def output_bytes(*scans: Scan) -> int:
 def check_detect_output(out_dir, force: bool = False, scans=()) -> str:
     """:func:`check_output_dir` for ``detect``: its fixed names, the object files already
     there, and (given the loaded ``scans``) the free space the outputs need."""
-    return check_output_dir(out_dir, "detect", force, new_files=detect_collisions(out_dir),
-                            need_bytes=output_bytes(*scans) if scans else 0)
+    return check_output_dir(
+        out_dir, "detect", force, new_files=detect_collisions(out_dir), need_bytes=output_bytes(*scans) if scans else 0
+    )
 
 
-def write_outputs(out_dir, reference: Scan, rescan: Scan, result: DetectionResult,
-                  rescan_to_own=None, report_writer=None, force: bool = False) -> Path:
+def write_outputs(
+    out_dir,
+    reference: Scan,
+    rescan: Scan,
+    result: DetectionResult,
+    rescan_to_own=None,
+    report_writer=None,
+    force: bool = False,
+) -> Path:
     """Write changes.json (every object), and for the listed objects the labelled PLYs,
     one GLB each and report.png.
 
@@ -517,7 +538,7 @@ def write_outputs(out_dir, reference: Scan, rescan: Scan, result: DetectionResul
     from .io_mesh import write_ply
     from .report import draw_report
 
-    shown = result.listed_only()    # unlisted objects live in changes.json alone
+    shown = result.listed_only()  # unlisted objects live in changes.json alone
     types = {o.id: o.type for o in shown.objects}
     with atomic_dir(out_dir, "detect", force) as tmp:
         write_json_atomic(tmp / "changes.json", result.to_json())
@@ -528,14 +549,19 @@ def write_outputs(out_dir, reference: Scan, rescan: Scan, result: DetectionResul
 
                 verts = transform_points(rescan_to_own, verts)
             labels = shown.labels[name].astype(np.int32)
-            write_ply(tmp / f"{name}_labels.ply", verts, scan.faces,
-                      change_colors(scan.colors, labels, types),
-                      vertex_properties={"change_id": labels})
+            write_ply(
+                tmp / f"{name}_labels.ply",
+                verts,
+                scan.faces,
+                change_colors(scan.colors, labels, types),
+                vertex_properties={"change_id": labels},
+            )
         (tmp / "objects").mkdir()
         by_scan = {"reference": reference, "rescan": rescan}
         for obj in shown.objects:
-            write_object_glb(tmp / "objects" / f"{obj.id}_{obj.type}.glb",
-                             by_scan[obj.scan], obj, shown.scores[obj.scan])
+            write_object_glb(
+                tmp / "objects" / f"{obj.id}_{obj.type}.glb", by_scan[obj.scan], obj, shown.scores[obj.scan]
+            )
         (report_writer or draw_report)(tmp / "report.png", reference, rescan, shown)
     return Path(out_dir)
 
@@ -557,7 +583,7 @@ def cut_submesh(scan: Scan, vertex_indices: np.ndarray):
     return scan.vertices[idx], f, scan.colors[idx]
 
 
-def object_glb(scan: Scan, change: ChangeObject, scores: np.ndarray) -> "GlbObject":
+def object_glb(scan: Scan, change: ChangeObject, scores: np.ndarray) -> GlbObject:
     """The :class:`~.gltf.GlbObject` of ``change``, cut from ``scan`` (``scores``: the
     scan's (n,) per-vertex scores)."""
     from .colors import srgb_to_linear
@@ -565,10 +591,16 @@ def object_glb(scan: Scan, change: ChangeObject, scores: np.ndarray) -> "GlbObje
 
     idx = np.asarray(change.vertex_indices, dtype=np.int64)
     v, f, c = cut_submesh(scan, idx)
-    return GlbObject(name=f"{change.id:03d}_{change.type}", vertices=v, faces=f,
-                     colors=srgb_to_linear(c), change_id=change.id,
-                     scores=np.asarray(scores)[idx], scan_index=idx,
-                     extras=change_extras(change.to_json()))
+    return GlbObject(
+        name=f"{change.id:03d}_{change.type}",
+        vertices=v,
+        faces=f,
+        colors=srgb_to_linear(c),
+        change_id=change.id,
+        scores=np.asarray(scores)[idx],
+        scan_index=idx,
+        extras=change_extras(change.to_json()),
+    )
 
 
 def write_object_glb(path, scan: Scan, change: ChangeObject, scores: np.ndarray) -> None:

@@ -57,6 +57,7 @@ an object knocked over is not paired. Only a common change of brightness is comp
 not a change of white balance; two objects of one shape and one texture are told apart
 only by how well they fit.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -74,14 +75,14 @@ from .objects import MIN_OBJECT_VERTICES
 from .result import ChangeObject
 from .scan import Scan
 
-_HIST_BINS = 4          # per RGB channel: coarse, so small shading changes stay in a bin
-_REJECTED_COST = 1e3    # cost of a rejected pair in the assignment (accepted ones are <= 1)
-_ICP_STAGES = 3         # ICP search radii, coarse to fine
-_NORMAL_COS = 0.5       # ICP pairs need normals within 60 deg
-_MIN_PAIRS = 20         # fewer ICP pairs than this: stop refining
-_COARSE_POINTS = 500    # points of the moving object that score the yaw hypotheses
-_DARK = 0.02           # brightness floor: a black object's colours are not blown up
-_STEP_TOL = 1e-6        # ICP step (rotation entries + metres) that counts as converged
+_HIST_BINS = 4  # per RGB channel: coarse, so small shading changes stay in a bin
+_REJECTED_COST = 1e3  # cost of a rejected pair in the assignment (accepted ones are <= 1)
+_ICP_STAGES = 3  # ICP search radii, coarse to fine
+_NORMAL_COS = 0.5  # ICP pairs need normals within 60 deg
+_MIN_PAIRS = 20  # fewer ICP pairs than this: stop refining
+_COARSE_POINTS = 500  # points of the moving object that score the yaw hypotheses
+_DARK = 0.02  # brightness floor: a black object's colours are not blown up
+_STEP_TOL = 1e-6  # ICP step (rotation entries + metres) that counts as converged
 
 
 @dataclass
@@ -190,17 +191,26 @@ class PairingParams:
     seed: int = 0
 
     def __post_init__(self):
-        if not (0.0 < self.min_overlap <= 1.0 and min(self.max_rmse, self.inlier_dist,
-                                                       self.voxel, self.max_color_diff) > 0
-                and self.color_weight >= 0 and self.max_brightness_ratio >= 1
-                and self.n_yaw >= 1 and self.n_refine >= 1
-                and self.max_points >= _MIN_PAIRS and self.min_vertices >= 3
-                and self.max_move > 0 and self.max_candidates >= 0):
-            raise InputError(None, f"pairing needs 0 < min_overlap <= 1; max_rmse, "
-                                   f"inlier_dist, voxel and max_color_diff > 0; "
-                                   f"color_weight >= 0; max_brightness_ratio >= 1; n_yaw and "
-                                   f"n_refine >= 1; max_points >= {_MIN_PAIRS}; "
-                                   f"min_vertices >= 3; max_move > 0; max_candidates >= 0")
+        if not (
+            0.0 < self.min_overlap <= 1.0
+            and min(self.max_rmse, self.inlier_dist, self.voxel, self.max_color_diff) > 0
+            and self.color_weight >= 0
+            and self.max_brightness_ratio >= 1
+            and self.n_yaw >= 1
+            and self.n_refine >= 1
+            and self.max_points >= _MIN_PAIRS
+            and self.min_vertices >= 3
+            and self.max_move > 0
+            and self.max_candidates >= 0
+        ):
+            raise InputError(
+                None,
+                f"pairing needs 0 < min_overlap <= 1; max_rmse, "
+                f"inlier_dist, voxel and max_color_diff > 0; "
+                f"color_weight >= 0; max_brightness_ratio >= 1; n_yaw and "
+                f"n_refine >= 1; max_points >= {_MIN_PAIRS}; "
+                f"min_vertices >= 3; max_move > 0; max_candidates >= 0",
+            )
 
 
 @dataclass
@@ -291,10 +301,21 @@ def _cloud(scan: Scan, obj: ChangeObject, p: PairingParams, rng, incidence=None)
     # Normalised colours above 1 (bright channels of a dark object) share the top bin.
     bins = np.minimum((cols * _HIST_BINS).astype(np.int64), _HIST_BINS - 1)
     code = (bins[:, 0] * _HIST_BINS + bins[:, 1]) * _HIST_BINS + bins[:, 2]
-    hist = np.bincount(code, minlength=_HIST_BINS ** 3) / len(code)
-    return _Cloud(pts, cols, nrm, raw, brightness, pts.mean(0), np.array([lo[2], hi[2]]),
-                  extents, hist, cKDTree(pts),
-                  cKDTree(np.hstack([pts, p.color_weight * cols])), p.color_weight)
+    hist = np.bincount(code, minlength=_HIST_BINS**3) / len(code)
+    return _Cloud(
+        pts,
+        cols,
+        nrm,
+        raw,
+        brightness,
+        pts.mean(0),
+        np.array([lo[2], hi[2]]),
+        extents,
+        hist,
+        cKDTree(pts),
+        cKDTree(np.hstack([pts, p.color_weight * cols])),
+        p.color_weight,
+    )
 
 
 def _hypotheses(mov: _Cloud, fix: _Cloud, n_yaw: int, n_refine: int, radius: float) -> list:
@@ -317,20 +338,19 @@ def _hypotheses(mov: _Cloud, fix: _Cloud, n_yaw: int, n_refine: int, radius: flo
     c, s = np.cos(yaws), np.sin(yaws)
     Rz = np.zeros((n_yaw, 3, 3))
     Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-    t = fix.centroid - np.einsum("yij,j->yi", Rz, mov.centroid)              # (n_yaw, 3)
+    t = fix.centroid - np.einsum("yij,j->yi", Rz, mov.centroid)  # (n_yaw, 3)
     lifts = np.array([fix.centroid[2] - mov.centroid[2], *(fix.zrange - mov.zrange)])
-    turned = np.einsum("yij,kj->yki", Rz, pts)                               # (n_yaw, k, 3)
+    turned = np.einsum("yij,kj->yki", Rz, pts)  # (n_yaw, k, 3)
     colour = np.broadcast_to(fix.color_weight * cols, turned.shape)
     score = np.empty((len(lifts), n_yaw))
     for h, dz in enumerate(lifts):
         moved = turned + np.column_stack([t[:, :2], np.full(n_yaw, dz)])[:, None]
-        d, _ = fix.tree6.query(np.concatenate([moved, colour], 2).reshape(-1, 6),
-                               distance_upper_bound=radius)
+        d, _ = fix.tree6.query(np.concatenate([moved, colour], 2).reshape(-1, 6), distance_upper_bound=radius)
         score[h] = np.minimum(d, radius).reshape(n_yaw, -1).mean(1)
     lift, best = np.argmin(score, 0), score.min(0)
     # Local minima on the circle; strict on one side so a plateau counts once.
     is_min = (best <= np.roll(best, 1)) & (best < np.roll(best, -1))
-    is_min[np.argmin(best)] = True   # a flat score (or a single yaw) has no strict minimum
+    is_min[np.argmin(best)] = True  # a flat score (or a single yaw) has no strict minimum
     out = []
     for i in [i for i in np.argsort(best, kind="stable") if is_min[i]][:n_refine]:
         T = np.eye(4)
@@ -340,8 +360,7 @@ def _hypotheses(mov: _Cloud, fix: _Cloud, n_yaw: int, n_refine: int, radius: flo
     return out
 
 
-def _icp(mov: _Cloud, fix: _Cloud, T: np.ndarray, radius: float, min_radius: float,
-         max_iter: int = 30) -> np.ndarray:
+def _icp(mov: _Cloud, fix: _Cloud, T: np.ndarray, radius: float, min_radius: float, max_iter: int = 30) -> np.ndarray:
     """Refine ``T`` (4, 4, mov -> fix) by colour-aware, normal-compatible ICP.
 
     Each step pairs every moved point with its nearest point of ``fix`` in
@@ -364,8 +383,7 @@ def _icp(mov: _Cloud, fix: _Cloud, T: np.ndarray, radius: float, min_radius: flo
             ok = ok[np.einsum("ij,ij->i", n, fix.normals[j[ok]]) > _NORMAL_COS]
             if len(ok) < _MIN_PAIRS:
                 return T
-            step = procrustes(x[ok], fix.points[j[ok]], reflection=False, scale=False,
-                              return_cost=False)
+            step = procrustes(x[ok], fix.points[j[ok]], reflection=False, scale=False, return_cost=False)
             T = step @ T
             if np.abs(step[:3, :3] - np.eye(3)).max() + np.abs(step[:3, 3]).max() < _STEP_TOL:
                 break
@@ -394,8 +412,9 @@ def _direction(src: _Cloud, dst: _Cloud, T: np.ndarray, p: PairingParams):
     return float(same_colour.sum() / len(x)), r[same_colour]
 
 
-def fit_pair(reference: Scan, rescan: Scan, old: ChangeObject, new: ChangeObject,
-             params: PairingParams = PairingParams()) -> PairFit:
+def fit_pair(
+    reference: Scan, rescan: Scan, old: ChangeObject, new: ChangeObject, params: PairingParams = PairingParams()
+) -> PairFit:
     """Fit the reference-side object ``old`` onto the rescan-side object ``new``.
 
     Returns
@@ -410,8 +429,9 @@ def fit_pair(reference: Scan, rescan: Scan, old: ChangeObject, new: ChangeObject
         indices are empty or out of range.
     """
     if old.scan != "reference" or new.scan != "rescan":
-        raise InputError(None, f"fit_pair needs a reference-side and a rescan-side "
-                               f"object, got {old.scan!r} and {new.scan!r}")
+        raise InputError(
+            None, f"fit_pair needs a reference-side and a rescan-side object, got {old.scan!r} and {new.scan!r}"
+        )
     _check_objects(reference, rescan, [old, new])
     if min(len(old.vertex_indices), len(new.vertex_indices)) < params.min_vertices:
         return PairFit(False, f"fewer than {params.min_vertices} vertices")
@@ -466,8 +486,9 @@ def _fit(a: _Cloud, b: _Cloud, p: PairingParams) -> PairFit:
         if best is None or q > best[0]:
             best = (q, T_ab, overlap, ov_a, ov_b, rmse)
     q, T_ab, overlap, ov_a, ov_b, rmse = best
-    fit = PairFit(False, "", transform=T_ab, overlap=overlap, overlap_reference=ov_a,
-                  overlap_rescan=ov_b, rmse=rmse, **base)
+    fit = PairFit(
+        False, "", transform=T_ab, overlap=overlap, overlap_reference=ov_a, overlap_rescan=ov_b, rmse=rmse, **base
+    )
     if overlap < p.min_overlap:
         fit.reason = f"overlap {overlap:.2f} < {p.min_overlap}"
     elif rmse > p.max_rmse:
@@ -480,16 +501,18 @@ def _fit(a: _Cloud, b: _Cloud, p: PairingParams) -> PairFit:
 def _check_objects(reference: Scan, rescan: Scan, objects) -> None:
     for o in objects:
         if o.scan not in ("reference", "rescan"):
-            raise InputError(None, f"object {o.id}: scan must be 'reference' or 'rescan', "
-                                   f"got {o.scan!r}")
+            raise InputError(None, f"object {o.id}: scan must be 'reference' or 'rescan', got {o.scan!r}")
         scan = reference if o.scan == "reference" else rescan
         idx = np.asarray(o.vertex_indices)
         if idx.ndim != 1 or len(idx) == 0 or not np.issubdtype(idx.dtype, np.integer):
-            raise InputError(scan.path, f"object {o.id}: vertex_indices must be a non-empty "
-                                        f"1-D integer array, got {idx.dtype} {idx.shape}")
+            raise InputError(
+                scan.path,
+                f"object {o.id}: vertex_indices must be a non-empty 1-D integer array, got {idx.dtype} {idx.shape}",
+            )
         if idx.min() < 0 or idx.max() >= scan.n_vertices:
-            raise InputError(scan.path, f"object {o.id}: vertex indices outside "
-                                        f"[0, {scan.n_vertices}) of the {o.scan} scan")
+            raise InputError(
+                scan.path, f"object {o.id}: vertex indices outside [0, {scan.n_vertices}) of the {o.scan} scan"
+            )
 
 
 def _candidates(A: list, B: list, p: PairingParams) -> np.ndarray:
@@ -503,18 +526,21 @@ def _candidates(A: list, B: list, p: PairingParams) -> np.ndarray:
     (same size class, same palette) quadratic, the candidate lists bound it by
     ``max_candidates * (len(A) + len(B))`` fits.
     """
-    ea = np.array([a.extents for a in A]) + p.inlier_dist          # (n, 3)
-    eb = np.array([b.extents for b in B]) + p.inlier_dist          # (m, 3)
+    ea = np.array([a.extents for a in A]) + p.inlier_dist  # (n, 3)
+    eb = np.array([b.extents for b in B]) + p.inlier_dist  # (m, 3)
     size = (np.minimum(ea[:, None], eb[None]) / np.maximum(ea[:, None], eb[None])).min(2)
     colour = np.sqrt(np.array([a.hist for a in A])) @ np.sqrt(np.array([b.hist for b in B])).T
     ba, bb = np.array([a.brightness for a in A]), np.array([b.brightness for b in B])
     bright = np.maximum(ba[:, None], bb[None]) / np.maximum(np.minimum(ba[:, None], bb[None]), _DARK)
-    dist = np.linalg.norm(np.array([a.centroid for a in A])[:, None]
-                          - np.array([b.centroid for b in B])[None], axis=2)
+    dist = np.linalg.norm(np.array([a.centroid for a in A])[:, None] - np.array([b.centroid for b in B])[None], axis=2)
     na, nb = np.array([len(a.points) for a in A]), np.array([len(b.points) for b in B])
-    ok = ((size >= p.min_size_ratio) & (bright <= p.max_brightness_ratio)
-          & (colour >= p.min_color_similarity) & (dist <= p.max_move)
-          & (np.minimum(na[:, None], nb[None]) >= _MIN_PAIRS))
+    ok = (
+        (size >= p.min_size_ratio)
+        & (bright <= p.max_brightness_ratio)
+        & (colour >= p.min_color_similarity)
+        & (dist <= p.max_move)
+        & (np.minimum(na[:, None], nb[None]) >= _MIN_PAIRS)
+    )
     if p.max_candidates == 0:
         return ok
     # Similarity in [0, 1]; the distance (well under 1e-3 per metre) only breaks ties.
@@ -535,8 +561,7 @@ def _candidates(A: list, B: list, p: PairingParams) -> np.ndarray:
     return chosen & ok
 
 
-def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
-                 fits: Optional[dict] = None, **params) -> list:
+def pair_objects(reference: Scan, rescan: Scan, objects: list, *, fits: Optional[dict] = None, **params) -> list:
     """Pair reference-side and rescan-side objects that are one object moved.
 
     Parameters
@@ -570,19 +595,22 @@ def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
     """
     p = PairingParams(**params)
     _check_objects(reference, rescan, objects)
-    out = [replace(o, type="removed" if o.scan == "reference" else "added", match=None,
-                   transform=None) for o in objects]
-    old = [i for i, o in enumerate(out) if o.scan == "reference"
-           and len(o.vertex_indices) >= p.min_vertices]
-    new = [i for i, o in enumerate(out) if o.scan == "rescan"
-           and len(o.vertex_indices) >= p.min_vertices]
+    out = [
+        replace(o, type="removed" if o.scan == "reference" else "added", match=None, transform=None) for o in objects
+    ]
+    old = [i for i, o in enumerate(out) if o.scan == "reference" and len(o.vertex_indices) >= p.min_vertices]
+    new = [i for i, o in enumerate(out) if o.scan == "rescan" and len(o.vertex_indices) >= p.min_vertices]
     if not old or not new:
         return out
     rng = np.random.default_rng(p.seed)
-    incidence = {"reference": _vertex_faces(reference) if len(reference.faces) else None,
-                 "rescan": _vertex_faces(rescan) if len(rescan.faces) else None}
-    clouds = {i: _cloud(reference if out[i].scan == "reference" else rescan, out[i], p, rng,
-                        incidence[out[i].scan]) for i in old + new}
+    incidence = {
+        "reference": _vertex_faces(reference) if len(reference.faces) else None,
+        "rescan": _vertex_faces(rescan) if len(rescan.faces) else None,
+    }
+    clouds = {
+        i: _cloud(reference if out[i].scan == "reference" else rescan, out[i], p, rng, incidence[out[i].scan])
+        for i in old + new
+    }
     A, B = [clouds[i] for i in old], [clouds[j] for j in new]
     chosen = _candidates(A, B, p)
     cost = np.full((len(old), len(new)), _REJECTED_COST)
@@ -598,8 +626,11 @@ def pair_objects(reference: Scan, rescan: Scan, objects: list, *,
                 fit = results.get((r, c))
                 if fit is None:
                     base, reason = _gates(A[r], B[c], p)
-                    fit = PairFit(False, reason or f"not among the {p.max_candidates} most "
-                                                   f"similar partners of either object", **base)
+                    fit = PairFit(
+                        False,
+                        reason or f"not among the {p.max_candidates} most similar partners of either object",
+                        **base,
+                    )
                 fits[out[i].id, out[j].id] = fit
     for r, c in zip(*linear_sum_assignment(cost)):
         fit = results.get((r, c))

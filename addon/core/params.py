@@ -15,6 +15,7 @@ A default that a stage function also takes (the solver's ``lam``, the object gri
 ``voxel`` ...) is defined once, as a constant in that stage's module, and named here: the
 function and the run cannot differ.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,10 +28,15 @@ import numpy as np
 from .c2c import TAU as C2C_TAU
 from .confidence import MIN_CONFIDENCE
 from .errors import InputError
-from .objects import (DEFAULT_VOXEL, MIN_OBJECT_VERTICES, SPLIT_CONCAVE_DEG,
-                      SPLIT_MIN_STANDING, SPLIT_MIN_SUPERVOXELS, SPLIT_SCORE_FACTOR)
-from .optimise import (DEFAULT_LAM, DEFAULT_MIN_SEED_SHARE, DEFAULT_UNARY_SEED,
-                       ENCLAVE_MAX_SUPERVOXELS)
+from .objects import (
+    DEFAULT_VOXEL,
+    MIN_OBJECT_VERTICES,
+    SPLIT_CONCAVE_DEG,
+    SPLIT_MIN_STANDING,
+    SPLIT_MIN_SUPERVOXELS,
+    SPLIT_SCORE_FACTOR,
+)
+from .optimise import DEFAULT_LAM, DEFAULT_MIN_SEED_SHARE, DEFAULT_UNARY_SEED, ENCLAVE_MAX_SUPERVOXELS
 from .seeds import SEED_MIN_DIFF
 
 METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
@@ -110,12 +116,11 @@ def _num(v) -> str:
 
 def _p(default, label: str, help: str, source: str, **kw):
     """A DetectParams field with its :class:`Spec`."""
-    return dataclasses.field(default=default,
-                             metadata={"spec": Spec(label=label, help=help, source=source, **kw)})
+    return dataclasses.field(default=default, metadata={"spec": Spec(label=label, help=help, source=source, **kw)})
 
 
 _POSITIVE = dict(low=0.0, low_open=True)
-_SHARE = dict(low=0.0, high=1.0, low_open=True)      # (0, 1]
+_SHARE = dict(low=0.0, high=1.0, low_open=True)  # (0, 1]
 
 
 @dataclass
@@ -128,64 +133,127 @@ class DetectParams:
     """
 
     method: str = _p(
-        "sam-depth", "Method", "change detection method",
+        "sam-depth",
+        "Method",
+        "change detection method",
         "paper (its methods and baselines); `sam-depth` is the cheapest mask method (one mask "
         "kind) and has the best R@0.50 on the sensor tier's tuning seed (80.4); `sam-both` has "
         "the best AP@0.25 there (60.0 against 58.1) at the cost of both mask kinds (README, "
-        "\"Sensor tier\")", choices=METHODS)
+        '"Sensor tier")',
+        choices=METHODS,
+    )
     segmenter: str = _p(
-        "default", "Segmenter", "2D mask generator of the mask methods",
+        "default",
+        "Segmenter",
+        "2D mask generator of the mask methods",
         "design: the weights-free default (colour regions, depth jumps, creases) so the "
         "pipeline runs without SAM weights; `sam` takes the user's ONNX files",
-        choices=SEGMENTERS)
+        choices=SEGMENTERS,
+    )
     sam_encoder: str = _p(
-        "", "SAM encoder", "SAM/SAM2 encoder ONNX file (segmenter sam)",
-        "the user's ONNX export (its interface: below)", file="onnx")
+        "",
+        "SAM encoder",
+        "SAM/SAM2 encoder ONNX file (segmenter sam)",
+        "the user's ONNX export (its interface: below)",
+        file="onnx",
+    )
     sam_decoder: str = _p(
-        "", "SAM decoder", "SAM/SAM2 decoder ONNX file (segmenter sam)",
-        "the user's ONNX export (its interface: below)", file="onnx")
+        "",
+        "SAM decoder",
+        "SAM/SAM2 decoder ONNX file (segmenter sam)",
+        "the user's ONNX export (its interface: below)",
+        file="onnx",
+    )
     renderer: str = _p(
-        "cycles", "Renderer", "depth and colour renderer",
-        "design: Blender's own renderer; `embree` is the fast cross-check", choices=RENDERERS)
+        "cycles",
+        "Renderer",
+        "depth and colour renderer",
+        "design: Blender's own renderer; `embree` is the fast cross-check",
+        choices=RENDERERS,
+    )
     viewpoints: str = _p(
-        "frames", "Poses", "render poses: the rescan's frames, coverage viewpoints, or both",
-        "paper (the rescan's poses); `auto`/`both` add coverage viewpoints", choices=VIEWPOINTS)
+        "frames",
+        "Poses",
+        "render poses: the rescan's frames, coverage viewpoints, or both",
+        "paper (the rescan's poses); `auto`/`both` add coverage viewpoints",
+        choices=VIEWPOINTS,
+    )
     width: int = _p(
-        320, "Render width", "render width (the height keeps the frames' aspect)",
+        320,
+        "Render width",
+        "render width (the height keeps the frames' aspect)",
         "design: the predecessor's 400 px order of size; height keeps the frames' aspect",
-        low=16, high=MAX_WIDTH, unit="px", soft_max=1280)
+        low=16,
+        high=MAX_WIDTH,
+        unit="px",
+        soft_max=1280,
+    )
     max_views: int = _p(
-        40, "Views", "poses used, evenly spaced along the sequence",
-        "design: evenly spaced along the sequence", low=1, high=MAX_VIEWS, soft_max=200)
+        40,
+        "Views",
+        "poses used, evenly spaced along the sequence",
+        "design: evenly spaced along the sequence",
+        low=1,
+        high=MAX_VIEWS,
+        soft_max=200,
+    )
     refine_alignment: bool = _p(
-        True, "Refine alignment", "refine the rescan-to-reference alignment (trimmed ICP)",
-        "design (§7)")
+        True, "Refine alignment", "refine the rescan-to-reference alignment (trimmed ICP)", "design (§7)"
+    )
     seed_threshold: float = _p(
-        SEED_MIN_DIFF, "Seed depth difference",
+        SEED_MIN_DIFF,
+        "Seed depth difference",
         "depth difference that makes a pixel a seed (floor under the GHT threshold)",
         "pred. (floor under the GHT threshold, ν = 1000, τ = 300, κ = 0, ω = 0 in mm)",
-        unit="m", soft_max=0.5, **_POSITIVE)
+        unit="m",
+        soft_max=0.5,
+        **_POSITIVE,
+    )
     seed_view_share: float = _p(
-        0.3, "Seed view share", "share of its views that must seed a vertex",
-        "design (§7): a vertex is a seed when seeded in this share of its views", **_SHARE)
+        0.3,
+        "Seed view share",
+        "share of its views that must seed a vertex",
+        "design (§7): a vertex is a seed when seeded in this share of its views",
+        **_SHARE,
+    )
     seen_margin: float = _p(
-        0.05, "Seen margin",
-        "a seed needs the other scan's own cameras to have seen free space this far in front "
-        "of their surface",
+        0.05,
+        "Seen margin",
+        "a seed needs the other scan's own cameras to have seen free space this far in front of their surface",
         "design (§8): a seed stands only where the other scan's own cameras saw free space "
-        "this far in front of their surface", low=0.0, unit="m")
+        "this far in front of their surface",
+        low=0.0,
+        unit="m",
+    )
     sv_voxel: float = _p(
-        0.008, "Supervoxel voxel", "VCCS voxel (raised to the scan's resolution)",
-        "PCL (raised to the scan's own resolution)", unit="m", **_POSITIVE)
+        0.008,
+        "Supervoxel voxel",
+        "VCCS voxel (raised to the scan's resolution)",
+        "PCL (raised to the scan's own resolution)",
+        unit="m",
+        **_POSITIVE,
+    )
     sv_seed: float = _p(
-        0.10, "Supervoxel seed", "VCCS seed resolution",
-        "PCL / paper (colour 0.2, spatial 0.4, normal 1.0 weights fixed)", unit="m",
-        **_POSITIVE)
+        0.10,
+        "Supervoxel seed",
+        "VCCS seed resolution",
+        "PCL / paper (colour 0.2, spatial 0.4, normal 1.0 weights fixed)",
+        unit="m",
+        **_POSITIVE,
+    )
     unary_seed: float = _p(
-        DEFAULT_UNARY_SEED, "Seed unary", "changed-probability given to seed supervoxels",
-        "paper (others 0.5)", low=0.5, high=1.0, low_open=True, high_open=True)
+        DEFAULT_UNARY_SEED,
+        "Seed unary",
+        "changed-probability given to seed supervoxels",
+        "paper (others 0.5)",
+        low=0.5,
+        high=1.0,
+        low_open=True,
+        high_open=True,
+    )
     lam: float = _p(
-        DEFAULT_LAM, "Potts weight",
+        DEFAULT_LAM,
+        "Potts weight",
         "weight of same-mask edges, per mean supervoxel (how far a seed spreads)",
         "tuned (per mean supervoxel) with `min_seed_share` on the sensor tier's tuning seed, "
         "after the split and the wider crease test: (0.1, 0.3), (0.1, 0.6) and (0.15, 0.6) "
@@ -193,39 +261,57 @@ class DetectParams:
         "re-checked with `refine_cut` on: lam 0.15, lam 0.6 and share 0.15 gave `sam-depth` "
         "R@0.25 85.7 / 89.3 / 87.5 and AP@0.25 60.0 / 66.0 / 60.9, against 89.3 and 67.4 at "
         "(0.1, 0.3); the solver's own default (`core/optimise.py`) is the same constant",
-        soft_max=1.0, step=0.0001, **_POSITIVE)
+        soft_max=1.0,
+        step=0.0001,
+        **_POSITIVE,
+    )
     mask_weight: str = _p(
-        "majority", "Mask edge weight",
+        "majority",
+        "Mask edge weight",
         "same-mask edge: any (shared in >= 1 image) | fraction of the views | majority "
         "(shared in >= half the views seeing both)",
         "tuned: an edge is same-mask when at least half the views that see both supervoxels "
         "agree; `any` is the paper's rule (a shared mask in ≥ 1 image), `fraction` weighs by "
-        "the share of views", choices=MASK_WEIGHTS)
+        "the share of views",
+        choices=MASK_WEIGHTS,
+    )
     min_seed_share: float = _p(
-        DEFAULT_MIN_SEED_SHARE, "Seed share",
+        DEFAULT_MIN_SEED_SHARE,
+        "Seed share",
         "a component is changed when this share of it is seeded",
-        "tuned with `lam` (above); 0.35 was worse with the first masks; the solver's own "
-        "default is the same constant", **_SHARE)
+        "tuned with `lam` (above); 0.35 was worse with the first masks; the solver's own default is the same constant",
+        **_SHARE,
+    )
     keep_seeds: bool = _p(
-        True, "Keep seeds", "seeded supervoxels stay changed (masks only add to them)",
-        "tuned (§8): seeded supervoxels stay changed, so masks only add to the seeds")
+        True,
+        "Keep seeds",
+        "seeded supervoxels stay changed (masks only add to them)",
+        "tuned (§8): seeded supervoxels stay changed, so masks only add to the seeds",
+    )
     refine_cut: bool = _p(
-        True, "Refine cut",
+        True,
+        "Refine cut",
         "a component cut pursuit left unchanged though seeded gets one exact two-label min-cut",
         "design (§8), measured on the tuning seed: a component cut pursuit left unchanged "
         "though it holds seeds gets one exact two-label min-cut of the same energy (objects "
-        "the greedy split misses)")
+        "the greedy split misses)",
+    )
     trim_share: float = _p(
-        0.2, "Flood trim share",
-        "a changed component seeded below this share loses, by one min-cut at this share, "
-        "what bleeding masks flooded",
+        0.2,
+        "Flood trim share",
+        "a changed component seeded below this share loses, by one min-cut at this share, what bleeding masks flooded",
         "design (§8), tuned on tuning seeds 0 and 2: a changed component seeded below this "
         "share gets one exact two-label min-cut at this share and loses the side it labels "
         "unchanged (a flood); `sam-depth` on seed 2 R@0.25 85.7 → 89.3, AP@0.25 67.0 → 69.9, "
         "seed 0 unchanged; 0.15 the same, 0.3 cut a bed (seed 0 R@0.50 −1.8)",
-        low=0.0, high=1.0, high_open=True, note="0: off")
+        low=0.0,
+        high=1.0,
+        high_open=True,
+        note="0: off",
+    )
     enclave_max_supervoxels: int = _p(
-        ENCLAVE_MAX_SUPERVOXELS, "Enclave size",
+        ENCLAVE_MAX_SUPERVOXELS,
+        "Enclave size",
         "an unchanged region of at most this many supervoxels that changed ones enclose and "
         "the masks hold to them is changed too (mask methods)",
         "tuned (§8) on tuning seeds 0, 2 and 3: after the solve, an unchanged region that "
@@ -234,81 +320,135 @@ class DetectParams:
         "`ENCLAVE_HELD_SHARE`) is changed too, up to this size (mask methods only); AP@0.25 "
         "summed over the nine tuning runs (three seeds, three mask methods) 613.5 off, 614.2 "
         "at 30, 615.4 at 60, 612.0 at 100 (an object lost on seed 3), R@0.50 summed 735.5 "
-        "off, 742.3 at 30 and 60; 0: off", low=0, note="0: off")
+        "off, 742.3 at 30 and 60; 0: off",
+        low=0,
+        note="0: off",
+    )
     split_by_masks: bool = _p(
-        True, "Split by masks", "a grid object the masks hold in separate parts is split",
+        True,
+        "Split by masks",
+        "a grid object the masks hold in separate parts is split",
         "design (§8), measured on the tuning seed: a grid object that the method's masks hold "
-        "in two or more separate parts is split into them")
+        "in two or more separate parts is split into them",
+    )
     split_min_supervoxels: int = _p(
-        SPLIT_MIN_SUPERVOXELS, "Split part size",
+        SPLIT_MIN_SUPERVOXELS,
+        "Split part size",
         "supervoxels a part needs to be split off as an object of its own",
         "tuned (§8) on tuning seeds 0 and 2 with `split_score`: the size a part needs to be "
         "an object of its own (about 0.1 m²); 4 and 6 cut objects into fragments (R@0.50 −1.8 "
-        "on seed 0), 12 kept a real object joined (R@0.25 −1.8 on seed 2)", low=1)
+        "on seed 0), 12 kept a real object joined (R@0.25 −1.8 on seed 2)",
+        low=1,
+    )
     split_concave_deg: float = _p(
-        SPLIT_CONCAVE_DEG, "Split crease angle",
-        "grid objects are also parted at concave creases sharper than this (an object where "
-        "it stands on another)",
+        SPLIT_CONCAVE_DEG,
+        "Split crease angle",
+        "grid objects are also parted at concave creases sharper than this (an object where it stands on another)",
         "tuned (§8) on tuning seeds 0 and 2: a concave crease between supervoxels whose "
         "normals differ by more than this parts a grid object whatever the masks say (LCCP's "
         "convexity test, Stein et al. 2014); `sam-depth` R@0.50 83.9 → 85.7 on both seeds for "
         "every angle from 15 to 30, 10 lost an object at R@0.25 on seed 2, 45 and 60 changed "
-        "nothing; 0 is off", low=0.0, high=180.0, high_open=True, unit="degrees",
-        note="0: off")
+        "nothing; 0 is off",
+        low=0.0,
+        high=180.0,
+        high_open=True,
+        unit="degrees",
+        note="0: off",
+    )
     split_min_standing: int = _p(
-        SPLIT_MIN_STANDING, "Standing part size",
-        "a part standing on the rest (every edge leaving it goes down) is split off from "
-        "this many supervoxels",
+        SPLIT_MIN_STANDING,
+        "Standing part size",
+        "a part standing on the rest (every edge leaving it goes down) is split off from this many supervoxels",
         "tuned (§8) on tuning seeds 0, 2 and 3 with `split_concave_deg` 25: a part that "
         "stands on the rest of its grid object (every edge leaving it goes down by more than "
         "1 cm, `STANDING_DROP`) is an object from this size, and the object it was lifted off "
         "keeps its score; R@0.25 `sam-depth` / `sam-color` off → on: seed 0 89.3 / 85.7 → "
         "89.3 / 87.5, seed 2 89.3 / 87.5 → 91.1 / 89.3, seed 3 83.6 / 82.1 → 89.6 / 89.6 (4: "
-        "the same, 6: objects lost on seeds 0 and 3); 0: off", low=0, note="0: off")
+        "the same, 6: objects lost on seeds 0 and 3); 0: off",
+        low=0,
+        note="0: off",
+    )
     split_score: float = _p(
-        SPLIT_SCORE_FACTOR, "Split score factor",
+        SPLIT_SCORE_FACTOR,
+        "Split score factor",
         "score factor of objects split from one grid object (they rank lower)",
         "tuned (§8) on tuning seeds 0 and 2: score factor of every object cut out of a larger "
         "grid object; `sam-depth` AP@0.25 (flood trim off) 70.2 / 56.9 at 1, 75.5 / 67.0 at "
-        "0.15 (0.05: 73.2 / 66.4); recall unchanged", **_SHARE)
+        "0.15 (0.05: 73.2 / 66.4); recall unchanged",
+        **_SHARE,
+    )
     photo_gamma: float = _p(
-        15.0, "Photo gamma", "photoconsistency weight gamma / (|ci - cj|^2 + 1), 0-255 colours",
-        "design (Taneja's γ for 0–255 colours)", **_POSITIVE)
+        15.0,
+        "Photo gamma",
+        "photoconsistency weight gamma / (|ci - cj|^2 + 1), 0-255 colours",
+        "design (Taneja's γ for 0–255 colours)",
+        **_POSITIVE,
+    )
     c2c_tau: float = _p(
-        C2C_TAU, "C2C distance", "the c2c baseline's distance threshold",
-        "design (the c2c baseline's distance)", unit="m", **_POSITIVE)
+        C2C_TAU,
+        "C2C distance",
+        "the c2c baseline's distance threshold",
+        "design (the c2c baseline's distance)",
+        unit="m",
+        **_POSITIVE,
+    )
     voxel: float = _p(
-        DEFAULT_VOXEL, "Object grid", "grid of the connected components that form objects",
-        "paper (object grid)", unit="m", soft_max=0.5, step=0.005, **_POSITIVE)
+        DEFAULT_VOXEL,
+        "Object grid",
+        "grid of the connected components that form objects",
+        "paper (object grid)",
+        unit="m",
+        soft_max=0.5,
+        step=0.005,
+        **_POSITIVE,
+    )
     min_vertices: int = _p(
-        MIN_OBJECT_VERTICES, "Smallest object", "objects with fewer vertices are dropped",
-        "tuned on the sensor tier (smallest object, every method; decimated scans hold ~30 "
-        "vertices on a small object)", low=1)
+        MIN_OBJECT_VERTICES,
+        "Smallest object",
+        "objects with fewer vertices are dropped",
+        "tuned on the sensor tier (smallest object, every method; decimated scans hold ~30 vertices on a small object)",
+        low=1,
+    )
     pair_moves: bool = _p(
-        True, "Pair moves", "pair old and new places into \"moved\" objects",
-        "design (moved-object pairing)")
+        True, "Pair moves", 'pair old and new places into "moved" objects', "design (moved-object pairing)"
+    )
     min_confidence: float = _p(
-        MIN_CONFIDENCE, "Confidence",
-        "objects less likely than this to be a real change are not listed (kept in "
-        "changes.json)",
+        MIN_CONFIDENCE,
+        "Confidence",
+        "objects less likely than this to be a real change are not listed (kept in changes.json)",
         "chosen on tuning seeds by `make calibrate` (headless/calibrate.py), the operating "
         "point on the fitted confidence (`core/confidence.py`, issue 24)",
-        low=0.0, high=1.0, note="0: list every detection",
-        shown="`core/data/confidence.json`'s (0 without it)")
+        low=0.0,
+        high=1.0,
+        note="0: list every detection",
+        shown="`core/data/confidence.json`'s (0 without it)",
+    )
     sam_mode: str = _p(
-        "amg", "SAM masks",
+        "amg",
+        "SAM masks",
         "amg (paper: automatic mask generator) | seeds (prompts at the seeds, much faster)",
         "paper (automatic mask generator); `seeds` prompts the decoder only at projected seed "
-        "pixels (README \"SAM on a CPU\")", choices=SAM_MODES)
+        'pixels (README "SAM on a CPU")',
+        choices=SAM_MODES,
+    )
     sam_threads: int = _p(
-        0, "SAM threads", "onnxruntime intra-op threads for SAM",
-        "onnxruntime's default thread count", low=0, note="0: onnxruntime's default")
+        0,
+        "SAM threads",
+        "onnxruntime intra-op threads for SAM",
+        "onnxruntime's default thread count",
+        low=0,
+        note="0: onnxruntime's default",
+    )
     cache_dir: str = _p(
-        "", "Mask cache", "mask cache folder (none: no cache)", "design (mask cache folder)",
-        file="folder")
+        "", "Mask cache", "mask cache folder (none: no cache)", "design (mask cache folder)", file="folder"
+    )
     max_vertices: int = _p(
-        3_000_000, "Largest scan", "larger scans are refused (decimate them first)",
-        "design (larger scans are refused: decimate first)", low=3)
+        3_000_000,
+        "Largest scan",
+        "larger scans are refused (decimate them first)",
+        "design (larger scans are refused: decimate first)",
+        low=3,
+    )
 
     def validate(self, ui: bool = False) -> "DetectParams":
         """Check types, choices, ranges and the files the run will open, before any work.
@@ -328,8 +468,7 @@ class DetectParams:
         for f in dataclasses.fields(self):
             s, v = f.metadata["spec"], getattr(self, f.name)
             if s.choices and v not in s.choices:
-                raise InputError(None, f"{name(f.name)} must be one of {', '.join(s.choices)}, "
-                                       f"not {v!r}")
+                raise InputError(None, f"{name(f.name)} must be one of {', '.join(s.choices)}, not {v!r}")
             if (s.low is not None or s.high is not None) and not s.accepts(v):
                 raise InputError(None, f"{name(f.name)} must {s.range_text()}, not {v!r}")
         check_render_memory(self.width, self.max_views)
@@ -456,6 +595,9 @@ def check_render_memory(width: int, views: int, height: "int | None" = None) -> 
     need = width * height * views * RENDER_BYTES_PER_PIXEL
     have = available_memory()
     if need > have:
-        raise InputError(None, f"--width {width} with --max-views {views} needs about "
-                               f"{need / 2**30:.1f} GiB for the renders, and this machine has "
-                               f"{have / 2**30:.1f} GiB available: lower --width or --max-views")
+        raise InputError(
+            None,
+            f"--width {width} with --max-views {views} needs about "
+            f"{need / 2**30:.1f} GiB for the renders, and this machine has "
+            f"{have / 2**30:.1f} GiB available: lower --width or --max-views",
+        )

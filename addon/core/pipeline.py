@@ -20,6 +20,7 @@ Stages (DESIGN.md §1, :data:`STAGES`), per scan of the pair:
 8. objects: connected components of changed vertices on a 10 cm grid, split where the
    masks hold touching objects apart, scored and typed.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,11 +30,25 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-# DetectParams and its metadata live in params.py; they are imported from here as well.
-from .params import (MASK_WEIGHTS, MAX_VIEWS, MAX_WIDTH, METHODS,  # noqa: F401
-                     RENDER_BYTES_PER_PIXEL, RENDERERS, SAM_MODES, SEGMENTERS, VIEWPOINTS,
-                     DetectParams, available_memory, check_frame_files, check_render_memory,
-                     flag as _flag)
+
+# DetectParams and its metadata live in params.py; they are imported from here as well
+# (re-exported: callers use pipeline.METHODS, RENDERERS, MAX_VIEWS and the like).
+from .params import (  # noqa: F401
+    MASK_WEIGHTS,
+    MAX_VIEWS,
+    MAX_WIDTH,
+    METHODS,
+    RENDER_BYTES_PER_PIXEL,
+    RENDERERS,
+    SAM_MODES,
+    SEGMENTERS,
+    VIEWPOINTS,
+    DetectParams,
+    available_memory,
+    check_frame_files,
+    check_render_memory,
+    flag as _flag,
+)
 from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 
@@ -41,8 +56,7 @@ from .scan import Frames, Intrinsics, Scan
 MASK_KINDS = {"sam-color": ("color",), "sam-depth": ("depth",), "sam-both": ("color", "depth")}
 #: The stages :meth:`Detection.steps` yields, in order ("align" only with
 #: ``refine_alignment``; "masks" and "optimise" only for the methods that use them).
-STAGES = ("check", "poses", "align", "supervoxels", "render", "seeds", "masks", "optimise",
-          "objects", "done")
+STAGES = ("check", "poses", "align", "supervoxels", "render", "seeds", "masks", "optimise", "objects", "done")
 
 
 def _float32_positions(scan: Scan) -> Scan:
@@ -77,15 +91,15 @@ class _Side:
     name: str
     scan: Scan
     normals: np.ndarray = None
-    sv: object = None                     # Supervoxels
+    sv: object = None  # Supervoxels
     depth: list = field(default_factory=list)
     color: list = field(default_factory=list)
     pixel_vertex: list = field(default_factory=list)
-    seed: np.ndarray = None               # (n,) bool per vertex
-    seed_unseen: np.ndarray = None        # vertex indices whose seed the other scan never saw
-    sv_seed: np.ndarray = None            # (S,) bool: supervoxel holds seed vertices
-    changed: np.ndarray = None            # (n,) bool per vertex
-    value: np.ndarray = None              # (n,) float P(changed) per vertex
+    seed: np.ndarray = None  # (n,) bool per vertex
+    seed_unseen: np.ndarray = None  # vertex indices whose seed the other scan never saw
+    sv_seed: np.ndarray = None  # (S,) bool: supervoxel holds seed vertices
+    changed: np.ndarray = None  # (n,) bool per vertex
+    value: np.ndarray = None  # (n,) float P(changed) per vertex
 
 
 class Detection:
@@ -104,8 +118,9 @@ class Detection:
         Receives one line per notable event (alignment correction, views used ...).
     """
 
-    def __init__(self, reference: Scan, rescan: Scan, params: DetectParams | None = None,
-                 segmenter=None, log=None, methods=None):
+    def __init__(
+        self, reference: Scan, rescan: Scan, params: DetectParams | None = None, segmenter=None, log=None, methods=None
+    ):
         self.params = (params or DetectParams()).validate()
         self.methods = list(methods or [self.params.method])
         for m in self.methods:
@@ -155,9 +170,16 @@ class Detection:
             if intr is None:
                 intr = default_intrinsics(p.width, int(round(p.width * 0.75)))
             ref, res = self.reference, self.rescan
-            poses.append(coverage_poses(ref.vertices, ref.faces, rescan_vertices=res.vertices,
-                                        rescan_faces=res.faces, intrinsics=intr,
-                                        max_views=p.max_views))
+            poses.append(
+                coverage_poses(
+                    ref.vertices,
+                    ref.faces,
+                    rescan_vertices=res.vertices,
+                    rescan_faces=res.faces,
+                    intrinsics=intr,
+                    max_views=p.max_views,
+                )
+            )
         return intr, np.concatenate(poses)
 
     def _captured_color(self, view: int, intr: Intrinsics):
@@ -180,8 +202,12 @@ class Detection:
 
             p = self.params
             if p.segmenter == "sam":
-                opts = {"encoder": p.sam_encoder, "decoder": p.sam_decoder, "mode": p.sam_mode,
-                        "threads": p.sam_threads}
+                opts = {
+                    "encoder": p.sam_encoder,
+                    "decoder": p.sam_decoder,
+                    "mode": p.sam_mode,
+                    "threads": p.sam_threads,
+                }
             else:  # the depth crease test needs the renders' focal length
                 opts = {"depth": {"focal_px": float(intr.fx)}}
             self.segmenter = make_segmenter(p.segmenter, **opts)
@@ -190,8 +216,9 @@ class Detection:
 
             cache = MaskCache(self.params.cache_dir)
             return lambda img, seeds=None: cache.get(self.segmenter, img, seeds)
-        return lambda img, seeds=None: (self.segmenter.segment(img) if seeds is None
-                                        else self.segmenter.segment(img, seeds))
+        return lambda img, seeds=None: (
+            self.segmenter.segment(img) if seeds is None else self.segmenter.segment(img, seeds)
+        )
 
     # -- the run ---------------------------------------------------------------------
     def steps(self):
@@ -211,8 +238,7 @@ class Detection:
         # Every image the run will read (the parameters' files were checked by validate()).
         for name, scan in (("reference", self.reference), ("rescan", self.rescan)):
             check_frame_files(scan.frames, name)
-        self.reference, self.rescan = (_float32_positions(s) for s in
-                                       report.cleaned(self.reference, self.rescan))
+        self.reference, self.rescan = (_float32_positions(s) for s in report.cleaned(self.reference, self.rescan))
         self.info["input_notes"] = list(report.notes)
         self.info["overlap"] = float(report.overlap)
         self._timed("check", t0)
@@ -266,8 +292,7 @@ class Detection:
         t0 = time.perf_counter()
         for k, s in enumerate(sides):
             s.normals = vertex_normals(s.scan.vertices, s.scan.faces)
-            s.sv = vccs(s.scan.vertices, s.scan.colors, s.normals, voxel=p.sv_voxel,
-                        seed=p.sv_seed, faces=s.scan.faces)
+            s.sv = vccs(s.scan.vertices, s.scan.colors, s.normals, voxel=p.sv_voxel, seed=p.sv_seed, faces=s.scan.faces)
             yield "supervoxels", (k + 1) / 2
         self.info["supervoxels"] = {s.name: int(s.sv.n) for s in sides}
         self._timed("supervoxels", t0)
@@ -289,8 +314,7 @@ class Detection:
         if method == "photo":
             from .graph import photo_weights
 
-            weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) / p.lam
-                       for s in sides]
+            weights = [photo_weights(s.sv.edges, s.sv.colors, p.photo_gamma) / p.lam for s in sides]
         else:
             kinds = MASK_KINDS[method]
             for kind in kinds:
@@ -309,8 +333,7 @@ class Detection:
                 same, both = mask_agreement(s.sv.edges, per_image)
                 # For the objects stage: the share of views holding each edge in one mask
                 # (1 where no view sees both ends: nothing says they are apart).
-                self._agreement.setdefault(method, {})[s.name] = np.where(
-                    both > 0, same / np.maximum(both, 1), 1.0)
+                self._agreement.setdefault(method, {})[s.name] = np.where(both > 0, same / np.maximum(both, 1), 1.0)
                 if p.mask_weight == "any":  # the paper: a shared mask in one image suffices
                     weights.append((same > 0).astype(float))
                 elif p.mask_weight == "majority":  # most images seeing both ends agree
@@ -319,20 +342,26 @@ class Detection:
                     weights.append(same / np.maximum(both, 1))
         yield "optimise", 0.0
         for k, s in enumerate(sides):
-            opt = optimise_changes(s.sv_seed, s.sv.edges, weights[k],
-                                   node_weights=s.sv.sizes.astype(float), lam=p.lam,
-                                   unary=(p.unary_seed, 1 - p.unary_seed),
-                                   min_seed_share=p.min_seed_share, keep_seeds=p.keep_seeds,
-                                   refine=p.refine_cut, trim_share=p.trim_share,
-                                   log=lambda m, n=s.name: self.log(f"{n}: {m}"))
+            opt = optimise_changes(
+                s.sv_seed,
+                s.sv.edges,
+                weights[k],
+                node_weights=s.sv.sizes.astype(float),
+                lam=p.lam,
+                unary=(p.unary_seed, 1 - p.unary_seed),
+                min_seed_share=p.min_seed_share,
+                keep_seeds=p.keep_seeds,
+                refine=p.refine_cut,
+                trim_share=p.trim_share,
+                log=lambda m, n=s.name: self.log(f"{n}: {m}"),
+            )
             if opt.split_regions:
                 self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)
             if method != "photo" and p.enclave_max_supervoxels > 0:
                 # What the changed supervoxels enclose and the masks hold to them is changed
                 # too: the solver's one value per component left it out (optimise.py).
                 held = self._agreement[method][s.name] >= 0.5
-                enclosed = fill_enclaves(opt.changed, s.sv.edges, held,
-                                         max_supervoxels=p.enclave_max_supervoxels)
+                enclosed = fill_enclaves(opt.changed, s.sv.edges, held, max_supervoxels=p.enclave_max_supervoxels)
                 opt = dataclasses.replace(opt, changed=opt.changed | enclosed, enclosed=enclosed)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
@@ -351,8 +380,13 @@ class Detection:
         from .c2c import detect_c2c
 
         t0 = time.perf_counter()
-        res = detect_c2c(self.reference, self.rescan, tau=self.params.c2c_tau,
-                         voxel=self.params.voxel, min_vertices=self.params.min_vertices)
+        res = detect_c2c(
+            self.reference,
+            self.rescan,
+            tau=self.params.c2c_tau,
+            voxel=self.params.voxel,
+            min_vertices=self.params.min_vertices,
+        )
         for stage in ("supervoxels", "render", "seeds"):  # shared stages c2c does not use
             timings.pop(stage, None)
         timings["c2c"] = time.perf_counter() - t0
@@ -364,16 +398,16 @@ class Detection:
         from .normals import vertex_normals
 
         ref = self.reference
-        T, stats = refine_alignment(ref.vertices, vertex_normals(ref.vertices, ref.faces),
-                                    self.rescan.vertices)
+        T, stats = refine_alignment(ref.vertices, vertex_normals(ref.vertices, ref.faces), self.rescan.vertices)
         self.alignment_correction = T
         self.info["alignment"] = _json_ready(stats)
         if stats.get("accepted"):
-            self.log(f"alignment refined: {stats.get('translation_m', 0) * 100:.1f} cm, "
-                     f"{stats.get('rotation_deg', 0):.2f} deg")
+            self.log(
+                f"alignment refined: {stats.get('translation_m', 0) * 100:.1f} cm, "
+                f"{stats.get('rotation_deg', 0):.2f} deg"
+            )
         else:  # identity: the given alignment is kept
-            self.log(f"alignment kept as given (refinement rejected: "
-                     f"{stats.get('reason') or 'no reason given'})")
+            self.log(f"alignment kept as given (refinement rejected: {stats.get('reason') or 'no reason given'})")
         self.rescan = self.rescan.transformed(T)
 
     def _render(self, sides, intr, poses):
@@ -391,8 +425,9 @@ class Detection:
                     # Both backends return the triangle per pixel: exact ownership, no
                     # search radius (a nearest-vertex cut-off loses most pixels of a
                     # decimated mesh's large triangles).
-                    s.pixel_vertex.append(pixel_vertices_from_tri(
-                        view.tri_id, view.depth, intr, pose, s.scan.vertices, s.scan.faces))
+                    s.pixel_vertex.append(
+                        pixel_vertices_from_tri(view.tri_id, view.depth, intr, pose, s.scan.vertices, s.scan.faces)
+                    )
                     if i % 4 == 3:
                         self._timed("render", t0)
                         yield "render", (k * n + i + 1) / (2 * n)
@@ -404,11 +439,16 @@ class Detection:
 
         yield "seeds", 0.0
         t0 = time.perf_counter()
-        sr = compute_seeds(np.stack(ref.depth), np.stack(res.depth),
-                           np.stack(ref.pixel_vertex), np.stack(res.pixel_vertex),
-                           ref.scan.n_vertices, res.scan.n_vertices,
-                           min_diff=self.params.seed_threshold,
-                           min_view_share=self.params.seed_view_share)
+        sr = compute_seeds(
+            np.stack(ref.depth),
+            np.stack(res.depth),
+            np.stack(ref.pixel_vertex),
+            np.stack(res.pixel_vertex),
+            ref.scan.n_vertices,
+            res.scan.n_vertices,
+            min_diff=self.params.seed_threshold,
+            min_view_share=self.params.seed_view_share,
+        )
         ref.seed, res.seed = sr.ref_seed, sr.rescan_seed
         self._seed_result = sr
         # "Never seen" is not "empty": a seed says the *other* scan is empty there, which
@@ -418,8 +458,9 @@ class Detection:
             cand = np.flatnonzero(side.seed)
             free = self._seen_free(other, side.scan.vertices[cand], intr)
             if free is None:
-                self.log(f"the {other.name} has no poses: its coverage is unknown, so seeds "
-                         f"where it has no surface are kept")
+                self.log(
+                    f"the {other.name} has no poses: its coverage is unknown, so seeds where it has no surface are kept"
+                )
                 continue
             side.seed_unseen = cand[free == 0]
             side.seed[side.seed_unseen] = False
@@ -473,13 +514,17 @@ class Detection:
                 if with_seeds:
                     pv = s.pixel_vertex[i]
                     seeds = (pv >= 0) & s.seed[np.maximum(pv, 0)]
-                per_image.append(mask_labels_per_supervoxel(
-                    s.sv.labels, s.pixel_vertex[i], segment(image, seeds), s.sv.n))
+                per_image.append(
+                    mask_labels_per_supervoxel(s.sv.labels, s.pixel_vertex[i], segment(image, seeds), s.sv.n)
+                )
                 if i % 4 == 3:
                     yield "masks", (k * n + i + 1) / (2 * n)
             out.append(per_image)
-        self.info["segmenter"] = {"name": self.segmenter.name, "params": self.segmenter.params,
-                                  **({"runtime": self.segmenter.runtime} if hasattr(self.segmenter, "runtime") else {})}
+        self.info["segmenter"] = {
+            "name": self.segmenter.name,
+            "params": self.segmenter.params,
+            **({"runtime": self.segmenter.runtime} if hasattr(self.segmenter, "runtime") else {}),
+        }
         return out
 
     def _objects(self, sides) -> DetectionResult:
@@ -508,11 +553,13 @@ class Detection:
             if len(other) and len(changed_idx):
                 from scipy.spatial import cKDTree
 
-                far[changed_idx] = cKDTree(other).query(s.scan.vertices[changed_idx],
-                                                        distance_upper_bound=MAX_OTHER_DISTANCE)[0]
+                far[changed_idx] = cKDTree(other).query(
+                    s.scan.vertices[changed_idx], distance_upper_bound=MAX_OTHER_DISTANCE
+                )[0]
                 far = np.minimum(far, MAX_OTHER_DISTANCE)
-            pieces = [changed_idx[c] for c in connected_objects(
-                s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)]
+            pieces = [
+                changed_idx[c] for c in connected_objects(s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)
+            ]
             agreement = self._agreement.get(self._method, {}).get(s.name)
             from_split = np.zeros(s.scan.n_vertices, dtype=bool)  # vertex of a split object
             if p.split_by_masks and agreement is not None:
@@ -523,12 +570,18 @@ class Detection:
                 if p.split_concave_deg > 0:
                     from .graph import concave_edges
 
-                    apart = concave_edges(s.sv.edges, s.sv.centroids, s.sv.normals,
-                                          p.split_concave_deg)
+                    apart = concave_edges(s.sv.edges, s.sv.centroids, s.sv.normals, p.split_concave_deg)
                 pieces, was_split = split_by_masks(
-                    pieces, s.sv.labels, s.sv.edges, agreement, s.scan.vertices,
-                    min_supervoxels=p.split_min_supervoxels, apart=apart,
-                    heights=s.sv.centroids[:, 2], min_standing=p.split_min_standing)
+                    pieces,
+                    s.sv.labels,
+                    s.sv.edges,
+                    agreement,
+                    s.scan.vertices,
+                    min_supervoxels=p.split_min_supervoxels,
+                    apart=apart,
+                    heights=s.sv.centroids[:, 2],
+                    min_standing=p.split_min_standing,
+                )
                 for q, split in zip(pieces, was_split):
                     from_split[q] = split
             for idx in pieces:
@@ -536,17 +589,41 @@ class Detection:
                     continue
                 idx = np.sort(idx)
                 # An object cut out of a larger grid object ranks lower (DESIGN.md §8).
-                score = object_score(s.scan.vertices[idx], s.seed[idx], voxel=p.voxel,
-                                     split_factor=p.split_score if from_split[idx].any() else 1.0)
+                score = object_score(
+                    s.scan.vertices[idx],
+                    s.seed[idx],
+                    voxel=p.voxel,
+                    split_factor=p.split_score if from_split[idx].any() else 1.0,
+                )
                 pts = s.scan.vertices[idx]
-                evidence = object_evidence(idx, s.scan.vertices, s.seed, votes, seen, border,
-                                           long_edge, p.voxel, s.sv.labels, s.sv.edges, agreement,
-                                           other_distance=far[idx])
+                evidence = object_evidence(
+                    idx,
+                    s.scan.vertices,
+                    s.seed,
+                    votes,
+                    seen,
+                    border,
+                    long_edge,
+                    p.voxel,
+                    s.sv.labels,
+                    s.sv.edges,
+                    agreement,
+                    other_distance=far[idx],
+                )
                 evidence["rank_score"] = float(score)
-                objects.append(ChangeObject(
-                    id=next_id, scan=s.name, type="added" if s.name == "rescan" else "removed",
-                    vertex_indices=idx, score=float(score), bbox_min=pts.min(0),
-                    bbox_max=pts.max(0), centroid=pts.mean(0), evidence=evidence))
+                objects.append(
+                    ChangeObject(
+                        id=next_id,
+                        scan=s.name,
+                        type="added" if s.name == "rescan" else "removed",
+                        vertex_indices=idx,
+                        score=float(score),
+                        bbox_min=pts.min(0),
+                        bbox_max=pts.max(0),
+                        centroid=pts.mean(0),
+                        evidence=evidence,
+                    )
+                )
                 lab[idx] = next_id
                 sc[idx] = score
                 next_id += 1
@@ -561,8 +638,7 @@ class Detection:
             listed = [o for o in objects if o.listed]
             paired = iter(pair_objects(self.reference, self.rescan, listed) if listed else [])
             objects = [next(paired) if o.listed else o for o in objects]
-        return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores,
-                               params={}, timings={})
+        return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores, params={}, timings={})
 
     def _calibrate(self, objects: list, labels: dict, scores: dict) -> None:
         """Each object's score becomes its confidence (the fitted probability that it is a

@@ -13,6 +13,7 @@ pixel shows nothing, or nothing close enough). Two ways to build it:
   that every visible point has a vertex within ``max_dist``: on a floor of 10 cm
   triangles ~70 % of the pixels find none within 3 cm.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,13 +27,15 @@ from .scan import Intrinsics
 def _check_image(name: str, image: np.ndarray, intr: Intrinsics) -> np.ndarray:
     image = np.asarray(image)
     if image.shape != (intr.height, intr.width):
-        raise InputError(None, f"{name} is {image.shape}, expected (H, W) = "
-                               f"({intr.height}, {intr.width}) from the intrinsics")
+        raise InputError(
+            None, f"{name} is {image.shape}, expected (H, W) = ({intr.height}, {intr.width}) from the intrinsics"
+        )
     return image
 
 
-def pixel_vertices(depth: np.ndarray, intr: Intrinsics, pose: np.ndarray,
-                   vertex_tree: cKDTree, max_dist: float = 0.03) -> np.ndarray:
+def pixel_vertices(
+    depth: np.ndarray, intr: Intrinsics, pose: np.ndarray, vertex_tree: cKDTree, max_dist: float = 0.03
+) -> np.ndarray:
     """Nearest vertex of every back-projected pixel.
 
     Parameters
@@ -66,9 +69,9 @@ def pixel_vertices(depth: np.ndarray, intr: Intrinsics, pose: np.ndarray,
     return out
 
 
-def pixel_vertices_from_tri(tri_id: np.ndarray, depth: np.ndarray, intr: Intrinsics,
-                            pose: np.ndarray, vertices: np.ndarray,
-                            faces: np.ndarray) -> np.ndarray:
+def pixel_vertices_from_tri(
+    tri_id: np.ndarray, depth: np.ndarray, intr: Intrinsics, pose: np.ndarray, vertices: np.ndarray, faces: np.ndarray
+) -> np.ndarray:
     """Vertex of every pixel from the triangle it hit: the nearest of its 3 corners.
 
     Parameters
@@ -95,8 +98,9 @@ def pixel_vertices_from_tri(tri_id: np.ndarray, depth: np.ndarray, intr: Intrins
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     if tri_id.size and (tri_id.max() >= len(faces) or tri_id.min() < -1):
-        raise InputError(None, f"triangle ids range over [{tri_id.min()}, {tri_id.max()}] "
-                               f"but the mesh has {len(faces)} faces")
+        raise InputError(
+            None, f"triangle ids range over [{tri_id.min()}, {tri_id.max()}] but the mesh has {len(faces)} faces"
+        )
     out = np.full(tri_id.shape, -1, dtype=np.int64)
     valid = (tri_id >= 0) & np.isfinite(depth)
     if not valid.any():

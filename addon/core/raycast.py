@@ -8,14 +8,14 @@ Embree works in float32. To keep that precision where the geometry is, vertices 
 origins are shifted by the centre of the mesh's bounding box before they reach Embree
 (3RScan-style coordinates are small, but georeferenced scans need not be).
 """
+
 from __future__ import annotations
 
 import numpy as np
 from embreex import mesh_construction, rtcore_scene
 
 from .geometry import pixel_rays
-from .rendering import (RenderedView, Renderer, check_intrinsics, check_pose, check_scan,
-                        colors_to_uint8)
+from .rendering import RenderedView, Renderer, check_intrinsics, check_pose, check_scan, colors_to_uint8
 from .scan import Intrinsics, Scan
 
 
@@ -37,8 +37,10 @@ class RayCaster:
         # between two triangles.
         self._scene = rtcore_scene.EmbreeScene(robust=True)
         mesh_construction.TriangleMesh(
-            self._scene, np.ascontiguousarray(vertices - self.offset, dtype=np.float32),
-            np.ascontiguousarray(faces, dtype=np.int32))
+            self._scene,
+            np.ascontiguousarray(vertices - self.offset, dtype=np.float32),
+            np.ascontiguousarray(faces, dtype=np.int32),
+        )
 
     def cast_rays(self, origins: np.ndarray, directions: np.ndarray):
         """First hit of every ray ``origins[i] + t * directions[i]``, ``t > 0``.
@@ -74,9 +76,11 @@ class RayCaster:
 
         Returns (t, tri_id, u, v) with t, u, v unspecified where ``tri_id`` is -1.
         """
-        hit = self._scene.run(np.ascontiguousarray(origins_local, dtype=np.float32),
-                              np.ascontiguousarray(directions, dtype=np.float32).reshape(-1, 3),
-                              output=1)
+        hit = self._scene.run(
+            np.ascontiguousarray(origins_local, dtype=np.float32),
+            np.ascontiguousarray(directions, dtype=np.float32).reshape(-1, 3),
+            output=1,
+        )
         return hit["tfar"], hit["primID"], hit["u"], hit["v"]
 
 
@@ -112,8 +116,7 @@ class EmbreeRenderer(Renderer):
         pose = check_pose(pose_c2w)
         h, w = self.intrinsics.height, self.intrinsics.width
         directions = self._rays_cam @ pose[:3, :3].T.astype(np.float32)
-        origins = np.broadcast_to((pose[:3, 3] - self._caster.offset).astype(np.float32),
-                                  directions.shape)
+        origins = np.broadcast_to((pose[:3, 3] - self._caster.offset).astype(np.float32), directions.shape)
         t, tri_id, u, v = self._caster._run(origins, directions)
         hit = tri_id >= 0
 
@@ -122,8 +125,7 @@ class EmbreeRenderer(Renderer):
         uh, vh = u[hit, None], v[hit, None]
         color = np.zeros((h * w, 3), dtype=np.uint8)
         color[hit] = colors_to_uint8(self._c0[f] + uh * self._dc1[f] + vh * self._dc2[f])
-        return RenderedView(depth=depth.reshape(h, w), color=color.reshape(h, w, 3),
-                            tri_id=tri_id.reshape(h, w))
+        return RenderedView(depth=depth.reshape(h, w), color=color.reshape(h, w, 3), tri_id=tri_id.reshape(h, w))
 
     def close(self) -> None:
         # The Embree scene is freed with the object; nothing else is held.

@@ -18,6 +18,7 @@ Protocol, through a private folder DIR:
 
 Killing the child cancels the run at once; nothing it computed is applied.
 """
+
 from __future__ import annotations
 
 import json
@@ -44,8 +45,7 @@ def serve(folder: str) -> int:
     try:
         with open(os.path.join(folder, JOB), "rb") as f:
             job = pickle.load(f)
-        det = Detection(job["reference"], job["rescan"], job["params"],
-                        log=lambda m: _send("log", json.dumps(str(m))))
+        det = Detection(job["reference"], job["rescan"], job["params"], log=lambda m: _send("log", json.dumps(str(m))))
         for stage, fraction in det.steps():
             _send("progress", stage, float(fraction))
         tmp = os.path.join(folder, RESULT + ".tmp")

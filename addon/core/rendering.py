@@ -18,6 +18,7 @@ structure is the expensive part) and then renders every pose of a run::
         for pose in scan.frames.poses:
             view = renderer.render(pose)
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -117,8 +118,7 @@ def check_intrinsics(intr: Intrinsics) -> None:
         raise InputError(None, f"image size {intr.width}x{intr.height} is empty")
     values = np.array([intr.fx, intr.fy, intr.cx, intr.cy], dtype=np.float64)
     if not np.isfinite(values).all() or intr.fx <= 0 or intr.fy <= 0:
-        raise InputError(None, f"focal lengths must be finite and positive, got "
-                               f"fx={intr.fx}, fy={intr.fy}")
+        raise InputError(None, f"focal lengths must be finite and positive, got fx={intr.fx}, fy={intr.fy}")
 
 
 def check_pose(pose_c2w: np.ndarray) -> np.ndarray:
@@ -147,12 +147,14 @@ def make_renderer(backend: str, scan: Scan, intrinsics: Intrinsics) -> Renderer:
         except ImportError as e:
             if e.name is None or not e.name.startswith("embreex"):
                 raise
-            raise InputError(None, "the embree renderer needs the 'embreex' package "
-                                   "(pip install --no-deps embreex)") from e
+            raise InputError(
+                None, "the embree renderer needs the 'embreex' package (pip install --no-deps embreex)"
+            ) from e
         return EmbreeRenderer(scan, intrinsics)
     if backend in _REGISTERED:
         return _REGISTERED[backend](scan, intrinsics)
     if backend == "cycles":
-        raise InputError(None, "the cycles renderer needs Blender's 'bpy' module "
-                               "(run inside Blender or pip install bpy)")
+        raise InputError(
+            None, "the cycles renderer needs Blender's 'bpy' module (run inside Blender or pip install bpy)"
+        )
     raise InputError(None, f"unknown renderer {backend!r} (choose from {', '.join(BACKENDS)})")

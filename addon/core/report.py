@@ -3,6 +3,7 @@
 bpy-free (numpy + OpenCV): points are splatted into a top view with a z-buffer, so it
 works in any Python. The Blender add-on has its own Cycles-rendered variant.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -46,8 +47,7 @@ def top_view(vertices: np.ndarray, colors: np.ndarray, bounds, px_per_m: float, 
     return img
 
 
-def draw_report(path, reference: Scan, rescan: Scan, result: DetectionResult,
-                width: int = 1600) -> None:
+def draw_report(path, reference: Scan, rescan: Scan, result: DetectionResult, width: int = 1600) -> None:
     """Write ``path`` (PNG): reference on the left, rescan on the right, changes coloured.
 
     Each object is labelled with its id at its centroid; a legend names the colours.

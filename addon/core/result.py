@@ -3,6 +3,7 @@
 :meth:`DetectionResult.to_json` produces the binding ``changes.json`` contract
 (DESIGN.md §3).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -59,7 +60,9 @@ class ChangeObject:
 
     def to_json(self) -> dict:
         d = {
-            "id": int(self.id), "scan": self.scan, "type": self.type,
+            "id": int(self.id),
+            "scan": self.scan,
+            "type": self.type,
             "vertex_indices": [int(i) for i in self.vertex_indices],
             "n_vertices": int(len(self.vertex_indices)),
             "bbox_min": [float(x) for x in self.bbox_min],
@@ -115,9 +118,11 @@ class DetectionResult:
         objects = []
         for o in self.objects:
             if o.id in keep:
-                objects.append(o if o.match is None or o.match in keep else
-                               replace(o, match=None, transform=None,
-                                       type="added" if o.scan == "rescan" else "removed"))
+                objects.append(
+                    o
+                    if o.match is None or o.match in keep
+                    else replace(o, match=None, transform=None, type="added" if o.scan == "rescan" else "removed")
+                )
         labels, scores = {}, {}
         for scan, lab in self.labels.items():
             hidden = (lab >= 0) & ~np.isin(lab, list(keep))
@@ -131,8 +136,7 @@ class DetectionResult:
         it is (:meth:`listed_only` unpairs what the threshold splits)."""
         from dataclasses import replace
 
-        return replace(self, objects=[replace(o, listed=bool(o.score >= threshold))
-                                      for o in self.objects])
+        return replace(self, objects=[replace(o, listed=bool(o.score >= threshold)) for o in self.objects])
 
     def listed_at(self, threshold: float) -> "DetectionResult":
         """What the outputs would show at ``threshold``: :meth:`with_threshold` then
@@ -141,7 +145,9 @@ class DetectionResult:
 
     def to_json(self) -> dict:
         return {
-            "version": 1, "reference": self.reference_id, "rescan": self.rescan_id,
+            "version": 1,
+            "reference": self.reference_id,
+            "rescan": self.rescan_id,
             "objects": [o.to_json() for o in self.objects],
             "params": self.params,
             "timings": {k: round(float(v), 4) for k, v in self.timings.items()},

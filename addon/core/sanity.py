@@ -17,6 +17,7 @@ index, zero area) and exact duplicate faces are dropped from *copies* of the fac
 vertex arrays and their order are never touched (vertex indices are the output contract).
 A rescan without frames is not an error: coverage viewpoints will be used.
 """
+
 from __future__ import annotations
 
 import math
@@ -100,8 +101,9 @@ class PairReport:
         return replace(reference, faces=self.faces_reference), replace(rescan, faces=self.faces_rescan)
 
 
-def check_pair(reference: Scan, rescan: Scan, *, max_vertices: int = 3_000_000,
-               log: Callable[[str], None] = print) -> PairReport:
+def check_pair(
+    reference: Scan, rescan: Scan, *, max_vertices: int = 3_000_000, log: Callable[[str], None] = print
+) -> PairReport:
     """Check a scan pair (rescan already in the reference frame) before a run.
 
     Parameters
@@ -138,12 +140,17 @@ def check_pair(reference: Scan, rescan: Scan, *, max_vertices: int = 3_000_000,
     boxes = {role: _bbox(scan.vertices) for role, scan in roles}
     report.diagonal_reference, report.diagonal_rescan = _check_units(reference, rescan, boxes)
     report.scale_ratio = report.diagonal_rescan / report.diagonal_reference
-    note(f"reference: {reference.n_vertices:,} vertices, {len(reference.faces):,} faces, "
-         f"{report.diagonal_reference:.3g} m across; rescan: {rescan.n_vertices:,} vertices, "
-         f"{len(rescan.faces):,} faces, {report.diagonal_rescan:.3g} m across")
+    note(
+        f"reference: {reference.n_vertices:,} vertices, {len(reference.faces):,} faces, "
+        f"{report.diagonal_reference:.3g} m across; rescan: {rescan.n_vertices:,} vertices, "
+        f"{len(rescan.faces):,} faces, {report.diagonal_rescan:.3g} m across"
+    )
     if not 1 / 3 <= report.scale_ratio <= 3:
-        note(f"the rescan is {report.scale_ratio:.3g}x the size of the reference "
-             "(bounding-box diagonals): a partial scan?", warn=True)
+        note(
+            f"the rescan is {report.scale_ratio:.3g}x the size of the reference "
+            "(bounding-box diagonals): a partial scan?",
+            warn=True,
+        )
 
     areas = {}
     for role, scan in roles:
@@ -154,15 +161,20 @@ def check_pair(reference: Scan, rescan: Scan, *, max_vertices: int = 3_000_000,
         if total:
             share = total / len(scan.faces)
             warn = share > WARN_DROPPED
-            note(f"{role}: dropped {total:,} of {len(scan.faces):,} faces ({100 * share:.2f} %): "
-                 f"{dropped['repeated_index']:,} with a repeated vertex index, "
-                 f"{dropped['zero_area']:,} of zero area, {dropped['duplicate']:,} exact duplicates "
-                 "(the same three vertices); vertices and their order are unchanged"
-                 + (" (more than 1 % of the mesh: check how it was exported)" if warn else ""), warn=warn)
+            note(
+                f"{role}: dropped {total:,} of {len(scan.faces):,} faces ({100 * share:.2f} %): "
+                f"{dropped['repeated_index']:,} with a repeated vertex index, "
+                f"{dropped['zero_area']:,} of zero area, {dropped['duplicate']:,} exact duplicates "
+                "(the same three vertices); vertices and their order are unchanged"
+                + (" (more than 1 % of the mesh: check how it was exported)" if warn else ""),
+                warn=warn,
+            )
 
     report.overlap = _check_overlap(reference, rescan, report.faces_reference, areas["reference"], boxes)
-    note(f"overlap: {100 * report.overlap:.1f} % of the rescan's vertices (sampled) lie within "
-         f"{100 * OVERLAP_RADIUS:.0f} cm of the reference")
+    note(
+        f"overlap: {100 * report.overlap:.1f} % of the rescan's vertices (sampled) lie within "
+        f"{100 * OVERLAP_RADIUS:.0f} cm of the reference"
+    )
 
     frames = rescan.frames
     if frames is None or len(frames) == 0:
@@ -171,12 +183,16 @@ def check_pair(reference: Scan, rescan: Scan, *, max_vertices: int = 3_000_000,
     else:
         report.cameras_outside = _check_cameras(rescan, boxes["rescan"])
         if report.cameras_outside:
-            note(f"{report.cameras_outside} of {len(frames)} rescan camera centres lie outside the "
-                 "room (its bounding box plus margin): those views may show little of it", warn=True)
+            note(
+                f"{report.cameras_outside} of {len(frames)} rescan camera centres lie outside the "
+                "room (its bounding box plus margin): those views may show little of it",
+                warn=True,
+            )
     return report
 
 
 # --------------------------------------------------------------------------- checks
+
 
 def _where(scan: Scan, role: str) -> str:
     """What an error names: the scan's file, else (a scan built in Blender) its id."""
@@ -187,17 +203,23 @@ def _check_size(scan: Scan, role: str, max_vertices: int) -> None:
     n = len(scan.vertices)
     if n > max_vertices:
         ratio = max_vertices / n
-        how = (f"e.g. Blender's Decimate modifier, ratio {math.floor(100 * ratio) / 100:.2f}"
-               if ratio >= 0.01 else f"or raise --max-vertices: {max_vertices:,} is below any "
-                                     f"scan of a room")
-        raise InputError(_where(scan, role), f"the mesh has {n:,} vertices, more than the limit of "
-                                             f"{max_vertices:,}: decimate it to at most {max_vertices:,} "
-                                             f"vertices ({how})")
+        how = (
+            f"e.g. Blender's Decimate modifier, ratio {math.floor(100 * ratio) / 100:.2f}"
+            if ratio >= 0.01
+            else f"or raise --max-vertices: {max_vertices:,} is below any scan of a room"
+        )
+        raise InputError(
+            _where(scan, role),
+            f"the mesh has {n:,} vertices, more than the limit of "
+            f"{max_vertices:,}: decimate it to at most {max_vertices:,} "
+            f"vertices ({how})",
+        )
     if n == 0:
         raise InputError(_where(scan, role), "the mesh is empty (no vertices)")
     if len(scan.faces) == 0:
-        raise InputError(_where(scan, role), "the mesh has no faces (a point cloud?): changes are "
-                                             "found by rendering triangle meshes")
+        raise InputError(
+            _where(scan, role), "the mesh has no faces (a point cloud?): changes are found by rendering triangle meshes"
+        )
 
 
 def _check_values(scan: Scan, role: str) -> None:
@@ -205,33 +227,42 @@ def _check_values(scan: Scan, role: str) -> None:
     where, n = _where(scan, role), len(scan.vertices)
     if not np.isfinite(scan.vertices).all():  # flat test first: the per-row one is slower
         bad = ~np.isfinite(scan.vertices).all(axis=1)
-        raise InputError(where, f"{int(bad.sum()):,} of {n:,} vertices have NaN or infinite "
-                                f"coordinates (first: vertex {int(np.argmax(bad))})")
+        raise InputError(
+            where,
+            f"{int(bad.sum()):,} of {n:,} vertices have NaN or infinite "
+            f"coordinates (first: vertex {int(np.argmax(bad))})",
+        )
     if len(scan.colors) != n:
         raise InputError(where, f"the mesh has {n:,} vertices but {len(scan.colors):,} vertex colours")
     if not np.isfinite(scan.colors).all():
         bad = ~np.isfinite(scan.colors).all(axis=1)
-        raise InputError(where, f"{int(bad.sum()):,} vertex colours are NaN or infinite "
-                                f"(first: vertex {int(np.argmax(bad))})")
+        raise InputError(
+            where, f"{int(bad.sum()):,} vertex colours are NaN or infinite (first: vertex {int(np.argmax(bad))})"
+        )
     lo, hi = int(scan.faces.min()), int(scan.faces.max())
     if lo < 0 or hi >= n:
         worst = lo if lo < 0 else hi
-        raise InputError(where, f"a face refers to vertex {worst} but the mesh has {n:,} vertices "
-                                f"(valid: 0..{n - 1})")
+        raise InputError(where, f"a face refers to vertex {worst} but the mesh has {n:,} vertices (valid: 0..{n - 1})")
     if scan.frames is not None and len(scan.frames):
         poses = scan.frames.poses
         bad = ~np.isfinite(poses).all(axis=(1, 2))
         if bad.any():
-            raise InputError(where, f"{int(bad.sum())} of {len(poses)} frame poses have NaN or infinite "
-                                    f"values (first: {scan.frames.names[int(np.argmax(bad))]})")
+            raise InputError(
+                where,
+                f"{int(bad.sum())} of {len(poses)} frame poses have NaN or infinite "
+                f"values (first: {scan.frames.names[int(np.argmax(bad))]})",
+            )
         R = poses[:, :3, :3]
         err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
         err = np.maximum(err, np.abs(np.linalg.det(R) - 1.0))
         err = np.maximum(err, np.abs(poses[:, 3] - [0, 0, 0, 1]).max(axis=1))
         if (err > 1e-3).any():
             k = int(np.argmax(err))
-            raise InputError(where, f"the pose of {scan.frames.names[k]} is not a rigid camera-to-world "
-                                    f"transform (rotation error {err[k]:.3g})")
+            raise InputError(
+                where,
+                f"the pose of {scan.frames.names[k]} is not a rigid camera-to-world "
+                f"transform (rotation error {err[k]:.3g})",
+            )
 
 
 def _bbox(vertices: np.ndarray) -> "tuple[np.ndarray, np.ndarray]":
@@ -253,25 +284,36 @@ def _check_units(reference: Scan, rescan: Scan, boxes: dict) -> "tuple[float, fl
             continue
         # Aim at the other scan's size when that one is plausible, else at a typical room.
         target = diag[other] if ROOM_MIN_M <= diag[other] <= ROOM_MAX_M else 6.0
-        vs = (f", {_times(d / diag[other])} the {other} ({diag[other]:.3g} m)"
-              if ROOM_MIN_M <= diag[other] <= ROOM_MAX_M else "")
+        vs = (
+            f", {_times(d / diag[other])} the {other} ({diag[other]:.3g} m)"
+            if ROOM_MIN_M <= diag[other] <= ROOM_MAX_M
+            else ""
+        )
         if d > ROOM_MAX_M:
             factor = _nearest_factor(d, target, UNITS)
-            raise InputError(where, f"the mesh is {d:.4g} m across (bounding-box diagonal){vs}: "
-                                    f"far too big for a room, it looks like {UNITS[factor]}; scale it by {factor:g} "
-                                    f"(it would then be {d * factor:.3g} m across)")
+            raise InputError(
+                where,
+                f"the mesh is {d:.4g} m across (bounding-box diagonal){vs}: "
+                f"far too big for a room, it looks like {UNITS[factor]}; scale it by {factor:g} "
+                f"(it would then be {d * factor:.3g} m across)",
+            )
         factor = _nearest_factor(d, target, (10, 100, 1000))
-        raise InputError(where, f"the mesh is only {d:.3g} m across (bounding-box diagonal){vs}: "
-                                f"far too small for a room, its units are not metres (was it scaled "
-                                f"by {1 / factor:g}?); scale it by {factor:g} (it would then be {d * factor:.3g} m across)")
+        raise InputError(
+            where,
+            f"the mesh is only {d:.3g} m across (bounding-box diagonal){vs}: "
+            f"far too small for a room, its units are not metres (was it scaled "
+            f"by {1 / factor:g}?); scale it by {factor:g} (it would then be {d * factor:.3g} m across)",
+        )
     big, small = ("rescan", "reference") if diag["rescan"] > diag["reference"] else ("reference", "rescan")
     ratio = diag[big] / diag[small]
     if ratio >= UNIT_RATIO:
         factor = _nearest_factor(diag[big], diag[small], UNITS)
-        raise InputError(_where(scans[big], big),
-                         f"the mesh is {_times(ratio)} the size of the {small} ({diag[big]:.3g} m vs "
-                         f"{diag[small]:.3g} m across): the two scans use different units; if this one "
-                         f"is in {UNITS[factor]}, scale it by {factor:g}")
+        raise InputError(
+            _where(scans[big], big),
+            f"the mesh is {_times(ratio)} the size of the {small} ({diag[big]:.3g} m vs "
+            f"{diag[small]:.3g} m across): the two scans use different units; if this one "
+            f"is in {UNITS[factor]}, scale it by {factor:g}",
+        )
     return diag["reference"], diag["rescan"]
 
 
@@ -303,13 +345,14 @@ def _clean_faces(scan: Scan, role: str) -> "tuple[np.ndarray, dict, np.ndarray]"
     # Most meshes have no bad face at all: skip the gathers then (they dominate the time).
     valid = np.flatnonzero(~(repeated | thin)) if (repeated.any() or thin.any()) else None
     if valid is not None and len(valid) == 0:
-        raise InputError(_where(scan, role), f"all {m:,} faces are degenerate (a repeated vertex index "
-                                             "or zero area): the mesh has no surface")
+        raise InputError(
+            _where(scan, role),
+            f"all {m:,} faces are degenerate (a repeated vertex index or zero area): the mesh has no surface",
+        )
     if valid is not None:
         lo, mid, hi = lo[valid], mid[valid], hi[valid]
     duplicate = _duplicates(lo, mid, hi, len(scan.vertices))
-    dropped = {"repeated_index": int(repeated.sum()), "zero_area": int(thin.sum()),
-               "duplicate": int(duplicate.sum())}
+    dropped = {"repeated_index": int(repeated.sum()), "zero_area": int(thin.sum()), "duplicate": int(duplicate.sum())}
     if valid is None and not dropped["duplicate"]:
         return faces, dropped, areas
     keep = np.flatnonzero(~duplicate) if valid is None else valid[~duplicate]
@@ -346,7 +389,7 @@ def _face_areas(vertices: np.ndarray, faces: np.ndarray) -> "tuple[np.ndarray, n
     areas = np.empty(len(faces))
     thin = np.empty(len(faces), dtype=bool)
     for s in range(0, len(faces), CHUNK):
-        i, j, k = np.ascontiguousarray(faces[s:s + CHUNK].T)
+        i, j, k = np.ascontiguousarray(faces[s : s + CHUNK].T)
         ax, ux, wx = x[i], x[j], x[k]
         ux -= ax
         wx -= ax
@@ -360,15 +403,15 @@ def _face_areas(vertices: np.ndarray, faces: np.ndarray) -> "tuple[np.ndarray, n
         cross2 += (uz * wx - ux * wz) ** 2
         cross2 += (ux * wy - uy * wx) ** 2
         edges2 = ux * ux + uy * uy + uz * uz + wx * wx + wy * wy + wz * wz
-        np.sqrt(cross2, out=areas[s:s + CHUNK])
-        np.less_equal(cross2, THIN_M ** 2 * edges2, out=thin[s:s + CHUNK])
+        np.sqrt(cross2, out=areas[s : s + CHUNK])
+        np.less_equal(cross2, THIN_M**2 * edges2, out=thin[s : s + CHUNK])
     areas *= 0.5
     return areas, thin
 
 
 def _duplicates(lo: np.ndarray, mid: np.ndarray, hi: np.ndarray, n_vertices: int) -> np.ndarray:
     """(k,) bool: True for a face whose sorted indices (lo, mid, hi) equal an earlier face's."""
-    if n_vertices ** 3 < 2 ** 63:
+    if n_vertices**3 < 2**63:
         # One int64 key per triangle: a plain sort answers "any duplicates?" (usually not)
         # much faster than the argsort that finds them.
         key = (lo * n_vertices + mid) * n_vertices + hi
@@ -380,27 +423,32 @@ def _duplicates(lo: np.ndarray, mid: np.ndarray, hi: np.ndarray, n_vertices: int
         starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     else:
         order = np.lexsort((hi, mid, lo))
-        l, m, h = lo[order], mid[order], hi[order]
-        starts = np.flatnonzero(np.r_[True, (l[1:] != l[:-1]) | (m[1:] != m[:-1]) | (h[1:] != h[:-1])])
+        s_lo, s_mid, s_hi = lo[order], mid[order], hi[order]
+        starts = np.flatnonzero(
+            np.r_[True, (s_lo[1:] != s_lo[:-1]) | (s_mid[1:] != s_mid[:-1]) | (s_hi[1:] != s_hi[:-1])]
+        )
     # The sort need not be stable: within each group of equal faces keep the earliest.
     duplicate = np.ones(len(lo), dtype=bool)
     duplicate[np.minimum.reduceat(order, starts)] = False
     return duplicate
 
 
-def _check_overlap(reference: Scan, rescan: Scan, ref_faces: np.ndarray, ref_areas: np.ndarray,
-                   boxes: dict) -> float:
+def _check_overlap(reference: Scan, rescan: Scan, ref_faces: np.ndarray, ref_areas: np.ndarray, boxes: dict) -> float:
     """Share of sampled rescan vertices within ``OVERLAP_RADIUS`` of the reference surface."""
     (rlo, rhi), (slo, shi) = boxes["reference"], boxes["rescan"]
-    hint = ("the alignment is wrong or missing; give the rescan->reference transform "
-            "with --transform FILE (or check the pair's transform in 3RScan.json)")
+    hint = (
+        "the alignment is wrong or missing; give the rescan->reference transform "
+        "with --transform FILE (or check the pair's transform in 3RScan.json)"
+    )
     if ((slo > rhi + OVERLAP_RADIUS) | (shi < rlo - OVERLAP_RADIUS)).any():
-        raise InputError(_where(rescan, "rescan"),
-                         f"once aligned, the rescan's bounding box {_box(slo, shi)} does not meet the "
-                         f"reference's {_box(rlo, rhi)} (overlap 0 %): {hint}")
+        raise InputError(
+            _where(rescan, "rescan"),
+            f"once aligned, the rescan's bounding box {_box(slo, shi)} does not meet the "
+            f"reference's {_box(rlo, rhi)} (overlap 0 %): {hint}",
+        )
     rng = np.random.default_rng(0)  # fixed: the same pair always gives the same number
     cdf = np.cumsum(ref_areas)
-    count = int(min(SURFACE_SAMPLES, math.ceil(cdf[-1] / SURFACE_SPACING ** 2)))
+    count = int(min(SURFACE_SAMPLES, math.ceil(cdf[-1] / SURFACE_SPACING**2)))
     tri = ref_faces[np.minimum(np.searchsorted(cdf, rng.random(count) * cdf[-1]), len(cdf) - 1)]
     # Uniform points in each triangle: fold the unit square onto the lower-left half.
     u, v = rng.random(count), rng.random(count)
@@ -415,10 +463,12 @@ def _check_overlap(reference: Scan, rescan: Scan, ref_faces: np.ndarray, ref_are
     dist, _ = tree.query(queries, distance_upper_bound=OVERLAP_RADIUS)
     overlap = float(np.mean(dist <= OVERLAP_RADIUS))
     if overlap < MIN_OVERLAP:
-        raise InputError(_where(rescan, "rescan"),
-                         f"once aligned, only {100 * overlap:.1f} % of the rescan's vertices "
-                         f"({len(queries):,} sampled) lie within {100 * OVERLAP_RADIUS:.0f} cm of the reference (at least "
-                         f"{100 * MIN_OVERLAP:.0f} % expected for two scans of one room): {hint}")
+        raise InputError(
+            _where(rescan, "rescan"),
+            f"once aligned, only {100 * overlap:.1f} % of the rescan's vertices "
+            f"({len(queries):,} sampled) lie within {100 * OVERLAP_RADIUS:.0f} cm of the reference (at least "
+            f"{100 * MIN_OVERLAP:.0f} % expected for two scans of one room): {hint}",
+        )
     return overlap
 
 
@@ -440,9 +490,11 @@ def _check_cameras(rescan: Scan, box) -> int:
     outside = ~np.all((centres >= lo - margin) & (centres <= hi + margin), axis=1)
     if outside.all():
         med = np.median(centres, axis=0)
-        raise InputError(_where(rescan, "rescan"),
-                         f"all {len(centres)} camera centres of the rescan's frames (median "
-                         f"{np.round(med, 2).tolist()}) lie outside the room's bounding box {_box(lo, hi)} "
-                         f"(margin {margin:.2f} m): the frames belong to another scan, another "
-                         "coordinate frame or other units")
+        raise InputError(
+            _where(rescan, "rescan"),
+            f"all {len(centres)} camera centres of the rescan's frames (median "
+            f"{np.round(med, 2).tolist()}) lie outside the room's bounding box {_box(lo, hi)} "
+            f"(margin {margin:.2f} m): the frames belong to another scan, another "
+            "coordinate frame or other units",
+        )
     return int(outside.sum())

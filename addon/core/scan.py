@@ -10,6 +10,7 @@ Conventions (binding across the code base):
 * A rendered depth image is float32 camera-space z in metres; pixels where nothing was
   hit hold ``NaN`` (test validity with ``np.isfinite``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -39,9 +40,12 @@ class Intrinsics:
         sx, sy = width / self.width, height / self.height
         # Pixel centres are integer coordinates: scale about the image corner at -0.5.
         return Intrinsics(
-            fx=self.fx * sx, fy=self.fy * sy,
-            cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5,
-            width=int(width), height=int(height),
+            fx=self.fx * sx,
+            fy=self.fy * sy,
+            cx=(self.cx + 0.5) * sx - 0.5,
+            cy=(self.cy + 0.5) * sy - 0.5,
+            width=int(width),
+            height=int(height),
         )
 
 
@@ -92,8 +96,13 @@ class Frames:
         """The frames at ``index`` (in that order)."""
         index = list(index)
         pick = lambda xs: None if xs is None else [xs[i] for i in index]  # noqa: E731
-        return replace(self, poses=self.poses[index], color_paths=pick(self.color_paths),
-                       depth_paths=pick(self.depth_paths), names=[self.names[i] for i in index])
+        return replace(
+            self,
+            poses=self.poses[index],
+            color_paths=pick(self.color_paths),
+            depth_paths=pick(self.depth_paths),
+            names=[self.names[i] for i in index],
+        )
 
 
 @dataclass
@@ -137,5 +146,8 @@ class Scan:
         """A copy with vertices and frame poses mapped by the 4x4 rigid transform ``T``."""
         from .geometry import transform_points
 
-        return replace(self, vertices=transform_points(T, self.vertices),
-                       frames=None if self.frames is None else self.frames.transformed(T))
+        return replace(
+            self,
+            vertices=transform_points(T, self.vertices),
+            frames=None if self.frames is None else self.frames.transformed(T),
+        )

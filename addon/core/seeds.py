@@ -32,6 +32,7 @@ maps to it, *voted* when a seed pixel does, and is a seed when
 ``votes >= max(min_votes, min_view_share * seen)``: one noisy view cannot seed a vertex
 that other views see unchanged.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -134,18 +135,17 @@ def _check_views(name: str, images, n_views: int, shape=None) -> list:
     out = [np.asarray(im) for im in images]
     for k, im in enumerate(out):
         if im.ndim != 2 or (shape is not None and im.shape != shape):
-            raise InputError(None, f"{name}[{k}] has shape {im.shape}, expected "
-                                   f"{shape if shape is not None else '(H, W)'}")
+            raise InputError(
+                None, f"{name}[{k}] has shape {im.shape}, expected {shape if shape is not None else '(H, W)'}"
+            )
     return out
 
 
 def _check_map(name: str, pix: np.ndarray, k: int, n: int) -> np.ndarray:
     if not np.issubdtype(pix.dtype, np.integer):
-        raise InputError(None, f"{name}[{k}] must hold integer vertex indices, "
-                               f"got {pix.dtype}")
+        raise InputError(None, f"{name}[{k}] must hold integer vertex indices, got {pix.dtype}")
     if pix.size and (pix.min() < -1 or pix.max() >= n):
-        raise InputError(None, f"{name}[{k}] indexes vertices in [{pix.min()}, "
-                               f"{pix.max()}] but the scan has {n}")
+        raise InputError(None, f"{name}[{k}] indexes vertices in [{pix.min()}, {pix.max()}] but the scan has {n}")
     return pix.astype(np.int64, copy=False)
 
 
@@ -157,12 +157,20 @@ def _mark(pix: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
     return hit
 
 
-def compute_seeds(depth_ref: Sequence[np.ndarray], depth_rescan: Sequence[np.ndarray],
-                  pix_ref: Sequence[np.ndarray], pix_rescan: Sequence[np.ndarray],
-                  n_ref: int, n_rescan: int, min_diff: float = SEED_MIN_DIFF,
-                  ght_params: dict | None = None, edge_px: int = 2,
-                  edge_jump: float = 0.05, min_view_share: float = 0.3,
-                  min_votes: int = 1) -> SeedResult:
+def compute_seeds(
+    depth_ref: Sequence[np.ndarray],
+    depth_rescan: Sequence[np.ndarray],
+    pix_ref: Sequence[np.ndarray],
+    pix_rescan: Sequence[np.ndarray],
+    n_ref: int,
+    n_rescan: int,
+    min_diff: float = SEED_MIN_DIFF,
+    ght_params: dict | None = None,
+    edge_px: int = 2,
+    edge_jump: float = 0.05,
+    min_view_share: float = 0.3,
+    min_votes: int = 1,
+) -> SeedResult:
     """Seed vertices of both scans from renders of both at the same poses.
 
     Parameters
@@ -222,12 +230,11 @@ def compute_seeds(depth_ref: Sequence[np.ndarray], depth_rescan: Sequence[np.nda
         diffs.append(d)
         # Differences beyond _MAX_BIN mm share the last bin: keeps the histogram small
         # even if a renderer's "miss" value (Cycles: 1e10) slipped through as a depth.
-        bins = np.minimum(np.floor(np.abs(d[comparable]) * GHT_UNITS_PER_M),
-                          _MAX_BIN).astype(np.int64)
+        bins = np.minimum(np.floor(np.abs(d[comparable]) * GHT_UNITS_PER_M), _MAX_BIN).astype(np.int64)
         h = np.bincount(bins)
         if len(h) > len(counts):
             counts = np.pad(counts, (0, len(h) - len(counts)))
-        counts[:len(h)] += h
+        counts[: len(h)] += h
 
     ght_thr = float("nan")
     if np.count_nonzero(counts) >= 2:
@@ -261,10 +268,19 @@ def compute_seeds(depth_ref: Sequence[np.ndarray], depth_rescan: Sequence[np.nda
         return (votes >= min_votes) & (votes >= min_view_share * seen)
 
     return SeedResult(
-        ref_seed=decide(ref_votes, ref_seen), rescan_seed=decide(res_votes, res_seen),
-        ref_votes=ref_votes, ref_seen=ref_seen, rescan_votes=res_votes,
-        rescan_seen=res_seen, threshold=thr,
-        diagnostics=dict(ght_threshold_m=ght_thr, n_compared_pixels=int(counts.sum()),
-                         n_edge_pixels=n_edge, view_added_pixels=view_added,
-                         view_removed_pixels=view_removed, view_seed_fraction=view_frac),
+        ref_seed=decide(ref_votes, ref_seen),
+        rescan_seed=decide(res_votes, res_seen),
+        ref_votes=ref_votes,
+        ref_seen=ref_seen,
+        rescan_votes=res_votes,
+        rescan_seen=res_seen,
+        threshold=thr,
+        diagnostics=dict(
+            ght_threshold_m=ght_thr,
+            n_compared_pixels=int(counts.sum()),
+            n_edge_pixels=n_edge,
+            view_added_pixels=view_added,
+            view_removed_pixels=view_removed,
+            view_seed_fraction=view_frac,
+        ),
     )

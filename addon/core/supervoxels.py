@@ -46,6 +46,7 @@ from a vertex to its 4th-nearest neighbour (the grid spacing for a regularly sam
 surface), and is returned as :attr:`Supervoxels.voxel`. Mesh edges (when faces are given)
 keep the graph connected where the sampling is sparser than that median.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -59,8 +60,10 @@ from .errors import InputError
 from .normals import check_faces, check_vertices, vertex_normals
 
 # The 13 offsets of one half of the 26-neighbourhood (the other half is their negatives).
-_HALF_26 = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-                     if (dx, dy, dz) > (0, 0, 0)], dtype=np.int64)
+_HALF_26 = np.array(
+    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
+    dtype=np.int64,
+)
 
 # At most this many vertices are queried for the resolution estimate (it is a median).
 _RES_SAMPLE = 20000
@@ -154,8 +157,7 @@ def _unique_pairs(e: np.ndarray, V: int) -> np.ndarray:
     return np.stack([code // V, code % V], 1)
 
 
-def _voxel_edges(keys: np.ndarray, strides: np.ndarray, vox: np.ndarray,
-                 faces: np.ndarray) -> np.ndarray:
+def _voxel_edges(keys: np.ndarray, strides: np.ndarray, vox: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Undirected voxel adjacency: 26-neighbourhood plus mesh edges; (E, 2) int64, a < b,
     sorted (by a, then b)."""
     V = len(keys)
@@ -190,8 +192,7 @@ def _group_mean(values: np.ndarray, group: np.ndarray, count: np.ndarray) -> np.
     """(G, d) mean of the (k, d) ``values`` per ``group`` (k,) in [0, G); rows with
     ``count`` 0 come back as 0."""
     G = len(count)
-    sums = np.stack([np.bincount(group, weights=values[:, j], minlength=G)
-                     for j in range(values.shape[1])], 1)
+    sums = np.stack([np.bincount(group, weights=values[:, j], minlength=G) for j in range(values.shape[1])], 1)
     return sums / np.maximum(count, 1)[:, None]
 
 
@@ -208,8 +209,7 @@ def _aligned_normal(normals: np.ndarray, group: np.ndarray, ref: np.ndarray) -> 
     return out
 
 
-def _grid_seeds(xyz: np.ndarray, cand: np.ndarray, origin: np.ndarray, seed: float,
-                tree: cKDTree = None) -> np.ndarray:
+def _grid_seeds(xyz: np.ndarray, cand: np.ndarray, origin: np.ndarray, seed: float, tree: cKDTree = None) -> np.ndarray:
     """The voxel among ``cand`` nearest the centre of each seed-grid cell ``cand`` occupies.
 
     xyz : (V, 3) voxel centroids; cand : (k,) int64 indices into it; origin : (3,)
@@ -396,8 +396,7 @@ class _Flow:
         # As _aligned_normal(nrm[owned], grp, cn), column by column.
         flip = np.einsum("ij,ij->i", np.take(self.nrm, owned, 0), np.take(self.cn, grp, 0)) < 0
         sign = np.where(flip, -1.0, 1.0)
-        acc = np.stack([np.bincount(grp, weights=np.take(c, owned) * sign, minlength=S)
-                        for c in self._cols[6:]], 1)
+        acc = np.stack([np.bincount(grp, weights=np.take(c, owned) * sign, minlength=S) for c in self._cols[6:]], 1)
         length = np.linalg.norm(acc, axis=1)
         ok = redo & (length > 1e-12)  # a vanishing sum keeps its normal
         self.cn[ok] = acc[ok] / length[ok, None]
@@ -413,8 +412,9 @@ def _check_inputs(vertices, colors, normals, faces, voxel, seed, weights):
     if c.shape != (n, 3):
         raise InputError(None, f"colours must be ({n}, 3) like the vertices, got {c.shape}")
     if not np.isfinite(c).all() or c.min() < -1e-6 or c.max() > 1 + 1e-6:
-        raise InputError(None, "colours must be finite and in [0, 1] "
-                               f"(got range {np.nanmin(c):.3g} .. {np.nanmax(c):.3g})")
+        raise InputError(
+            None, f"colours must be finite and in [0, 1] (got range {np.nanmin(c):.3g} .. {np.nanmax(c):.3g})"
+        )
     f = check_faces(faces, n) if faces is not None else np.zeros((0, 3), np.int64)
     for name, val in (("voxel", voxel), ("seed", seed)):
         if not (np.isfinite(val) and val > 0):
@@ -436,9 +436,17 @@ def _check_inputs(vertices, colors, normals, faces, voxel, seed, weights):
     return v, c, nrm, f
 
 
-def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1,
-         w_color: float = 0.2, w_spatial: float = 0.4, w_normal: float = 1.0,
-         faces=None) -> Supervoxels:
+def vccs(
+    vertices,
+    colors,
+    normals=None,
+    voxel: float = 0.008,
+    seed: float = 0.1,
+    w_color: float = 0.2,
+    w_spatial: float = 0.4,
+    w_normal: float = 1.0,
+    faces=None,
+) -> Supervoxels:
     """Voxel Cloud Connectivity Segmentation of a scan's vertices.
 
     Parameters
@@ -469,9 +477,15 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
         Shapes that do not match, non-finite values, colours outside [0, 1], face indices
         out of range, non-positive resolutions, negative weights, no vertices.
     """
-    v, col, nrm_in, f = _check_inputs(vertices, colors, normals, faces, voxel, seed,
-                                      {"w_color": w_color, "w_spatial": w_spatial,
-                                       "w_normal": w_normal})
+    v, col, nrm_in, f = _check_inputs(
+        vertices,
+        colors,
+        normals,
+        faces,
+        voxel,
+        seed,
+        {"w_color": w_color, "w_spatial": w_spatial, "w_normal": w_normal},
+    )
     voxel = max(float(voxel), scan_resolution(v))
     seed = float(seed)
 
@@ -490,7 +504,7 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     tree = cKDTree(xyz)
     # PCL's pruning: a seed needs more than 5 % of the voxels a plane through a ball of
     # radius seed/2 would hold within that ball.
-    min_voxels = 0.05 * np.pi * (0.5 * seed) ** 2 / voxel ** 2
+    min_voxels = 0.05 * np.pi * (0.5 * seed) ** 2 / voxel**2
     seeds = _grid_seeds(xyz, np.arange(V), origin, seed, tree)
     near = tree.query_ball_point(xyz[seeds], r=0.5 * seed, return_length=True)
     seeds = seeds[near > min_voxels]
@@ -513,10 +527,16 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     # Sign of the line: the majority of the vertex normals (the mesh winding, if any).
     raw = _group_mean(nrm_in, labels, np.ones(S))
     mean_n[np.einsum("ij,ij->i", mean_n, raw) < 0] *= -1.0
-    return Supervoxels(labels=labels, n=int(S), edges=sv_edges.astype(np.int64),
-                       centroids=_group_mean(v, labels, sizes.astype(np.float64)),
-                       colors=_group_mean(col, labels, sizes.astype(np.float64)),
-                       normals=mean_n, sizes=sizes.astype(np.int64), voxel=float(voxel))
+    return Supervoxels(
+        labels=labels,
+        n=int(S),
+        edges=sv_edges.astype(np.int64),
+        centroids=_group_mean(v, labels, sizes.astype(np.float64)),
+        colors=_group_mean(col, labels, sizes.astype(np.float64)),
+        normals=mean_n,
+        sizes=sizes.astype(np.int64),
+        voxel=float(voxel),
+    )
 
 
 def _shift_to_low_gradient(seeds, edges, src, dst, flow: _Flow, V: int) -> np.ndarray:
@@ -528,13 +548,15 @@ def _shift_to_low_gradient(seeds, edges, src, dst, flow: _Flow, V: int) -> np.nd
     """
     a, b = edges[:, 0], edges[:, 1]
     take = np.take
-    g = flow.wc * np.linalg.norm(take(flow.rgb, a, 0) - take(flow.rgb, b, 0), axis=1) \
-        + flow.wn * (1.0 - np.abs(np.einsum("ij,ij->i", take(flow.nrm, a, 0), take(flow.nrm, b, 0))))
+    g = flow.wc * np.linalg.norm(take(flow.rgb, a, 0) - take(flow.rgb, b, 0), axis=1) + flow.wn * (
+        1.0 - np.abs(np.einsum("ij,ij->i", take(flow.nrm, a, 0), take(flow.nrm, b, 0)))
+    )
     deg = np.bincount(src, minlength=V)
     grad = np.bincount(src, weights=np.concatenate([g, g]), minlength=V)
     grad = np.where(deg > 0, grad / np.maximum(deg, 1), np.inf)
-    adj = sparse.csr_matrix((np.ones(len(src), np.float32), (src, dst)), shape=(V, V)) \
-        + sparse.identity(V, dtype=np.float32, format="csr")
+    adj = sparse.csr_matrix((np.ones(len(src), np.float32), (src, dst)), shape=(V, V)) + sparse.identity(
+        V, dtype=np.float32, format="csr"
+    )
     reach = (adj[seeds] @ adj).tocsr()  # each row holds its seed: never empty
     g = grad[reach.indices]
     head = reach.indptr[:-1]
@@ -557,8 +579,7 @@ def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -
     local = np.full(len(un), -1, dtype=np.int64)
     local[ui] = np.arange(len(ui))
     inner = edges[un[edges[:, 0]] & un[edges[:, 1]]]
-    graph = sparse.coo_matrix((np.ones(len(inner)), (local[inner[:, 0]], local[inner[:, 1]])),
-                              shape=(len(ui), len(ui)))
+    graph = sparse.coo_matrix((np.ones(len(inner)), (local[inner[:, 0]], local[inner[:, 1]])), shape=(len(ui), len(ui)))
     n_comp, comp = csgraph.connected_components(graph, directed=False)
     own = np.ones(n_comp, bool)  # pieces that become supervoxels of their own
     owned = np.flatnonzero(~un)
@@ -566,8 +587,7 @@ def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -
         d, j = cKDTree(flow.xyz[owned]).query(flow.xyz[ui])
         order = np.lexsort((d, comp))
         nearest = order[np.r_[True, comp[order][1:] != comp[order][:-1]]]  # one per piece
-        join = (np.bincount(comp, minlength=n_comp) <= min_voxels) \
-            & (d[nearest] <= 0.5 * flow.seed)
+        join = (np.bincount(comp, minlength=n_comp) <= min_voxels) & (d[nearest] <= 0.5 * flow.seed)
         joined = join[comp]
         flow.owner[ui[joined]] = flow.owner[owned[j[nearest]]][comp[joined]]
         own = ~join
@@ -584,5 +604,4 @@ def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -
     _, first_of = np.unique(rest_comp[lacking], return_index=True)
     flow.add_seeds(np.unique(np.concatenate([seeds, rest[lacking][first_of]])))
     inner = inner[own[comp[local[inner[:, 0]]]]]
-    flow.grow(np.concatenate([inner[:, 0], inner[:, 1]]),
-              np.concatenate([inner[:, 1], inner[:, 0]]), n_iter)
+    flow.grow(np.concatenate([inner[:, 0], inner[:, 1]]), np.concatenate([inner[:, 1], inner[:, 0]]), n_iter)

@@ -24,6 +24,7 @@ set cover:
 
 Everything is deterministic for the same input.
 """
+
 from __future__ import annotations
 
 import heapq
@@ -79,12 +80,23 @@ class _Surface:
     tolerance: float
 
 
-def coverage_poses(vertices, faces=None, *, rescan_vertices=None, rescan_faces=None,
-                   intrinsics: Intrinsics | None = None, heights=(0.45, 1.0, 1.6),
-                   max_views: int = 48, clearance: float = 0.3, view_range=(0.5, 4.0),
-                   max_incidence_deg: float = 75.0, n_yaw: int = 12,
-                   pitches_deg=(-60.0, -35.0, -10.0, 15.0), sample_spacing: float = 0.1,
-                   eye_spacing: float | None = None) -> np.ndarray:
+def coverage_poses(
+    vertices,
+    faces=None,
+    *,
+    rescan_vertices=None,
+    rescan_faces=None,
+    intrinsics: Intrinsics | None = None,
+    heights=(0.45, 1.0, 1.6),
+    max_views: int = 48,
+    clearance: float = 0.3,
+    view_range=(0.5, 4.0),
+    max_incidence_deg: float = 75.0,
+    n_yaw: int = 12,
+    pitches_deg=(-60.0, -35.0, -10.0, 15.0),
+    sample_spacing: float = 0.1,
+    eye_spacing: float | None = None,
+) -> np.ndarray:
     """Camera-to-world poses that together see as much of both scans as possible.
 
     Parameters
@@ -119,8 +131,18 @@ def coverage_poses(vertices, faces=None, *, rescan_vertices=None, rescan_faces=N
         Malformed vertices or faces, bad parameters, or no valid eye position.
     """
     intr = default_intrinsics() if intrinsics is None else intrinsics
-    _check_params(intr, heights, max_views, clearance, view_range, max_incidence_deg,
-                  n_yaw, pitches_deg, sample_spacing, eye_spacing)
+    _check_params(
+        intr,
+        heights,
+        max_views,
+        clearance,
+        view_range,
+        max_incidence_deg,
+        n_yaw,
+        pitches_deg,
+        sample_spacing,
+        eye_spacing,
+    )
     scans = [_checked(vertices, faces, "reference")]
     if rescan_vertices is not None:
         scans.append(_checked(rescan_vertices, rescan_faces, "rescan"))
@@ -131,28 +153,27 @@ def coverage_poses(vertices, faces=None, *, rescan_vertices=None, rescan_faces=N
     clear_tree = cKDTree(np.concatenate([s.clear for s in surfaces]))
     eyes = _candidate_eyes(dense, clear_tree, floor_z, heights, clearance, eye_spacing)
     if len(eyes) == 0:
-        raise InputError(None, f"no free space at least {clearance} m from the scans inside "
-                               "their footprint to place coverage viewpoints")
+        raise InputError(
+            None,
+            f"no free space at least {clearance} m from the scans inside their footprint to place coverage viewpoints",
+        )
 
     rotations = _view_rotations(n_yaw, pitches_deg)  # (D, 3, 3)
     rows, cols, n_samples = [], [], 0
     for surf in surfaces:
         samples, normals = _surface_samples(surf, sample_spacing)
-        eye_idx, smp_idx = _visible_pairs(surf, eyes, samples, normals, view_range,
-                                          max_incidence_deg)
+        eye_idx, smp_idx = _visible_pairs(surf, eyes, samples, normals, view_range, max_incidence_deg)
         cand, seen = _in_image(eyes, samples, eye_idx, smp_idx, rotations, intr)
         rows.append(cand)
         cols.append(seen + n_samples)
         n_samples += len(samples)
     n_cand = len(eyes) * len(rotations)
     rows, cols = np.concatenate(rows), np.concatenate(cols)
-    cover = sparse.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)),
-                              shape=(n_cand, n_samples))
+    cover = sparse.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n_cand, n_samples))
     cover.sort_indices()
     picked = _greedy_cover(cover, max_views)
     if not picked:
-        raise InputError(None, f"no candidate viewpoint sees any surface between "
-                               f"{view_range[0]} and {view_range[1]} m")
+        raise InputError(None, f"no candidate viewpoint sees any surface between {view_range[0]} and {view_range[1]} m")
     picked = np.asarray(picked)
     poses = np.tile(np.eye(4), (len(picked), 1, 1))
     poses[:, :3, :3] = rotations[picked % len(rotations)]
@@ -162,6 +183,7 @@ def coverage_poses(vertices, faces=None, *, rescan_vertices=None, rescan_faces=N
 
 # -- input checks ---------------------------------------------------------------------
 
+
 def _checked(vertices, faces, name):
     """(vertices (n, 3) float64, faces (m, 3) int64 or None), or InputError naming the scan."""
     try:
@@ -170,13 +192,13 @@ def _checked(vertices, faces, name):
     except InputError as e:
         raise InputError(None, f"{name} scan: {e.problem}") from None
     if len(v) < 4:
-        raise InputError(None, f"{name} scan: coverage viewpoints need at least 4 vertices, "
-                               f"got {len(v)}")
+        raise InputError(None, f"{name} scan: coverage viewpoints need at least 4 vertices, got {len(v)}")
     return v, (f if f is not None and len(f) else None)
 
 
-def _check_params(intr, heights, max_views, clearance, view_range, max_incidence_deg,
-                  n_yaw, pitches_deg, sample_spacing, eye_spacing):
+def _check_params(
+    intr, heights, max_views, clearance, view_range, max_incidence_deg, n_yaw, pitches_deg, sample_spacing, eye_spacing
+):
     def positive(x):
         return np.isfinite(x) and x > 0
 
@@ -196,16 +218,17 @@ def _check_params(intr, heights, max_views, clearance, view_range, max_incidence
     if not 0 < max_incidence_deg <= 90:
         problems.append(f"max_incidence_deg must be in (0, 90], got {max_incidence_deg}")
     if int(n_yaw) < 1 or len(pitches_deg) == 0 or any(abs(p) >= 90 for p in pitches_deg):
-        problems.append(f"need n_yaw >= 1 and pitches strictly between -90 and 90 degrees, "
-                        f"got {n_yaw} and {pitches_deg}")
+        problems.append(
+            f"need n_yaw >= 1 and pitches strictly between -90 and 90 degrees, got {n_yaw} and {pitches_deg}"
+        )
     if not positive(sample_spacing) or (eye_spacing is not None and not positive(eye_spacing)):
-        problems.append(f"sample and eye spacings must be positive metres, got "
-                        f"{sample_spacing} and {eye_spacing}")
+        problems.append(f"sample and eye spacings must be positive metres, got {sample_spacing} and {eye_spacing}")
     if problems:
         raise InputError(None, "coverage viewpoints: " + "; ".join(problems))
 
 
 # -- surfaces -------------------------------------------------------------------------
+
 
 def _prepare(v: np.ndarray, f: np.ndarray | None) -> _Surface:
     """Dense points with normals and the occluder geometry of one scan."""
@@ -241,8 +264,7 @@ def _big_face_samples(v: np.ndarray, f: np.ndarray, spacing: float):
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     # Squared edges first: on a fine scan mesh almost no triangle is big, so the cross
     # products and square roots below run on few rows.
-    edge2 = np.maximum(np.maximum(((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1)),
-                       ((a - c) ** 2).sum(1))
+    edge2 = np.maximum(np.maximum(((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1)), ((a - c) ** 2).sum(1))
     big = np.flatnonzero(edge2 > spacing * spacing)
     a, b, c = a[big], b[big], c[big]
     cross = np.cross(b - a, c - a)
@@ -281,8 +303,7 @@ def _splats(points: np.ndarray, normals: np.ndarray, half: float):
     t1 = np.cross(normals, axis)
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     t2 = np.cross(normals, t1)
-    corners = np.stack([points + half * (sa * t1 + sb * t2)
-                        for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1)
+    corners = np.stack([points + half * (sa * t1 + sb * t2) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))], axis=1)
     base = 4 * np.arange(len(points), dtype=np.int32)[:, None]
     tris = np.concatenate([base + [0, 1, 2], base + [0, 2, 3]])
     return corners.reshape(-1, 3), tris.astype(np.int32)
@@ -319,6 +340,7 @@ def _surface_samples(surf: _Surface, spacing: float):
 
 # -- eyes -----------------------------------------------------------------------------
 
+
 def _candidate_eyes(dense, clear_tree, floor_z, heights, clearance, eye_spacing):
     """(e, 3) valid eye positions, in grid order (height, x, y).
 
@@ -337,7 +359,7 @@ def _candidate_eyes(dense, clear_tree, floor_z, heights, clearance, eye_spacing)
     occ[tuple(ijk.T)] = True
 
     # Footprint: the scans seen from above, small gaps closed and enclosed holes filled.
-    disk = np.hypot(*np.mgrid[-pad:pad + 1, -pad:pad + 1]) <= pad
+    disk = np.hypot(*np.mgrid[-pad : pad + 1, -pad : pad + 1]) <= pad
     foot = ndimage.binary_fill_holes(ndimage.binary_closing(occ.any(2), disk))
 
     # Main free space: the largest 6-connected empty region above the floor inside the
@@ -387,6 +409,7 @@ def _view_rotations(n_yaw: int, pitches_deg) -> np.ndarray:
 
 # -- visibility -----------------------------------------------------------------------
 
+
 def _visible_pairs(surf: _Surface, eyes, samples, normals, view_range, max_incidence_deg):
     """(eye index, sample index) pairs with the sample in range, not grazing, unoccluded.
 
@@ -396,8 +419,11 @@ def _visible_pairs(surf: _Surface, eyes, samples, normals, view_range, max_incid
     balls = cKDTree(samples).query_ball_point(eyes, far)
     counts = np.array([len(b) for b in balls], dtype=np.int64)
     eye_idx = np.repeat(np.arange(len(eyes)), counts)
-    smp_idx = np.concatenate([np.sort(np.asarray(b, dtype=np.int64)) for b in balls]) \
-        if counts.sum() else np.zeros(0, np.int64)
+    smp_idx = (
+        np.concatenate([np.sort(np.asarray(b, dtype=np.int64)) for b in balls])
+        if counts.sum()
+        else np.zeros(0, np.int64)
+    )
     ray = samples[smp_idx] - eyes[eye_idx]
     dist = np.linalg.norm(ray, axis=1)
     cos_inc = np.abs(np.einsum("ij,ij->i", ray, normals[smp_idx])) / np.maximum(dist, 1e-12)
@@ -407,19 +433,26 @@ def _visible_pairs(surf: _Surface, eyes, samples, normals, view_range, max_incid
     try:  # imported here: only automatic viewpoints need it, the scans' own frames do not
         from embreex import mesh_construction, rtcore_scene
     except ImportError as e:
-        raise InputError(None, "automatic viewpoints need the 'embreex' package (bundled "
-                               "with the extension; pip install --no-deps embreex)") from e
+        raise InputError(
+            None,
+            "automatic viewpoints need the 'embreex' package (bundled "
+            "with the extension; pip install --no-deps embreex)",
+        ) from e
     verts, tris = surf.occluder
     offset = 0.5 * (verts.min(0) + verts.max(0))  # float32 precision where the scan is
     scene = rtcore_scene.EmbreeScene(robust=True)
-    mesh_construction.TriangleMesh(scene, np.ascontiguousarray(verts - offset, np.float32),
-                                   np.ascontiguousarray(tris, np.int32))
+    mesh_construction.TriangleMesh(
+        scene, np.ascontiguousarray(verts - offset, np.float32), np.ascontiguousarray(tris, np.int32)
+    )
     # Directions reach the sample at t = 1: occluded if anything is hit before
     # 1 - tolerance / dist (Embree's OCCLUDED query answers 0 for "hit", -1 for "clear").
     tfar = np.maximum(1.0 - surf.tolerance / dist, 0.0)
-    hit = scene.run(np.ascontiguousarray(eyes[eye_idx] - offset, np.float32),
-                    np.ascontiguousarray(ray, np.float32),
-                    dists=np.ascontiguousarray(tfar, np.float32), query="OCCLUDED")
+    hit = scene.run(
+        np.ascontiguousarray(eyes[eye_idx] - offset, np.float32),
+        np.ascontiguousarray(ray, np.float32),
+        dists=np.ascontiguousarray(tfar, np.float32),
+        query="OCCLUDED",
+    )
     clear = hit != 0
     return eye_idx[clear], smp_idx[clear]
 
@@ -439,7 +472,7 @@ def _in_image(eyes, samples, eye_idx, smp_idx, rotations, intr: Intrinsics, chun
     ax, ay, az = (np.ascontiguousarray(rotations[:, :, k].T, dtype=np.float32) for k in range(3))
     cands, seen = [], []
     for start in range(0, len(eye_idx), chunk):
-        e, s = eye_idx[start:start + chunk], smp_idx[start:start + chunk]
+        e, s = eye_idx[start : start + chunk], smp_idx[start : start + chunk]
         ray = (samples[s] - eyes[e]).astype(np.float32)  # (p, 3)
         x, y, z = ray @ ax, ray @ ay, ray @ az
         inside = (z > 0) & (x >= u0 * z) & (x <= u1 * z) & (y >= v0 * z) & (y <= v1 * z)
@@ -452,6 +485,7 @@ def _in_image(eyes, samples, eye_idx, smp_idx, rotations, intr: Intrinsics, chun
 
 
 # -- selection ------------------------------------------------------------------------
+
 
 def _greedy_cover(cover: sparse.csr_matrix, max_views: int) -> list:
     """Candidate rows picked greedily, most new coverage first.
@@ -471,7 +505,7 @@ def _greedy_cover(cover: sparse.csr_matrix, max_views: int) -> list:
     picked = []
     while heap and len(picked) < max_views:
         _, c = heapq.heappop(heap)
-        seen = count[indices[indptr[c]:indptr[c + 1]]]
+        seen = count[indices[indptr[c] : indptr[c + 1]]]
         gain = int(np.count_nonzero(seen == 0)) * big + int(np.count_nonzero(seen == 1))
         if gain == 0:
             continue
@@ -479,5 +513,5 @@ def _greedy_cover(cover: sparse.csr_matrix, max_views: int) -> list:
             heapq.heappush(heap, (-gain, c))
             continue
         picked.append(c)
-        count[indices[indptr[c]:indptr[c + 1]]] += 1
+        count[indices[indptr[c] : indptr[c + 1]]] += 1
     return picked

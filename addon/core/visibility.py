@@ -16,6 +16,7 @@ scan's mesh from its own pose (what it reconstructed from there). Where the scan
 poses at all, nothing is known about its coverage and claims are not filtered (the
 caller says so in its log).
 """
+
 from __future__ import annotations
 
 from typing import Callable, Optional
@@ -42,8 +43,7 @@ def read_depth_frame(path: str, shift: float) -> np.ndarray:
     return depth
 
 
-def frame_depths(frames: Frames, render: Optional[Callable] = None,
-                 max_frames: int = MAX_FRAMES):
+def frame_depths(frames: Frames, render: Optional[Callable] = None, max_frames: int = MAX_FRAMES):
     """Per used frame: (pose (4, 4), intrinsics, observed depth (H, W) metres, NaN = none).
 
     Parameters
@@ -71,8 +71,10 @@ def frame_depths(frames: Frames, render: Optional[Callable] = None,
             intr = frames.depth_intrinsics or frames.intrinsics
             depth = read_depth_frame(frames.depth_paths[i], frames.depth_shift)
             if depth.shape != (intr.height, intr.width):
-                raise InputError(frames.depth_paths[i], f"the depth image is {depth.shape[1]}x"
-                                 f"{depth.shape[0]}, expected {intr.width}x{intr.height}")
+                raise InputError(
+                    frames.depth_paths[i],
+                    f"the depth image is {depth.shape[1]}x{depth.shape[0]}, expected {intr.width}x{intr.height}",
+                )
         elif render is not None:
             intr, depth = render(pose)
         else:
@@ -80,8 +82,7 @@ def frame_depths(frames: Frames, render: Optional[Callable] = None,
         yield pose, intr, depth
 
 
-def seen_free(points: np.ndarray, views, margin: float = 0.05,
-              near: float = 0.1) -> np.ndarray:
+def seen_free(points: np.ndarray, views, margin: float = 0.05, near: float = 0.1) -> np.ndarray:
     """How many of a scan's views looked through each point (saw free space there).
 
     Parameters

@@ -5,6 +5,7 @@
 an ``(H, W) int32`` label map with -1 = no mask (see :mod:`.base`). :class:`.cache.MaskCache`
 keeps label maps on disk so reruns with other optimisation settings skip segmentation.
 """
+
 from __future__ import annotations
 
 from ..core.errors import InputError
@@ -30,8 +31,9 @@ def make_segmenter(name: str, **options) -> Segmenter:
     if name == "sam":
         encoder, decoder = options.pop("encoder", None), options.pop("decoder", None)
         if not encoder or not decoder:
-            raise InputError(None, "the SAM segmenter needs an encoder and a decoder ONNX file "
-                                   "(--sam-encoder, --sam-decoder)")
+            raise InputError(
+                None, "the SAM segmenter needs an encoder and a decoder ONNX file (--sam-encoder, --sam-decoder)"
+            )
         from .sam_onnx import SamSegmenter
 
         return SamSegmenter(encoder, decoder, **options)

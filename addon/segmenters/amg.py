@@ -41,6 +41,7 @@ the whole crop (:class:`Resampler`). Masks are kept inside their boxes, not as
 crop-sized arrays. How much is saved depends on the masks' sizes: ``stats`` counts the
 pixels resampled (``resampled_px``) against whole-crop resampling (``crop_px``).
 """
+
 from __future__ import annotations
 
 import math
@@ -79,10 +80,18 @@ class AmgParams:
         if int(self.crop_n_layers) < 0:
             raise InputError(None, f"SAM option crop_n_layers must be >= 0, got {self.crop_n_layers}")
         if int(self.points_per_side) // int(self.crop_n_points_downscale_factor) ** int(self.crop_n_layers) < 1:
-            raise InputError(None, "SAM options leave no points in the smallest crops: lower "
-                                   "crop_n_layers or crop_n_points_downscale_factor")
-        for name in ("pred_iou_thresh", "stability_score_thresh", "box_nms_thresh",
-                     "crop_nms_thresh", "crop_overlap_ratio"):
+            raise InputError(
+                None,
+                "SAM options leave no points in the smallest crops: lower "
+                "crop_n_layers or crop_n_points_downscale_factor",
+            )
+        for name in (
+            "pred_iou_thresh",
+            "stability_score_thresh",
+            "box_nms_thresh",
+            "crop_nms_thresh",
+            "crop_overlap_ratio",
+        ):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise InputError(None, f"SAM option {name} must be in [0, 1], got {getattr(self, name)}")
 
@@ -100,7 +109,7 @@ def point_grid(n_per_side: int) -> np.ndarray:
 
 def layer_point_grids(n_per_side: int, n_layers: int, downscale: int) -> list:
     """One normalised grid per crop layer: layer i has ``int(n / downscale**i)`` per side."""
-    return [point_grid(int(n_per_side / downscale ** i)) for i in range(n_layers + 1)]
+    return [point_grid(int(n_per_side / downscale**i)) for i in range(n_layers + 1)]
 
 
 def crop_boxes(height: int, width: int, n_layers: int, overlap_ratio: float):
@@ -239,7 +248,7 @@ class MaskSet:
         """Mask ``i`` as an (H, W) bool image."""
         out = np.zeros(self.image_shape, dtype=bool)
         x0, y0, x1, y1 = self.boxes[i]
-        out[y0:y1 + 1, x0:x1 + 1] = self.masks[i]
+        out[y0 : y1 + 1, x0 : x1 + 1] = self.masks[i]
         return out
 
     def label_map(self) -> np.ndarray:
@@ -248,7 +257,7 @@ class MaskSet:
         order = np.lexsort((self.iou_preds, -self.areas()))
         for k, i in enumerate(order):
             x0, y0, x1, y1 = self.boxes[i]
-            out[y0:y1 + 1, x0:x1 + 1][self.masks[i]] = k
+            out[y0 : y1 + 1, x0 : x1 + 1][self.masks[i]] = k
         return relabel_consecutive(out)
 
 
@@ -292,11 +301,11 @@ class Resampler:
         if window is None:
             window = (0, 0, len(self.xa) - 1, len(self.ya) - 1)
         x0, y0, x1, y1 = (int(v) for v in window)
-        xa, xb, fx = self.xa[x0:x1 + 1], self.xb[x0:x1 + 1], self.fx[x0:x1 + 1]
+        xa, xb, fx = self.xa[x0 : x1 + 1], self.xb[x0 : x1 + 1], self.fx[x0 : x1 + 1]
         c0 = int(xa[0])
-        sub = low[:, c0:int(xb[-1]) + 1]  # only the columns the window reads
-        fy = self.fy[y0:y1 + 1, None]
-        a, b = sub[self.ya[y0:y1 + 1]], sub[self.yb[y0:y1 + 1]]
+        sub = low[:, c0 : int(xb[-1]) + 1]  # only the columns the window reads
+        fy = self.fy[y0 : y1 + 1, None]
+        a, b = sub[self.ya[y0 : y1 + 1]], sub[self.yb[y0 : y1 + 1]]
         b -= a  # a + (b - a) * f: one product per value instead of two
         b *= fy
         a += b
@@ -307,8 +316,9 @@ class Resampler:
         return left
 
 
-def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams(),
-                   points: "np.ndarray | None" = None) -> MaskSet:
+def generate_masks(
+    image: np.ndarray, predictor, params: AmgParams = AmgParams(), points: "np.ndarray | None" = None
+) -> MaskSet:
     """Run the automatic mask generator on an ``(H, W, 3) uint8`` RGB image.
 
     ``points`` (K, 2) pixel ``(x, y)``: prompt only these, on the whole image (no crops,
@@ -326,8 +336,22 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
         crops, layers = crop_boxes(H, W, p.crop_n_layers, p.crop_overlap_ratio)
     else:
         crops, layers = [[0, 0, W, H]], [0]
-    stats = dict.fromkeys(("crops", "points", "batches", "predicted", "after_iou", "after_stability",
-                           "after_edge", "after_box_nms", "resampled_px", "crop_px", "after_crop_nms"), 0)
+    stats = dict.fromkeys(
+        (
+            "crops",
+            "points",
+            "batches",
+            "predicted",
+            "after_iou",
+            "after_stability",
+            "after_edge",
+            "after_box_nms",
+            "resampled_px",
+            "crop_px",
+            "after_crop_nms",
+        ),
+        0,
+    )
     stats["crops"] = len(crops)
     t_start = time.perf_counter()
     seconds = {"encode": 0.0, "decode": 0.0}
@@ -349,7 +373,7 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
         c_masks, c_boxes, c_iou, c_stab, c_pts = [], [], [], [], []
         rs = None
         for s in range(0, len(pts), p.points_per_batch):
-            batch = pts[s:s + p.points_per_batch]
+            batch = pts[s : s + p.points_per_batch]
             t0 = time.perf_counter()
             low_res, iou = predictor.predict(batch)
             seconds["decode"] += time.perf_counter() - t0
@@ -382,14 +406,13 @@ def generate_masks(image: np.ndarray, predictor, params: AmgParams = AmgParams()
                 win = windows[j]
                 logits = rs.resample(low_res[k], win)
                 stats["resampled_px"] += logits.size
-                stab = float(stability_score(logits[None], p.mask_threshold,
-                                             p.stability_score_offset)[0])
+                stab = float(stability_score(logits[None], p.mask_threshold, p.stability_score_offset)[0])
                 if stab < p.stability_score_thresh:
                     continue
                 m = logits > p.mask_threshold
                 if m.any():
                     bx = mask_boxes(m[None])[0]
-                    c_masks.append(m[bx[1]:bx[3] + 1, bx[0]:bx[2] + 1])
+                    c_masks.append(m[bx[1] : bx[3] + 1, bx[0] : bx[2] + 1])
                     c_boxes.append(bx + np.array([win[0], win[1], win[0], win[1]]))
                 else:
                     c_masks.append(np.zeros((1, 1), dtype=bool))

@@ -12,6 +12,7 @@ across images. ``name`` and ``params`` (a JSON-ready dict) go into ``changes.jso
 into the mask cache key, so two segmenters with equal ``name`` and ``params`` must give
 equal label maps for equal images.
 """
+
 from __future__ import annotations
 
 import abc
@@ -52,8 +53,11 @@ def image_kind(image) -> str:
     elif image.ndim == 2 and np.issubdtype(image.dtype, np.floating):
         kind = DEPTH
     else:
-        raise InputError(None, "a segmenter needs an (H, W, 3) uint8 colour image or an (H, W) "
-                               f"float depth image, got shape {image.shape} dtype {image.dtype}")
+        raise InputError(
+            None,
+            "a segmenter needs an (H, W, 3) uint8 colour image or an (H, W) "
+            f"float depth image, got shape {image.shape} dtype {image.dtype}",
+        )
     if image.shape[0] < 2 or image.shape[1] < 2:
         raise InputError(None, f"image of {image.shape[1]}x{image.shape[0]} pixels is too small to segment")
     return kind

@@ -7,6 +7,7 @@ Files are written to a temporary name in the same folder and moved into place wi
 ``os.replace``, so a crash or a parallel run never leaves a half-written entry under
 a valid name. An unreadable entry is recomputed and rewritten.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -42,8 +43,12 @@ class MaskCache:
         """40 hex digits naming the label map of ``image`` under ``segmenter`` (and, for a
         seed-prompted segmenter, the (H, W) bool ``seeds`` it was prompted at)."""
         image = np.ascontiguousarray(image)
-        meta = {"segmenter": segmenter.name, "params": segmenter.params,
-                "shape": list(image.shape), "dtype": image.dtype.str}
+        meta = {
+            "segmenter": segmenter.name,
+            "params": segmenter.params,
+            "shape": list(image.shape),
+            "dtype": image.dtype.str,
+        }
         h = hashlib.sha1(json.dumps(meta, sort_keys=True).encode())
         h.update(memoryview(image).cast("B"))
         if seeds is not None:
@@ -78,8 +83,13 @@ class MaskCache:
             log.warning("mask cache entry %s is unreadable (%s); recomputing", path, e)
             return None
         if labels.shape != tuple(shape) or labels.dtype != np.int32:
-            log.warning("mask cache entry %s holds a %s %s map, expected %s int32; recomputing",
-                        path, labels.shape, labels.dtype, tuple(shape))
+            log.warning(
+                "mask cache entry %s holds a %s %s map, expected %s int32; recomputing",
+                path,
+                labels.shape,
+                labels.dtype,
+                tuple(shape),
+            )
             return None
         return labels
 

@@ -42,6 +42,7 @@ Depth (``(H, W)`` float metres, NaN = nothing seen)
     pixels join the neighbouring region of the most similar depth when the step is
     smaller than ``jump`` (up to ``fill_passes`` pixels deep); others stay -1.
 """
+
 from __future__ import annotations
 
 import math
@@ -71,8 +72,7 @@ def _region_stats(labels: np.ndarray, values: np.ndarray, n: int):
     """Per-region pixel counts (n,) and channel sums (n, C) of ``values`` (H, W, C)."""
     flat = labels.ravel()
     counts = np.bincount(flat, minlength=n).astype(np.float64)
-    sums = np.stack([np.bincount(flat, values[..., c].ravel(), minlength=n)
-                     for c in range(values.shape[2])], axis=1)
+    sums = np.stack([np.bincount(flat, values[..., c].ravel(), minlength=n) for c in range(values.shape[2])], axis=1)
     return counts, sums
 
 
@@ -144,9 +144,15 @@ def _refine_boundaries(labels: np.ndarray, lab: np.ndarray, passes: int) -> np.n
     return labels
 
 
-def color_regions(rgb: np.ndarray, scale: float = 200.0, sigma: float = 0.8, min_size: int = 30,
-                  merge_delta_e: float = 10.0, work_size: int = 160,
-                  refine_passes: int = 2) -> np.ndarray:
+def color_regions(
+    rgb: np.ndarray,
+    scale: float = 200.0,
+    sigma: float = 0.8,
+    min_size: int = 30,
+    merge_delta_e: float = 10.0,
+    work_size: int = 160,
+    refine_passes: int = 2,
+) -> np.ndarray:
     """Colour regions of an ``(H, W, 3) uint8`` RGB image; ``(H, W) int32`` ids 0..K-1.
 
     ``scale``, ``sigma`` and ``min_size`` are Felzenszwalb's (at the working
@@ -156,8 +162,9 @@ def color_regions(rgb: np.ndarray, scale: float = 200.0, sigma: float = 0.8, min
 
     H, W = rgb.shape[:2]
     s = min(1.0, work_size / max(H, W))
-    small = rgb if s == 1.0 else cv2.resize(
-        rgb, (max(2, round(W * s)), max(2, round(H * s))), interpolation=cv2.INTER_AREA)
+    small = (
+        rgb if s == 1.0 else cv2.resize(rgb, (max(2, round(W * s)), max(2, round(H * s))), interpolation=cv2.INTER_AREA)
+    )
     labels = felzenszwalb(small, scale=scale, sigma=sigma, min_size=min_size).astype(np.int32)
     if s != 1.0:
         labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
@@ -228,7 +235,7 @@ def _jump_far_side(w: np.ndarray, ok: np.ndarray, jump: float) -> np.ndarray:
     far = np.zeros(w.shape, dtype=bool)
     for axis in (0, 1):
         wt, okt, ft = (np.moveaxis(a, axis, 0) for a in (w, ok, far))
-        d = wt[1:] - wt[:-1]                           # step p -> q, p = row i, q = row i+1
+        d = wt[1:] - wt[:-1]  # step p -> q, p = row i, q = row i+1
         prev = np.zeros_like(d)
         nxt = np.zeros_like(d)
         both_prev = okt[1:-1] & okt[:-2]
@@ -243,8 +250,7 @@ def _jump_far_side(w: np.ndarray, ok: np.ndarray, jump: float) -> np.ndarray:
     return far
 
 
-def _fill_from_neighbours(labels: np.ndarray, z: np.ndarray, ok: np.ndarray, jump: float,
-                          passes: int) -> np.ndarray:
+def _fill_from_neighbours(labels: np.ndarray, z: np.ndarray, ok: np.ndarray, jump: float, passes: int) -> np.ndarray:
     """Give unlabelled (0) valid pixels the label of the 4-neighbour of most similar depth,
     when the relative step is below ``jump``; repeated ``passes`` times (one pixel deeper
     each time)."""
@@ -269,9 +275,15 @@ def _fill_from_neighbours(labels: np.ndarray, z: np.ndarray, ok: np.ndarray, jum
     return labels
 
 
-def depth_regions(depth: np.ndarray, jump: float = 0.03, crease_deg: float = 35.0,
-                  min_region: int = 20, focal_px: float | None = None,
-                  fill_passes: int = 8, crease_spans=(1, 2, 4)) -> np.ndarray:
+def depth_regions(
+    depth: np.ndarray,
+    jump: float = 0.03,
+    crease_deg: float = 35.0,
+    min_region: int = 20,
+    focal_px: float | None = None,
+    fill_passes: int = 8,
+    crease_spans=(1, 2, 4),
+) -> np.ndarray:
     """Surface regions of an ``(H, W)`` depth image (metres, NaN = none).
 
     Returns ``(H, W) int32`` ids 0..K-1, -1 where there is no depth or no region.
@@ -289,8 +301,9 @@ def depth_regions(depth: np.ndarray, jump: float = 0.03, crease_deg: float = 35.
     w = np.where(ok, 1.0 / np.where(ok, z, 1.0), 0.0)
 
     barrier = ~ok | _jump_far_side(w, ok, jump)
-    barrier |= _concave_creases(X, _normals(X, ok), math.cos(math.radians(crease_deg)),
-                                spans=tuple(int(k) for k in crease_spans))
+    barrier |= _concave_creases(
+        X, _normals(X, ok), math.cos(math.radians(crease_deg)), spans=tuple(int(k) for k in crease_spans)
+    )
     _, labels, stats, _ = cv2.connectedComponentsWithStats((~barrier).astype(np.uint8), connectivity=4)
     small = stats[:, cv2.CC_STAT_AREA] < min_region
     small[0] = True  # component 0 is the barrier itself
@@ -313,17 +326,25 @@ class DefaultSegmenter(Segmenter):
     """
 
     name = "default"
-    _COLOR = {"scale": 200.0, "sigma": 0.8, "min_size": 30, "merge_delta_e": 10.0,
-              "work_size": 160, "refine_passes": 2}
-    _DEPTH = {"jump": 0.03, "crease_deg": 35.0, "min_region": 20, "focal_px": None,
-              "fill_passes": 8, "crease_spans": (1, 2, 4)}
+    _COLOR = {"scale": 200.0, "sigma": 0.8, "min_size": 30, "merge_delta_e": 10.0, "work_size": 160, "refine_passes": 2}
+    _DEPTH = {
+        "jump": 0.03,
+        "crease_deg": 35.0,
+        "min_region": 20,
+        "focal_px": None,
+        "fill_passes": 8,
+        "crease_spans": (1, 2, 4),
+    }
 
     def __init__(self, color: dict | None = None, depth: dict | None = None):
         for given, known, what in ((color, self._COLOR, "color"), (depth, self._DEPTH, "depth")):
             unknown = set(given or ()) - set(known)
             if unknown:
-                raise InputError(None, f"unknown {what} option(s) for the default segmenter: "
-                                       f"{', '.join(sorted(unknown))}; known: {', '.join(known)}")
+                raise InputError(
+                    None,
+                    f"unknown {what} option(s) for the default segmenter: "
+                    f"{', '.join(sorted(unknown))}; known: {', '.join(known)}",
+                )
         self._color = {**self._COLOR, **(color or {})}
         self._depth = {**self._DEPTH, **(depth or {})}
 

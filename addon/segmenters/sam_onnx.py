@@ -44,6 +44,7 @@ sets onnxruntime's intra-op threads. The provider really used is ``provider``.
 onnxruntime is imported only when a SAM segmenter is built; without it the error says
 which package to install, and the default segmenter keeps working.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -56,10 +57,23 @@ from ..core.errors import InputError
 from .amg import AmgParams, MaskSet, Resampler, generate_masks, point_grid
 from .base import COLOR, Segmenter, depth_to_rgb8, image_kind
 
-SAM_DECODER_INPUTS = ("image_embeddings", "point_coords", "point_labels", "mask_input",
-                      "has_mask_input", "orig_im_size")
-SAM2_DECODER_INPUTS = ("image_embed", "high_res_feats_0", "high_res_feats_1", "point_coords",
-                       "point_labels", "mask_input", "has_mask_input")
+SAM_DECODER_INPUTS = (
+    "image_embeddings",
+    "point_coords",
+    "point_labels",
+    "mask_input",
+    "has_mask_input",
+    "orig_im_size",
+)
+SAM2_DECODER_INPUTS = (
+    "image_embed",
+    "high_res_feats_0",
+    "high_res_feats_1",
+    "point_coords",
+    "point_labels",
+    "mask_input",
+    "has_mask_input",
+)
 SAM2_OPTIONAL_INPUTS = ("orig_im_size",)
 SAM_ENCODER_OUTPUTS = ("image_embeddings",)
 SAM2_ENCODER_OUTPUTS = ("image_embed", "high_res_feats_0", "high_res_feats_1")
@@ -69,16 +83,25 @@ PIXEL_STD = np.array([58.395, 57.12, 57.375], dtype=np.float32)
 MODEL_SIZE = 1024
 # Execution providers tried before the CPU, in this order, when onnxruntime has them.
 GPU_PROVIDERS = ("CUDAExecutionProvider", "DmlExecutionProvider", "CoreMLExecutionProvider")
-PROVIDER_NAMES = {"CUDAExecutionProvider": "CUDA (NVIDIA GPU)", "DmlExecutionProvider": "DirectML (GPU)",
-                  "CoreMLExecutionProvider": "Core ML (Apple)", "CPUExecutionProvider": "the CPU"}
+PROVIDER_NAMES = {
+    "CUDAExecutionProvider": "CUDA (NVIDIA GPU)",
+    "DmlExecutionProvider": "DirectML (GPU)",
+    "CoreMLExecutionProvider": "Core ML (Apple)",
+    "CPUExecutionProvider": "the CPU",
+}
 MODES = ("amg", "seeds")
 # Seed-prompted mode: coarse grid cells prompted around each cell holding seeds, and how
 # much finer the grid of points put on the seed pixels themselves is.
 SEED_RING = 1
 SEED_FINE = 2
-_ORT_TYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16,
-              "tensor(double)": np.float64, "tensor(int64)": np.int64,
-              "tensor(int32)": np.int32, "tensor(uint8)": np.uint8}
+_ORT_TYPES = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(double)": np.float64,
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+    "tensor(uint8)": np.uint8,
+}
 
 
 def import_onnxruntime():
@@ -157,7 +180,8 @@ class OnnxSamPredictor:
     """A promptable SAM / SAM2 predictor on an encoder and a decoder ONNX file.
 
     Implements the predictor interface of :mod:`.amg` (``set_image``, ``predict``,
-    ``low_res_extent``; ``to_image`` resamples whole masks). ``variant`` is ``"sam"`` or ``"sam2"``; ``decoder_runs`` counts
+    ``low_res_extent``; ``to_image`` resamples whole masks). ``variant`` is ``"sam"`` or
+    ``"sam2"``; ``decoder_runs`` counts
     decoder calls.
     """
 
@@ -185,22 +209,28 @@ class OnnxSamPredictor:
         elif set(SAM2_DECODER_INPUTS) <= have <= set(SAM2_DECODER_INPUTS + SAM2_OPTIONAL_INPUTS):
             variant = "sam2"
         else:
-            raise InputError(self.decoder_path,
-                             f"not a SAM or SAM2 decoder: its inputs are [{', '.join(inputs)}]; expected "
-                             f"SAM [{', '.join(SAM_DECODER_INPUTS)}] or SAM2 [{', '.join(SAM2_DECODER_INPUTS)}"
-                             f" (+ orig_im_size)]")
+            raise InputError(
+                self.decoder_path,
+                f"not a SAM or SAM2 decoder: its inputs are [{', '.join(inputs)}]; expected "
+                f"SAM [{', '.join(SAM_DECODER_INPUTS)}] or SAM2 [{', '.join(SAM2_DECODER_INPUTS)}"
+                f" (+ orig_im_size)]",
+            )
         outputs = _names(self._dec.get_outputs())
         mask_out = [n for n in ("low_res_masks", "masks") if n in outputs]
         if "iou_predictions" not in outputs or not mask_out:
-            raise InputError(self.decoder_path,
-                             f"{variant.upper()} decoder outputs are [{', '.join(outputs)}]; expected "
-                             "iou_predictions and masks (or low_res_masks)")
+            raise InputError(
+                self.decoder_path,
+                f"{variant.upper()} decoder outputs are [{', '.join(outputs)}]; expected "
+                "iou_predictions and masks (or low_res_masks)",
+            )
         self._dec_outputs = ["iou_predictions", mask_out[0]]
         dims = {i.name: i.shape for i in self._dec.get_inputs()}
         batch = _static(dims["point_coords"][0]) if len(dims["point_coords"]) == 3 else None
         if batch not in (None, 1):
-            raise InputError(self.decoder_path, f"decoder takes a fixed batch of {batch} prompts; "
-                                                "only 1 or a dynamic batch is supported")
+            raise InputError(
+                self.decoder_path,
+                f"decoder takes a fixed batch of {batch} prompts; only 1 or a dynamic batch is supported",
+            )
         self._batched = batch is None
         self._dec_types = {i.name: _ORT_TYPES.get(i.type, np.float32) for i in self._dec.get_inputs()}
         self._dec_dims = dims
@@ -209,8 +239,9 @@ class OnnxSamPredictor:
     def _check_encoder(self):
         inputs = self._enc.get_inputs()
         if len(inputs) != 1:
-            raise InputError(self.encoder_path, "a SAM encoder has one input, this one has "
-                                                f"[{', '.join(_names(inputs))}]")
+            raise InputError(
+                self.encoder_path, f"a SAM encoder has one input, this one has [{', '.join(_names(inputs))}]"
+            )
         inp = inputs[0]
         self._enc_input, self._enc_type = inp.name, _ORT_TYPES.get(inp.type, np.float32)
         shape = list(inp.shape)
@@ -221,14 +252,18 @@ class OnnxSamPredictor:
             self._enc_layout = "hwc"  # samexporter --use-preprocess: normalises and pads inside
             self._size = MODEL_SIZE
         else:
-            raise InputError(self.encoder_path, f"encoder input {inp.name} has shape {shape}; expected "
-                                                "[1, 3, 1024, 1024] (or [H, W, 3] for SAM)")
+            raise InputError(
+                self.encoder_path,
+                f"encoder input {inp.name} has shape {shape}; expected [1, 3, 1024, 1024] (or [H, W, 3] for SAM)",
+            )
         want = SAM_ENCODER_OUTPUTS if self.variant == "sam" else SAM2_ENCODER_OUTPUTS
         outputs = _names(self._enc.get_outputs())
         if not set(want) <= set(outputs):
-            raise InputError(self.encoder_path,
-                             f"encoder outputs are [{', '.join(outputs)}]; the {self.variant.upper()} "
-                             f"decoder needs [{', '.join(want)}]")
+            raise InputError(
+                self.encoder_path,
+                f"encoder outputs are [{', '.join(outputs)}]; the {self.variant.upper()} "
+                f"decoder needs [{', '.join(want)}]",
+            )
         self._enc_outputs = list(want)
 
     # -- the predictor interface -----------------------------------------------------
@@ -255,8 +290,9 @@ class OnnxSamPredictor:
                 plane /= PIXEL_STD[c]
         out = self._enc.run(self._enc_outputs, {self._enc_input: x.astype(self._enc_type, copy=False)})
         # Cast once here, not on every decoder call (embeddings are megabytes).
-        self._embedding = {k: v.astype(self._dec_types.get(k, v.dtype), copy=False)
-                           for k, v in zip(self._enc_outputs, out)}
+        self._embedding = {
+            k: v.astype(self._dec_types.get(k, v.dtype), copy=False) for k, v in zip(self._enc_outputs, out)
+        }
         self._image_shape = (h, w)
 
     def _feeds(self, coords: np.ndarray, labels: np.ndarray) -> dict:
@@ -270,11 +306,13 @@ class OnnxSamPredictor:
         feeds = {k: v for k, v in self._embedding.items() if k in t}
         if self._no_mask is None or self._no_mask.shape[0] != n:  # megabytes: made once per batch size
             self._no_mask = np.zeros((n, 1, mh, mw), dtype=t["mask_input"])
-        feeds.update(point_coords=coords.astype(t["point_coords"]),
-                     point_labels=labels.astype(t["point_labels"]),
-                     mask_input=self._no_mask,
-                     # shape [1] broadcasts against any batch inside the exported graphs
-                     has_mask_input=np.zeros(1, dtype=t["has_mask_input"]))
+        feeds.update(
+            point_coords=coords.astype(t["point_coords"]),
+            point_labels=labels.astype(t["point_labels"]),
+            mask_input=self._no_mask,
+            # shape [1] broadcasts against any batch inside the exported graphs
+            has_mask_input=np.zeros(1, dtype=t["has_mask_input"]),
+        )
         if "orig_im_size" in t:
             feeds["orig_im_size"] = np.array([h, w], dtype=t["orig_im_size"])
         return feeds
@@ -295,7 +333,7 @@ class OnnxSamPredictor:
         if self._batched:
             chunks = [(coords, labels)]
         else:
-            chunks = [(coords[i:i + 1], labels[i:i + 1]) for i in range(len(pts))]
+            chunks = [(coords[i : i + 1], labels[i : i + 1]) for i in range(len(pts))]
         ious, masks = [], []
         for c, lab in chunks:
             iou, m = self._dec.run(self._dec_outputs, self._feeds(c, lab))
@@ -324,8 +362,7 @@ class OnnxSamPredictor:
         return np.stack([rs.resample(m) for m in low_res]) if n else np.zeros((0, h, w), np.float32)
 
 
-def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = SEED_RING,
-                 fine: int = SEED_FINE) -> np.ndarray:
+def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = SEED_RING, fine: int = SEED_FINE) -> np.ndarray:
     """Prompt points for seed-prompted masks: ``(K, 2)`` float pixel ``(x, y)``.
 
     ``seeds`` (H, W) bool: pixels showing a seed vertex. The image is cut into the
@@ -352,8 +389,9 @@ def seed_prompts(seeds: np.ndarray, n_per_side: int = 32, ring: int = SEED_RING,
     for dy in range(-ring, ring + 1):
         for dx in range(-ring, ring + 1):
             shifted = np.zeros_like(cells)
-            shifted[max(dy, 0):n + min(dy, 0), max(dx, 0):n + min(dx, 0)] = \
-                cells[max(-dy, 0):n + min(-dy, 0), max(-dx, 0):n + min(-dx, 0)]
+            shifted[max(dy, 0) : n + min(dy, 0), max(dx, 0) : n + min(dx, 0)] = cells[
+                max(-dy, 0) : n + min(-dy, 0), max(-dx, 0) : n + min(-dx, 0)
+            ]
             near |= shifted
     coarse = point_grid(n).reshape(n, n, 2)[near] * np.array([W, H])
     on = point_grid(fine * n) * np.array([W, H])
@@ -387,13 +425,23 @@ class SamSegmenter(Segmenter):
 
     name = "sam"
 
-    def __init__(self, encoder, decoder, depth_low_pct: float = 1.0, depth_high_pct: float = 99.0,
-                 mode: str = "amg", threads: int = 0, providers=None, **amg_options):
+    def __init__(
+        self,
+        encoder,
+        decoder,
+        depth_low_pct: float = 1.0,
+        depth_high_pct: float = 99.0,
+        mode: str = "amg",
+        threads: int = 0,
+        providers=None,
+        **amg_options,
+    ):
         known = set(AmgParams.__dataclass_fields__)
         unknown = set(amg_options) - known
         if unknown:
-            raise InputError(None, f"unknown SAM option(s): {', '.join(sorted(unknown))}; "
-                                   f"known: {', '.join(sorted(known))}")
+            raise InputError(
+                None, f"unknown SAM option(s): {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}"
+            )
         if mode not in MODES:
             raise InputError(None, f"SAM mode must be one of {', '.join(MODES)}, not {mode!r}")
         if int(threads) < 0:
@@ -417,8 +465,13 @@ class SamSegmenter(Segmenter):
     @property
     def params(self) -> dict:
         # Provider and threads are left out: they change the speed, not the masks.
-        p = {"variant": self.predictor.variant, **self._models, "mode": self.mode, "amg": self.amg.to_json(),
-             "depth_to_rgb8": {**self._depth, "near": "bright", "no_depth": 0}}
+        p = {
+            "variant": self.predictor.variant,
+            **self._models,
+            "mode": self.mode,
+            "amg": self.amg.to_json(),
+            "depth_to_rgb8": {**self._depth, "near": "bright", "no_depth": 0},
+        }
         if self.mode == "seeds":
             p["seed_prompts"] = {"grid": self.amg.points_per_side, "ring": SEED_RING, "fine": SEED_FINE}
         return p
@@ -437,8 +490,11 @@ class SamSegmenter(Segmenter):
         if self.mode == "amg":
             return generate_masks(rgb, self.predictor, self.amg)
         if seeds is None or np.shape(seeds) != rgb.shape[:2]:
-            raise InputError(None, "seed-prompted SAM needs the image's seed pixels: an (H, W) bool "
-                                   f"array for the {rgb.shape[1]}x{rgb.shape[0]} image")
+            raise InputError(
+                None,
+                "seed-prompted SAM needs the image's seed pixels: an (H, W) bool "
+                f"array for the {rgb.shape[1]}x{rgb.shape[0]} image",
+            )
         points = seed_prompts(seeds, self.amg.points_per_side)
         return generate_masks(rgb, self.predictor, self.amg, points=points)
 

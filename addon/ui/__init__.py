@@ -5,6 +5,7 @@ pointer that uses them, parent panels before children), the ``scan_changes`` com
 (``blender -c scan_changes detect ...``, :mod:`..cli`) and the file-load handler that
 cancels a run in progress; ``unregister`` reverses it.
 """
+
 import bpy
 
 from ..blender import register_renderers

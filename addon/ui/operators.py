@@ -4,6 +4,7 @@ Errors a user can fix arrive as :class:`~..core.errors.InputError` and go to
 ``self.report({'ERROR'}, ...)`` as one line; anything else is an internal error, reported
 the same way with its traceback printed to the console.
 """
+
 import traceback
 from pathlib import Path
 
@@ -67,18 +68,21 @@ class SCANCHANGES_OT_import_pair(bpy.types.Operator):
     bl_label = "Import 3RScan pair"
     bl_options = {"REGISTER", "UNDO"}
 
-    source: EnumProperty(name="Source", items=[
-        ("3RSCAN", "3RScan folder", "A 3RScan root (with 3RScan.json) and a rescan id"),
-        ("MESHES", "Two meshes", "Two mesh files, an optional transform and frames.json"),
-    ])
+    source: EnumProperty(
+        name="Source",
+        items=[
+            ("3RSCAN", "3RScan folder", "A 3RScan root (with 3RScan.json) and a rescan id"),
+            ("MESHES", "Two meshes", "Two mesh files, an optional transform and frames.json"),
+        ],
+    )
     root: StringProperty(name="3RScan root", subtype="DIR_PATH")
     rescan_id: StringProperty(name="Rescan id", search=_rescan_ids)
     reference_path: StringProperty(name="Reference mesh", subtype="FILE_PATH")
     rescan_path: StringProperty(name="Rescan mesh", subtype="FILE_PATH")
-    transform_path: StringProperty(name="Transform", subtype="FILE_PATH",
-                                   description="Rescan-to-reference 4x4 (text or JSON); empty: identity")
-    frames_path: StringProperty(name="Frames", subtype="FILE_PATH",
-                                description="frames.json of the rescan (optional)")
+    transform_path: StringProperty(
+        name="Transform", subtype="FILE_PATH", description="Rescan-to-reference 4x4 (text or JSON); empty: identity"
+    )
+    frames_path: StringProperty(name="Frames", subtype="FILE_PATH", description="frames.json of the rescan (optional)")
 
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self, width=480)
@@ -104,9 +108,11 @@ class SCANCHANGES_OT_import_pair(bpy.types.Operator):
         if not self.reference_path or not self.rescan_path:
             raise InputError(None, "give both mesh files")
         return io_3rscan.load_generic_pair(
-            path(self.reference_path), path(self.rescan_path),
+            path(self.reference_path),
+            path(self.rescan_path),
             path(self.transform_path) if self.transform_path else None,
-            path(self.frames_path) if self.frames_path else None)
+            path(self.frames_path) if self.frames_path else None,
+        )
 
     def execute(self, context):
         from ..blender.mesh import object_from_scan
@@ -130,8 +136,11 @@ class SCANCHANGES_OT_import_pair(bpy.types.Operator):
         settings = context.scene.scan_changes
         settings.reference, settings.rescan = ref, res
         n_frames = 0 if pair.rescan.frames is None else len(pair.rescan.frames)
-        self.report({"INFO"}, f"Imported {ref.name} ({pair.reference.n_vertices} vertices) and "
-                              f"{res.name} ({pair.rescan.n_vertices} vertices, {n_frames} frames)")
+        self.report(
+            {"INFO"},
+            f"Imported {ref.name} ({pair.reference.n_vertices} vertices) and "
+            f"{res.name} ({pair.rescan.n_vertices} vertices, {n_frames} frames)",
+        )
         return {"FINISHED"}
 
 
@@ -153,8 +162,13 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
         from .run import BackgroundRun
 
         s = getattr(context.scene, "scan_changes", None)
-        return (not cls._running and not BackgroundRun.busy() and s is not None
-                and s.reference is not None and s.rescan is not None)
+        return (
+            not cls._running
+            and not BackgroundRun.busy()
+            and s is not None
+            and s.reference is not None
+            and s.rescan is not None
+        )
 
     def _start(self, context):
         from .run import DetectionRun
@@ -213,8 +227,7 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
     def _status(self, context):
         run = self._run
         if context.workspace is not None:
-            context.workspace.status_text_set(
-                f"Scan Changes: {run.stage} {run.progress:.0%}   (Esc to cancel)")
+            context.workspace.status_text_set(f"Scan Changes: {run.stage} {run.progress:.0%}   (Esc to cancel)")
         _redraw_panels(context)
 
     def _end_modal(self, context):
@@ -277,7 +290,7 @@ class SCANCHANGES_OT_cancel(bpy.types.Operator):
 
 def _redraw_panels(context):
     screen = context.screen
-    for area in (screen.areas if screen is not None else ()):
+    for area in screen.areas if screen is not None else ():
         if area.type == "VIEW_3D":
             area.tag_redraw()
 
@@ -328,11 +341,14 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
     bl_label = "Export changed objects (glTF)"
 
     directory: StringProperty(name="Folder", subtype="DIR_PATH")
-    combined: BoolProperty(name="One combined file", default=False,
-                           description="changes.glb with every object instead of one file each")
-    replace: BoolProperty(name="Replace existing files", default=False,
-                          description="Overwrite files of the same names in the folder "
-                                      "(other files there are never touched)")
+    combined: BoolProperty(
+        name="One combined file", default=False, description="changes.glb with every object instead of one file each"
+    )
+    replace: BoolProperty(
+        name="Replace existing files",
+        default=False,
+        description="Overwrite files of the same names in the folder (other files there are never touched)",
+    )
     filter_folder: BoolProperty(default=True, options={"HIDDEN"})
 
     @classmethod
@@ -357,11 +373,13 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
                 raise InputError(None, "choose a folder to export to")
             shown = shown_change_objects(context.scene)  # what the slider shows
             if not shown:
-                raise InputError(None, f"no change reaches the confidence "
-                                       f"{context.scene.scan_changes.min_confidence:.2f}; lower "
-                                       "the Confidence slider to export some")
-            paths = export_changes(shown, self.directory,
-                                   combined=self.combined, replace=self.replace)
+                raise InputError(
+                    None,
+                    f"no change reaches the confidence "
+                    f"{context.scene.scan_changes.min_confidence:.2f}; lower "
+                    "the Confidence slider to export some",
+                )
+            paths = export_changes(shown, self.directory, combined=self.combined, replace=self.replace)
         except Exception as e:  # noqa: BLE001
             return _report_failure(self, "Export", e)
         self.report({"INFO"}, f"Wrote {len(paths)} glTF file(s) to {Path(paths[0]).parent}")
@@ -408,8 +426,14 @@ class SCANCHANGES_OT_report(bpy.types.Operator):
             # What the slider shows (the scans' colours are those already).
             result = result_from_scene(s.reference, s.rescan, context.scene).listed_only()
             path = report_path(self.filepath)
-            render_report(path, s.reference, s.rescan, result, width=self.width,
-                          progress=lambda f: wm.progress_update(int(round(100 * f))))
+            render_report(
+                path,
+                s.reference,
+                s.rescan,
+                result,
+                width=self.width,
+                progress=lambda f: wm.progress_update(int(round(100 * f))),
+            )
         except Exception as e:  # noqa: BLE001
             return _report_failure(self, "Report", e)
         finally:
@@ -418,6 +442,12 @@ class SCANCHANGES_OT_report(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (SCANCHANGES_OT_import_pair, SCANCHANGES_OT_detect, SCANCHANGES_OT_cancel,
-           SCANCHANGES_OT_clear, SCANCHANGES_OT_list_results, SCANCHANGES_OT_export,
-           SCANCHANGES_OT_report)
+classes = (
+    SCANCHANGES_OT_import_pair,
+    SCANCHANGES_OT_detect,
+    SCANCHANGES_OT_cancel,
+    SCANCHANGES_OT_clear,
+    SCANCHANGES_OT_list_results,
+    SCANCHANGES_OT_export,
+    SCANCHANGES_OT_report,
+)

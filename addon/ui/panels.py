@@ -1,4 +1,5 @@
 """The "Scan Changes" tab of the 3D View sidebar: inputs, parameters, Detect, results."""
+
 import bpy
 
 from ..blender.mesh import FRAMES_PROPERTY
@@ -19,14 +20,14 @@ class SCANCHANGES_UL_results(bpy.types.UIList):
         flags = [self.bitflag_filter_item if item.listed else 0 for item in items]
         if self.filter_name:
             by_name = bpy.types.UI_UL_list.filter_items_by_name(
-                self.filter_name, self.bitflag_filter_item, items, "change_type")
+                self.filter_name, self.bitflag_filter_item, items, "change_type"
+            )
             flags = [a & b for a, b in zip(flags, by_name)]
         return flags, []
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
         row = layout.row(align=True)
-        row.label(text=f"{item.change_id}  {item.change_type}",
-                  icon=_TYPE_ICONS.get(item.change_type, "DOT"))
+        row.label(text=f"{item.change_id}  {item.change_type}", icon=_TYPE_ICONS.get(item.change_type, "DOT"))
         sx, sy, sz = item.size
         row.label(text=f"{sx:.2f} x {sy:.2f} x {sz:.2f} m")
         row.label(text=f"{item.score:.2f}")
@@ -52,8 +53,7 @@ class SCANCHANGES_PT_main(_Panel, bpy.types.Panel):
         col.prop(s, "pose_source")
         if s.pose_source == "FILE":
             col.prop(s, "frames_path")
-        elif s.pose_source in ("SCAN", "BOTH") and s.rescan is not None \
-                and FRAMES_PROPERTY not in s.rescan.keys():
+        elif s.pose_source in ("SCAN", "BOTH") and s.rescan is not None and FRAMES_PROPERTY not in s.rescan.keys():
             col.label(text="The rescan has no frames: automatic viewpoints", icon="INFO")
         col.prop(s, "method")
         if s.method != "c2c":
@@ -62,8 +62,7 @@ class SCANCHANGES_PT_main(_Panel, bpy.types.Panel):
                 col.prop(s, "sam_mode")
                 prefs = get_preferences(context)
                 if prefs is None or not (prefs.sam_encoder and prefs.sam_decoder):
-                    col.label(text="Set the SAM model files in the add-on preferences",
-                              icon="ERROR")
+                    col.label(text="Set the SAM model files in the add-on preferences", icon="ERROR")
             col.prop(s, "renderer")
 
         layout.separator()
@@ -93,8 +92,17 @@ class SCANCHANGES_PT_parameters(_Panel, bpy.types.Panel):
         s = context.scene.scan_changes
         col = self.layout.column()
         col.use_property_split = True
-        for name in ("width", "max_views", "refine_alignment", "seed_threshold",
-                     "seed_view_share", "unary_seed", "lam", "voxel", "min_vertices"):
+        for name in (
+            "width",
+            "max_views",
+            "refine_alignment",
+            "seed_threshold",
+            "seed_view_share",
+            "unary_seed",
+            "lam",
+            "voxel",
+            "min_vertices",
+        ):
             col.prop(s, name)
 
 
@@ -117,5 +125,4 @@ class SCANCHANGES_PT_results(_Panel, bpy.types.Panel):
         row.operator("scan_changes.clear", icon="TRASH")
 
 
-classes = (SCANCHANGES_UL_results, SCANCHANGES_PT_main, SCANCHANGES_PT_parameters,
-           SCANCHANGES_PT_results)
+classes = (SCANCHANGES_UL_results, SCANCHANGES_PT_main, SCANCHANGES_PT_parameters, SCANCHANGES_PT_results)

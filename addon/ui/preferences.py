@@ -1,4 +1,5 @@
 """Add-on preferences: the SAM model files and the mask cache folder."""
+
 import bpy
 from bpy.props import StringProperty
 
@@ -10,12 +11,15 @@ ADDON_PACKAGE = __package__.removesuffix(".ui").removesuffix(".addon")
 class ScanChangesPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_PACKAGE
 
-    sam_encoder: StringProperty(name="SAM encoder", subtype="FILE_PATH",
-                                description="ONNX image encoder (SAM or SAM2 export)")
-    sam_decoder: StringProperty(name="SAM decoder", subtype="FILE_PATH",
-                                description="ONNX mask decoder matching the encoder")
-    cache_dir: StringProperty(name="Mask cache", subtype="DIR_PATH",
-                              description="Folder caching masks between runs (empty: no cache)")
+    sam_encoder: StringProperty(
+        name="SAM encoder", subtype="FILE_PATH", description="ONNX image encoder (SAM or SAM2 export)"
+    )
+    sam_decoder: StringProperty(
+        name="SAM decoder", subtype="FILE_PATH", description="ONNX mask decoder matching the encoder"
+    )
+    cache_dir: StringProperty(
+        name="Mask cache", subtype="DIR_PATH", description="Folder caching masks between runs (empty: no cache)"
+    )
 
     def draw(self, context):
         col = self.layout.column()

@@ -5,9 +5,18 @@ Every method parameter's default, name, tooltip, limits and choices come from
 so the panel accepts exactly what the validation does, and the panel, the headless CLI
 and the tests cannot drift apart (``tests/blender/test_panel_limits.py``).
 """
+
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty,
-                       FloatVectorProperty, IntProperty, PointerProperty, StringProperty)
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    FloatVectorProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from ..core.params import DetectParams, panel_limits, spec
 
@@ -18,6 +27,7 @@ def _named(name: str) -> dict:
     """The panel's name and tooltip of a DetectParams field (its metadata's)."""
     lim = panel_limits(name)
     return {"name": lim["name"], "description": lim["description"]}
+
 
 _METHOD_TEXT = {
     "sam-color": ("Masks on colour", "Seeds spread within 2D masks of the colour images (paper)"),
@@ -73,8 +83,9 @@ class ScanChangesResultItem(bpy.types.PropertyGroup):
     n_vertices: IntProperty(name="Vertices")
     size: FloatVectorProperty(name="Size", size=3, subtype="XYZ_LENGTH", unit="LENGTH")
     score: FloatProperty(name="Score", min=0.0, max=1.0)
-    listed: BoolProperty(name="Shown", default=True,
-                         description="Its confidence reaches the threshold (else the list hides it)")
+    listed: BoolProperty(
+        name="Shown", default=True, description="Its confidence reaches the threshold (else the list hides it)"
+    )
     object: PointerProperty(name="Object", type=bpy.types.Object)
 
 
@@ -100,65 +111,94 @@ def _set_min_confidence(self, value):
 class ScanChangesSettings(bpy.types.PropertyGroup):
     """Inputs, parameters and results of Detect changes, per scene."""
 
-    reference: PointerProperty(name="Reference", type=bpy.types.Object, poll=_is_mesh,
-                               description="The earlier scan")
-    rescan: PointerProperty(name="Rescan", type=bpy.types.Object, poll=_is_mesh,
-                            description="The later scan, aligned to the reference")
-    pose_source: EnumProperty(name="Poses", items=POSE_SOURCES, default="SCAN",
-                              description="Where the render viewpoints come from")
-    frames_path: StringProperty(name="frames.json", subtype="FILE_PATH",
-                                description="Poses of the rescan (camera-to-world, OpenCV axes)")
-    method: EnumProperty(items=_items(spec("method").choices, _METHOD_TEXT), default=_D.method,
-                         **_named("method"))
-    segmenter: EnumProperty(items=_items(spec("segmenter").choices, _SEGMENTER_TEXT),
-                            default=_D.segmenter, **_named("segmenter"))
-    sam_mode: EnumProperty(items=_items(spec("sam_mode").choices, _SAM_MODE_TEXT),
-                           default=_D.sam_mode, **_named("sam_mode"))
-    renderer: EnumProperty(items=_items(spec("renderer").choices, _RENDERER_TEXT),
-                           default=_D.renderer, **_named("renderer"))
+    reference: PointerProperty(name="Reference", type=bpy.types.Object, poll=_is_mesh, description="The earlier scan")
+    rescan: PointerProperty(
+        name="Rescan", type=bpy.types.Object, poll=_is_mesh, description="The later scan, aligned to the reference"
+    )
+    pose_source: EnumProperty(
+        name="Poses", items=POSE_SOURCES, default="SCAN", description="Where the render viewpoints come from"
+    )
+    frames_path: StringProperty(
+        name="frames.json", subtype="FILE_PATH", description="Poses of the rescan (camera-to-world, OpenCV axes)"
+    )
+    method: EnumProperty(items=_items(spec("method").choices, _METHOD_TEXT), default=_D.method, **_named("method"))
+    segmenter: EnumProperty(
+        items=_items(spec("segmenter").choices, _SEGMENTER_TEXT), default=_D.segmenter, **_named("segmenter")
+    )
+    sam_mode: EnumProperty(
+        items=_items(spec("sam_mode").choices, _SAM_MODE_TEXT), default=_D.sam_mode, **_named("sam_mode")
+    )
+    renderer: EnumProperty(
+        items=_items(spec("renderer").choices, _RENDERER_TEXT), default=_D.renderer, **_named("renderer")
+    )
     width: IntProperty(default=_D.width, subtype="PIXEL", **panel_limits("width"))
     max_views: IntProperty(default=_D.max_views, **panel_limits("max_views"))
     refine_alignment: BoolProperty(default=_D.refine_alignment, **_named("refine_alignment"))
-    seed_threshold: FloatProperty(default=_D.seed_threshold, unit="LENGTH", precision=3,
-                                  **panel_limits("seed_threshold"))
-    seed_view_share: FloatProperty(default=_D.seed_view_share, subtype="FACTOR",
-                                   **panel_limits("seed_view_share"))
+    seed_threshold: FloatProperty(
+        default=_D.seed_threshold, unit="LENGTH", precision=3, **panel_limits("seed_threshold")
+    )
+    seed_view_share: FloatProperty(default=_D.seed_view_share, subtype="FACTOR", **panel_limits("seed_view_share"))
     unary_seed: FloatProperty(default=_D.unary_seed, precision=3, **panel_limits("unary_seed"))
     lam: FloatProperty(default=_D.lam, precision=4, **panel_limits("lam"))
     voxel: FloatProperty(default=_D.voxel, unit="LENGTH", precision=3, **panel_limits("voxel"))
     min_vertices: IntProperty(default=_D.min_vertices, **panel_limits("min_vertices"))
 
     min_confidence: FloatProperty(
-        subtype="FACTOR", default=_D.min_confidence,
-        get=_get_min_confidence, set=_set_min_confidence,
-        **{**panel_limits("min_confidence"),
-           "description": "Show the changes at least this likely to be real. Moving it filters "
-                          "the list, the colours and the collections without running again; "
-                          "a run lists (changes.json) at this value"})
+        subtype="FACTOR",
+        default=_D.min_confidence,
+        get=_get_min_confidence,
+        set=_set_min_confidence,
+        **{
+            **panel_limits("min_confidence"),
+            "description": "Show the changes at least this likely to be real. Moving it filters "
+            "the list, the colours and the collections without running again; "
+            "a run lists (changes.json) at this value",
+        },
+    )
     min_confidence_value: FloatProperty(
-        default=_D.min_confidence, options={"HIDDEN"},
-        **{**panel_limits("min_confidence"),
-           "description": "The slider's value while no result holds one"})
-    run_seconds: FloatProperty(default=0.0, options={"HIDDEN"},
-                               description="How long the last run took")
+        default=_D.min_confidence,
+        options={"HIDDEN"},
+        **{**panel_limits("min_confidence"), "description": "The slider's value while no result holds one"},
+    )
+    run_seconds: FloatProperty(default=0.0, options={"HIDDEN"}, description="How long the last run took")
 
     results: CollectionProperty(type=ScanChangesResultItem)
-    results_index: IntProperty(name="Change", default=-1, update=_select_result,
-                               description="Click a change to select and frame it")
+    results_index: IntProperty(
+        name="Change", default=-1, update=_select_result, description="Click a change to select and frame it"
+    )
     summary: StringProperty(name="Last run", description="What the last run found")
-    export_mode: EnumProperty(name="Export", default="PER_OBJECT", items=[
-        ("PER_OBJECT", "One GLB per object", "<id>_<type>.glb for each change"),
-        ("COMBINED", "One combined GLB", "changes.glb holding every change"),
-    ])
-    export_replace: BoolProperty(name="Replace existing files", default=False,
-                                 description="Export over files of the same names in the "
-                                             "folder (other files there are never touched)")
+    export_mode: EnumProperty(
+        name="Export",
+        default="PER_OBJECT",
+        items=[
+            ("PER_OBJECT", "One GLB per object", "<id>_<type>.glb for each change"),
+            ("COMBINED", "One combined GLB", "changes.glb holding every change"),
+        ],
+    )
+    export_replace: BoolProperty(
+        name="Replace existing files",
+        default=False,
+        description="Export over files of the same names in the folder (other files there are never touched)",
+    )
 
 
 classes = (ScanChangesResultItem, ScanChangesSettings)
 
 # DetectParams fields the panel sets directly (same names); the rest are built in
 # :func:`.run.params_from_settings` (segmenter files, viewpoints, cache).
-PARAM_FIELDS = ("method", "segmenter", "sam_mode", "renderer", "width", "max_views", "refine_alignment",
-                "seed_threshold", "seed_view_share", "unary_seed", "lam", "voxel",
-                "min_vertices", "min_confidence")
+PARAM_FIELDS = (
+    "method",
+    "segmenter",
+    "sam_mode",
+    "renderer",
+    "width",
+    "max_views",
+    "refine_alignment",
+    "seed_threshold",
+    "seed_view_share",
+    "unary_seed",
+    "lam",
+    "voxel",
+    "min_vertices",
+    "min_confidence",
+)

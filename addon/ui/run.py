@@ -12,6 +12,7 @@ background process (a worker thread would not do: compiled stages hold the GIL f
 seconds and Cycles renders only on the main thread), and the modal timer only polls the
 progress and applies the result at the end.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,13 +30,12 @@ import numpy as np
 from ..blender.mesh import read_mesh, scan_from_raw
 from ..blender.results import apply_result, original_colors_active, prepare_result, source_arrays
 from ..core.errors import InputError
-from ..core.pipeline import STAGES, DetectParams, Detection  # noqa: F401  (STAGES: progress)
+from ..core.pipeline import STAGES, Detection, DetectParams
 from .preferences import get_preferences
 from .properties import PARAM_FIELDS
 
 # The pose sources of the panel, as DetectParams.viewpoints.
 _VIEWPOINTS = {"SCAN": "frames", "FILE": "frames", "AUTO": "auto", "BOTH": "both"}
-
 
 
 def params_from_settings(settings, prefs=None) -> DetectParams:
@@ -48,8 +48,11 @@ def params_from_settings(settings, prefs=None) -> DetectParams:
         enc = bpy.path.abspath(prefs.sam_encoder) if prefs is not None and prefs.sam_encoder else ""
         dec = bpy.path.abspath(prefs.sam_decoder) if prefs is not None and prefs.sam_decoder else ""
         if not (enc and dec):
-            raise InputError(None, "the SAM segmenter needs its encoder and decoder ONNX files: "
-                                   "set them in Preferences > Add-ons > Scan Changes")
+            raise InputError(
+                None,
+                "the SAM segmenter needs its encoder and decoder ONNX files: "
+                "set them in Preferences > Add-ons > Scan Changes",
+            )
         params.sam_encoder, params.sam_decoder = enc, dec
     return params.validate(ui=True)  # messages name the panel's labels, not the flags
 
@@ -93,8 +96,7 @@ class DetectionRun:
         self.params = params_from_settings(settings, get_preferences(context))
         self.scene_name = context.scene.name
         self.object_names = {"reference": ref_obj.name, "rescan": res_obj.name}
-        self.vertex_counts = {"reference": len(ref_obj.data.vertices),
-                              "rescan": len(res_obj.data.vertices)}
+        self.vertex_counts = {"reference": len(ref_obj.data.vertices), "rescan": len(res_obj.data.vertices)}
         # Only bulk copies here (milliseconds); the Scans are built by build(), which the
         # UI runs on its worker thread.
         self._raw = {}
@@ -109,8 +111,7 @@ class DetectionRun:
         if settings.pose_source in ("SCAN", "BOTH") and self._raw["rescan"]["frames"] is None:
             self.messages.append(f"{res_obj.name!r} has no frames: using automatic viewpoints")
         # For writing the result later without reading the meshes again.
-        self._arrays = {name: source_arrays(obj.data)
-                        for name, obj in (("reference", ref_obj), ("rescan", res_obj))}
+        self._arrays = {name: source_arrays(obj.data) for name, obj in (("reference", ref_obj), ("rescan", res_obj))}
         self.prepared = None
         self.detection = None
         self._steps = None
@@ -121,13 +122,11 @@ class DetectionRun:
     def build(self) -> Detection:
         """The Scans and the pipeline's Detection (numpy only: any thread)."""
         if self.detection is None:
-            scans = {name: scan_from_raw(raw, scan_id=raw["name"], world=True)
-                     for name, raw in self._raw.items()}
+            scans = {name: scan_from_raw(raw, scan_id=raw["name"], world=True) for name, raw in self._raw.items()}
             if self._file_frames is not None:
                 scans["rescan"].frames = self._file_frames
             self._colors = {name: scan.colors for name, scan in scans.items()}
-            self.detection = Detection(scans["reference"], scans["rescan"], self.params,
-                                       log=self.messages.append)
+            self.detection = Detection(scans["reference"], scans["rescan"], self.params, log=self.messages.append)
             self._steps = self.detection.steps()
         return self.detection
 
@@ -182,8 +181,14 @@ class DetectionRun:
             if obj is None or obj.type != "MESH" or len(obj.data.vertices) != self.vertex_counts[name]:
                 raise InputError(None, f"the {name} {obj_name!r} was deleted or edited during the run")
             objs[name] = obj
-        made = apply_result(self.detection.result, objs["reference"], objs["rescan"], scene,
-                            prepared=self.prepared, threshold=self.params.min_confidence)
+        made = apply_result(
+            self.detection.result,
+            objs["reference"],
+            objs["rescan"],
+            scene,
+            prepared=self.prepared,
+            threshold=self.params.min_confidence,
+        )
         settings = scene.scan_changes
         settings.run_seconds = time.perf_counter() - self.started
         fill_results_list(scene)
@@ -194,16 +199,19 @@ class DetectionRun:
         result = self.detection.result if self.detection is not None else None
         if result is None:
             return summary_text(0, [], time.perf_counter() - self.started)
-        return summary_text(len(result.objects), [o.type for o in result.listed_only().objects],
-                            time.perf_counter() - self.started)
+        return summary_text(
+            len(result.objects), [o.type for o in result.listed_only().objects], time.perf_counter() - self.started
+        )
 
 
 def summary_text(n_total: int, shown_types: list, seconds: float = 0.0) -> str:
     """The panel's summary line: how many changes show of how many, by type (the shown
     types: a move split by the threshold counts as added / removed), and the run's time."""
     counts = {t: sum(typ == t for typ in shown_types) for t in ("added", "removed", "moved")}
-    text = (f"{len(shown_types)} of {n_total} changes shown ({counts['added']} added, "
-            f"{counts['removed']} removed, {counts['moved']} moved)")
+    text = (
+        f"{len(shown_types)} of {n_total} changes shown ({counts['added']} added, "
+        f"{counts['removed']} removed, {counts['moved']} moved)"
+    )
     return text + (f" in {seconds:.1f} s" if seconds > 0 else "")
 
 
@@ -228,8 +236,9 @@ def fill_results_list(scene) -> None:
         item.listed = bool(obj.get(LISTED_PROP, True))
         if item.object != obj:
             item.object = obj
-    settings.summary = summary_text(len(objs), [i.change_type for i in settings.results if i.listed],
-                                    settings.run_seconds)
+    settings.summary = summary_text(
+        len(objs), [i.change_type for i in settings.results if i.listed], settings.run_seconds
+    )
 
 
 def show_confidence(scene, threshold: float) -> bool:
@@ -305,8 +314,10 @@ def blender_executable() -> str:
     override = os.environ.get(BLENDER_ENV, "")
     if override:
         if not os.path.isfile(override):
-            raise InputError(override, f"is not a file; {BLENDER_ENV} must name the Blender "
-                                       "executable for background runs (or be unset)")
+            raise InputError(
+                override,
+                f"is not a file; {BLENDER_ENV} must name the Blender executable for background runs (or be unset)",
+            )
         return override
     blender = bpy.app.binary_path
     return blender if blender and os.path.isfile(blender) else ""
@@ -322,8 +333,7 @@ def child_command(folder: str) -> list:
     args = ["--", _ROOT, _PACKAGE, folder]
     blender = blender_executable()
     if blender:
-        return [blender, "-b", "--factory-startup", "--python-exit-code", "1", "-P", script,
-                *args]
+        return [blender, "-b", "--factory-startup", "--python-exit-code", "1", "-P", script, *args]
     return [sys.executable, script, *args]
 
 
@@ -358,8 +368,7 @@ class BackgroundRun:
         self.cancel_reason = ""
         self._stop = threading.Event()
         self._proc = None
-        self.thread = threading.Thread(target=self._work, name="scan_changes detect",
-                                       daemon=True)
+        self.thread = threading.Thread(target=self._work, name="scan_changes detect", daemon=True)
 
     def start(self) -> "BackgroundRun":
         type(self).active = self
@@ -373,15 +382,24 @@ class BackgroundRun:
             try:
                 det = self.run.build()
                 with open(os.path.join(folder, remote.JOB), "wb") as f:
-                    pickle.dump({"reference": det.reference, "rescan": det.rescan,
-                                 "params": det.params}, f, protocol=pickle.HIGHEST_PROTOCOL)
-                env = {**os.environ,
-                       "SCAN_CHANGES_SYS_PATH": os.pathsep.join(p for p in sys.path if p)}
+                    pickle.dump(
+                        {"reference": det.reference, "rescan": det.rescan, "params": det.params},
+                        f,
+                        protocol=pickle.HIGHEST_PROTOCOL,
+                    )
+                env = {**os.environ, "SCAN_CHANGES_SYS_PATH": os.pathsep.join(p for p in sys.path if p)}
                 if self._stop.is_set():
                     return
                 self._proc = proc = subprocess.Popen(
-                    child_command(folder), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                    env=env, text=True, encoding="utf-8", errors="replace", **popen_kwargs())
+                    child_command(folder),
+                    stdin=subprocess.DEVNULL,
+                    stdout=subprocess.PIPE,
+                    env=env,
+                    text=True,
+                    encoding="utf-8",
+                    errors="replace",
+                    **popen_kwargs(),
+                )
                 if self._stop.is_set():
                     proc.kill()
                 self._relay(proc, folder)
@@ -418,8 +436,7 @@ class BackgroundRun:
                 self.run.done = True
                 return
         if not self._stop.is_set():
-            raise RuntimeError(f"the detection process ended without a result "
-                               f"(exit code {proc.wait()})")
+            raise RuntimeError(f"the detection process ended without a result (exit code {proc.wait()})")
 
     @property
     def cancelled(self) -> bool:
@@ -450,8 +467,7 @@ class BackgroundRun:
     @classmethod
     def busy(cls) -> bool:
         """A run is active, or a cancelled one's worker has not stopped yet."""
-        return any(t.name == "scan_changes detect" and t.is_alive()
-                   for t in threading.enumerate())
+        return any(t.name == "scan_changes detect" and t.is_alive() for t in threading.enumerate())
 
 
 def cancel_active_run(reason: str) -> None:

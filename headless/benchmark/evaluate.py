@@ -57,6 +57,7 @@ the list's own figures (:func:`list_metrics`: ``listed_per_pair``, ``list_precis
 ``missing_predictions`` (rescans without ``changes.json``: scored as no predictions),
 ``skipped`` (rescans whose scan folders are not under ``root``).
 """
+
 from __future__ import annotations
 
 import json
@@ -117,6 +118,7 @@ class PairTruth:
 
 # --------------------------------------------------------------------------- parsing
 
+
 def _ids(records, key: str) -> list:
     """Instance ids from a list of ints or of records carrying ``key`` (both occur)."""
     out = []
@@ -144,12 +146,18 @@ def ground_truth(entry: dict, reference_ids: np.ndarray, rescan_ids: np.ndarray,
     moved_ref = _ids(rigid, "instance_reference")
     moved_resc = _ids(rigid, "instance_rescan")
     removed = _ids(entry.get("removed"), "instance_reference")
-    nonrigid = set(_ids(entry.get("nonrigid"), "instance_rescan")) | \
-        set(_ids(entry.get("nonrigid"), "instance_reference"))
-    added = sorted(set(np.unique(rescan_ids).tolist()) - set(np.unique(reference_ids).tolist())
-                   - set(moved_resc) - nonrigid - {0})
-    wanted = [("rescan", i, "added") for i in added] + [("rescan", i, "moved_new") for i in moved_resc] + \
-             [("reference", i, "removed") for i in removed] + [("reference", i, "moved_old") for i in moved_ref]
+    nonrigid = set(_ids(entry.get("nonrigid"), "instance_rescan")) | set(
+        _ids(entry.get("nonrigid"), "instance_reference")
+    )
+    added = sorted(
+        set(np.unique(rescan_ids).tolist()) - set(np.unique(reference_ids).tolist()) - set(moved_resc) - nonrigid - {0}
+    )
+    wanted = (
+        [("rescan", i, "added") for i in added]
+        + [("rescan", i, "moved_new") for i in moved_resc]
+        + [("reference", i, "removed") for i in removed]
+        + [("reference", i, "moved_old") for i in moved_ref]
+    )
     out, seen = [], set()
     for scan, inst, typ in wanted:
         if (scan, inst) in seen:
@@ -227,17 +235,20 @@ def load_predictions(path, rescan: str, n_vertices: dict) -> list:
             raise InputError(path, f"{name}: 'vertex_indices' must be a list of integers") from None
         n = n_vertices[o["scan"]]
         if len(v) and (v.min() < 0 or v.max() >= n):
-            raise InputError(path, f"{name}: vertex index {int(v.max() if v.max() >= n else v.min())} "
-                                   f"outside the {o['scan']}'s {n} vertices")
+            raise InputError(
+                path,
+                f"{name}: vertex index {int(v.max() if v.max() >= n else v.min())} "
+                f"outside the {o['scan']}'s {n} vertices",
+            )
         listed = o.get("listed", True)
         if not isinstance(listed, bool):
             raise InputError(path, f"{name}: 'listed' must be true or false")
-        out.append(Prediction(rescan, o["scan"], int(o.get("id", k + 1)), float(score), np.unique(v),
-                              listed))
+        out.append(Prediction(rescan, o["scan"], int(o.get("id", k + 1)), float(score), np.unique(v), listed))
     return out
 
 
 # --------------------------------------------------------------------------- IoU
+
 
 def vertex_iou(a: np.ndarray, b: np.ndarray) -> float:
     """IoU of two sorted unique index arrays."""
@@ -270,6 +281,7 @@ def iou_matrices(pair: PairTruth, preds: list, voxel: float = VOXEL):
 
 
 # --------------------------------------------------------------------------- metrics
+
 
 def average_precision(is_tp: np.ndarray, n_gt: int) -> float:
     """All-point interpolated AP (fraction) of a ranked list of TP/FP flags."""
@@ -317,8 +329,9 @@ def _pct(x) -> Optional[float]:
     return None if x is None or not np.isfinite(x) else round(100.0 * float(x), 4)
 
 
-def evaluate(pairs: list, predictions: dict, thresholds=THRESHOLDS, voxel: float = VOXEL,
-             min_points: int = SCANMEAN_MIN_POINTS) -> dict:
+def evaluate(
+    pairs: list, predictions: dict, thresholds=THRESHOLDS, voxel: float = VOXEL, min_points: int = SCANMEAN_MIN_POINTS
+) -> dict:
     """Metrics over ``pairs`` (PairTruth) with ``predictions`` {rescan: [Prediction]}.
 
     Returns the dict described in the module docstring (without ``missing_predictions``
@@ -348,17 +361,28 @@ def evaluate(pairs: list, predictions: dict, thresholds=THRESHOLDS, voxel: float
         empty += not any(len(g.vertices) >= min_points for g in pair.gt)
         per_rescan.append(row)
         for i, g in enumerate(pair.gt):
-            objects.append({"rescan": g.rescan, "scan": g.scan, "instance": g.instance, "type": g.type,
-                            "n_vertices": int(len(g.vertices)),
-                            "iou_vertex": round(float(best["vertex"][-1][i]), 4),
-                            "iou_voxel": round(float(best["voxel"][-1][i]), 4),
-                            "best_vertex": int(preds[arg["vertex"][-1][i]].id) if preds and best["vertex"][-1][i] > 0 else None,
-                            "best_voxel": int(preds[arg["voxel"][-1][i]].id) if preds and best["voxel"][-1][i] > 0 else None})
+            objects.append(
+                {
+                    "rescan": g.rescan,
+                    "scan": g.scan,
+                    "instance": g.instance,
+                    "type": g.type,
+                    "n_vertices": int(len(g.vertices)),
+                    "iou_vertex": round(float(best["vertex"][-1][i]), 4),
+                    "iou_voxel": round(float(best["voxel"][-1][i]), 4),
+                    "best_vertex": int(preds[arg["vertex"][-1][i]].id) if preds and best["vertex"][-1][i] > 0 else None,
+                    "best_voxel": int(preds[arg["voxel"][-1][i]].id) if preds and best["voxel"][-1][i] > 0 else None,
+                }
+            )
 
     types = np.array([o["type"] for o in objects])
     n_gt = len(objects)
-    out = {"n_rescans": len(pairs), "n_gt": n_gt, "n_pred": int(sum(len(s) for s in scores)),
-           "n_gt_by_type": {t: int(np.sum(types == t)) for t in GT_TYPES}}
+    out = {
+        "n_rescans": len(pairs),
+        "n_gt": n_gt,
+        "n_pred": int(sum(len(s) for s in scores)),
+        "n_gt_by_type": {t: int(np.sum(types == t)) for t in GT_TYPES},
+    }
     gt_scans = np.array([o["scan"] for o in objects])
     for mode in ("vertex", "voxel"):
         b = np.concatenate(best[mode]) if best[mode] else np.zeros(0)
@@ -379,7 +403,8 @@ def evaluate(pairs: list, predictions: dict, thresholds=THRESHOLDS, voxel: float
                 sub_scores.append(s[pj] if len(pj) else np.zeros(0))
             n_scan = int(np.sum(gt_scans == scan))
             out[f"ap_{mode}@{AP_THRESHOLD:.2f}/{scan}"] = _pct(
-                average_precision(greedy_match(sub_blocks, sub_scores), n_scan))
+                average_precision(greedy_match(sub_blocks, sub_scores), n_scan)
+            )
         for k in thresholds:
             vals = scanmean[(mode, k)]
             out[f"scanmean_recall_{mode}@{k:.2f}"] = _pct(np.mean(vals)) if vals else None
@@ -427,22 +452,28 @@ def list_metrics(pairs: list, predictions: dict, iou_blocks: list) -> dict:
             false_all.append(len(preds))
             for scan in SCANS:
                 n = len(pair.points[scan])
-                covered = np.unique(np.concatenate([preds[j].vertices for j in keep if preds[j].scan == scan]
-                                                   or [np.zeros(0, np.int64)]))
+                covered = np.unique(
+                    np.concatenate(
+                        [preds[j].vertices for j in keep if preds[j].scan == scan] or [np.zeros(0, np.int64)]
+                    )
+                )
                 share = max(share, len(covered) / n if n else 0.0)
     n_listed = int(sum(len(s) for s in listed_scores))
     tp = greedy_match(listed_blocks, listed_scores) if n_listed else np.zeros(0, bool)
     b = np.concatenate(best) if best else np.zeros(0)
-    return {"listed_per_pair": round(n_listed / len(pairs), 2) if pairs else None,
-            f"list_precision@{AP_THRESHOLD:.2f}": _pct(tp.mean()) if n_listed else None,
-            f"list_recall_vertex@{AP_THRESHOLD:.2f}": _pct(np.mean(b > AP_THRESHOLD)) if len(b) else None,
-            "nochange_pairs": nochange,
-            "nochange_false_per_pair": round(float(np.mean(false_listed)), 2) if nochange else None,
-            "nochange_false_per_pair_all": round(float(np.mean(false_all)), 2) if nochange else None,
-            "nochange_vertex_share": _pct(share) if nochange else None}
+    return {
+        "listed_per_pair": round(n_listed / len(pairs), 2) if pairs else None,
+        f"list_precision@{AP_THRESHOLD:.2f}": _pct(tp.mean()) if n_listed else None,
+        f"list_recall_vertex@{AP_THRESHOLD:.2f}": _pct(np.mean(b > AP_THRESHOLD)) if len(b) else None,
+        "nochange_pairs": nochange,
+        "nochange_false_per_pair": round(float(np.mean(false_listed)), 2) if nochange else None,
+        "nochange_false_per_pair_all": round(float(np.mean(false_all)), 2) if nochange else None,
+        "nochange_vertex_share": _pct(share) if nochange else None,
+    }
 
 
 # --------------------------------------------------------------------------- files
+
 
 def evaluate_root(root, pred_dir, split: Optional[str] = None, rescans: Optional[list] = None) -> dict:
     """Evaluate ``pred_dir/<rescan_id>/changes.json`` against a 3RScan-layout ``root``.
@@ -482,8 +513,9 @@ def evaluate_root(root, pred_dir, split: Optional[str] = None, rescans: Optional
         resc_pts, resc_ids = _read_labels(root / rid)
         T = column_major_transform(rec.get("transform", np.eye(4).reshape(-1).tolist()))
         if not is_rigid(T, tol=1e-2):
-            raise InputError(root / "3RScan.json", f"the transform of rescan {rid} is not rigid "
-                                                   "(expected 16 column-major numbers)")
+            raise InputError(
+                root / "3RScan.json", f"the transform of rescan {rid} is not rigid (expected 16 column-major numbers)"
+            )
         points = {"reference": ref_pts, "rescan": _to_reference(T, resc_pts, ref_pts)}
         pairs.append(PairTruth(rid, ref_id, points, ground_truth(rec, ref_ids, resc_ids, rid)))
         changes = pred_dir / rid / "changes.json"
@@ -507,39 +539,59 @@ def format_report(m: dict, per_object: bool = False) -> str:
     """The metrics as the few lines the CLI prints."""
     f = lambda x: "   -  " if x is None else f"{x:6.2f}"  # noqa: E731
     by = m["n_gt_by_type"]
-    lines = [f"{m['n_rescans']} rescans, {m['n_gt']} ground-truth objects (" +
-             ", ".join(f"{t} {by[t]}" for t in GT_TYPES) + f"), {m['n_pred']} predictions"]
+    lines = [
+        f"{m['n_rescans']} rescans, {m['n_gt']} ground-truth objects ("
+        + ", ".join(f"{t} {by[t]}" for t in GT_TYPES)
+        + f"), {m['n_pred']} predictions"
+    ]
     for mode, name in (("vertex", "vertex sets  "), ("voxel", "10 cm voxels ")):
-        lines.append(f"IoU on {name}  R@0.20 {f(m[f'recall_{mode}@0.20'])}  R@0.25 {f(m[f'recall_{mode}@0.25'])}"
-                     f"  R@0.50 {f(m[f'recall_{mode}@0.50'])}  AP@0.25 {f(m[f'ap_{mode}@0.25'])}"
-                     "   (pooled over objects)")
+        lines.append(
+            f"IoU on {name}  R@0.20 {f(m[f'recall_{mode}@0.20'])}  R@0.25 {f(m[f'recall_{mode}@0.25'])}"
+            f"  R@0.50 {f(m[f'recall_{mode}@0.50'])}  AP@0.25 {f(m[f'ap_{mode}@0.25'])}"
+            "   (pooled over objects)"
+        )
     for mode in ("vertex", "voxel"):
-        lines.append(f"  R@0.25 by type ({mode:6s}): " +
-                     "  ".join(f"{t} {f(m[f'recall_{mode}@0.25/{t}'])}" for t in GT_TYPES))
-    lines.append(f"per-scan mean as the predecessor (voxel IoU; GT objects under {m['scanmean_min_points']} "
-                 f"points dropped; {m['scanmean_empty_rescans']} of {m['n_rescans']} rescans have no GT left "
-                 f"and score 100): R@0.20 {f(m['scanmean_recall_voxel@0.20'])}  R@0.25 "
-                 f"{f(m['scanmean_recall_voxel@0.25'])}  R@0.50 {f(m['scanmean_recall_voxel@0.50'])}")
-    lines.append(f"the list (listed objects only): {m['listed_per_pair']} per pair, precision@0.25 "
-                 f"{f(m['list_precision@0.25'])}, R@0.25 {f(m['list_recall_vertex@0.25'])}")
+        lines.append(
+            f"  R@0.25 by type ({mode:6s}): " + "  ".join(f"{t} {f(m[f'recall_{mode}@0.25/{t}'])}" for t in GT_TYPES)
+        )
+    lines.append(
+        f"per-scan mean as the predecessor (voxel IoU; GT objects under {m['scanmean_min_points']} "
+        f"points dropped; {m['scanmean_empty_rescans']} of {m['n_rescans']} rescans have no GT left "
+        f"and score 100): R@0.20 {f(m['scanmean_recall_voxel@0.20'])}  R@0.25 "
+        f"{f(m['scanmean_recall_voxel@0.25'])}  R@0.50 {f(m['scanmean_recall_voxel@0.50'])}"
+    )
+    lines.append(
+        f"the list (listed objects only): {m['listed_per_pair']} per pair, precision@0.25 "
+        f"{f(m['list_precision@0.25'])}, R@0.25 {f(m['list_recall_vertex@0.25'])}"
+    )
     if m["nochange_pairs"]:
-        lines.append(f"{m['nochange_pairs']} no-change pairs: {m['nochange_false_per_pair']} false changes "
-                     f"listed per pair ({m['nochange_false_per_pair_all']} in all), covering at most "
-                     f"{f(m['nochange_vertex_share'])} % of a scan's vertices")
+        lines.append(
+            f"{m['nochange_pairs']} no-change pairs: {m['nochange_false_per_pair']} false changes "
+            f"listed per pair ({m['nochange_false_per_pair_all']} in all), covering at most "
+            f"{f(m['nochange_vertex_share'])} % of a scan's vertices"
+        )
     if m.get("missing_predictions"):
-        lines.append(f"no changes.json for {len(m['missing_predictions'])} rescans (scored as no predictions): "
-                     + ", ".join(m["missing_predictions"][:5]) + (" ..." if len(m["missing_predictions"]) > 5 else ""))
+        lines.append(
+            f"no changes.json for {len(m['missing_predictions'])} rescans (scored as no predictions): "
+            + ", ".join(m["missing_predictions"][:5])
+            + (" ..." if len(m["missing_predictions"]) > 5 else "")
+        )
     if m.get("skipped"):
         lines.append(f"skipped {len(m['skipped'])} rescans whose scan folders are not under the root")
     if per_object:
-        lines.append("rescan                                scan       instance  type       vertices  IoU(vertex) IoU(voxel)")
+        lines.append(
+            "rescan                                scan       instance  type       vertices  IoU(vertex) IoU(voxel)"
+        )
         for o in m["objects"]:
-            lines.append(f"{o['rescan']:37s} {o['scan']:10s} {o['instance']:8d}  {o['type']:10s} "
-                         f"{o['n_vertices']:8d}  {o['iou_vertex']:10.3f} {o['iou_voxel']:10.3f}")
+            lines.append(
+                f"{o['rescan']:37s} {o['scan']:10s} {o['instance']:8d}  {o['type']:10s} "
+                f"{o['n_vertices']:8d}  {o['iou_vertex']:10.3f} {o['iou_voxel']:10.3f}"
+            )
     return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- change types
+
 
 def _rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
@@ -600,16 +652,29 @@ def moves_report(root, pred_dir, iou: float = AP_THRESHOLD) -> dict:
                 n_moves += 1
                 old = best.get((rid, "reference", r.get("instance_reference")))
                 new = best.get((rid, "rescan", r.get("instance_rescan")))
-                if not (old and new and old.get("match") == new["id"] and new.get("match") == old["id"]
-                        and old.get("transform")):
+                if not (
+                    old
+                    and new
+                    and old.get("match") == new["id"]
+                    and new.get("match") == old["id"]
+                    and old.get("transform")
+                ):
                     continue
                 paired += 1
                 T_true = column_major_transform(r["transform"])
                 T_pred = np.asarray(old["transform"], float).reshape(4, 4)
                 c = ref_pts[ref_ids == r["instance_reference"]].mean(axis=0)
-                t_err.append(100 * float(np.linalg.norm((T_pred[:3, :3] @ c + T_pred[:3, 3]) -
-                                                        (T_true[:3, :3] @ c + T_true[:3, 3]))))
+                t_err.append(
+                    100
+                    * float(np.linalg.norm((T_pred[:3, :3] @ c + T_pred[:3, 3]) - (T_true[:3, :3] @ c + T_true[:3, 3])))
+                )
                 r_err.append(_rotation_deg(T_pred[:3, :3].T @ T_true[:3, :3]))
-    return {"type_accuracy": _pct(correct / typed) if typed else None, "n_typed": typed,
-            "confusion": confusion, "n_moves": n_moves, "moves_paired": paired,
-            "translation_cm": t_err, "rotation_deg": r_err}
+    return {
+        "type_accuracy": _pct(correct / typed) if typed else None,
+        "n_typed": typed,
+        "confusion": confusion,
+        "n_moves": n_moves,
+        "moves_paired": paired,
+        "translation_cm": t_err,
+        "rotation_deg": r_err,
+    }

@@ -80,6 +80,7 @@ depth with the objects in). ``benchmark_truth.json`` records the parts, frame nu
 stored frame, every object (kind, size, poses, written pixels, vertices) and mesh figures.
 Everything is deterministic for a seed (``default_rng([seed, pair, scan, STREAM])``).
 """
+
 from __future__ import annotations
 
 import json
@@ -98,8 +99,20 @@ from addon.core.geometry import transform_points
 from addon.core.scan import Intrinsics
 
 from . import rooms as S
-from .sensor import (BLOCK, GT_RADIUS, MIN_COMPONENT_FACES, TRUNC, TSDF, VOXEL, SensorModel, color_vertices,
-                     decimate, drop_small_components, surface_samples, vertex_normals)
+from .sensor import (
+    BLOCK,
+    GT_RADIUS,
+    MIN_COMPONENT_FACES,
+    TRUNC,
+    TSDF,
+    VOXEL,
+    SensorModel,
+    color_vertices,
+    decimate,
+    drop_small_components,
+    surface_samples,
+    vertex_normals,
+)
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +150,7 @@ MIN_LEVEL_VERTICES = 250
 
 
 # =========================================================================== the sequence
+
 
 @dataclass
 class Sequence:
@@ -273,6 +287,7 @@ def seed_split(seed: int) -> tuple:
 
 # =========================================================================== fusion
 
+
 class _TSDF(TSDF):
     """``sensor.TSDF`` with the same arithmetic and results, a faster block search, and
     re-fusion restricted to chosen blocks.
@@ -343,8 +358,10 @@ class _TSDF(TSDF):
         inv = np.linalg.inv(pose)
         R, t = inv[:3, :3], inv[:3, 3]
         first = self.lo + (np.stack([bx, by, bz], 1) * BLOCK + 0.5) * self.voxel
-        c = ((first @ R.T + t).astype(np.float32)[:, None, :]
-             + (self._inblock * self.voxel @ R.T).astype(np.float32)[None]).reshape(-1, 3)
+        c = (
+            (first @ R.T + t).astype(np.float32)[:, None, :]
+            + (self._inblock * self.voxel @ R.T).astype(np.float32)[None]
+        ).reshape(-1, 3)
         flat = ((((bx * BLOCK) * Y + by * BLOCK) * Z + bz * BLOCK)[:, None] + self._inflat[None]).reshape(-1)
         return c, flat
 
@@ -392,9 +409,14 @@ class _TSDF(TSDF):
         z = c[:, 2]
         near = z <= rad + 0.05  # the sphere reaches the camera plane: keep
         zs = np.where(near, 1.0, z - rad)
-        u, v = c[:, 0] / np.where(near, 1.0, z) * intr.fx + intr.cx, c[:, 1] / np.where(near, 1.0, z) * intr.fy + intr.cy
+        u, v = (
+            c[:, 0] / np.where(near, 1.0, z) * intr.fx + intr.cx,
+            c[:, 1] / np.where(near, 1.0, z) * intr.fy + intr.cy,
+        )
         r_px = rad / zs * max(intr.fx, intr.fy) * 1.5 + 2
-        cand = near | ((u + r_px >= us.min()) & (u - r_px <= us.max()) & (v + r_px >= vs.min()) & (v - r_px <= vs.max()))
+        cand = near | (
+            (u + r_px >= us.min()) & (u - r_px <= us.max()) & (v + r_px >= vs.min()) & (v - r_px <= vs.max())
+        )
         key = key[cand]
         if not len(key):
             return key
@@ -434,8 +456,9 @@ class Fusion:
 def volume_bounds(seq: Sequence, margin: float = 0.3) -> tuple:
     """(lo (3,), hi (3,)) metres: the 0.2-99.8 percentiles of the back-projected depth
     (every 4th pixel of every 3rd frame) grown by ``margin``, the floor's band included."""
-    pts = np.concatenate([_backproject(seq.depth[i], seq.intr, seq.poses[i], step=4)
-                          for i in range(0, len(seq.poses), 3)])
+    pts = np.concatenate(
+        [_backproject(seq.depth[i], seq.intr, seq.poses[i], step=4) for i in range(0, len(seq.poses), 3)]
+    )
     lo, hi = np.percentile(pts, 0.2, axis=0) - margin, np.percentile(pts, 99.8, axis=0) + margin
     lo[2] = min(lo[2], -margin)
     return lo, hi
@@ -495,6 +518,7 @@ def refuse_part(base: Fusion, seq: Sequence, frames, depth_mm: dict) -> _TSDF:
 
 # =========================================================================== objects
 
+
 #: kind -> (where it may stand, builder(rng) -> (label, nyu40, Mesh, half (2,), height))
 def _solid(rng):
     return S.tex_solid(rng.uniform(0.12, 0.9, 3), rng, 0.04)
@@ -528,6 +552,7 @@ def _built(fn):
     def build(rng):
         label, nyu, mesh, half, height, _tops, _tall = fn(rng)
         return label, nyu, mesh, np.asarray(half, float), float(height)
+
     return build
 
 
@@ -558,9 +583,9 @@ class Prop:
 
     thing: S.Thing
     kind: str
-    change: str               # "added" | "removed" | "moved"
-    poses: dict               # role ("reference" | "rescan") -> (4, 4)
-    levels: dict              # role -> support height (m)
+    change: str  # "added" | "removed" | "moved"
+    poses: dict  # role ("reference" | "rescan") -> (4, 4)
+    levels: dict  # role -> support height (m)
 
 
 @dataclass
@@ -568,13 +593,13 @@ class Scene:
     """What placement knows of the real room, from both parts' untouched meshes
     (vertices (n, 3) m, normals (n, 3))."""
 
-    meshes: dict              # role -> (vertices, faces, normals)
-    trees: dict               # role -> cKDTree of all vertices
-    flat: dict                # role -> horizontal vertices (k, 3)
-    flat_trees: dict          # role -> cKDTree of them in 3D
-    levels: list              # support heights (m), floor first
-    weights: list             # per level: its horizontal vertices both parts saw
-    views: dict               # role -> (poses (k, 4, 4), depth (k, H, W) uint16 mm)
+    meshes: dict  # role -> (vertices, faces, normals)
+    trees: dict  # role -> cKDTree of all vertices
+    flat: dict  # role -> horizontal vertices (k, 3)
+    flat_trees: dict  # role -> cKDTree of them in 3D
+    levels: list  # support heights (m), floor first
+    weights: list  # per level: its horizontal vertices both parts saw
+    views: dict  # role -> (poses (k, 4, 4), depth (k, H, W) uint16 mm)
     intr: Intrinsics
 
 
@@ -686,8 +711,12 @@ def place(scene: Scene, thing: S.Thing, level: float, rng, others: list, tries: 
             if idx:
                 p = scene.meshes[role][0][idx]
                 loc = _local_xy(pose, p)
-                inside = ((np.abs(loc[:, 0]) < hx + 0.03) & (np.abs(loc[:, 1]) < hy + 0.03)
-                          & (p[:, 2] > level + 0.025) & (p[:, 2] < level + h + 0.03))
+                inside = (
+                    (np.abs(loc[:, 0]) < hx + 0.03)
+                    & (np.abs(loc[:, 1]) < hy + 0.03)
+                    & (p[:, 2] > level + 0.025)
+                    & (p[:, 2] < level + h + 0.03)
+                )
                 if inside.sum() > 2:
                     ok = False
                     break
@@ -756,6 +785,7 @@ def plan_pair(scene: Scene, rng, n_objects: int) -> list:
 
 # =========================================================================== rendering
 
+
 def _object_scene(props: list, role: str):
     """(caster, mesh, ids per face, shaded colours per vertex) of the objects in scan
     ``role``, or None when it holds none."""
@@ -778,12 +808,21 @@ def _correlated_noise(rng, H: int, W: int) -> np.ndarray:
     import cv2
 
     low = rng.standard_normal((H // 2 + 2, W // 2 + 2)).astype(np.float32)
-    up = cv2.resize(low, (W + 4, H + 4), interpolation=cv2.INTER_LINEAR)[2:H + 2, 2:W + 2]
+    up = cv2.resize(low, (W + 4, H + 4), interpolation=cv2.INTER_LINEAR)[2 : H + 2, 2 : W + 2]
     return up / np.float32(0.625)  # the std of that upsampling of unit white noise (measured)
 
 
-def insert_objects(color: np.ndarray, depth_mm: np.ndarray, poses: np.ndarray, intr: Intrinsics, objects,
-                   occluder, exposure: np.ndarray, rng, jitter: tuple = (JITTER_M, JITTER_DEG)) -> tuple:
+def insert_objects(
+    color: np.ndarray,
+    depth_mm: np.ndarray,
+    poses: np.ndarray,
+    intr: Intrinsics,
+    objects,
+    occluder,
+    exposure: np.ndarray,
+    rng,
+    jitter: tuple = (JITTER_M, JITTER_DEG),
+) -> tuple:
     """Render objects into real frames with a z-test (see the module docstring, 5.).
 
     Parameters
@@ -841,7 +880,7 @@ def insert_objects(color: np.ndarray, depth_mm: np.ndarray, poses: np.ndarray, i
             u0, u1 = max(0, int(math.floor(u.min())) - 1), min(W - 1, int(math.ceil(u.max())) + 1)
             v0, v1 = max(0, int(math.floor(v.min())) - 1), min(H - 1, int(math.ceil(v.max())) + 1)
             if u0 <= u1 and v0 <= v1:
-                mask[v0:v1 + 1, u0:u1 + 1] = True
+                mask[v0 : v1 + 1, u0 : u1 + 1] = True
         pix = np.flatnonzero(mask)
         if not len(pix):
             continue
@@ -859,8 +898,9 @@ def insert_objects(color: np.ndarray, depth_mm: np.ndarray, poses: np.ndarray, i
         occ = np.where(meas > 0, meas, np.inf)
         if occluder is not None and (meas == 0).any():
             q = np.nonzero(meas == 0)[0]
-            ro = occluder.scene.run(np.ascontiguousarray(o[q], np.float32), np.ascontiguousarray(d[q], np.float32),
-                                    output=1)
+            ro = occluder.scene.run(
+                np.ascontiguousarray(o[q], np.float32), np.ascontiguousarray(d[q], np.float32), output=1
+            )
             occ[q] = np.where(ro["primID"] >= 0, ro["tfar"], np.inf)
         win = zo < occ
         if not win.any():
@@ -875,11 +915,11 @@ def insert_objects(color: np.ndarray, depth_mm: np.ndarray, poses: np.ndarray, i
         win2 = np.zeros(h * w, bool)
         win2[loc] = True
         win2 = win2.reshape(h, w)
-        old = depth_mm[i, v0:v1 + 1, u0:u1 + 1].copy()
+        old = depth_mm[i, v0 : v1 + 1, u0 : u1 + 1].copy()
         # Depth: noisy, in mm, with the real sensor's kinds of missing returns.
         cos = np.abs(np.einsum("ij,ij->i", fn[prim], d / np.linalg.norm(d, axis=1, keepdims=True)))
         noise = _correlated_noise(rng, h, w).reshape(-1)[loc]
-        zn = zo + noise * (NOISE_SIGMA0 + NOISE_SIGMA2 * zo ** 2)
+        zn = zo + noise * (NOISE_SIGMA0 + NOISE_SIGMA2 * zo**2)
         # No return at grazing incidence (none below |cos| 0.12, all above 0.3), on dark
         # albedo (the sensor tier's ramp: none below luminance 0.06, all above 0.25; the real
         # black chairs and doors here return nothing), nor in the real frame's thin
@@ -900,16 +940,29 @@ def insert_objects(color: np.ndarray, depth_mm: np.ndarray, poses: np.ndarray, i
         full = full.reshape(h, w)
         jump = np.zeros((h, w), bool)
         for a, b, wa, wb, sa, sb in (
-                (full[1:, :], full[:-1, :], win2[1:, :], win2[:-1, :], (slice(1, None), slice(None)),
-                 (slice(None, -1), slice(None))),
-                (full[:, 1:], full[:, :-1], win2[:, 1:], win2[:, :-1], (slice(None), slice(1, None)),
-                 (slice(None), slice(None, -1)))):
+            (
+                full[1:, :],
+                full[:-1, :],
+                win2[1:, :],
+                win2[:-1, :],
+                (slice(1, None), slice(None)),
+                (slice(None, -1), slice(None)),
+            ),
+            (
+                full[:, 1:],
+                full[:, :-1],
+                win2[:, 1:],
+                win2[:, :-1],
+                (slice(None), slice(1, None)),
+                (slice(None), slice(None, -1)),
+            ),
+        ):
             j = (wa != wb) & (np.abs(a - b) > 0.04 * np.maximum(np.maximum(a, b), 0.3))
             jump[sa] |= j
             jump[sb] |= j
         jump &= binary_dilation(win2, structure=cross)
         new[jump] = 0
-        depth_mm[i, v0:v1 + 1, u0:u1 + 1] = new
+        depth_mm[i, v0 : v1 + 1, u0 : u1 + 1] = new
         # Colour: shaded albedo at the hit, times the frame's exposure.
         rgb = shade[f[:, 0]] * (1 - bu - bv)[:, None] + shade[f[:, 1]] * bu[:, None] + shade[f[:, 2]] * bv[:, None]
         rgb = rgb * (255.0 * LIGHT_GAIN * exposure[i]) + rng.normal(0, 2.0, (len(pix), 3))
@@ -921,6 +974,7 @@ def insert_objects(color: np.ndarray, depth_mm: np.ndarray, poses: np.ndarray, i
 
 
 # =========================================================================== reconstruction
+
 
 @dataclass
 class Built:
@@ -968,8 +1022,9 @@ def colour_mesh(v, f, n, color, depth_mm, poses, intr) -> Coloured:
 COLOR_TOL = 0.04
 
 
-def recolour(base: Coloured, v, f, n, color, depth_mm, poses, intr, old_color, old_depth_mm,
-             changed_frames) -> Coloured:
+def recolour(
+    base: Coloured, v, f, n, color, depth_mm, poses, intr, old_color, old_depth_mm, changed_frames
+) -> Coloured:
     """``colour_mesh`` of a changed reconstruction, recomputing only the vertices whose
     colour can differ from the untouched one's (``base``, fused from the same frames before
     the objects went in); the others keep their colour.
@@ -1031,8 +1086,15 @@ def recolour(base: Coloured, v, f, n, color, depth_mm, poses, intr, old_color, o
     col = base.colors[match].copy()
     hits = base.hits[match].copy()
     if redo.any():
-        cs, hs = color_vertices(v[redo], n[redo], color, depth_mm.astype(np.float32) / np.float32(1000.0), poses,
-                                color_intr=intr, depth_intr=intr)
+        cs, hs = color_vertices(
+            v[redo],
+            n[redo],
+            color,
+            depth_mm.astype(np.float32) / np.float32(1000.0),
+            poses,
+            color_intr=intr,
+            depth_intr=intr,
+        )
         col[redo], hits[redo] = cs, hs
     seen = hits > 0
     col[~seen] = col[seen].mean(0) if seen.any() else 0.5
@@ -1072,8 +1134,9 @@ def label_vertices(vertices, props: list, role: str, room_mesh) -> np.ndarray:
     return ids
 
 
-def build_scan(c: Coloured, frames_color, frames_depth, poses, props, role, room_mesh, srng,
-               voxel: float = VOXEL) -> Built:
+def build_scan(
+    c: Coloured, frames_color, frames_depth, poses, props, role, room_mesh, srng, voxel: float = VOXEL
+) -> Built:
     """Decimate (maybe) and label one coloured reconstruction; decimation drawn as in the
     sensor tier: half the scans dense, half clustered to 3-5 cm cells."""
     v, f, col = c.vertices, c.faces, c.colors
@@ -1085,12 +1148,19 @@ def build_scan(c: Coloured, frames_color, frames_depth, poses, props, role, room
         col = col[kept]
     ids = label_vertices(v, props, role, room_mesh)
     e = np.linalg.norm(np.diff(v[f][:, [0, 1, 2, 0]], axis=1), axis=2).reshape(-1) if len(f) else np.zeros(1)
-    stats = {"frames": int(len(poses)), "voxel_m": voxel, "trunc_m": TRUNC,
-             "decimation_cell_m": cell, "dense_vertices": int(dense), "vertices": int(len(v)),
-             "faces": int(len(f)), "median_edge_m": float(np.median(e)),
-             "uncolored_share": float((c.hits == 0).mean()) if len(c.hits) else 0.0,
-             "returns_share": float((frames_depth > 0).mean()),
-             "id_vertices": {str(i): int(k) for i, k in zip(*np.unique(ids[ids > 0], return_counts=True))}}
+    stats = {
+        "frames": int(len(poses)),
+        "voxel_m": voxel,
+        "trunc_m": TRUNC,
+        "decimation_cell_m": cell,
+        "dense_vertices": int(dense),
+        "vertices": int(len(v)),
+        "faces": int(len(f)),
+        "median_edge_m": float(np.median(e)),
+        "uncolored_share": float((c.hits == 0).mean()) if len(c.hits) else 0.0,
+        "returns_share": float((frames_depth > 0).mean()),
+        "id_vertices": {str(i): int(k) for i, k in zip(*np.unique(ids[ids > 0], return_counts=True))},
+    }
     return Built(v, f, col, ids, frames_color, frames_depth, poses, stats)
 
 
@@ -1104,12 +1174,27 @@ def write_built(root: Path, scan_id: str, b: Built, props: list, role: str, intr
             things[p.thing.id] = p.thing
             layout[p.thing.id] = S.Placed(p.poses[role])
     room = SimpleNamespace(things=things)
-    S.write_scan(root / scan_id, scan_id, room, layout, b.vertices, b.faces, b.colors, b.ids, b.poses,
-                 b.depth.astype(np.float32) / np.float32(1000.0), b.color, np.eye(4), intr=intr, depth_intr=intr,
-                 sensor_name=SENSOR_NAME)
+    S.write_scan(
+        root / scan_id,
+        scan_id,
+        room,
+        layout,
+        b.vertices,
+        b.faces,
+        b.colors,
+        b.ids,
+        b.poses,
+        b.depth.astype(np.float32) / np.float32(1000.0),
+        b.color,
+        np.eye(4),
+        intr=intr,
+        depth_intr=intr,
+        sensor_name=SENSOR_NAME,
+    )
 
 
 # =========================================================================== the benchmark set
+
 
 def render_pair(seq: Sequence, parts: dict, props: list, occluder, exposure, srng: dict) -> dict:
     """role -> ``insert_objects`` result (color, depth, written, changed) for that part's
@@ -1120,8 +1205,9 @@ def render_pair(seq: Sequence, parts: dict, props: list, occluder, exposure, srn
         if objs is None:
             out[role] = (seq.color[idx], seq.depth[idx], {}, np.zeros(len(idx), bool))
         else:
-            out[role] = insert_objects(seq.color[idx], seq.depth[idx], seq.poses[idx], seq.intr, objs, occluder,
-                                       exposure[idx], srng[role])
+            out[role] = insert_objects(
+                seq.color[idx], seq.depth[idx], seq.poses[idx], seq.intr, objs, occluder, exposure[idx], srng[role]
+            )
     return out
 
 
@@ -1154,8 +1240,15 @@ def _exposure(color: np.ndarray) -> np.ndarray:
     return m / m.mean()
 
 
-def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA, frames=None,
-                      chunk: Optional[int] = None, progress: Optional[Callable] = None) -> dict:
+def generate_hololens(
+    root,
+    pairs: int = DEFAULT_PAIRS,
+    seed: int = 1,
+    data=DATA,
+    frames=None,
+    chunk: Optional[int] = None,
+    progress: Optional[Callable] = None,
+) -> dict:
     """Write ``pairs`` pairs under ``root`` (pair 0 without change, the others changed; see
     the module docstring) and return the benchmark truth (also ``root/benchmark_truth.json``).
 
@@ -1181,24 +1274,39 @@ def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA
     base, base_col = {}, {}
     for role, idx in parts.items():
         base[role] = fuse_part(seq, idx, lo, hi, offsets[role])
-        base_col[role] = colour_mesh(*mesh_volume(base[role].volume), seq.color[idx], seq.depth[idx],
-                                     seq.poses[idx], seq.intr)
+        base_col[role] = colour_mesh(
+            *mesh_volume(base[role].volume), seq.color[idx], seq.depth[idx], seq.poses[idx], seq.intr
+        )
     base_mesh = {role: (c.vertices, c.faces, c.normals) for role, c in base_col.items()}
     scene = build_scene(base_mesh, seq, parts)
     occluder = S._Caster(*_concat_meshes([base_mesh[r][:2] for r in parts]))
     exposure = _exposure(seq.color)
     id_rng = np.random.default_rng([seed, STREAM, 1])
-    log.info("base fusion and scene in %.1f s; support levels %s", time.perf_counter() - t_start,
-             [round(z, 3) for z in scene.levels])
+    log.info(
+        "base fusion and scene in %.1f s; support levels %s",
+        time.perf_counter() - t_start,
+        [round(z, 3) for z in scene.levels],
+    )
 
     entries = []
-    truth = {"generator": GENERATOR, "seed": int(seed), "pairs": int(pairs), "realism": REALISM,
-             "source": {"data": "hololens-000 (DeepVideoMVS sample data, MIT)", "frames": len(seq.poses),
-                        "chunk": int(chunk), "phase": phase, "swap": swap},
-             "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
-             "to_stored": seq.to_stored.tolist(), "support_levels": scene.levels,
-             "parts": {role: [seq.names[i] for i in idx] for role, idx in parts.items()},
-             "scans": {}}
+    truth = {
+        "generator": GENERATOR,
+        "seed": int(seed),
+        "pairs": int(pairs),
+        "realism": REALISM,
+        "source": {
+            "data": "hololens-000 (DeepVideoMVS sample data, MIT)",
+            "frames": len(seq.poses),
+            "chunk": int(chunk),
+            "phase": phase,
+            "swap": swap,
+        },
+        "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
+        "to_stored": seq.to_stored.tolist(),
+        "support_levels": scene.levels,
+        "parts": {role: [seq.names[i] for i in idx] for role, idx in parts.items()},
+        "scans": {},
+    }
     for k in range(pairs):
         clock = time.perf_counter()
         prng = np.random.default_rng([seed, k, STREAM])
@@ -1206,8 +1314,7 @@ def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA
         props = [] if k == 0 else plan_pair(scene, prng, int(prng.integers(3, 6)))
         for attempt in range(4):
             frames_in = render_pair(seq, parts, props, occluder, exposure, srng)
-            thin = {p.thing.id for p in props for role in p.poses
-                    if frames_in[role][2][p.thing.id].sum() < MIN_PIXELS}
+            thin = {p.thing.id for p in props for role in p.poses if frames_in[role][2][p.thing.id].sum() < MIN_PIXELS}
             if not thin:
                 break
             # Hidden behind another object or the room more than the views promised: place
@@ -1225,38 +1332,70 @@ def generate_hololens(root, pairs: int = DEFAULT_PAIRS, seed: int = 1, data=DATA
                 t1 = time.perf_counter()
                 v, f, n = mesh_volume(vol)
                 t2 = time.perf_counter()
-                coloured = recolour(base_col[role], v, f, n, color, depth, seq.poses[idx], seq.intr,
-                                    seq.color[idx], seq.depth[idx], js)
-                log.info("%s: refuse %.1f s, mesh %.1f s, colour %.1f s", role, t1 - t0, t2 - t1,
-                         time.perf_counter() - t2)
-            built[role] = build_scan(coloured, color, depth, seq.poses[idx], props, role, base_mesh[role][:2],
-                                     srng[role])
+                coloured = recolour(
+                    base_col[role], v, f, n, color, depth, seq.poses[idx], seq.intr, seq.color[idx], seq.depth[idx], js
+                )
+                log.info(
+                    "%s: refuse %.1f s, mesh %.1f s, colour %.1f s", role, t1 - t0, t2 - t1, time.perf_counter() - t2
+                )
+            built[role] = build_scan(
+                coloured, color, depth, seq.poses[idx], props, role, base_mesh[role][:2], srng[role]
+            )
         ref_id, resc_id = S._uuid(id_rng), S._uuid(id_rng)
         write_built(root, ref_id, built["reference"], props, "reference", seq.intr)
         write_built(root, resc_id, built["rescan"], props, "rescan", seq.intr)
-        rigid = [{"instance_reference": p.thing.id, "instance_rescan": p.thing.id, "symmetry": 0,
-                  "transform": S._colmajor(p.poses["rescan"] @ np.linalg.inv(p.poses["reference"]))}
-                 for p in props if p.change == "moved"]
-        entries.append({"reference": ref_id, "type": "validation", "ambiguity": [], "scans": [{
-            "reference": resc_id, "transform": S._colmajor(np.eye(4)), "rigid": rigid,
-            "removed": [p.thing.id for p in props if p.change == "removed"], "nonrigid": []}]})
+        rigid = [
+            {
+                "instance_reference": p.thing.id,
+                "instance_rescan": p.thing.id,
+                "symmetry": 0,
+                "transform": S._colmajor(p.poses["rescan"] @ np.linalg.inv(p.poses["reference"])),
+            }
+            for p in props
+            if p.change == "moved"
+        ]
+        entries.append(
+            {
+                "reference": ref_id,
+                "type": "validation",
+                "ambiguity": [],
+                "scans": [
+                    {
+                        "reference": resc_id,
+                        "transform": S._colmajor(np.eye(4)),
+                        "rigid": rigid,
+                        "removed": [p.thing.id for p in props if p.change == "removed"],
+                        "nonrigid": [],
+                    }
+                ],
+            }
+        )
         objects = []
         for p in props:
-            objects.append({"id": p.thing.id, "kind": p.kind, "label": p.thing.label, "type": p.change,
-                            "size_m": [2 * float(p.thing.half[0]), 2 * float(p.thing.half[1]), p.thing.height],
-                            "poses": {r: T.tolist() for r, T in p.poses.items()},
-                            "support_z": p.levels,
-                            "depth_pixels": {r: int(written[r][p.thing.id].sum()) for r in p.poses},
-                            "frames_seen": {r: int((written[r][p.thing.id] > 0).sum()) for r in p.poses},
-                            "vertices": {r: built[r].stats["id_vertices"].get(str(p.thing.id), 0)
-                                         for r in ("reference", "rescan")}})
+            objects.append(
+                {
+                    "id": p.thing.id,
+                    "kind": p.kind,
+                    "label": p.thing.label,
+                    "type": p.change,
+                    "size_m": [2 * float(p.thing.half[0]), 2 * float(p.thing.half[1]), p.thing.height],
+                    "poses": {r: T.tolist() for r, T in p.poses.items()},
+                    "support_z": p.levels,
+                    "depth_pixels": {r: int(written[r][p.thing.id].sum()) for r in p.poses},
+                    "frames_seen": {r: int((written[r][p.thing.id] > 0).sum()) for r in p.poses},
+                    "vertices": {
+                        r: built[r].stats["id_vertices"].get(str(p.thing.id), 0) for r in ("reference", "rescan")
+                    },
+                }
+            )
         for role, sid in (("reference", ref_id), ("rescan", resc_id)):
             st = dict(built[role].stats)
             st.pop("id_vertices")
             rec = {"role": role, "pair": k, "frames": [seq.names[i] for i in parts[role]], "sensor": st}
             if role == "rescan":
-                rec.update({"reference": ref_id, "no_change": k == 0, "changes": objects,
-                            "true_transform": np.eye(4).tolist()})
+                rec.update(
+                    {"reference": ref_id, "no_change": k == 0, "changes": objects, "true_transform": np.eye(4).tolist()}
+                )
             truth["scans"][sid] = rec
         log.info("pair %d (%d objects) in %.1f s", k, len(props), time.perf_counter() - clock)
         if progress:
@@ -1290,9 +1429,15 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     t0 = time.perf_counter()
     try:
-        truth = generate_hololens(a.out, a.pairs, a.seed, a.data,
-                                  progress=lambda d, n: print(f"pair {d}/{n} written ({time.perf_counter() - t0:.0f} s)",
-                                                              file=sys.stderr, flush=True))
+        truth = generate_hololens(
+            a.out,
+            a.pairs,
+            a.seed,
+            a.data,
+            progress=lambda d, n: print(
+                f"pair {d}/{n} written ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True
+            ),
+        )
     except InputError as e:
         print(f"hololens.py: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ mask* changes. Seeds, supervoxels, the optimiser and the objects stage are the m
 own, so the figures it gives are an upper bound on what better masks (e.g. SAM's) could
 add to this pipeline, with everything else as it is.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,8 +19,7 @@ import numpy as np
 from addon.core.errors import InputError
 
 
-def supervoxel_instances(sv_of_vertex: np.ndarray, vertex_instance: np.ndarray,
-                         n_supervoxels: int) -> np.ndarray:
+def supervoxel_instances(sv_of_vertex: np.ndarray, vertex_instance: np.ndarray, n_supervoxels: int) -> np.ndarray:
     """The instance most of each supervoxel's vertices carry.
 
     Parameters
@@ -45,7 +45,7 @@ def supervoxel_instances(sv_of_vertex: np.ndarray, vertex_instance: np.ndarray,
     if not ok.any():
         return out
     pairs, counts = np.unique(np.stack([sv[ok], inst[ok]], 1), axis=0, return_counts=True)
-    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))   # per sv: most, then smallest id
+    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))  # per sv: most, then smallest id
     pairs = pairs[order]
     first = np.r_[True, pairs[1:, 0] != pairs[:-1, 0]]
     out[pairs[first, 0]] = pairs[first, 1]
@@ -62,6 +62,7 @@ def apply_oracle_masks(det, root, rescan_id: str) -> None:
     """Replace a finished Detection's mask labels (every kind, both scans) by the ground
     truth's instances read from the 3RScan root's label files."""
     from addon.core.io_3rscan import find_rescan
+
     from .evaluate import _read_labels
 
     root = Path(root)
@@ -69,8 +70,11 @@ def apply_oracle_masks(det, root, rescan_id: str) -> None:
     for k, (side, folder) in enumerate(zip(det.sides, (root / ref_id, root / rescan_id))):
         _, ids = _read_labels(folder)
         if len(ids) != side.scan.n_vertices:
-            raise InputError(folder, f"its labels hold {len(ids)} vertices but the scan "
-                                     f"{side.scan.n_vertices}: oracle masks need the same mesh")
+            raise InputError(
+                folder,
+                f"its labels hold {len(ids)} vertices but the scan "
+                f"{side.scan.n_vertices}: oracle masks need the same mesh",
+            )
         sv_inst = supervoxel_instances(side.sv.labels, ids, side.sv.n)
         for kind in det._mask_labels:
             det._mask_labels[kind][k] = oracle_labels(det._mask_labels[kind][k], sv_inst)

@@ -68,6 +68,7 @@ Instance ids are consistent within a room: the same physical object has the same
 ``objectId`` in the reference and in every rescan; an added object gets a fresh id.
 Everything is deterministic for a seed (numpy ``default_rng([seed, room, rescan])``).
 """
+
 from __future__ import annotations
 
 import json
@@ -99,6 +100,7 @@ REG_TRANSLATION_M, REG_ROTATION_DEG = 0.01, 0.2
 
 # =========================================================================== meshes
 
+
 @dataclass
 class Mesh:
     """A triangle mesh with per-vertex albedo and normals.
@@ -119,20 +121,22 @@ class Mesh:
     @staticmethod
     def concat(parts: list) -> "Mesh":
         offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
-        return Mesh(np.concatenate([p.vertices for p in parts]),
-                    np.concatenate([p.faces + o for p, o in zip(parts, offsets)]),
-                    np.concatenate([p.albedo for p in parts]),
-                    np.concatenate([p.normals for p in parts]))
+        return Mesh(
+            np.concatenate([p.vertices for p in parts]),
+            np.concatenate([p.faces + o for p, o in zip(parts, offsets)]),
+            np.concatenate([p.albedo for p in parts]),
+            np.concatenate([p.normals for p in parts]),
+        )
 
     def transformed(self, T: np.ndarray) -> "Mesh":
         """The mesh moved by the 4x4 rigid ``T``."""
-        return replace(self, vertices=transform_points(T, self.vertices),
-                       normals=self.normals @ np.asarray(T)[:3, :3].T)
+        return replace(
+            self, vertices=transform_points(T, self.vertices), normals=self.normals @ np.asarray(T)[:3, :3].T
+        )
 
     def painted(self, texture: Callable) -> "Mesh":
         """The mesh with albedo ``texture(vertices, normals) -> (n, 3)``."""
-        return replace(self, albedo=np.clip(texture(self.vertices, self.normals), 0, 1)
-                       .astype(np.float32))
+        return replace(self, albedo=np.clip(texture(self.vertices, self.normals), 0, 1).astype(np.float32))
 
     def welded(self, tol: float = 1e-4) -> "Mesh":
         """Coincident vertices (within ``tol`` m) merged, degenerate triangles dropped.
@@ -178,8 +182,7 @@ def _grid(origin, u, v, spacing: float, drop: Optional[Callable] = None) -> Mesh
     a, b, c, d = a[keep], b[keep], c[keep], d[keep]
     faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     n = np.broadcast_to(_unit(np.cross(u, v)), (P.size // 3, 3)).copy()
-    return Mesh(P.reshape(-1, 3), faces.astype(np.int64),
-                np.zeros((P.size // 3, 3), np.float32), n)
+    return Mesh(P.reshape(-1, 3), faces.astype(np.int64), np.zeros((P.size // 3, 3), np.float32), n)
 
 
 def _box(lo, hi, spacing: float, skip=()) -> Mesh:
@@ -226,16 +229,17 @@ def _lathe(profile, spacing: float, bump: Optional[Callable] = None) -> Mesh:
     P = np.stack([r * np.cos(theta), r * np.sin(theta), np.broadcast_to(z, r.shape)], -1)
     tangent = np.gradient(prof, axis=0)
     nr, nz = tangent[:, 1], -tangent[:, 0]  # the profile's right-hand normal
-    N = np.stack([nr[:, None] * np.cos(theta), nr[:, None] * np.sin(theta),
-                  np.broadcast_to(nz[:, None], (len(prof), n_theta))], -1)
+    N = np.stack(
+        [nr[:, None] * np.cos(theta), nr[:, None] * np.sin(theta), np.broadcast_to(nz[:, None], (len(prof), n_theta))],
+        -1,
+    )
     N = N / np.maximum(np.linalg.norm(N, axis=-1, keepdims=True), 1e-12)
     idx = np.arange(len(prof) * n_theta).reshape(len(prof), n_theta)
     a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
     c, d = np.roll(idx[1:], -1, axis=1), idx[1:]
     faces = np.concatenate([np.stack([a, c, d], -1).reshape(-1, 3), np.stack([a, b, c], -1).reshape(-1, 3)])
     n = P.size // 3
-    return Mesh(P.reshape(-1, 3), faces.astype(np.int64), np.zeros((n, 3), np.float32),
-                N.reshape(-1, 3))
+    return Mesh(P.reshape(-1, 3), faces.astype(np.int64), np.zeros((n, 3), np.float32), N.reshape(-1, 3))
 
 
 def _cylinder(radius: float, z0: float, z1: float, spacing: float, top=True) -> Mesh:
@@ -244,6 +248,7 @@ def _cylinder(radius: float, z0: float, z1: float, spacing: float, top=True) -> 
 
 
 # =========================================================================== textures
+
 
 def _noise(rng: np.random.Generator, scale: float, n: int = 6) -> Callable:
     """A smooth random field of unit variance with features of ~``scale`` metres."""
@@ -266,8 +271,7 @@ def tex_solid(rgb, rng, variation: float = 0.05, scale: float = 0.3) -> Callable
     return lambda p, n: rgb * (1 + variation * f(p))[:, None]
 
 
-def tex_wood(rgb, rng, along=(1, 0, 0), across=(0, 1, 0), plank: float = 0.14,
-             length: float = 1.2) -> Callable:
+def tex_wood(rgb, rng, along=(1, 0, 0), across=(0, 1, 0), plank: float = 0.14, length: float = 1.2) -> Callable:
     """Wood planks running ``along``, ``plank`` m wide, staggered joints, grain stripes."""
     rgb, along, across = np.asarray(rgb, float), _unit(along), _unit(across)
     f, salt = _noise(rng, 0.6), rng.uniform(0, 100)
@@ -279,6 +283,7 @@ def tex_wood(rgb, rng, along=(1, 0, 0), across=(0, 1, 0), plank: float = 0.14,
         board = 0.82 + 0.3 * _hash01(row, col, salt)
         grain = 1 + 0.07 * np.sin(2 * math.pi * (c / 0.045) + 2.5 * f(p))
         return rgb * (board * grain)[:, None]
+
     return tex
 
 
@@ -293,6 +298,7 @@ def tex_tiles(c1, c2, grout, size: float, u=(1, 0, 0), v=(0, 1, 0), gap: float =
         g = gap / size
         is_grout = (a - i < g) | (b - j < g)
         return np.where(is_grout[:, None], grout, col)
+
     return tex
 
 
@@ -302,10 +308,11 @@ def tex_wallpaper(c1, c2, tangent, stripe: float, baseboard=(0.92, 0.92, 0.9)) -
 
     def tex(p, n):
         s, z = p @ tangent, p[:, 2]
-        band = (np.floor(s / stripe) % 2 == 0)
+        band = np.floor(s / stripe) % 2 == 0
         motif = np.abs(np.sin(math.pi * s / stripe)) * np.abs(np.sin(math.pi * z / stripe)) > 0.75
         col = np.where((band & ~motif)[:, None], c1, np.where(motif[:, None], c2 * 0.8, c2))
         return np.where((z < 0.09)[:, None], baseboard, col)
+
     return tex
 
 
@@ -329,13 +336,20 @@ def tex_picture(rng) -> Callable:
     def tex(p, n):
         w = np.stack([np.exp(1.5 * f(p)) for f in fields], 1)
         return (w / w.sum(1, keepdims=True)) @ cols
+
     return tex
 
 
 WOODS = [(0.55, 0.38, 0.22), (0.70, 0.55, 0.38), (0.40, 0.27, 0.17), (0.80, 0.68, 0.50)]
 PAINTS = [(0.88, 0.87, 0.83), (0.30, 0.31, 0.33), (0.75, 0.78, 0.80), (0.62, 0.55, 0.48)]
-FABRICS = [(0.25, 0.35, 0.55), (0.58, 0.20, 0.20), (0.35, 0.48, 0.35), (0.70, 0.64, 0.54),
-           (0.45, 0.45, 0.48), (0.80, 0.60, 0.25)]
+FABRICS = [
+    (0.25, 0.35, 0.55),
+    (0.58, 0.20, 0.20),
+    (0.35, 0.48, 0.35),
+    (0.70, 0.64, 0.54),
+    (0.45, 0.45, 0.48),
+    (0.80, 0.60, 0.25),
+]
 WALLS = [(0.86, 0.84, 0.78), (0.78, 0.83, 0.86), (0.88, 0.80, 0.70), (0.74, 0.80, 0.72)]
 
 
@@ -344,6 +358,7 @@ def _pick(rng, palette):
 
 
 # =========================================================================== things
+
 
 @dataclass
 class Thing:
@@ -430,6 +445,7 @@ def _weld(parts: list) -> Mesh:
 # Each returns (label, nyu40, mesh, half, height, tops, tall). Sizes are drawn from
 # ranges typical of real furniture so vertex counts and occlusions are realistic.
 
+
 def build_table(rng, kind: str = "table"):
     sp = FURNITURE_SPACING
     if kind == "desk":
@@ -445,8 +461,11 @@ def build_table(rng, kind: str = "table"):
     for sx in (-1, 1):
         for sy in (-1, 1):
             cx, cy = sx * (w / 2 - inset - leg / 2), sy * (d / 2 - inset - leg / 2)
-            parts.append(_box((cx - leg / 2, cy - leg / 2, 0), (cx + leg / 2, cy + leg / 2, h - th),
-                              sp, skip=("-z", "+z")).painted(legs_col))
+            parts.append(
+                _box(
+                    (cx - leg / 2, cy - leg / 2, 0), (cx + leg / 2, cy + leg / 2, h - th), sp, skip=("-z", "+z")
+                ).painted(legs_col)
+            )
     tops = [(-w / 2 + 0.03, w / 2 - 0.03, -d / 2 + 0.03, d / 2 - 0.03, h)]
     nyu = {"desk": 14, "coffee table": 7, "table": 7}[kind]
     return kind, nyu, _weld(parts), np.array([w / 2, d / 2]), h, tops, False
@@ -463,10 +482,14 @@ def build_chair(rng):
         for sy in (-1, 1):
             cx, cy = sx * (s / 2 - leg / 2 - 0.01), sy * (s / 2 - leg / 2 - 0.01)
             top = hs + back if sy < 0 else hs - th
-            parts.append(_box((cx - leg / 2, cy - leg / 2, 0), (cx + leg / 2, cy + leg / 2, top),
-                              sp, skip=("-z",)).painted(frame_col))
-    parts.append(_box((-s / 2 + leg, -s / 2, hs + back * 0.45), (s / 2 - leg, -s / 2 + 0.03, hs + back),
-                      sp).painted(seat_col))
+            parts.append(
+                _box((cx - leg / 2, cy - leg / 2, 0), (cx + leg / 2, cy + leg / 2, top), sp, skip=("-z",)).painted(
+                    frame_col
+                )
+            )
+    parts.append(
+        _box((-s / 2 + leg, -s / 2, hs + back * 0.45), (s / 2 - leg, -s / 2 + 0.03, hs + back), sp).painted(seat_col)
+    )
     return "chair", 5, _weld(parts), np.array([s / 2, s / 2]), hs + back, [], False
 
 
@@ -482,8 +505,11 @@ def build_sofa(rng):
     cw = (w - 2 * arm) / n_cush
     for i in range(n_cush):
         x0 = -w / 2 + arm + i * cw
-        parts.append(_box((x0 + 0.005, -d / 2 + backd, seat_z), (x0 + cw - 0.005, d / 2 - 0.02, seat_z + 0.12),
-                          sp, skip=("-z",)).painted(fab2))
+        parts.append(
+            _box(
+                (x0 + 0.005, -d / 2 + backd, seat_z), (x0 + cw - 0.005, d / 2 - 0.02, seat_z + 0.12), sp, skip=("-z",)
+            ).painted(fab2)
+        )
     parts.append(_box((-w / 2, -d / 2, seat_z), (w / 2, -d / 2 + backd, 0.85), sp, skip=("-z",)).painted(fab))
     for sx in (-1, 1):
         x0 = -w / 2 if sx < 0 else w / 2 - arm
@@ -491,8 +517,9 @@ def build_sofa(rng):
     for sx in (-1, 1):
         for sy in (-1, 1):
             cx, cy = sx * (w / 2 - 0.06), sy * (d / 2 - 0.06)
-            parts.append(_box((cx - 0.03, cy - 0.03, 0), (cx + 0.03, cy + 0.03, 0.08), sp,
-                              skip=("-z", "+z")).painted(feet))
+            parts.append(
+                _box((cx - 0.03, cy - 0.03, 0), (cx + 0.03, cy + 0.03, 0.08), sp, skip=("-z", "+z")).painted(feet)
+            )
     tops = [(-w / 2 + arm + 0.02, w / 2 - arm - 0.02, -d / 2 + backd + 0.02, d / 2 - 0.05, seat_z + 0.12)]
     return "sofa", 6, _weld(parts), np.array([w / 2, d / 2]), 0.85, tops, False
 
@@ -502,15 +529,17 @@ def build_bed(rng):
     w, L = rng.uniform(1.4, 1.8), rng.uniform(1.95, 2.1)
     frame = tex_wood(_pick(rng, WOODS), rng, plank=0.2)
     duvet = tex_stripes(_pick(rng, FABRICS), _pick(rng, FABRICS), 0, rng.uniform(0.08, 0.2))
-    parts = [_box((-w / 2, -L / 2, 0.05), (w / 2, L / 2, 0.32), sp, skip=("-z",)).painted(frame),
-             _box((-w / 2 + 0.03, -L / 2 + 0.07, 0.32), (w / 2 - 0.03, L / 2 - 0.02, 0.55), sp,
-                  skip=("-z",)).painted(duvet),
-             _box((-w / 2, -L / 2, 0.05), (w / 2, -L / 2 + 0.06, 1.0), sp, skip=("-z",)).painted(frame)]
+    parts = [
+        _box((-w / 2, -L / 2, 0.05), (w / 2, L / 2, 0.32), sp, skip=("-z",)).painted(frame),
+        _box((-w / 2 + 0.03, -L / 2 + 0.07, 0.32), (w / 2 - 0.03, L / 2 - 0.02, 0.55), sp, skip=("-z",)).painted(duvet),
+        _box((-w / 2, -L / 2, 0.05), (w / 2, -L / 2 + 0.06, 1.0), sp, skip=("-z",)).painted(frame),
+    ]
     for sx in (-1, 1):
         for sy in (-1, 1):
             cx, cy = sx * (w / 2 - 0.05), sy * (L / 2 - 0.05)
-            parts.append(_box((cx - 0.03, cy - 0.03, 0), (cx + 0.03, cy + 0.03, 0.05), sp,
-                              skip=("-z", "+z")).painted(frame))
+            parts.append(
+                _box((cx - 0.03, cy - 0.03, 0), (cx + 0.03, cy + 0.03, 0.05), sp, skip=("-z", "+z")).painted(frame)
+            )
     tops = [(-w / 2 + 0.06, w / 2 - 0.06, -L / 2 + 0.1, L / 2 - 0.05, 0.55)]
     return "bed", 4, _weld(parts), np.array([w / 2, L / 2]), 1.0, tops, False
 
@@ -535,14 +564,19 @@ def build_cabinet(rng, kind: str = "cabinet"):
         seam |= p[:, 2] < 0.06
         return np.where(seam[:, None], col * 0.55, col)
 
-    parts = [_box((-w / 2, -d / 2, 0), (w / 2, d / 2, h), sp, skip=("-z", "+y")).painted(base),
-             _grid((-w / 2, d / 2, 0), (0, 0, h), (w, 0, 0), sp).painted(front)]
+    parts = [
+        _box((-w / 2, -d / 2, 0), (w / 2, d / 2, h), sp, skip=("-z", "+y")).painted(base),
+        _grid((-w / 2, d / 2, 0), (0, 0, h), (w, 0, 0), sp).painted(front),
+    ]
     handle = tex_solid((0.7, 0.7, 0.72), rng)
     for k in range(n_doors):
         hx = -w / 2 + (k + 0.5) * w / n_doors + (0.12 if k == 0 and n_doors == 2 else -0.12 if n_doors == 2 else 0)
         hz = min(h - 0.15, 1.0)
-        parts.append(_box((hx - 0.01, d / 2, hz - 0.06), (hx + 0.01, d / 2 + 0.025, hz + 0.06),
-                          SMALL_SPACING, skip=("-y",)).painted(handle))
+        parts.append(
+            _box(
+                (hx - 0.01, d / 2, hz - 0.06), (hx + 0.01, d / 2 + 0.025, hz + 0.06), SMALL_SPACING, skip=("-y",)
+            ).painted(handle)
+        )
     tops = [] if kind == "wardrobe" else [(-w / 2 + 0.02, w / 2 - 0.02, -d / 2 + 0.02, d / 2 - 0.02, h)]
     nyu = {"nightstand": 32, "wardrobe": 39, "cabinet": 3}[kind]
     return kind, nyu, _weld(parts), np.array([w / 2, d / 2]), h, tops, kind == "wardrobe"
@@ -553,9 +587,11 @@ def build_shelf(rng):
     w, d, h = rng.uniform(0.8, 1.2), rng.uniform(0.3, 0.38), rng.uniform(1.4, 1.9)
     th, n_boards = 0.02, int(rng.integers(4, 6))
     wood = tex_wood(_pick(rng, WOODS), rng, along=(0, 0, 1), across=(1, 0, 0), plank=0.3)
-    parts = [_box((-w / 2, -d / 2, 0), (-w / 2 + th, d / 2, h), sp, skip=("-z",)).painted(wood),
-             _box((w / 2 - th, -d / 2, 0), (w / 2, d / 2, h), sp, skip=("-z",)).painted(wood),
-             _grid((-w / 2, -d / 2 + 0.005, 0), (0, 0, h), (w, 0, 0), sp).painted(wood)]
+    parts = [
+        _box((-w / 2, -d / 2, 0), (-w / 2 + th, d / 2, h), sp, skip=("-z",)).painted(wood),
+        _box((w / 2 - th, -d / 2, 0), (w / 2, d / 2, h), sp, skip=("-z",)).painted(wood),
+        _grid((-w / 2, -d / 2 + 0.005, 0), (0, 0, h), (w, 0, 0), sp).painted(wood),
+    ]
     zs = np.linspace(0.05, h - th, n_boards)
     for z in zs:
         parts.append(_box((-w / 2 + th, -d / 2, z), (w / 2 - th, d / 2, z + th), sp).painted(wood))
@@ -566,8 +602,14 @@ def build_shelf(rng):
             bw, bh = rng.uniform(0.02, 0.06), min(rng.uniform(0.15, 0.28), z1 - z0 - 0.03)
             if rng.random() < 0.75:
                 bd = rng.uniform(0.15, d - 0.04)
-                parts.append(_box((x, -d / 2 + 0.01, z0 + th), (x + bw, -d / 2 + 0.01 + bd, z0 + th + bh),
-                                  SMALL_SPACING, skip=("-z",)).painted(tex_solid(rng.uniform(0.1, 0.9, 3), rng)))
+                parts.append(
+                    _box(
+                        (x, -d / 2 + 0.01, z0 + th),
+                        (x + bw, -d / 2 + 0.01 + bd, z0 + th + bh),
+                        SMALL_SPACING,
+                        skip=("-z",),
+                    ).painted(tex_solid(rng.uniform(0.1, 0.9, 3), rng))
+                )
             x += bw + 0.003
     tops = [(-w / 2 + 0.03, w / 2 - 0.03, -d / 2 + 0.03, d / 2 - 0.03, h)]
     return "shelf", 15, _weld(parts), np.array([w / 2, d / 2]), h, tops, True
@@ -582,9 +624,11 @@ def build_lamp(rng, kind: str = "lamp"):
     metal = tex_solid(_pick(rng, PAINTS), rng)
     shade = tex_solid(_pick(rng, [(0.95, 0.92, 0.8), (0.85, 0.75, 0.6), (0.3, 0.35, 0.4)]), rng, 0.02)
     top = pole_h + shade_h * 0.6
-    parts = [_cylinder(base_r, 0.0, 0.025, sp).painted(metal),
-             _cylinder(0.013, 0.025, pole_h, sp, top=False).painted(metal),
-             _lathe([(shade_r1, top - shade_h), (shade_r0, top), (0.0, top)], sp).painted(shade)]
+    parts = [
+        _cylinder(base_r, 0.0, 0.025, sp).painted(metal),
+        _cylinder(0.013, 0.025, pole_h, sp, top=False).painted(metal),
+        _lathe([(shade_r1, top - shade_h), (shade_r0, top), (0.0, top)], sp).painted(shade),
+    ]
     nyu = 35
     return kind, nyu, _weld(parts), np.array([shade_r1, shade_r1]), top, [], False
 
@@ -593,8 +637,9 @@ def build_bin(rng):
     sp = SMALL_SPACING
     r, h = rng.uniform(0.12, 0.18), rng.uniform(0.3, 0.42)
     col = tex_solid(_pick(rng, PAINTS + FABRICS), rng, 0.03)
-    mesh = _lathe([(0.0, 0.0), (r * 0.85, 0.0), (r, h), (r - 0.008, h), (r * 0.85 - 0.008, 0.015),
-                   (0.0, 0.015)], sp).painted(col)
+    mesh = _lathe(
+        [(0.0, 0.0), (r * 0.85, 0.0), (r, h), (r - 0.008, h), (r * 0.85 - 0.008, 0.015), (0.0, 0.015)], sp
+    ).painted(col)
     return "trash can", 40, mesh.welded(), np.array([r, r]), h, [], False
 
 
@@ -610,22 +655,27 @@ def build_plant(rng):
     ang = np.linspace(-math.pi / 2, math.pi / 2, 12)
     prof = np.stack([fr * np.cos(ang), hp + fh / 2 + fh / 2 * np.sin(ang)], 1)
     prof[0, 0] = prof[-1, 0] = 0.0
-    parts = [_lathe([(0.0, 0.0), (r * 0.75, 0.0), (r, hp), (0.0, hp)], sp).painted(pot),
-             _lathe(prof, sp * 1.5, bump).painted(leaf)]
+    parts = [
+        _lathe([(0.0, 0.0), (r * 0.75, 0.0), (r, hp), (0.0, hp)], sp).painted(pot),
+        _lathe(prof, sp * 1.5, bump).painted(leaf),
+    ]
     return "plant", 40, _weld(parts), np.array([max(r, fr * 0.8)] * 2), hp + fh, [], False
 
 
 # ---------------------------------------------------------------- small things
+
 
 def build_monitor(rng):
     sp = SMALL_SPACING
     w, hgt = rng.uniform(0.48, 0.62), rng.uniform(0.3, 0.38)
     dark, screen = tex_solid((0.08, 0.08, 0.09), rng, 0.02), tex_solid((0.14, 0.16, 0.2), rng, 0.1)
     z0 = 0.1
-    parts = [_box((-0.11, -0.09, 0), (0.11, 0.09, 0.012), sp, skip=("-z",)).painted(dark),
-             _box((-0.025, -0.05, 0.012), (0.025, -0.02, z0 + 0.1), sp, skip=("-z",)).painted(dark),
-             _box((-w / 2, -0.02, z0), (w / 2, 0.01, z0 + hgt), sp, skip=("+y",)).painted(dark),
-             _grid((-w / 2, 0.01, z0), (0, 0, hgt), (w, 0, 0), sp).painted(screen)]
+    parts = [
+        _box((-0.11, -0.09, 0), (0.11, 0.09, 0.012), sp, skip=("-z",)).painted(dark),
+        _box((-0.025, -0.05, 0.012), (0.025, -0.02, z0 + 0.1), sp, skip=("-z",)).painted(dark),
+        _box((-w / 2, -0.02, z0), (w / 2, 0.01, z0 + hgt), sp, skip=("+y",)).painted(dark),
+        _grid((-w / 2, 0.01, z0), (0, 0, hgt), (w, 0, 0), sp).painted(screen),
+    ]
     return "monitor", 40, _weld(parts), np.array([w / 2, 0.09]), z0 + hgt, [], False
 
 
@@ -635,8 +685,9 @@ def build_pillow(rng):
     mesh = mesh.painted(tex_solid(_pick(rng, FABRICS + [(0.92, 0.92, 0.9)]), rng, 0.06, 0.05)).welded()
     # Puff the top: pillows are rounded, so nudge vertices up towards the middle.
     v = mesh.vertices.copy()
-    v[:, 2] += 0.35 * h * np.clip(1 - (2 * v[:, 0] / w) ** 2, 0, 1) * np.clip(1 - (2 * v[:, 1] / d) ** 2, 0, 1) \
-        * (v[:, 2] / h)
+    v[:, 2] += (
+        0.35 * h * np.clip(1 - (2 * v[:, 0] / w) ** 2, 0, 1) * np.clip(1 - (2 * v[:, 1] / d) ** 2, 0, 1) * (v[:, 2] / h)
+    )
     return "pillow", 18, replace(mesh, vertices=v), np.array([w / 2, d / 2]), 1.35 * h, [], False
 
 
@@ -651,15 +702,34 @@ def build_box(rng, big: bool = False):
     def tex(p, n):  # a tape strip over the middle of the lid
         on_tape = (np.abs(p[:, 0]) < 0.03) & (p[:, 2] > h - 1e-6)
         return np.where(on_tape[:, None], tape(p, n), base(p, n))
-    return "box", 29, mesh.painted(tex).welded(), np.array([w / 2, d / 2]), h, \
-        [(-w / 2 + 0.02, w / 2 - 0.02, -d / 2 + 0.02, d / 2 - 0.02, h)] if big else [], False
+
+    return (
+        "box",
+        29,
+        mesh.painted(tex).welded(),
+        np.array([w / 2, d / 2]),
+        h,
+        [(-w / 2 + 0.02, w / 2 - 0.02, -d / 2 + 0.02, d / 2 - 0.02, h)] if big else [],
+        False,
+    )
 
 
 def build_vase(rng):
     r, h = rng.uniform(0.05, 0.09), rng.uniform(0.18, 0.32)
     col = tex_solid(rng.uniform(0.1, 0.9, 3), rng, 0.05)
-    mesh = _lathe([(0.0, 0.0), (r, 0.0), (r * 1.3, h * 0.4), (r * 0.6, h * 0.85), (r * 0.75, h),
-                   (r * 0.6, h), (r * 0.5, h * 0.8), (0.0, h * 0.8)], SMALL_SPACING).painted(col)
+    mesh = _lathe(
+        [
+            (0.0, 0.0),
+            (r, 0.0),
+            (r * 1.3, h * 0.4),
+            (r * 0.6, h * 0.85),
+            (r * 0.75, h),
+            (r * 0.6, h),
+            (r * 0.5, h * 0.8),
+            (0.0, h * 0.8),
+        ],
+        SMALL_SPACING,
+    ).painted(col)
     return "vase", 40, mesh.welded(), np.array([r * 1.3] * 2), h, [], False
 
 
@@ -668,30 +738,55 @@ def build_books(rng):
     for _ in range(int(rng.integers(2, 5))):
         t = rng.uniform(0.025, 0.05)
         jitter = rng.uniform(-0.015, 0.015, 2)
-        parts.append(_box((-w / 2 + jitter[0], -d / 2 + jitter[1], z), (w / 2 + jitter[0], d / 2 + jitter[1], z + t),
-                          SMALL_SPACING, skip=("-z",)).painted(tex_solid(rng.uniform(0.1, 0.9, 3), rng, 0.04)))
+        parts.append(
+            _box(
+                (-w / 2 + jitter[0], -d / 2 + jitter[1], z),
+                (w / 2 + jitter[0], d / 2 + jitter[1], z + t),
+                SMALL_SPACING,
+                skip=("-z",),
+            ).painted(tex_solid(rng.uniform(0.1, 0.9, 3), rng, 0.04))
+        )
         z += t
     return "books", 23, _weld(parts), np.array([w / 2 + 0.015, d / 2 + 0.015]), z, [], False
 
 
-FURNITURE = {"table": lambda r: build_table(r, "table"), "desk": lambda r: build_table(r, "desk"),
-             "coffee table": lambda r: build_table(r, "coffee table"), "chair": build_chair,
-             "sofa": build_sofa, "bed": build_bed, "cabinet": lambda r: build_cabinet(r, "cabinet"),
-             "nightstand": lambda r: build_cabinet(r, "nightstand"),
-             "wardrobe": lambda r: build_cabinet(r, "wardrobe"), "shelf": build_shelf,
-             "lamp": build_lamp, "trash can": build_bin, "plant": build_plant,
-             "big box": lambda r: build_box(r, True)}
-SMALL = {"monitor": build_monitor, "pillow": build_pillow, "box": build_box, "vase": build_vase,
-         "books": build_books, "table lamp": lambda r: build_lamp(r, "table lamp")}
+FURNITURE = {
+    "table": lambda r: build_table(r, "table"),
+    "desk": lambda r: build_table(r, "desk"),
+    "coffee table": lambda r: build_table(r, "coffee table"),
+    "chair": build_chair,
+    "sofa": build_sofa,
+    "bed": build_bed,
+    "cabinet": lambda r: build_cabinet(r, "cabinet"),
+    "nightstand": lambda r: build_cabinet(r, "nightstand"),
+    "wardrobe": lambda r: build_cabinet(r, "wardrobe"),
+    "shelf": build_shelf,
+    "lamp": build_lamp,
+    "trash can": build_bin,
+    "plant": build_plant,
+    "big box": lambda r: build_box(r, True),
+}
+SMALL = {
+    "monitor": build_monitor,
+    "pillow": build_pillow,
+    "box": build_box,
+    "vase": build_vase,
+    "books": build_books,
+    "table lamp": lambda r: build_lamp(r, "table lamp"),
+}
 #: What may stand on what (small thing -> support labels).
-SUPPORTS = {"monitor": ("desk", "table"), "pillow": ("bed", "sofa"),
-            "box": ("cabinet", "shelf", "table", "desk", "nightstand", "box", "coffee table"),
-            "vase": ("table", "coffee table", "cabinet", "shelf", "nightstand"),
-            "books": ("table", "desk", "coffee table", "nightstand", "cabinet"),
-            "table lamp": ("nightstand", "desk", "cabinet")}
+SUPPORTS = {
+    "monitor": ("desk", "table"),
+    "pillow": ("bed", "sofa"),
+    "box": ("cabinet", "shelf", "table", "desk", "nightstand", "box", "coffee table"),
+    "vase": ("table", "coffee table", "cabinet", "shelf", "nightstand"),
+    "books": ("table", "desk", "coffee table", "nightstand", "cabinet"),
+    "table lamp": ("nightstand", "desk", "cabinet"),
+}
 
 
 # =========================================================================== the room
+
 
 @dataclass
 class Room:
@@ -737,10 +832,12 @@ class Room:
 # Walls: index -> (origin of the wall's inner face, tangent, inward normal); the
 # wall's frame has its back (-y) against the wall, so yaw maps local +y to inward.
 def _walls(W: float, D: float):
-    return [((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), 0.0),
-            ((W, 0.0), (0.0, 1.0), (-1.0, 0.0), math.pi / 2),
-            ((W, D), (-1.0, 0.0), (0.0, -1.0), math.pi),
-            ((0.0, D), (0.0, -1.0), (1.0, 0.0), -math.pi / 2)]
+    return [
+        ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0), 0.0),
+        ((W, 0.0), (0.0, 1.0), (-1.0, 0.0), math.pi / 2),
+        ((W, D), (-1.0, 0.0), (0.0, -1.0), math.pi),
+        ((0.0, D), (0.0, -1.0), (1.0, 0.0), -math.pi / 2),
+    ]
 
 
 def _wall_length(W, D, k):
@@ -832,8 +929,12 @@ def top_free(room: Room, layout: dict, thing: Thing, pose: np.ndarray, parent: i
         return False
     grown = _rect(thing, pose, 0.02)
     for oid, p in layout.items():
-        if oid != thing.id and oid not in ignore and p.parent == parent and \
-                rects_overlap(grown, _rect(room.things[oid], p.pose)):
+        if (
+            oid != thing.id
+            and oid not in ignore
+            and p.parent == parent
+            and rects_overlap(grown, _rect(room.things[oid], p.pose))
+        ):
             return False
     return True
 
@@ -885,6 +986,7 @@ def _in_region(xy, region, shrink: float = 0.0) -> bool:
 
 # ---------------------------------------------------------------- structure
 
+
 def _build_structure(room: Room, rng) -> None:
     """Floor, four walls (one with a doorway and a short dark corridor behind it), a
     window with a curtain, a door, pictures; fills ``room.keepouts``."""
@@ -892,8 +994,14 @@ def _build_structure(room: Room, rng) -> None:
     H, sp = ROOM_HEIGHT, STRUCTURE_SPACING
     if rng.random() < 0.55:
         along = (1, 0, 0) if rng.random() < 0.5 else (0, 1, 0)
-        floor_tex = tex_wood(_pick(rng, WOODS), rng, along=along, across=(along[1], along[0], 0),
-                             plank=rng.uniform(0.12, 0.2), length=rng.uniform(0.9, 1.5))
+        floor_tex = tex_wood(
+            _pick(rng, WOODS),
+            rng,
+            along=along,
+            across=(along[1], along[0], 0),
+            plank=rng.uniform(0.12, 0.2),
+            length=rng.uniform(0.9, 1.5),
+        )
     else:
         c1 = _pick(rng, [(0.85, 0.83, 0.78), (0.6, 0.6, 0.62), (0.75, 0.6, 0.45)])
         floor_tex = tex_tiles(c1, c1 * rng.uniform(0.75, 0.9), c1 * 0.55, rng.uniform(0.3, 0.5))
@@ -921,23 +1029,31 @@ def _build_structure(room: Room, rng) -> None:
 
     # A dark corridor behind the doorway, seen when the door is open.
     dark = tex_solid((0.22, 0.2, 0.18), rng, 0.1)
-    corr = Mesh.concat([_grid((-0.1, -1.2, 0), (door_w + 0.2, 0, 0), (0, 1.2, 0), sp),      # floor
-                        _grid((-0.1, -1.2, 0), (0, 1.2, 0), (0, 0, door_h), sp),            # left
-                        _grid((door_w + 0.1, -1.2, 0), (0, 0, door_h), (0, 1.2, 0), sp),    # right
-                        _grid((-0.1, -1.2, 0), (0, 0, door_h), (door_w + 0.2, 0, 0), sp),   # back
-                        _grid((-0.1, -1.2, door_h), (0, 1.2, 0), (door_w + 0.2, 0, 0), sp)]).painted(dark)
+    corr = Mesh.concat(
+        [
+            _grid((-0.1, -1.2, 0), (door_w + 0.2, 0, 0), (0, 1.2, 0), sp),  # floor
+            _grid((-0.1, -1.2, 0), (0, 1.2, 0), (0, 0, door_h), sp),  # left
+            _grid((door_w + 0.1, -1.2, 0), (0, 0, door_h), (0, 1.2, 0), sp),  # right
+            _grid((-0.1, -1.2, 0), (0, 0, door_h), (door_w + 0.2, 0, 0), sp),  # back
+            _grid((-0.1, -1.2, door_h), (0, 1.2, 0), (door_w + 0.2, 0, 0), sp),
+        ]
+    ).painted(dark)
     corridor = _add_static(room, ("wall", 1, corr.welded()))
     room.layout[corridor.id] = Placed(_wall_pose(W, D, k_door, s_door, 0.0))
 
     # The door: a panel hinged at the doorway's start, state = opening angle (rad).
     door_col = tex_wood(_pick(rng, WOODS + PAINTS), rng, along=(0, 0, 1), across=(1, 0, 0), plank=0.3)
     handle = tex_solid((0.75, 0.75, 0.7), rng)
-    panel = Mesh.concat([_box((0, 0, 0), (door_w, 0.04, door_h), sp).painted(door_col),
-                         _box((door_w - 0.12, 0.04, 1.0), (door_w - 0.06, 0.07, 1.04), SMALL_SPACING,
-                              skip=("-y",)).painted(handle)]).welded()
+    panel = Mesh.concat(
+        [
+            _box((0, 0, 0), (door_w, 0.04, door_h), sp).painted(door_col),
+            _box((door_w - 0.12, 0.04, 1.0), (door_w - 0.06, 0.07, 1.04), SMALL_SPACING, skip=("-y",)).painted(handle),
+        ]
+    ).welded()
 
     def door_variant(angle, panel=panel):
         return panel.transformed(_rot_z(float(angle)))
+
     door = room.new_thing(("door", 8, panel, (door_w / 2, 0.02), door_h, [], False), "door")
     door.variant = door_variant
     room.door = door.id
@@ -956,9 +1072,14 @@ def _build_structure(room: Room, rng) -> None:
     def pane(p, n):  # glass inside a 6 cm white frame
         inner = (p[:, 0] > 0.06) & (p[:, 0] < win_w - 0.06) & (p[:, 2] > 0.96) & (p[:, 2] < 2.04)
         return np.where(inner[:, None], glass(p, n), frame_col(p, n))
-    win = Mesh.concat([_box((0, 0, 0.9), (win_w, 0.05, 2.1), sp, skip=("+y",)).painted(frame_col),
-                       _grid((0, 0.05, 0.9), (0, 0, 1.2), (win_w, 0, 0), sp).painted(pane),
-                       _box((-0.05, 0.0, 0.86), (win_w + 0.05, 0.2, 0.9), sp).painted(frame_col)]).welded()
+
+    win = Mesh.concat(
+        [
+            _box((0, 0, 0.9), (win_w, 0.05, 2.1), sp, skip=("+y",)).painted(frame_col),
+            _grid((0, 0.05, 0.9), (0, 0, 1.2), (win_w, 0, 0), sp).painted(pane),
+            _box((-0.05, 0.0, 0.86), (win_w + 0.05, 0.2, 0.9), sp).painted(frame_col),
+        ]
+    ).welded()
     window = _add_static(room, ("window", 9, win))
     room.layout[window.id] = Placed(_wall_pose(W, D, k_win, s_win, 0.0))
     room.keepouts.append((_rect_from(W, D, k_win, s_win, win_w, 0.45), 0.85))
@@ -977,6 +1098,7 @@ def _build_structure(room: Room, rng) -> None:
         v[:, 1] = 0.12 + amp / math.sqrt(frac) * (0.5 + 0.5 * np.sin(2 * math.pi * x_nat / lam))
         m = replace(m, vertices=v)
         return m.painted(lambda p, n: cur_tex(np.stack([x_nat, p[:, 1], p[:, 2]], 1), n))
+
     cur = room.new_thing(("curtain", 16, curtain_variant(1.0), (cur_w / 2, 0.1), 2.5, [], False), "curtain")
     cur.variant = curtain_variant
     room.curtain = cur.id
@@ -990,9 +1112,12 @@ def _build_structure(room: Room, rng) -> None:
         L = _wall_length(W, D, k)
         pw, ph = rng.uniform(0.35, 0.8), rng.uniform(0.3, 0.6)
         frame = tex_solid((0.15, 0.12, 0.1), rng)
-        pic = Mesh.concat([_box((-pw / 2, 0, 0), (pw / 2, 0.025, ph), SMALL_SPACING, skip=("-y", "+y")).painted(frame),
-                           _grid((-pw / 2, 0.025, 0), (0, 0, ph), (pw, 0, 0), SMALL_SPACING).painted(tex_picture(rng))
-                           ]).welded()
+        pic = Mesh.concat(
+            [
+                _box((-pw / 2, 0, 0), (pw / 2, 0.025, ph), SMALL_SPACING, skip=("-y", "+y")).painted(frame),
+                _grid((-pw / 2, 0.025, 0), (0, 0, ph), (pw, 0, 0), SMALL_SPACING).painted(tex_picture(rng)),
+            ]
+        ).welded()
         p = _add_static(room, ("picture", 11, pic))
         room.layout[p.id] = Placed(_wall_pose(W, D, k, rng.uniform(pw, L - pw), 0.0, z=rng.uniform(1.2, 1.7)))
 
@@ -1011,18 +1136,43 @@ def _add_static(room: Room, built3) -> Thing:
 
 
 ROOM_KINDS = {
-    "office": [("desk", "wall", ["monitor", "books"]), ("desk", "wall", ["monitor"]), ("chair", "front", []),
-               ("chair", "front", []), ("shelf", "wall", []), ("cabinet", "wall", ["box", "vase"]),
-               ("trash can", "free", []), ("plant", "wall", []), ("table", "free", ["books", "box"]),
-               ("chair", "free", []), ("big box", "free", ["box"])],
-    "bedroom": [("bed", "wall", ["pillow", "pillow"]), ("nightstand", "wall", ["table lamp"]),
-                ("wardrobe", "wall", []), ("desk", "wall", ["books", "monitor"]), ("chair", "front", []),
-                ("plant", "wall", []), ("trash can", "free", []), ("cabinet", "wall", ["box"]),
-                ("lamp", "wall", [])],
-    "living room": [("sofa", "wall", ["pillow"]), ("coffee table", "free", ["vase", "books"]),
-                    ("chair", "free", []), ("chair", "free", []), ("shelf", "wall", []),
-                    ("cabinet", "wall", ["box", "table lamp"]), ("lamp", "wall", []), ("plant", "free", []),
-                    ("table", "free", ["box"]), ("chair", "front", []), ("trash can", "free", [])],
+    "office": [
+        ("desk", "wall", ["monitor", "books"]),
+        ("desk", "wall", ["monitor"]),
+        ("chair", "front", []),
+        ("chair", "front", []),
+        ("shelf", "wall", []),
+        ("cabinet", "wall", ["box", "vase"]),
+        ("trash can", "free", []),
+        ("plant", "wall", []),
+        ("table", "free", ["books", "box"]),
+        ("chair", "free", []),
+        ("big box", "free", ["box"]),
+    ],
+    "bedroom": [
+        ("bed", "wall", ["pillow", "pillow"]),
+        ("nightstand", "wall", ["table lamp"]),
+        ("wardrobe", "wall", []),
+        ("desk", "wall", ["books", "monitor"]),
+        ("chair", "front", []),
+        ("plant", "wall", []),
+        ("trash can", "free", []),
+        ("cabinet", "wall", ["box"]),
+        ("lamp", "wall", []),
+    ],
+    "living room": [
+        ("sofa", "wall", ["pillow"]),
+        ("coffee table", "free", ["vase", "books"]),
+        ("chair", "free", []),
+        ("chair", "free", []),
+        ("shelf", "wall", []),
+        ("cabinet", "wall", ["box", "table lamp"]),
+        ("lamp", "wall", []),
+        ("plant", "free", []),
+        ("table", "free", ["box"]),
+        ("chair", "front", []),
+        ("trash can", "free", []),
+    ],
 }
 
 
@@ -1067,6 +1217,7 @@ def build_room(index: int, rng: np.random.Generator) -> Room:
 
 # =========================================================================== changes
 
+
 @dataclass
 class Change:
     """One object-level change of a rescan (what 3RScan.json records).
@@ -1087,8 +1238,7 @@ class Change:
     turn_deg: float = 0.0
 
     def to_json(self) -> dict:
-        d = {"type": self.type, "id": self.id, "label": self.label, "small": self.small,
-             "carried_by": self.carried_by}
+        d = {"type": self.type, "id": self.id, "label": self.label, "small": self.small, "carried_by": self.carried_by}
         if self.motion is not None:
             d.update(motion=self.motion.tolist(), shift_m=self.shift_m, turn_deg=self.turn_deg)
         return d
@@ -1127,17 +1277,27 @@ def _try_move(room, layout, tid, small: bool, region, rng):
             if new is None or np.linalg.norm(new[:2, 3] - p.pose[:2, 3]) < 0.6:
                 continue
         else:
-            supports = [k for k, q in layout.items() if k != p.parent and k not in carried and k != tid
-                        and room.things[k].tops and room.things[k].label in SUPPORTS.get(t.label, ())
-                        and _in_region(q.pose[:2, 3], region)]
+            supports = [
+                k
+                for k, q in layout.items()
+                if k != p.parent
+                and k not in carried
+                and k != tid
+                and room.things[k].tops
+                and room.things[k].label in SUPPORTS.get(t.label, ())
+                and _in_region(q.pose[:2, 3], region)
+            ]
             if not supports:
                 return None
             parent = supports[int(rng.integers(len(supports)))]
             new = _sample_on_top(room, layout, t, parent, rng, tries=5)
             if new is None:
                 continue
-        ok = top_free(room, layout, t, new, parent, ignore={tid}) if parent is not None else \
-            floor_free(room, layout, t, new, ignore={tid} | carried)
+        ok = (
+            top_free(room, layout, t, new, parent, ignore={tid})
+            if parent is not None
+            else floor_free(room, layout, t, new, ignore={tid} | carried)
+        )
         if ok and (small or parent is not None or _in_region(new[:2, 3], region)):
             return new, parent
     return None
@@ -1178,8 +1338,9 @@ def plan_changes(room: Room, region, ref_visible: dict, rng: np.random.Generator
             kids = _descendants(layout, tid)
             if kind == "removed":
                 for k in [tid] + kids:
-                    changes.append(Change("removed", k, room.things[k].label,
-                                          carried_by=None if k == tid else layout[k].parent))
+                    changes.append(
+                        Change("removed", k, room.things[k].label, carried_by=None if k == tid else layout[k].parent)
+                    )
                     del layout[k]
                 changed.update([tid] + kids)
                 break
@@ -1194,9 +1355,18 @@ def plan_changes(room: Room, region, ref_visible: dict, rng: np.random.Generator
                 carried = None if k == tid else layout[k].parent
                 old = layout[k].pose
                 layout[k] = Placed(M @ old, parent if k == tid else layout[k].parent, layout[k].state)
-                changes.append(Change("moved", k, room.things[k].label, motion=M, small=small, carried_by=carried,
-                                      shift_m=float(np.linalg.norm(layout[k].pose[:3, 3] - old[:3, 3])),
-                                      turn_deg=turn))
+                changes.append(
+                    Change(
+                        "moved",
+                        k,
+                        room.things[k].label,
+                        motion=M,
+                        small=small,
+                        carried_by=carried,
+                        shift_m=float(np.linalg.norm(layout[k].pose[:3, 3] - old[:3, 3])),
+                        turn_deg=turn,
+                    )
+                )
             changed.update([tid] + kids)
             n_moves += 1
             break
@@ -1212,15 +1382,19 @@ def plan_changes(room: Room, region, ref_visible: dict, rng: np.random.Generator
                 if abs(new - old) < 0.2:
                     new = 1.3 - old
             layout[tid] = replace(layout[tid], state=new)
-            nonrigid.append({"id": tid, "label": room.things[tid].label, "state_reference": float(old),
-                             "state_rescan": float(new)})
+            nonrigid.append(
+                {"id": tid, "label": room.things[tid].label, "state_reference": float(old), "state_rescan": float(new)}
+            )
     return layout, changes, nonrigid
 
 
 def _add_new(room, layout, region, rng, changes, changed) -> None:
     """Bring a new thing into the rescan: on the floor or on a support inside ``region``."""
-    supports = [k for k, q in layout.items() if room.things[k].tops and k not in changed
-                and _in_region(q.pose[:2, 3], region, 0.2)]
+    supports = [
+        k
+        for k, q in layout.items()
+        if room.things[k].tops and k not in changed and _in_region(q.pose[:2, 3], region, 0.2)
+    ]
     for _ in range(6):
         if supports and rng.random() < 0.5:
             label = list(SMALL)[int(rng.integers(len(SMALL)))]
@@ -1245,6 +1419,7 @@ def _add_new(room, layout, region, rng, changes, changed) -> None:
 
 # =========================================================================== scanning
 
+
 @dataclass
 class Lighting:
     """A scan's illumination: a smooth multiplicative gain and a colour temperature.
@@ -1253,21 +1428,23 @@ class Lighting:
     colour = albedo * irradiance * tint * exposure, clipped to [0, 1].
     """
 
-    lights: np.ndarray   # (k, 3) positions, metres
-    power: np.ndarray    # (k,)
+    lights: np.ndarray  # (k, 3) positions, metres
+    power: np.ndarray  # (k,)
     ambient: float
-    tint: np.ndarray     # (3,) RGB multipliers (colour temperature)
+    tint: np.ndarray  # (3,) RGB multipliers (colour temperature)
     exposure: float
 
     @staticmethod
     def random(room: Room, rng, warm: float = 0.0) -> "Lighting":
         W, D = room.size
         k = int(rng.integers(2, 4))
-        lights = np.column_stack([rng.uniform(0.5, W - 0.5, k), rng.uniform(0.5, D - 0.5, k),
-                                  np.full(k, ROOM_HEIGHT - 0.1)])
+        lights = np.column_stack(
+            [rng.uniform(0.5, W - 0.5, k), rng.uniform(0.5, D - 0.5, k), np.full(k, ROOM_HEIGHT - 0.1)]
+        )
         tint = np.array([1.0 + 0.08 * warm, 1.0, 1.0 - 0.1 * warm])
-        return Lighting(lights, rng.uniform(0.35, 0.6, k), float(rng.uniform(0.45, 0.6)), tint,
-                        float(rng.uniform(0.9, 1.1)))
+        return Lighting(
+            lights, rng.uniform(0.35, 0.6, k), float(rng.uniform(0.45, 0.6)), tint, float(rng.uniform(0.9, 1.1))
+        )
 
     def shade(self, albedo, points, normals) -> np.ndarray:
         """(n, 3) float32 colours of (n, 3) ``albedo`` at ``points`` with ``normals``."""
@@ -1280,8 +1457,13 @@ class Lighting:
         return np.clip(albedo * irr[:, None] * self.tint * self.exposure, 0, 1).astype(np.float32)
 
     def to_json(self) -> dict:
-        return {"lights": self.lights.tolist(), "power": self.power.tolist(), "ambient": self.ambient,
-                "tint": self.tint.tolist(), "exposure": self.exposure}
+        return {
+            "lights": self.lights.tolist(),
+            "power": self.power.tolist(),
+            "ambient": self.ambient,
+            "tint": self.tint.tolist(),
+            "exposure": self.exposure,
+        }
 
 
 def assemble(room: Room, layout: dict):
@@ -1326,8 +1508,7 @@ def trajectory(region, n: int, rng, open_side: Optional[np.ndarray] = None, inse
         eyes = np.column_stack([c[0] + a * np.cos(theta), c[1] + b * np.sin(theta), z])
         look = theta + math.pi + np.radians(65) * np.sin(3 * theta + ph2)
         ta, tb = half * 0.55
-        targets = np.column_stack([c[0] + ta * np.cos(look), c[1] + tb * np.sin(look),
-                                   rng.uniform(0.25, 0.8, n)])
+        targets = np.column_stack([c[0] + ta * np.cos(look), c[1] + tb * np.sin(look), rng.uniform(0.25, 0.8, n)])
     else:
         o = np.asarray(open_side, float)
         side = np.array([-o[1], o[0]])
@@ -1370,8 +1551,7 @@ class _Caster:
         from embreex.mesh_construction import TriangleMesh
 
         self.scene = rtcore_scene.EmbreeScene()
-        TriangleMesh(self.scene, np.ascontiguousarray(vertices, np.float32),
-                     np.ascontiguousarray(faces, np.int32))
+        TriangleMesh(self.scene, np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.int32))
 
     def view(self, pose: np.ndarray, intr: Intrinsics):
         """Cast every pixel of ``intr`` from camera->world ``pose``.
@@ -1408,8 +1588,9 @@ class SimScan:
     color: np.ndarray
 
 
-def simulate_scan(room: Room, layout: dict, eyes, targets, lighting: Lighting, rng,
-                  intr: Intrinsics = INTRINSICS) -> SimScan:
+def simulate_scan(
+    room: Room, layout: dict, eyes, targets, lighting: Lighting, rng, intr: Intrinsics = INTRINSICS
+) -> SimScan:
     """Scan the room state ``layout`` along the trajectory (see the module docstring)."""
     mesh, ids = assemble(room, layout)
     colors = lighting.shade(mesh.albedo, mesh.vertices, mesh.normals)
@@ -1436,8 +1617,7 @@ def simulate_scan(room: Room, layout: dict, eyes, targets, lighting: Lighting, r
     used = np.unique(faces)
     remap = np.full(len(mesh.vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
-    return SimScan(mesh.vertices[used], remap[faces], colors[used], mesh.normals[used], ids[used],
-                   poses, depth, color)
+    return SimScan(mesh.vertices[used], remap[faces], colors[used], mesh.normals[used], ids[used], poses, depth, color)
 
 
 def random_warp(rng, amplitude: float) -> Callable:
@@ -1461,7 +1641,9 @@ def degrade(sim: SimScan, rng, noise: float, warp_amp: float):
 def random_rigid(rng, max_translation: float = 2.0) -> np.ndarray:
     """A rescan's own frame relative to the reference: any yaw, up to ``max_translation``
     m sideways, a tiny tilt (sensors level themselves with gravity)."""
-    T = _pose(*rng.uniform(-max_translation, max_translation, 2), rng.uniform(-0.1, 0.1), rng.uniform(-math.pi, math.pi))
+    T = _pose(
+        *rng.uniform(-max_translation, max_translation, 2), rng.uniform(-0.1, 0.1), rng.uniform(-math.pi, math.pi)
+    )
     T[:3, :3] = _axis_angle((*rng.normal(size=2), 0.0), np.radians(rng.uniform(0, 0.05))) @ T[:3, :3]
     return T
 
@@ -1482,6 +1664,7 @@ def registration_error(rng, pivot) -> tuple:
 
 # =========================================================================== writing
 
+
 def _uuid(rng) -> str:
     h = "".join(f"{x:08x}" for x in rng.integers(0, 1 << 32, 4, dtype=np.uint64))
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:32]}"
@@ -1495,9 +1678,23 @@ def _instance_colors(ids: np.ndarray) -> np.ndarray:
     return np.stack([_hash01(ids, 1), _hash01(ids, 2), _hash01(ids, 3)], 1) * 0.8 + 0.2
 
 
-def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, faces, colors, ids,
-               poses, depth, color, to_stored: np.ndarray, intr: Intrinsics = INTRINSICS,
-               depth_intr: Optional[Intrinsics] = None, sensor_name: str = "synthetic hand-held RGB-D") -> None:
+def write_scan(
+    folder: Path,
+    scan_id: str,
+    room: Room,
+    layout: dict,
+    vertices,
+    faces,
+    colors,
+    ids,
+    poses,
+    depth,
+    color,
+    to_stored: np.ndarray,
+    intr: Intrinsics = INTRINSICS,
+    depth_intr: Optional[Intrinsics] = None,
+    sensor_name: str = "synthetic hand-held RGB-D",
+) -> None:
     """Write one scan in the 3RScan layout.
 
     ``vertices`` and ``poses`` are in the room frame; ``to_stored`` (4x4) maps them into
@@ -1518,8 +1715,13 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
     for tid, t in room.things.items():
         lut[tid] = t.nyu40
     nyu = lut[ids]
-    write_ply(folder / "labels.instances.annotated.v2.ply", v, faces, _instance_colors(ids),
-              {"objectId": ids.astype(np.uint16), "globalId": nyu.astype(np.uint16), "NYU40": nyu})
+    write_ply(
+        folder / "labels.instances.annotated.v2.ply",
+        v,
+        faces,
+        _instance_colors(ids),
+        {"objectId": ids.astype(np.uint16), "globalId": nyu.astype(np.uint16), "NYU40": nyu},
+    )
     groups = []
     present, counts = np.unique(ids, return_counts=True)
     for k, (tid, cnt) in enumerate(zip(present.tolist(), counts.tolist())):
@@ -1533,25 +1735,45 @@ def write_scan(folder: Path, scan_id: str, room: Room, layout: dict, vertices, f
         else:
             centre = transform_points(T, [[0, 0, t.height / 2]])[0]
             axes, lengths = T[:3, :3].T, np.array([2 * t.half[0], 2 * t.half[1], t.height])
-        groups.append({"id": tid, "objectId": tid, "label": t.label, "index": k, "segments": [tid],
-                       "num_vertices": cnt,
-                       "obb": {"centroid": [float(x) for x in centre],
-                               "axesLengths": [float(x) for x in lengths],
-                               "normalizedAxes": [float(x) for x in np.asarray(axes).reshape(-1)]}})
+        groups.append(
+            {
+                "id": tid,
+                "objectId": tid,
+                "label": t.label,
+                "index": k,
+                "segments": [tid],
+                "num_vertices": cnt,
+                "obb": {
+                    "centroid": [float(x) for x in centre],
+                    "axesLengths": [float(x) for x in lengths],
+                    "normalizedAxes": [float(x) for x in np.asarray(axes).reshape(-1)],
+                },
+            }
+        )
     with open(folder / "semseg.v2.json", "w") as fh:
         json.dump({"scan_id": scan_id, "sceneId": scan_id, "segGroups": groups}, fh)
 
     seq = folder / "sequence"
     seq.mkdir(exist_ok=True)
+
     def K(i):
         return f"{i.fx:g} 0 {i.cx:g} 0 0 {i.fy:g} {i.cy:g} 0 0 0 1 0 0 0 0 1"
+
     eye16 = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1"
-    info = [("m_versionNumber", "4"), ("m_sensorName", sensor_name),
-            ("m_colorWidth", intr.width), ("m_colorHeight", intr.height),
-            ("m_depthWidth", depth_intr.width), ("m_depthHeight", depth_intr.height),
-            ("m_depthShift", f"{DEPTH_SHIFT:g}"), ("m_calibrationColorIntrinsic", K(intr)),
-            ("m_calibrationColorExtrinsic", eye16), ("m_calibrationDepthIntrinsic", K(depth_intr)),
-            ("m_calibrationDepthExtrinsic", eye16), ("m_frames.size", len(poses))]
+    info = [
+        ("m_versionNumber", "4"),
+        ("m_sensorName", sensor_name),
+        ("m_colorWidth", intr.width),
+        ("m_colorHeight", intr.height),
+        ("m_depthWidth", depth_intr.width),
+        ("m_depthHeight", depth_intr.height),
+        ("m_depthShift", f"{DEPTH_SHIFT:g}"),
+        ("m_calibrationColorIntrinsic", K(intr)),
+        ("m_calibrationColorExtrinsic", eye16),
+        ("m_calibrationDepthIntrinsic", K(depth_intr)),
+        ("m_calibrationDepthExtrinsic", eye16),
+        ("m_frames.size", len(poses)),
+    ]
     (seq / "_info.txt").write_text("".join(f"{k} = {val}\n" for k, val in info))
     for i, pose in enumerate(poses):
         name = seq / f"frame-{i:06d}"
@@ -1568,8 +1790,9 @@ def _visible_counts(ids: np.ndarray) -> dict:
     return dict(zip(u.tolist(), c.tolist()))
 
 
-def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: str = "exact",
-                  no_change: bool = False) -> tuple:
+def generate_room(
+    root: Path, seed: int, index: int, n_rescans: int, realism: str = "exact", no_change: bool = False
+) -> tuple:
     """Generate room ``index`` with its reference and ``n_rescans`` rescans under ``root``.
 
     ``realism`` "exact" writes the ray-cast surfaces; "sensor" the same rooms, changes and
@@ -1592,16 +1815,48 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: st
     ref_id = _uuid(id_rng)
     noise, warp = float(rng.uniform(0.0015, 0.0025)), float(rng.uniform(0.005, 0.015))
     if realism == "sensor":
-        n_v, extra = _write_sensor_scan(root, ref_id, room, room.layout, eyes, targets, light, np.eye(4),
-                                        np.random.default_rng([seed, index, 0, SENSOR_STREAM]))
+        n_v, extra = _write_sensor_scan(
+            root,
+            ref_id,
+            room,
+            room.layout,
+            eyes,
+            targets,
+            light,
+            np.eye(4),
+            np.random.default_rng([seed, index, 0, SENSOR_STREAM]),
+        )
         ref_counts = extra["sensor"].pop("id_vertices")
     else:
         v, c = degrade(ref, rng, noise, warp)
-        write_scan(root / ref_id, ref_id, room, room.layout, v, ref.faces, c, ref.ids, ref.poses,
-                   ref.depth, ref.color, np.eye(4))
+        write_scan(
+            root / ref_id,
+            ref_id,
+            room,
+            room.layout,
+            v,
+            ref.faces,
+            c,
+            ref.ids,
+            ref.poses,
+            ref.depth,
+            ref.color,
+            np.eye(4),
+        )
         n_v, extra, ref_counts = len(v), {}, ref_visible
-    truth = {ref_id: {"role": "reference", "room": index, "kind": room.kind, "size": room.size.tolist(),
-                      "n_vertices": n_v, "noise_m": noise, "warp_m": warp, "lighting": light.to_json(), **extra}}
+    truth = {
+        ref_id: {
+            "role": "reference",
+            "room": index,
+            "kind": room.kind,
+            "size": room.size.tolist(),
+            "n_vertices": n_v,
+            "noise_m": noise,
+            "warp_m": warp,
+            "lighting": light.to_json(),
+            **extra,
+        }
+    }
     entry = {"reference": ref_id, "type": "validation", "ambiguity": [], "scans": []}
 
     for k in range(n_rescans):
@@ -1623,15 +1878,19 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: st
         light = Lighting.random(room, rrng, warm=rrng.choice([-1, 1]) * rrng.uniform(0.6, 1.0))
         for attempt in range(8):
             first_new = room.next_id
-            layout, changes, nonrigid = plan_changes(room, change_region, ref_visible, rrng,
-                                                     small_first=(index + k) % 2 == 0)
+            layout, changes, nonrigid = plan_changes(
+                room, change_region, ref_visible, rrng, small_first=(index + k) % 2 == 0
+            )
             sim = simulate_scan(room, layout, eyes, targets, light, rrng)
             vis = _visible_counts(sim.ids)
             # Every changed object must be seen where the ground truth puts it: in the
             # rescan when added or moved, in the reference when removed or moved.
-            bad = [ch.id for ch in changes
-                   if (ch.type in ("added", "moved") and vis.get(ch.id, 0) < MIN_VISIBLE_VERTICES)
-                   or (ch.type in ("removed", "moved") and ref_visible.get(ch.id, 0) < MIN_VISIBLE_VERTICES)]
+            bad = [
+                ch.id
+                for ch in changes
+                if (ch.type in ("added", "moved") and vis.get(ch.id, 0) < MIN_VISIBLE_VERTICES)
+                or (ch.type in ("removed", "moved") and ref_visible.get(ch.id, 0) < MIN_VISIBLE_VERTICES)
+            ]
             n_top = sum(ch.carried_by is None for ch in changes)
             if not bad and 2 <= n_top <= 5:
                 break
@@ -1646,31 +1905,75 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: st
         published = E @ A
         noise, warp = float(rrng.uniform(0.0015, 0.0025)), float(rrng.uniform(0.005, 0.015))
         if realism == "sensor":
-            n_v, extra = _write_sensor_scan(root, resc_id, room, layout, eyes, targets, light, np.linalg.inv(A),
-                                            np.random.default_rng([seed, index, k + 1, SENSOR_STREAM]))
+            n_v, extra = _write_sensor_scan(
+                root,
+                resc_id,
+                room,
+                layout,
+                eyes,
+                targets,
+                light,
+                np.linalg.inv(A),
+                np.random.default_rng([seed, index, k + 1, SENSOR_STREAM]),
+            )
             vis = extra["sensor"].pop("id_vertices")
         else:
             v, c = degrade(sim, rrng, noise, warp)
-            write_scan(root / resc_id, resc_id, room, layout, v, sim.faces, c, sim.ids, sim.poses,
-                       sim.depth, sim.color, np.linalg.inv(A))
+            write_scan(
+                root / resc_id,
+                resc_id,
+                room,
+                layout,
+                v,
+                sim.faces,
+                c,
+                sim.ids,
+                sim.poses,
+                sim.depth,
+                sim.color,
+                np.linalg.inv(A),
+            )
             n_v, extra = len(v), {}
-        rigid = [{"instance_reference": ch.id, "instance_rescan": ch.id, "symmetry": 0,
-                  "transform": _colmajor(ch.motion)} for ch in changes if ch.type == "moved"]
-        entry["scans"].append({
-            "reference": resc_id, "transform": _colmajor(published), "rigid": rigid,
-            "removed": [ch.id for ch in changes if ch.type == "removed"],
-            "nonrigid": [nr["id"] for nr in nonrigid]})
+        rigid = [
+            {"instance_reference": ch.id, "instance_rescan": ch.id, "symmetry": 0, "transform": _colmajor(ch.motion)}
+            for ch in changes
+            if ch.type == "moved"
+        ]
+        entry["scans"].append(
+            {
+                "reference": resc_id,
+                "transform": _colmajor(published),
+                "rigid": rigid,
+                "removed": [ch.id for ch in changes if ch.type == "removed"],
+                "nonrigid": [nr["id"] for nr in nonrigid],
+            }
+        )
         truth[resc_id] = {
-            "role": "rescan", "room": index, "reference": ref_id, "region": list(region),
+            "role": "rescan",
+            "room": index,
+            "reference": ref_id,
+            "region": list(region),
             "change_region": [float(x) for x in change_region],
-            "true_transform": A.tolist(), "published_transform": published.tolist(),
-            "registration_error": {"rotation_deg": err_deg, "translation_m": err_m,
-                                   "pivot": [W / 2, D / 2, 1.0], "transform": E.tolist()},
-            "changes": [ch.to_json() for ch in changes], "nonrigid": nonrigid,
-            "visible_vertices": {str(ch.id): {"reference": ref_counts.get(ch.id, 0), "rescan": vis.get(ch.id, 0)}
-                                 for ch in changes},
-            "n_vertices": n_v, "noise_m": noise, "warp_m": warp, "lighting": light.to_json(),
-            "replans": attempt, **extra}
+            "true_transform": A.tolist(),
+            "published_transform": published.tolist(),
+            "registration_error": {
+                "rotation_deg": err_deg,
+                "translation_m": err_m,
+                "pivot": [W / 2, D / 2, 1.0],
+                "transform": E.tolist(),
+            },
+            "changes": [ch.to_json() for ch in changes],
+            "nonrigid": nonrigid,
+            "visible_vertices": {
+                str(ch.id): {"reference": ref_counts.get(ch.id, 0), "rescan": vis.get(ch.id, 0)} for ch in changes
+            },
+            "n_vertices": n_v,
+            "noise_m": noise,
+            "warp_m": warp,
+            "lighting": light.to_json(),
+            "replans": attempt,
+            **extra,
+        }
     if no_change:
         if realism != "sensor":
             raise ValueError("the no-change pair is made by the sensor tier only")
@@ -1687,8 +1990,7 @@ def generate_room(root: Path, seed: int, index: int, n_rescans: int, realism: st
 NOCHANGE_STREAM = 3 << 20
 
 
-def _no_change_rescan(root: Path, seed: int, index: int, room: Room, resc_id: str, ref_id: str,
-                      ref_ids: set) -> tuple:
+def _no_change_rescan(root: Path, seed: int, index: int, room: Room, resc_id: str, ref_id: str, ref_ids: set) -> tuple:
     """The sensor tier's unchanged pair: room ``index``'s reference state (``room.layout``)
     scanned again along a different full-room loop (another start, walking direction and
     inset, its own lighting, rigid frame, registration error, sensor noise, drift,
@@ -1709,18 +2011,42 @@ def _no_change_rescan(root: Path, seed: int, index: int, room: Room, resc_id: st
     A = random_rigid(nrng)
     E, err_deg, err_m = registration_error(nrng, np.array([W / 2, D / 2, 1.0]))
     published = E @ A
-    n_v, extra = _write_sensor_scan(root, resc_id, room, room.layout, eyes, targets, light, np.linalg.inv(A),
-                                    np.random.default_rng([seed, index, NOCHANGE_STREAM, SENSOR_STREAM]),
-                                    keep_ids=ref_ids)
+    n_v, extra = _write_sensor_scan(
+        root,
+        resc_id,
+        room,
+        room.layout,
+        eyes,
+        targets,
+        light,
+        np.linalg.inv(A),
+        np.random.default_rng([seed, index, NOCHANGE_STREAM, SENSOR_STREAM]),
+        keep_ids=ref_ids,
+    )
     extra["sensor"].pop("id_vertices")
     scan = {"reference": resc_id, "transform": _colmajor(published), "rigid": [], "removed": [], "nonrigid": []}
-    rec = {"role": "rescan", "room": index, "reference": ref_id, "no_change": True, "region": list(full),
-           "trajectory": {"eyes": eyes.tolist(), "reversed": reverse},
-           "true_transform": A.tolist(), "published_transform": published.tolist(),
-           "registration_error": {"rotation_deg": err_deg, "translation_m": err_m,
-                                  "pivot": [W / 2, D / 2, 1.0], "transform": E.tolist()},
-           "changes": [], "nonrigid": [], "visible_vertices": {},
-           "n_vertices": n_v, "lighting": light.to_json(), **extra}
+    rec = {
+        "role": "rescan",
+        "room": index,
+        "reference": ref_id,
+        "no_change": True,
+        "region": list(full),
+        "trajectory": {"eyes": eyes.tolist(), "reversed": reverse},
+        "true_transform": A.tolist(),
+        "published_transform": published.tolist(),
+        "registration_error": {
+            "rotation_deg": err_deg,
+            "translation_m": err_m,
+            "pivot": [W / 2, D / 2, 1.0],
+            "transform": E.tolist(),
+        },
+        "changes": [],
+        "nonrigid": [],
+        "visible_vertices": {},
+        "n_vertices": n_v,
+        "lighting": light.to_json(),
+        **extra,
+    }
     return scan, rec
 
 
@@ -1739,8 +2065,18 @@ SENSOR_STREAM = 2 << 20
 REALISMS = ("exact", "sensor")
 
 
-def _write_sensor_scan(root: Path, scan_id: str, room: Room, layout: dict, eyes, targets, light,
-                       to_stored, srng, keep_ids: Optional[set] = None) -> tuple:
+def _write_sensor_scan(
+    root: Path,
+    scan_id: str,
+    room: Room,
+    layout: dict,
+    eyes,
+    targets,
+    light,
+    to_stored,
+    srng,
+    keep_ids: Optional[set] = None,
+) -> tuple:
     """Reconstruct one scan with the simulated sensor and write it. Half the scans keep the
     dense mesh, half are decimated to 3-5 cm cells. With ``keep_ids``, vertices of other
     instances are written unlabelled (0; their count goes to the stats as
@@ -1753,17 +2089,38 @@ def _write_sensor_scan(root: Path, scan_id: str, room: Room, layout: dict, eyes,
         drop = ~np.isin(rec.ids, np.array(sorted(keep_ids | {0}), np.int64))
         rec.ids = np.where(drop, 0, rec.ids).astype(np.int32)
         rec.stats["relabelled_vertices"] = int(drop.sum())
-    write_scan(root / scan_id, scan_id, room, layout, rec.vertices, rec.faces, rec.colors, rec.ids,
-               rec.poses, rec.depth, rec.color, to_stored, intr=COLOR_INTR, depth_intr=DEPTH_INTR,
-               sensor_name=SENSOR_NAME)
+    write_scan(
+        root / scan_id,
+        scan_id,
+        room,
+        layout,
+        rec.vertices,
+        rec.faces,
+        rec.colors,
+        rec.ids,
+        rec.poses,
+        rec.depth,
+        rec.color,
+        to_stored,
+        intr=COLOR_INTR,
+        depth_intr=DEPTH_INTR,
+        sensor_name=SENSOR_NAME,
+    )
     stats = dict(rec.stats, id_vertices=_visible_counts(rec.ids))
     # Stage timings vary from run to run: logged, never written (the files are deterministic).
     log.info("%s: reconstruction stages %s s", scan_id, stats.pop("seconds"))
     return len(rec.vertices), {"sensor": stats}
 
 
-def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: int = 2,
-                       jobs: int = 1, progress: Optional[Callable] = None, realism: str = "exact") -> dict:
+def generate_benchmark(
+    root,
+    pairs: int = 12,
+    seed: int = 0,
+    rescans_per_room: int = 2,
+    jobs: int = 1,
+    progress: Optional[Callable] = None,
+    realism: str = "exact",
+) -> dict:
     """Write ``pairs`` reference/rescan pairs with changes under ``root`` (see the module
     docstring), and with ``realism="sensor"`` one more pair without any change.
 
@@ -1787,8 +2144,9 @@ def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: i
     counts = [min(rescans_per_room, pairs - i) for i in range(0, pairs, rescans_per_room)]
     # The sensor tier's no-change pair: one more rescan of the last room, after its
     # changed ones (its own random streams: the changed pairs are as without it).
-    tasks = [(root, int(seed), i, n, realism, realism == "sensor" and i == len(counts) - 1)
-             for i, n in enumerate(counts)]
+    tasks = [
+        (root, int(seed), i, n, realism, realism == "sensor" and i == len(counts) - 1) for i, n in enumerate(counts)
+    ]
     if jobs > 1:
         import multiprocessing as mp
 
@@ -1805,10 +2163,14 @@ def generate_benchmark(root, pairs: int = 12, seed: int = 0, rescans_per_room: i
             if progress:
                 progress(len(results), len(tasks))
     entries = [e for e, _ in results]
-    truth = {"generator": GENERATOR, "seed": int(seed), "pairs": int(pairs),
-             **({"realism": realism, "no_change_pairs": 1} if realism == "sensor" else {}),
-             "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
-             "scans": {}}
+    truth = {
+        "generator": GENERATOR,
+        "seed": int(seed),
+        "pairs": int(pairs),
+        **({"realism": realism, "no_change_pairs": 1} if realism == "sensor" else {}),
+        "matrices": "row-major nested lists; transforms map rescan (own frame) -> reference",
+        "scans": {},
+    }
     for _, t in results:
         truth["scans"].update(t)
     with open(root / "3RScan.json", "w") as fh:

@@ -65,6 +65,7 @@ Everything is deterministic for a seed. The defaults of ``TSDF``, ``color_vertic
 ``decimate`` and the other helpers the HoloLens tier imports are unchanged by the error
 model (it lives in ``simulate_depth``, ``tracked_poses`` and ``reconstruct``).
 """
+
 from __future__ import annotations
 
 import math
@@ -115,21 +116,21 @@ class SensorModel:
     calibration is copied.
     """
 
-    sigma0: float = 0.0012        # axial noise at 0.4 m
-    sigma2: float = 0.0019        # growth per m^2 of (z - 0.4 m)
-    sigma_angle: float = 0.0001   # angle term's scale (times 1/sqrt(z))
-    quant: float = 0.0015         # inverse-depth step: depth steps of quant * z^2
+    sigma0: float = 0.0012  # axial noise at 0.4 m
+    sigma2: float = 0.0019  # growth per m^2 of (z - 0.4 m)
+    sigma_angle: float = 0.0001  # angle term's scale (times 1/sqrt(z))
+    quant: float = 0.0015  # inverse-depth step: depth steps of quant * z^2
     min_range: float = 0.25
-    max_range: float = 4.0        # half the returns are lost here, none beyond +0.5 m
+    max_range: float = 4.0  # half the returns are lost here, none beyond +0.5 m
     range_ramp: float = 0.5
     grazing: tuple = (0.12, 0.35)  # |cos incidence|: no return below, all above
-    dark: tuple = (0.06, 0.25)     # albedo luminance: no return below, all above
-    shiny_keep: float = 0.15       # share of returns kept on shiny things off-normal
-    edge_jump: float = 0.04        # relative depth jump that marks a mixed pixel
-    blob: int = 6                  # dropout blobs are about this many pixels across
-    drift_m: float = 0.0006        # random-walk tracking drift per frame
+    dark: tuple = (0.06, 0.25)  # albedo luminance: no return below, all above
+    shiny_keep: float = 0.15  # share of returns kept on shiny things off-normal
+    edge_jump: float = 0.04  # relative depth jump that marks a mixed pixel
+    blob: int = 6  # dropout blobs are about this many pixels across
+    drift_m: float = 0.0006  # random-walk tracking drift per frame
     drift_deg: float = 0.02
-    jitter_m: float = 0.0015       # independent per-frame pose error
+    jitter_m: float = 0.0015  # independent per-frame pose error
     jitter_deg: float = 0.05
     # --- structured depth bias (added to the measured depth, metres) -------------------
     # Range: ToF distance error grows with range, ~2-3 mm at 1 m to ~1 cm at 4 m, with a
@@ -188,7 +189,7 @@ class SensorModel:
 
     def sigma(self, z: np.ndarray, cos_inc: np.ndarray) -> np.ndarray:
         theta = np.arccos(np.clip(cos_inc, 0.0, 1.0))
-        ang = theta ** 2 / np.maximum(math.pi / 2 - theta, 0.05) ** 2
+        ang = theta**2 / np.maximum(math.pi / 2 - theta, 0.05) ** 2
         return self.sigma0 + self.sigma2 * (z - 0.4) ** 2 + self.sigma_angle / np.sqrt(np.maximum(z, 0.1)) * ang
 
     def range_bias(self, z: np.ndarray) -> np.ndarray:
@@ -234,8 +235,10 @@ def sensor_poses(eyes, targets, rng) -> np.ndarray:
 def _skew(r: np.ndarray) -> np.ndarray:
     """(n, 3, 3) matrices with skew(r) @ w = r x w."""
     z = np.zeros(len(r))
-    return np.stack([np.stack([z, -r[:, 2], r[:, 1]], 1), np.stack([r[:, 2], z, -r[:, 0]], 1),
-                     np.stack([-r[:, 1], r[:, 0], z], 1)], 1)
+    return np.stack(
+        [np.stack([z, -r[:, 2], r[:, 1]], 1), np.stack([r[:, 2], z, -r[:, 0]], 1), np.stack([-r[:, 1], r[:, 0], z], 1)],
+        1,
+    )
 
 
 def rigid_part(points, disp):
@@ -277,6 +280,7 @@ def loop_warp(extent, model: SensorModel, rng):
         arg = p @ k.T + phase
         d = np.sin(arg) @ a - t - np.cross(w, p - c)
         return d * scale, (0.5 * (np.cos(arg) @ curl) - w) * scale
+
     return warp, amp
 
 
@@ -328,7 +332,7 @@ def _blobs(rng, shape, size: int) -> np.ndarray:
 
     h, w = shape
     low = rng.random((max(2, h // size + 2), max(2, w // size + 2))).astype(np.float32)
-    up = cv2.resize(low, (w + 2 * size, h + 2 * size), interpolation=cv2.INTER_CUBIC)[size:size + h, size:size + w]
+    up = cv2.resize(low, (w + 2 * size, h + 2 * size), interpolation=cv2.INTER_CUBIC)[size : size + h, size : size + w]
     # Re-rank to a uniform distribution so that "drop where blob > keep" drops a share
     # ``1 - keep`` of the pixels.
     r = np.empty(up.size, np.float32)
@@ -336,8 +340,9 @@ def _blobs(rng, shape, size: int) -> np.ndarray:
     return r.reshape(h, w)
 
 
-def multipath_bias(X: np.ndarray, n: np.ndarray, lum: np.ndarray, intr: Intrinsics,
-                   stride: int = MULTIPATH_STRIDE) -> np.ndarray:
+def multipath_bias(
+    X: np.ndarray, n: np.ndarray, lum: np.ndarray, intr: Intrinsics, stride: int = MULTIPATH_STRIDE
+) -> np.ndarray:
     """(H, W) metres of camera depth that one-bounce multipath adds, unscaled and uncapped.
 
     ``X`` (H, W, 3) camera-frame surface points (NaN = no surface), ``n`` (H, W, 3) their
@@ -349,7 +354,8 @@ def multipath_bias(X: np.ndarray, n: np.ndarray, lum: np.ndarray, intr: Intrinsi
     return (1) and every bounce's phasor ``r_q exp(2 pi i L_q / MODULATION_WAVELENGTH)``,
     ``L_q = |X_q| + d - |X_p|`` the bounce's extra path; half its path length is the
     distance error (along the ray, returned as camera z). Occlusion between the two
-    surfaces is ignored; a plane (cos    = 0 between its own points) and convex shapes get nothing, concave corners the most.
+    surfaces is ignored; a plane (cos    = 0 between its own points) and convex shapes get
+    nothing, concave corners the most.
     """
     import cv2
 
@@ -376,28 +382,38 @@ def multipath_bias(X: np.ndarray, n: np.ndarray, lum: np.ndarray, intr: Intrinsi
         Xq32, nq32 = Xq.astype(np.float32), nq.astype(np.float32)
         wq = (rq * omega / math.pi).astype(np.float32)
         for i in range(0, len(P), 1024):
-            Pi, Ni = P[i:i + 1024].astype(np.float32), Np[i:i + 1024].astype(np.float32)
+            Pi, Ni = P[i : i + 1024].astype(np.float32), Np[i : i + 1024].astype(np.float32)
             Dx, Dy, Dz = (Xq32[None, :, j] - Pi[:, None, j] for j in range(3))  # p -> q
             d = np.maximum(np.sqrt(Dx * Dx + Dy * Dy + Dz * Dz), np.float32(0.02))
             cp = np.maximum(Dx * Ni[:, 0, None] + Dy * Ni[:, 1, None] + Dz * Ni[:, 2, None], 0)
             cq = np.maximum(-(Dx * nq32[None, :, 0] + Dy * nq32[None, :, 1] + Dz * nq32[None, :, 2]), 0)
             r = wq[None] * cp * cq / (d * d * d * d)
-            r *= (lp[i:i + 1024] ** 2 / cos_pc[i:i + 1024]).astype(np.float32)[:, None]
-            phase = k * (lq.astype(np.float32)[None] + d - lp[i:i + 1024, None].astype(np.float32))
-            re[i:i + 1024] = (r * np.cos(phase)).sum(1)
-            im[i:i + 1024] = (r * np.sin(phase)).sum(1)
+            r *= (lp[i : i + 1024] ** 2 / cos_pc[i : i + 1024]).astype(np.float32)[:, None]
+            phase = k * (lq.astype(np.float32)[None] + d - lp[i : i + 1024, None].astype(np.float32))
+            re[i : i + 1024] = (r * np.cos(phase)).sum(1)
+            im[i : i + 1024] = (r * np.sin(phase)).sum(1)
         # The pixel's phase is that of the direct return (1) plus every bounce's phasor.
         excess = np.arctan2(im, 1 + re) / k / 2
         out[np.nonzero(okp)[0]] = excess * P[:, 2] / lp
     coarse = out.reshape(gh, gw).astype(np.float32)
     full = cv2.resize(coarse, (gw * stride, gh * stride), interpolation=cv2.INTER_LINEAR)
     res = np.zeros((H, W), np.float32)
-    res[:min(H, full.shape[0]), :min(W, full.shape[1])] = full[:H, :W]
+    res[: min(H, full.shape[0]), : min(W, full.shape[1])] = full[:H, :W]
     return res
 
 
-def simulate_depth(caster, pose, face_normals, albedo_lum, shiny, faces, model: SensorModel, rng,
-                   intr: Intrinsics = DEPTH_INTR, soft=None):
+def simulate_depth(
+    caster,
+    pose,
+    face_normals,
+    albedo_lum,
+    shiny,
+    faces,
+    model: SensorModel,
+    rng,
+    intr: Intrinsics = DEPTH_INTR,
+    soft=None,
+):
     """One sensor depth frame from the true ``pose``.
 
     Parameters
@@ -514,7 +530,11 @@ class TSDF:
         qk = np.unique((q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2])
         q = np.stack([qk // (span[1] * span[2]), (qk // span[2]) % span[1], qk % span[2]], 1) - BLOCK
         centres = self.lo + (q + 0.5) * self.voxel
-        b = np.floor((centres[None] + self._reach[:, None] - self.lo) / (self.voxel * BLOCK)).astype(np.int64).reshape(-1, 3)
+        b = (
+            np.floor((centres[None] + self._reach[:, None] - self.lo) / (self.voxel * BLOCK))
+            .astype(np.int64)
+            .reshape(-1, 3)
+        )
         ok = np.all((b >= 0) & (b < self.nblocks), 1)
         b = b[ok]
         key = np.unique((b[:, 0] * self.nblocks[1] + b[:, 1]) * self.nblocks[2] + b[:, 2])
@@ -526,8 +546,10 @@ class TSDF:
         R, t = inv[:3, :3], inv[:3, 3]
         # Camera coordinates of every voxel centre = block part + in-block part.
         first = self.lo + (np.stack([bx, by, bz], 1) * BLOCK + 0.5) * self.voxel
-        c = ((first @ R.T + t).astype(np.float32)[:, None, :]
-             + (self._inblock * self.voxel @ R.T).astype(np.float32)[None]).reshape(-1, 3)
+        c = (
+            (first @ R.T + t).astype(np.float32)[:, None, :]
+            + (self._inblock * self.voxel @ R.T).astype(np.float32)[None]
+        ).reshape(-1, 3)
         flat = ((((bx * BLOCK) * Y + by * BLOCK) * Z + bz * BLOCK)[:, None] + self._inflat[None]).reshape(-1)
         zc = c[:, 2]
         front = zc > 1e-3
@@ -569,8 +591,9 @@ class TSDF:
         m = binary_erosion(m, structure=np.ones((3, 3, 3), bool), border_value=0)
         if not m.any():
             return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-        verts, faces, _, _ = marching_cubes(t, level=0.0, spacing=(self.voxel,) * 3, mask=m,
-                                            gradient_direction="descent", allow_degenerate=False)
+        verts, faces, _, _ = marching_cubes(
+            t, level=0.0, spacing=(self.voxel,) * 3, mask=m, gradient_direction="descent", allow_degenerate=False
+        )
         origin = self.lo + (np.array([s.start for s in sl]) + 0.5) * self.voxel
         return verts.astype(np.float64) + origin, faces.astype(np.int64)
 
@@ -637,8 +660,16 @@ def decimate(vertices, faces, colors, cell: float, offset=(0.0, 0.0, 0.0)):
     return v, f, c[used].astype(np.float32)
 
 
-def color_vertices(vertices, normals, colors_frames, depth_frames, poses, color_intr: Intrinsics = COLOR_INTR,
-                   depth_intr: Intrinsics = DEPTH_INTR, tol: float = 0.04):
+def color_vertices(
+    vertices,
+    normals,
+    colors_frames,
+    depth_frames,
+    poses,
+    color_intr: Intrinsics = COLOR_INTR,
+    depth_intr: Intrinsics = DEPTH_INTR,
+    tol: float = 0.04,
+):
     """(n, 3) float32 vertex colours averaged over the colour frames that see each vertex.
 
     A vertex is visible in a frame when it projects inside both images and its camera
@@ -659,8 +690,17 @@ def color_vertices(vertices, normals, colors_frames, depth_frames, poses, color_
         vd = np.round(c[:, 1] / zs * depth_intr.fy + depth_intr.cy).astype(np.int64)
         uc = np.round(c[:, 0] / zs * color_intr.fx + color_intr.cx).astype(np.int64)
         vc = np.round(c[:, 1] / zs * color_intr.fy + color_intr.cy).astype(np.int64)
-        ok = (front & (ud >= 0) & (ud < depth_intr.width) & (vd >= 0) & (vd < depth_intr.height)
-              & (uc >= 0) & (uc < color_intr.width) & (vc >= 0) & (vc < color_intr.height))
+        ok = (
+            front
+            & (ud >= 0)
+            & (ud < depth_intr.width)
+            & (vd >= 0)
+            & (vd < depth_intr.height)
+            & (uc >= 0)
+            & (uc < color_intr.width)
+            & (vc >= 0)
+            & (vc < color_intr.height)
+        )
         d = np.zeros(n)
         d[ok] = dep[vd[ok], ud[ok]]
         ok &= (d > 0) & (np.abs(d - z) < tol + 0.02 * z)
@@ -684,8 +724,9 @@ def surface_samples(vertices, faces, ids, spacing: float = 0.01):
     triangle fine enough for its longest edge, the centroid of small ones) with the id of
     their triangle's first vertex. Returns (points (k, 3), ids (k,), area weights (k,) m^2)."""
     a, b, c = (vertices[faces[:, k]] for k in range(3))
-    edge = np.max(np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1),
-                            np.linalg.norm(a - c, axis=1)]), 0)
+    edge = np.max(
+        np.stack([np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)]), 0
+    )
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     pts, pid, pw = [], [], []
     steps = np.clip(np.ceil(edge / spacing).astype(int), 1, 12)
@@ -696,7 +737,7 @@ def surface_samples(vertices, faces, ids, spacing: float = 0.01):
         else:  # a barycentric grid (points on shared edges repeat: harmless for nearest queries)
             ij = np.array([(i, j) for i in range(s + 1) for j in range(s + 1 - i)], float) / s
         w0 = 1 - ij.sum(1)
-        p = (a[sel, None] * w0[None, :, None] + b[sel, None] * ij[None, :, 0, None] + c[sel, None] * ij[None, :, 1, None])
+        p = a[sel, None] * w0[None, :, None] + b[sel, None] * ij[None, :, 0, None] + c[sel, None] * ij[None, :, 1, None]
         pts.append(p.reshape(-1, 3))
         pid.append(np.repeat(ids[faces[sel, 0]], len(ij)))
         pw.append(np.repeat(area[sel] / len(ij), len(ij)))
@@ -722,8 +763,17 @@ class Reconstruction:
     poses_true: Optional[np.ndarray] = None
 
 
-def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel = SensorModel(),
-                voxel: float = VOXEL, cell: Optional[float] = None) -> Reconstruction:
+def reconstruct(
+    room,
+    layout,
+    eyes,
+    targets,
+    lighting,
+    rng,
+    model: SensorModel = SensorModel(),
+    voxel: float = VOXEL,
+    cell: Optional[float] = None,
+) -> Reconstruction:
     """Scan the room state ``layout`` with the simulated sensor along the trajectory and
     reconstruct it (see the module docstring). ``cell`` = None keeps the dense mesh, else
     vertex clustering to ``cell`` m."""
@@ -769,13 +819,20 @@ def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel =
         # The frame's anchor for the loop-closure warp: the median point it sees.
         pts = rays[ok] * exact.reshape(-1)[ok, None] if ok.any() else np.array([[0.0, 0.0, 2.0]])
         anchors[i] = transform_points(T, np.median(pts, 0)[None])[0]
-    poses, warp_info = tracked_poses(true_poses, model, rng, anchors=anchors,
-                                     extent=((0.0, 0.0, 0.0), (W, D, ROOM_HEIGHT)))
+    poses, warp_info = tracked_poses(
+        true_poses, model, rng, anchors=anchors, extent=((0.0, 0.0, 0.0), (W, D, ROOM_HEIGHT))
+    )
     # The colour camera's auto exposure and white balance for this session, and the
     # exposure's slow wander from frame to frame.
     gain = float(rng.uniform(*model.exposure))
-    wb = np.array([1 + rng.uniform(-model.white_balance, model.white_balance), 1.0,
-                   1 + rng.uniform(-model.white_balance, model.white_balance)], np.float32)
+    wb = np.array(
+        [
+            1 + rng.uniform(-model.white_balance, model.white_balance),
+            1.0,
+            1 + rng.uniform(-model.white_balance, model.white_balance),
+        ],
+        np.float32,
+    )
     wander = np.zeros(len(poses))
     for i in range(1, len(poses)):
         wander[i] = 0.9 * wander[i - 1] + rng.normal(0, model.exposure_wander)
@@ -820,18 +877,30 @@ def reconstruct(room, layout, eyes, targets, lighting, rng, model: SensorModel =
     rtree = cKDTree(verts, balanced_tree=False, compact_nodes=False)
     cover = max(GT_RADIUS, 0.75 * (cell or voxel))
     dsrc, _ = rtree.query(sp, distance_upper_bound=cover)
-    e = np.linalg.norm(np.diff(verts[faces][:, [0, 1, 2, 0]], axis=1), axis=2).reshape(-1) if len(faces) else np.zeros(1)
-    stats = {"frames": int(len(poses)), "voxel_m": voxel, "decimation_cell_m": cell,
-             "dense_vertices": int(dense_n), "vertices": int(len(verts)), "faces": int(len(faces)),
-             "median_edge_m": float(np.median(e)), "tsdf_updates": int(vol.updates),
-             "returns_share": returns,
-             "uncolored_share": float((hits == 0).mean()) if len(hits) else 0.0,
-             "surface_error_median_m": float(np.median(err)) if len(err) else None,
-             "surface_error_p90_m": float(np.percentile(err, 90)) if len(err) else None,
-             "unlabelled_share": float((ids == 0).mean()) if len(ids) else 0.0,
-             "true_surface_missing_share": float(sw[~np.isfinite(dsrc)].sum() / sw.sum()),
-             "loop_warp_m": warp_info["loop_warp_m"],
-             "exposure_gain": gain, "white_balance": [float(x) for x in wb]}
+    e = (
+        np.linalg.norm(np.diff(verts[faces][:, [0, 1, 2, 0]], axis=1), axis=2).reshape(-1)
+        if len(faces)
+        else np.zeros(1)
+    )
+    stats = {
+        "frames": int(len(poses)),
+        "voxel_m": voxel,
+        "decimation_cell_m": cell,
+        "dense_vertices": int(dense_n),
+        "vertices": int(len(verts)),
+        "faces": int(len(faces)),
+        "median_edge_m": float(np.median(e)),
+        "tsdf_updates": int(vol.updates),
+        "returns_share": returns,
+        "uncolored_share": float((hits == 0).mean()) if len(hits) else 0.0,
+        "surface_error_median_m": float(np.median(err)) if len(err) else None,
+        "surface_error_p90_m": float(np.percentile(err, 90)) if len(err) else None,
+        "unlabelled_share": float((ids == 0).mean()) if len(ids) else 0.0,
+        "true_surface_missing_share": float(sw[~np.isfinite(dsrc)].sum() / sw.sum()),
+        "loop_warp_m": warp_info["loop_warp_m"],
+        "exposure_gain": gain,
+        "white_balance": [float(x) for x in wb],
+    }
     lap("statistics")
     stats["seconds"] = seconds
     return Reconstruction(verts, faces, col, ids, poses, depths, colors, stats, true_poses)

@@ -5,6 +5,7 @@ extension is, ``bl_ext.user_default.scan_changes``), so the add-on's relative im
 exactly as in Blender. The operator runs the real pipeline on a small synthetic room
 (``tests/scenes.changing_room``: a cabinet moves) with the fast embree renderer.
 """
+
 import importlib.util
 import json
 import os
@@ -15,13 +16,13 @@ from pathlib import Path
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_changes_bl_"))
 
-import bpy  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import bpy
+import numpy as np
+import pytest
 
-from addon.core.geometry import transform_points  # noqa: E402
-from addon.core.io_mesh import write_ply  # noqa: E402
-from tests.scenes import changing_room  # noqa: E402
+from addon.core.geometry import transform_points
+from addon.core.io_mesh import write_ply
+from tests.scenes import changing_room
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -30,7 +31,8 @@ def _load_package():
     if "scan_changes" in sys.modules:
         return sys.modules["scan_changes"]
     spec = importlib.util.spec_from_file_location(
-        "scan_changes", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+        "scan_changes", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
+    )
     pkg = importlib.util.module_from_spec(spec)
     sys.modules["scan_changes"] = pkg
     spec.loader.exec_module(pkg)
@@ -100,6 +102,7 @@ def scene_with_room(room):
 
 # --------------------------------------------------------------------------- import
 
+
 def test_import_two_meshes_aligned_with_frames(tmp_path, room):
     bpy.ops.wm.read_homefile(use_empty=True)
     T = np.eye(4)
@@ -112,14 +115,28 @@ def test_import_two_meshes_aligned_with_frames(tmp_path, room):
     (tmp_path / "T.txt").write_text("\n".join(" ".join(map(str, r)) for r in T))
     intr = res.frames.intrinsics
     own_poses = np.einsum("ij,njk->nik", to_own, res.frames.poses)
-    (tmp_path / "frames.json").write_text(json.dumps({
-        "intrinsics": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
-                       "width": intr.width, "height": intr.height},
-        "frames": [{"pose": p.reshape(-1).tolist()} for p in own_poses]}))
+    (tmp_path / "frames.json").write_text(
+        json.dumps(
+            {
+                "intrinsics": {
+                    "fx": intr.fx,
+                    "fy": intr.fy,
+                    "cx": intr.cx,
+                    "cy": intr.cy,
+                    "width": intr.width,
+                    "height": intr.height,
+                },
+                "frames": [{"pose": p.reshape(-1).tolist()} for p in own_poses],
+            }
+        )
+    )
     out = bpy.ops.scan_changes.import_pair(
-        source="MESHES", reference_path=str(tmp_path / "ref.ply"),
-        rescan_path=str(tmp_path / "res.ply"), transform_path=str(tmp_path / "T.txt"),
-        frames_path=str(tmp_path / "frames.json"))
+        source="MESHES",
+        reference_path=str(tmp_path / "ref.ply"),
+        rescan_path=str(tmp_path / "res.ply"),
+        transform_path=str(tmp_path / "T.txt"),
+        frames_path=str(tmp_path / "frames.json"),
+    )
     assert out == {"FINISHED"}
     s = bpy.context.scene.scan_changes
     assert s.reference.name == "reference ref" and s.rescan.name == "rescan res"  # file stems
@@ -137,8 +154,7 @@ def test_import_3rscan_pair(tmp_path):
 
     bpy.ops.wm.read_homefile(use_empty=True)
     info = make_tiny_3rscan(tmp_path / "3rscan", n_frames=3)
-    out = bpy.ops.scan_changes.import_pair(source="3RSCAN", root=str(info["root"]),
-                                           rescan_id=info["rescan_id"])
+    out = bpy.ops.scan_changes.import_pair(source="3RSCAN", root=str(info["root"]), rescan_id=info["rescan_id"])
     assert out == {"FINISHED"}
     s = bpy.context.scene.scan_changes
     np.testing.assert_allclose(_positions(s.reference), info["reference_vertices"], atol=1e-5)
@@ -156,12 +172,14 @@ def test_import_errors_are_reported(tmp_path):
     with pytest.raises(RuntimeError, match="rescan id 'nope' is not listed"):
         bpy.ops.scan_changes.import_pair(source="3RSCAN", root=str(info["root"]), rescan_id="nope")
     with pytest.raises(RuntimeError, match="missing.ply"):
-        bpy.ops.scan_changes.import_pair(source="MESHES", reference_path=str(tmp_path / "missing.ply"),
-                                         rescan_path=str(tmp_path / "missing.ply"))
+        bpy.ops.scan_changes.import_pair(
+            source="MESHES", reference_path=str(tmp_path / "missing.ply"), rescan_path=str(tmp_path / "missing.ply")
+        )
     assert len(bpy.data.objects) == 0
 
 
 # --------------------------------------------------------------------------- detect
+
 
 def _iou(a, b):
     a, b = set(map(int, a)), set(map(int, b))
@@ -206,11 +224,15 @@ def test_detect_writes_results_and_keeps_scans(scene_with_room, room):
         idx = np.empty(len(obj.data.vertices), np.int32)
         obj.data.attributes[R.SCAN_INDEX].data.foreach_get("value", idx)
         np.testing.assert_array_equal(idx, want.vertex_indices)
-        np.testing.assert_array_equal(_labels(ref if want.scan == "reference" else res) == want.id,
-                                      direct.labels[want.scan] == want.id)
+        np.testing.assert_array_equal(
+            _labels(ref if want.scan == "reference" else res) == want.id, direct.labels[want.scan] == want.id
+        )
     # The moved cabinet's old place is found (on the reference).
-    best = max(_iou(np.flatnonzero(_labels(ref) == o["change_id"]), room["gt"]["reference"])
-               for o in changes if o["scan"] == "reference")
+    best = max(
+        _iou(np.flatnonzero(_labels(ref) == o["change_id"]), room["gt"]["reference"])
+        for o in changes
+        if o["scan"] == "reference"
+    )
     assert best > 0.5, best
     # Every detection is in the scene (the confidence slider filters them, issue 24).
     n_shown = sum(bool(o["listed"]) for o in changes)
@@ -409,6 +431,7 @@ def test_detect_reports_bad_input(scene_with_room):
 
 # --------------------------------------------------------------------------- after a run
 
+
 def test_export_and_report_operators(scene_with_room, tmp_path):
     from scan_changes.addon.core.gltf import read_glb
     from scan_changes.addon.ui import panels
@@ -432,10 +455,10 @@ def test_export_and_report_operators(scene_with_room, tmp_path):
         bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True)
     # ... which the panel offers, and with it the file is replaced.
     assert ("prop", "export_replace") in _draw(panels.SCANCHANGES_PT_results, bpy.context)
-    assert bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True,
-                                       replace=True) == {"FINISHED"}
-    assert [n["extras"]["change_id"] for n in read_glb(tmp_path / "one" / "changes.glb")] == \
-        [o["change_id"] for o in changes]
+    assert bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True, replace=True) == {"FINISHED"}
+    assert [n["extras"]["change_id"] for n in read_glb(tmp_path / "one" / "changes.glb")] == [
+        o["change_id"] for o in changes
+    ]
 
     png = tmp_path / "report.png"
     assert bpy.ops.scan_changes.report(filepath=str(png), width=240) == {"FINISHED"}
@@ -449,6 +472,7 @@ def test_export_and_report_operators(scene_with_room, tmp_path):
 
 
 # --------------------------------------------------------------------------- panel drawing
+
 
 class _Layout:
     """Stands in for bpy's UILayout (which only exists while Blender draws a region):
@@ -503,9 +527,15 @@ def test_panels_draw_what_the_issue_asks(scene_with_room):
     ctx = bpy.context
     s = ctx.scene.scan_changes
     main = _draw(panels.SCANCHANGES_PT_main, ctx)
-    for want in (("operator", "scan_changes.import_pair"), ("prop", "reference"), ("prop", "rescan"),
-                 ("prop", "pose_source"), ("prop", "method"), ("prop", "segmenter"),
-                 ("operator", "scan_changes.detect")):
+    for want in (
+        ("operator", "scan_changes.import_pair"),
+        ("prop", "reference"),
+        ("prop", "rescan"),
+        ("prop", "pose_source"),
+        ("prop", "method"),
+        ("prop", "segmenter"),
+        ("operator", "scan_changes.detect"),
+    ):
         assert want in main, want
     s.pose_source, s.segmenter = "FILE", "sam"
     main = _draw(panels.SCANCHANGES_PT_main, ctx)
@@ -518,8 +548,9 @@ def test_panels_draw_what_the_issue_asks(scene_with_room):
     models = Path(tempfile.mkdtemp(prefix="scan_changes_models_"))
     for name in ("e.onnx", "d.onnx"):  # the files are checked (an ONNX header) before a run
         (models / name).write_bytes(b"\x08\x07")
-    prefs = type("Prefs", (), {"cache_dir": "", "sam_encoder": str(models / "e.onnx"),
-                               "sam_decoder": str(models / "d.onnx")})
+    prefs = type(
+        "Prefs", (), {"cache_dir": "", "sam_encoder": str(models / "e.onnx"), "sam_decoder": str(models / "d.onnx")}
+    )
     assert params_from_settings(s, prefs).sam_mode == "seeds"
     s.segmenter, s.sam_mode = "default", "amg"
     params = _draw(panels.SCANCHANGES_PT_parameters, ctx)
@@ -542,9 +573,10 @@ def test_detect_with_cycles_agrees_with_embree(scene_with_room):
     for renderer in ("embree", "cycles"):
         s.renderer = renderer
         assert bpy.ops.scan_changes.detect() == {"FINISHED"}
-        found[renderer] = {(o["scan"], o["type"]): np.flatnonzero(_labels(ref if o["scan"] == "reference" else res)
-                                                                   == o["change_id"])
-                           for o in R.change_objects()}
+        found[renderer] = {
+            (o["scan"], o["type"]): np.flatnonzero(_labels(ref if o["scan"] == "reference" else res) == o["change_id"])
+            for o in R.change_objects()
+        }
     assert found["cycles"].keys() == found["embree"].keys() and found["cycles"]
     for key, idx in found["embree"].items():
         assert _iou(idx, found["cycles"][key]) > 0.9, key
@@ -552,6 +584,7 @@ def test_detect_with_cycles_agrees_with_embree(scene_with_room):
 
 
 # --------------------------------------------------------------------------- command line
+
 
 def test_cli_command_detects_like_the_headless_cli(tmp_path, room):
     """`blender -c scan_changes detect ...`: the registered command's entry point."""
@@ -564,10 +597,24 @@ def test_cli_command_detects_like_the_headless_cli(tmp_path, room):
         s = room[name]
         write_ply(tmp_path / f"{name}.ply", s.vertices, s.faces, s.colors)
     out = tmp_path / "out"
-    args = ["detect", "--reference", str(tmp_path / "reference.ply"),
-            "--rescan-mesh", str(tmp_path / "rescan.ply"), "--out", str(out),
-            "--renderer", "embree", "--viewpoints", "auto", "--max-views", "12", "--width", "200",
-            "--no-refine-alignment"]
+    args = [
+        "detect",
+        "--reference",
+        str(tmp_path / "reference.ply"),
+        "--rescan-mesh",
+        str(tmp_path / "rescan.ply"),
+        "--out",
+        str(out),
+        "--renderer",
+        "embree",
+        "--viewpoints",
+        "auto",
+        "--max-views",
+        "12",
+        "--width",
+        "200",
+        "--no-refine-alignment",
+    ]
     assert cli.main(args) == 0
     changes = json.loads((out / "changes.json").read_text())
     assert len(changes["objects"]) >= 1 and (out / "report.png").stat().st_size > 1000
@@ -576,6 +623,7 @@ def test_cli_command_detects_like_the_headless_cli(tmp_path, room):
         assert node["extras"]["change_id"] == o["id"] and node["extras"]["type"] == o["type"]
         np.testing.assert_array_equal(node["attributes"]["_SCAN_INDEX"], o["vertex_indices"])
     assert cli.main(["detect", "--out", str(tmp_path / "x")]) == 2  # no pair named
-    assert cli.main(["detect", "--reference", "nope.ply", "--rescan-mesh", "nope.ply",
-                     "--out", str(tmp_path / "y")]) == 2
+    assert (
+        cli.main(["detect", "--reference", "nope.ply", "--rescan-mesh", "nope.ply", "--out", str(tmp_path / "y")]) == 2
+    )
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

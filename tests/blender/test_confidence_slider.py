@@ -6,6 +6,7 @@ A hand-made result on two small synthetic scans, scores 0.9 (removed box), 0.9 /
 moved box: old place / new place) and 0.6 (added box). At 0.5 the new place of the move
 goes, so its old place shows as removed, unpaired: exactly ``listed_at(0.5)``.
 """
+
 import dataclasses
 
 import bpy
@@ -15,16 +16,18 @@ import pytest
 from tests.blender.test_addon import PKG, registered  # noqa: F401  (fixture)
 from tests.scenes import two_box_room
 
-from scan_changes.addon.blender import results as R  # noqa: E402
-from scan_changes.addon.blender.mesh import object_from_scan  # noqa: E402
-from scan_changes.addon.core.colors import srgb_to_linear  # noqa: E402
-from scan_changes.addon.core.gltf import read_glb  # noqa: E402
-from scan_changes.addon.core.outputs import TYPE_COLORS, change_colors  # noqa: E402
-from scan_changes.addon.core.pipeline import DetectParams  # noqa: E402
-from scan_changes.addon.core.result import ChangeObject, DetectionResult  # noqa: E402
-from scan_changes.addon.core.scan import Scan  # noqa: E402
-from scan_changes.addon.ui import operators, panels  # noqa: E402
-from scan_changes.addon.ui.run import fill_results_list, params_from_settings  # noqa: E402
+# isort: split
+# After test_addon: it loads the package as scan_changes.
+from scan_changes.addon.blender import results as R
+from scan_changes.addon.blender.mesh import object_from_scan
+from scan_changes.addon.core.colors import srgb_to_linear
+from scan_changes.addon.core.gltf import read_glb
+from scan_changes.addon.core.outputs import TYPE_COLORS, change_colors
+from scan_changes.addon.core.pipeline import DetectParams
+from scan_changes.addon.core.result import ChangeObject, DetectionResult
+from scan_changes.addon.core.scan import Scan
+from scan_changes.addon.ui import panels
+from scan_changes.addon.ui.run import fill_results_list, params_from_settings
 
 SCORES = {1: 0.9, 2: 0.9, 3: 0.3, 4: 0.6}
 BITFLAG = 1 << 30  # UIList.bitflag_filter_item
@@ -40,19 +43,17 @@ def _scans(seed):
 def _result(ref, ref_part, res, res_part):
     def change(cid, scan, typ, idx, verts, **kw):
         pts = verts[idx]
-        return ChangeObject(cid, scan, typ, idx, SCORES[cid], pts.min(0), pts.max(0),
-                            pts.mean(0), **kw)
+        return ChangeObject(cid, scan, typ, idx, SCORES[cid], pts.min(0), pts.max(0), pts.mean(0), **kw)
 
     T = np.eye(4)
     T[1, 3] = 1.5
-    objs = [change(1, "reference", "removed", np.flatnonzero(ref_part == 1), ref.vertices),
-            change(2, "reference", "moved", np.flatnonzero(ref_part == 2), ref.vertices,
-                   match=3, transform=T),
-            change(3, "rescan", "moved", np.flatnonzero(res_part == 1), res.vertices,
-                   match=2, transform=T),
-            change(4, "rescan", "added", np.flatnonzero(res_part == 2), res.vertices)]
-    labels = {"reference": np.full(ref.n_vertices, -1, np.int32),
-              "rescan": np.full(res.n_vertices, -1, np.int32)}
+    objs = [
+        change(1, "reference", "removed", np.flatnonzero(ref_part == 1), ref.vertices),
+        change(2, "reference", "moved", np.flatnonzero(ref_part == 2), ref.vertices, match=3, transform=T),
+        change(3, "rescan", "moved", np.flatnonzero(res_part == 1), res.vertices, match=2, transform=T),
+        change(4, "rescan", "added", np.flatnonzero(res_part == 2), res.vertices),
+    ]
+    labels = {"reference": np.full(ref.n_vertices, -1, np.int32), "rescan": np.full(res.n_vertices, -1, np.int32)}
     scores = {k: np.zeros(len(v), np.float32) for k, v in labels.items()}
     for o in objs:
         labels[o.scan][o.vertex_indices] = o.id
@@ -69,8 +70,13 @@ def scene():
     ref_obj, res_obj = object_from_scan(ref, "reference"), object_from_scan(res, "rescan")
     s = bpy.context.scene.scan_changes
     s.reference, s.rescan = ref_obj, res_obj
-    return {"ref": ref_obj, "res": res_obj, "scans": {"reference": ref, "rescan": res},
-            "result": _result(ref, ref_part, res, res_part), "s": s}
+    return {
+        "ref": ref_obj,
+        "res": res_obj,
+        "scans": {"reference": ref, "rescan": res},
+        "result": _result(ref, ref_part, res, res_part),
+        "s": s,
+    }
 
 
 def _apply(sc, result=None, threshold=0.0):
@@ -91,10 +97,14 @@ def _colors(mesh):
 
 
 def _scan_state(sc):
-    return {scan: (_point(sc[scan[:3]].data, R.CHANGE_ID, np.int32),
-                   _point(sc[scan[:3]].data, R.CHANGE_SCORE, np.float32),
-                   _colors(sc[scan[:3]].data))
-            for scan in ("reference", "rescan")}
+    return {
+        scan: (
+            _point(sc[scan[:3]].data, R.CHANGE_ID, np.int32),
+            _point(sc[scan[:3]].data, R.CHANGE_SCORE, np.float32),
+            _colors(sc[scan[:3]].data),
+        )
+        for scan in ("reference", "rescan")
+    }
 
 
 def _object_state():
@@ -102,17 +112,25 @@ def _object_state():
     out = {}
     for o in R.change_objects():
         colls = sorted(c.name for c in o.users_collection)
-        props = {k: (v.to_list() if hasattr(v, "to_list") else
-                     v.to_dict() if hasattr(v, "to_dict") else v) for k, v in o.items()}
-        out[int(o["change_id"])] = (o.name, props, o.hide_viewport, o.hide_render, colls,
-                                    tuple(round(x, 6) for x in o.color))
+        props = {
+            k: (v.to_list() if hasattr(v, "to_list") else v.to_dict() if hasattr(v, "to_dict") else v)
+            for k, v in o.items()
+        }
+        out[int(o["change_id"])] = (
+            o.name,
+            props,
+            o.hide_viewport,
+            o.hide_render,
+            colls,
+            tuple(round(x, 6) for x in o.color),
+        )
     return out
 
 
 def _visible_rows(s):
     flags, order = panels.SCANCHANGES_UL_results.filter_items(
-        type("L", (), {"bitflag_filter_item": BITFLAG, "filter_name": ""})(),
-        bpy.context, s, "results")
+        type("L", (), {"bitflag_filter_item": BITFLAG, "filter_name": ""})(), bpy.context, s, "results"
+    )
     assert order == [] and len(flags) == len(s.results)
     return [(item.change_id, item.change_type) for item, f in zip(s.results, flags) if f & BITFLAG]
 
@@ -152,12 +170,19 @@ def test_slider_filters_attributes_objects_and_list_live(scene):
     assert (len(bpy.data.objects), len(bpy.data.meshes)) == (n_objects, n_meshes)
     objs = {int(o["change_id"]): o for o in R.change_objects()}
     assert [(cid, o.hide_viewport, o.hide_render, o["listed"]) for cid, o in objs.items()] == [
-        (1, False, False, True), (2, False, False, True), (3, True, True, False),
-        (4, False, False, True)]
+        (1, False, False, True),
+        (2, False, False, True),
+        (3, True, True, False),
+        (4, False, False, True),
+    ]
     # The move's old place (0.9) shows unpaired: a removal, in Removed, no match.
     two = objs[2]
-    assert (two.name, two["type"], two[R.DETECTED_TYPE], two[R.DETECTED_MATCH]) == \
-        ("002_removed", "removed", "moved", 3)
+    assert (two.name, two["type"], two[R.DETECTED_TYPE], two[R.DETECTED_MATCH]) == (
+        "002_removed",
+        "removed",
+        "moved",
+        3,
+    )
     assert "match" not in two.keys() and "transform" not in two.keys()
     assert [c.name for c in two.users_collection] == ["Removed"]
     assert tuple(two.color)[:3] == pytest.approx(TYPE_COLORS["removed"])
@@ -169,8 +194,7 @@ def test_slider_filters_attributes_objects_and_list_live(scene):
         np.testing.assert_array_equal(ids, want.labels[scan])
         np.testing.assert_array_equal(scores, want.scores[scan])
         base = scene["scans"][scan].colors
-        expect = srgb_to_linear(change_colors(base, want.labels[scan],
-                                              {o.id: o.type for o in want.objects}))
+        expect = srgb_to_linear(change_colors(base, want.labels[scan], {o.id: o.type for o in want.objects}))
         np.testing.assert_allclose(rgba[:, :3], expect, atol=1e-5)
     hidden = full.objects[2].vertex_indices  # object 3, on the rescan
     ids, scores, rgba = got["rescan"]
@@ -179,17 +203,22 @@ def test_slider_filters_attributes_objects_and_list_live(scene):
     np.testing.assert_allclose(rgba[hidden, :3], srgb_to_linear(np.repeat(grey, 3, 1)), atol=1e-5)
     assert (ids[full.objects[3].vertex_indices] == 4).all()
     old_place = full.objects[1].vertex_indices  # object 2: now coloured as removed
-    np.testing.assert_allclose(got["reference"][2][old_place, :3],
-                               np.broadcast_to(srgb_to_linear(np.array([TYPE_COLORS["removed"]])),
-                                               (len(old_place), 3)), atol=1e-5)
+    np.testing.assert_allclose(
+        got["reference"][2][old_place, :3],
+        np.broadcast_to(srgb_to_linear(np.array([TYPE_COLORS["removed"]])), (len(old_place), 3)),
+        atol=1e-5,
+    )
     # The list: rows below the threshold not shown; the summary counts shown of all.
     assert _visible_rows(s) == [(1, "removed"), (2, "removed"), (4, "added")]
     assert s.summary == "3 of 4 changes shown (1 added, 2 removed, 0 moved)"
     # Read back: every detection, as detected, listed per the slider.
     back = R.result_from_scene(scene["ref"], scene["res"])
     assert [(o.id, o.type, o.match, o.listed) for o in back.objects] == [
-        (1, "removed", None, True), (2, "moved", 3, True), (3, "moved", 2, False),
-        (4, "added", None, True)]
+        (1, "removed", None, True),
+        (2, "moved", 3, True),
+        (3, "moved", 2, False),
+        (4, "added", None, True),
+    ]
     for scan in ("reference", "rescan"):
         np.testing.assert_array_equal(back.labels[scan], full.labels[scan])
         np.testing.assert_array_equal(back.listed_only().labels[scan], want.labels[scan])
@@ -234,8 +263,7 @@ def test_export_and_report_take_what_the_slider_shows(scene, tmp_path, monkeypat
     _apply(scene)
     s.min_confidence = 0.5
     assert bpy.ops.scan_changes.export(directory=str(tmp_path / "per")) == {"FINISHED"}
-    assert sorted(p.name for p in (tmp_path / "per").iterdir()) == \
-        ["1_removed.glb", "2_removed.glb", "4_added.glb"]
+    assert sorted(p.name for p in (tmp_path / "per").iterdir()) == ["1_removed.glb", "2_removed.glb", "4_added.glb"]
     (node,) = read_glb(tmp_path / "per" / "2_removed.glb")
     assert node["name"] == "002_removed" and node["extras"]["type"] == "removed"
     assert "match" not in node["extras"] and "transform" not in node["extras"]
@@ -245,12 +273,14 @@ def test_export_and_report_take_what_the_slider_shows(scene, tmp_path, monkeypat
     from scan_changes.addon.blender import report
 
     seen = []
-    monkeypatch.setattr(report, "render_report",
-                        lambda path, ref, res, result, **kw: seen.append(result))
+    monkeypatch.setattr(report, "render_report", lambda path, ref, res, result, **kw: seen.append(result))
     assert bpy.ops.scan_changes.report(filepath=str(tmp_path / "r.png")) == {"FINISHED"}
     (result,) = seen
     assert [(o.id, o.type, o.match) for o in result.objects] == [
-        (1, "removed", None), (2, "removed", None), (4, "added", None)]
+        (1, "removed", None),
+        (2, "removed", None),
+        (4, "added", None),
+    ]
 
     s.min_confidence = 0.95
     with pytest.raises(RuntimeError, match="no change reaches the confidence 0.95"):
@@ -313,8 +343,9 @@ def test_slider_while_a_scan_is_in_edit_mode(scene):
     s.min_confidence = 0.5
     assert scene["res"].mode == "EDIT"
     bpy.ops.object.mode_set(mode="OBJECT")
-    np.testing.assert_array_equal(_point(scene["res"].data, R.CHANGE_ID, np.int32),
-                                  scene["result"].listed_at(0.5).labels["rescan"])
+    np.testing.assert_array_equal(
+        _point(scene["res"].data, R.CHANGE_ID, np.int32), scene["result"].listed_at(0.5).labels["rescan"]
+    )
 
 
 def test_slider_on_an_edited_scan_changes_nothing(scene, capsys):
@@ -334,8 +365,7 @@ def test_slider_on_an_edited_scan_changes_nothing(scene, capsys):
     bm.free()
     s.min_confidence = 0.5
     assert "the results cannot be filtered" in capsys.readouterr().out
-    assert _object_state() == before and _visible_rows(s) == [
-        (1, "removed"), (2, "moved"), (3, "moved"), (4, "added")]
+    assert _object_state() == before and _visible_rows(s) == [(1, "removed"), (2, "moved"), (3, "moved"), (4, "added")]
 
 
 def test_in_place_rewrite_equals_the_full_one(scene, monkeypatch):

@@ -1,6 +1,7 @@
 """The add-on's glTF export writes into the chosen folder like Blender's glTF exporter
 (issue 26): each file atomically, no manifest, a taken name refused unless "Replace
 existing files", nothing else in the folder touched."""
+
 import os
 import stat
 
@@ -8,10 +9,12 @@ import pytest
 
 # First: it points Blender at a throw-away user folder before bpy is imported.
 from tests.blender.test_results import pair  # noqa: F401  (the fixture)
-from addon.blender import export, results  # noqa: E402
-from addon.core import gltf  # noqa: E402
-from addon.core.errors import InputError  # noqa: E402
-from addon.core.gltf import read_glb  # noqa: E402
+
+# isort: split
+from addon.blender import export, results
+from addon.core import gltf
+from addon.core.errors import InputError
+from addon.core.gltf import read_glb
 
 NAMES = ["1_removed.glb", "2_moved.glb", "3_moved.glb", "4_added.glb"]
 
@@ -26,8 +29,7 @@ def _users_folder(tmp_path):
 
 
 def _tree(folder):
-    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None)
-            for p in sorted(folder.rglob("*"))}
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None) for p in sorted(folder.rglob("*"))}
 
 
 def test_export_writes_next_to_the_users_files(pair, tmp_path):  # noqa: F811
@@ -69,8 +71,9 @@ def test_a_taken_name_is_refused_unless_replace(pair, tmp_path):  # noqa: F811
     assert sorted(set(after) - set(before)) == ["1_removed.glb", "3_moved.glb", "4_added.glb"]
     (node,) = read_glb(folder / "2_moved.glb")  # replaced by the export
     assert node["extras"]["change_id"] == 2
-    assert {k: after[k] for k in before if k != "2_moved.glb"} == \
-        {k: v for k, v in before.items() if k != "2_moved.glb"}
+    assert {k: after[k] for k in before if k != "2_moved.glb"} == {
+        k: v for k, v in before.items() if k != "2_moved.glb"
+    }
     assert [p.name for p in paths] == NAMES
 
     # A folder where a file should go is never replaced.
@@ -96,8 +99,10 @@ def test_each_file_is_written_atomically(pair, tmp_path, monkeypatch):  # noqa: 
         return real(objects)
 
     monkeypatch.setattr(gltf, "glb_bytes", failing)
-    with pytest.raises(InputError, match="3_moved.glb: cannot be written .No space left on "
-                                         "device.; 2 of 4 files were written before it"):
+    with pytest.raises(
+        InputError,
+        match="3_moved.glb: cannot be written .No space left on device.; 2 of 4 files were written before it",
+    ):
         export.export_changes(objs, folder, replace=True)
     assert sorted(os.listdir(folder)) == ["1_removed.glb", "2_moved.glb", "3_moved.glb"]
     assert (folder / "3_moved.glb").read_bytes() == b"old"

@@ -9,6 +9,7 @@ are missing) is checked with placeholder wheel files (the tool only reads their 
 one zip per platform as ``make extension`` builds. ``make test-extension`` installs the
 real zip in six clean Blender environments.
 """
+
 import json
 import os
 import subprocess
@@ -28,8 +29,11 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
-    proc = subprocess.run([sys.executable, str(ROOT / "headless" / "build_extension.py"),
-                           "--no-wheels", "--output-dir", str(out)], capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "headless" / "build_extension.py"), "--no-wheels", "--output-dir", str(out)],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr
     zips = sorted(out.glob("*.zip"))
     assert [z.name for z in zips] == ["scan_changes-0.1.0.zip"]
@@ -47,14 +51,16 @@ def test_manifest_fields():
 def test_zip_holds_exactly_the_package(built):
     names = set(zipfile.ZipFile(built).namelist())
     expected = {"blender_manifest.toml", "__init__.py", "LICENSE", "README.md"}
-    expected |= {p.relative_to(ROOT).as_posix() for p in (ROOT / "addon").rglob("*")
-                 if p.is_file() and "__pycache__" not in p.parts and not p.name.endswith(".pyc")}
+    expected |= {
+        p.relative_to(ROOT).as_posix()
+        for p in (ROOT / "addon").rglob("*")
+        if p.is_file() and "__pycache__" not in p.parts and not p.name.endswith(".pyc")
+    }
     assert names == expected
-    assert "addon/core/data/confidence.json" in names   # the fitted confidence ships as data
+    assert "addon/core/data/confidence.json" in names  # the fitted confidence ships as data
     assert not any(n.startswith(("tests/", "headless/", "assets/", "wheels/")) for n in names)
     # Benchmark-only code (generator, evaluator, tuning, fuzzing) never ships.
-    assert not [n for n in names if any(w in n for w in ("synth", "rooms", "evaluat", "fuzz",
-                                                         "tune", "benchmark"))]
+    assert not [n for n in names if any(w in n for w in ("synth", "rooms", "evaluat", "fuzz", "tune", "benchmark"))]
     B.run_tool("validate", built)  # raises BuildError when Blender's tool rejects it
 
 
@@ -101,8 +107,19 @@ def test_closure_never_holds_numpy_and_pins_scipy_for_numpy_124():
     for py in B.PYTHONS:
         closure = B.dependency_closure(python=py)
         assert "numpy" not in closure and "bpy" not in closure
-        for name in ("scipy", "networkx", "trimesh", "opencv-python-headless", "onnxruntime",
-                     "pycut-pursuit", "scikit-image", "embreex", "imageio", "tifffile", "pillow"):
+        for name in (
+            "scipy",
+            "networkx",
+            "trimesh",
+            "opencv-python-headless",
+            "onnxruntime",
+            "pycut-pursuit",
+            "scikit-image",
+            "embreex",
+            "imageio",
+            "tifffile",
+            "pillow",
+        ):
             assert name in closure, (py, name)
     # Blender 4.2/4.3 bundle NumPy 1.24.3: the cp311 scipy must accept it.
     assert B.dependency_closure(python="3.11")["scipy"] == "1.15.3"
@@ -112,8 +129,7 @@ def test_linux_zip_lists_cp311_and_cp313_wheels_never_numpy(tmp_path):
     wheels = tmp_path / "wheels"
     _placeholders(wheels, "manylinux_2_17_x86_64.manylinux2014_x86_64")
     report = []
-    (z,) = B.build(tmp_path / "out", platforms=["linux-x64"], wheels_dir=wheels, download=False,
-                   report=report)
+    (z,) = B.build(tmp_path / "out", platforms=["linux-x64"], wheels_dir=wheels, download=False, report=report)
     assert z.name == "scan_changes-0.1.0-linux_x64.zip"
     text, m = _zip_manifest(z)
     listed = [w.rsplit("/", 1)[-1] for w in m["wheels"]]
@@ -123,10 +139,12 @@ def test_linux_zip_lists_cp311_and_cp313_wheels_never_numpy(tmp_path):
     assert {w for w in listed if w.startswith("scipy")} == {
         "scipy-1.15.3-cp311-cp311-manylinux_2_17_x86_64.manylinux2014_x86_64.whl",
         f"scipy-{B.dependency_closure(python='3.13')['scipy']}-cp313-cp313-"
-        "manylinux_2_17_x86_64.manylinux2014_x86_64.whl"}
+        "manylinux_2_17_x86_64.manylinux2014_x86_64.whl",
+    }
     # The cp311 pycut-pursuit is the one built here against NumPy 2 (its build tag).
     assert [w for w in listed if w.startswith("pycut") and "cp311" in w] == [
-        "pycut_pursuit-0.1.3-1-cp311-cp311-manylinux_2_17_x86_64.manylinux2014_x86_64.whl"]
+        "pycut_pursuit-0.1.3-1-cp311-cp311-manylinux_2_17_x86_64.manylinux2014_x86_64.whl"
+    ]
     assert m["platforms"] == ["linux-x64"] and m["blender_version_min"] == "4.2.0"
     assert "blender_version_max" not in m
     assert "Python 3.11 wheels (Blender 4.2.0 to before 5.1.0): minimum OS glibc 2.17" in text
@@ -140,6 +158,7 @@ def test_only_wheels_the_platform_loads():
     newer = "onnxruntime-1.32.0-cp313-cp313-macosx_15_0_arm64.whl"
     tags = B.supported_tags("macos-arm64", "3.13")
     from packaging.utils import parse_wheel_filename
+
     assert parse_wheel_filename(ok)[3] & tags
     assert not parse_wheel_filename(newer)[3] & tags
     assert not parse_wheel_filename(ok.replace("cp313", "cp311"))[3] & tags  # other Python
@@ -151,17 +170,18 @@ def test_only_wheels_the_platform_loads():
     # Every macOS tag an older wheel may carry is offered (pillow's macosx_10_10 was not,
     # and the Intel-Mac build blamed pillow).
     assert "macosx_10_10_x86_64" in B.PLATFORMS["macos-x64"].tags()
-    assert parse_wheel_filename("pillow-13.0.0-cp311-cp311-macosx_10_10_x86_64.whl")[3] & \
-        B.supported_tags("macos-x64", "3.11")
+    assert parse_wheel_filename("pillow-13.0.0-cp311-cp311-macosx_10_10_x86_64.whl")[3] & B.supported_tags(
+        "macos-x64", "3.11"
+    )
 
 
 def test_zip_states_minimum_os_and_refuses_a_newer_wheel(tmp_path):
     wheels = tmp_path / "wheels"
     _placeholders(wheels, "macosx_14_0_arm64")
     (wheels / "scipy-1.15.3-cp311-cp311-macosx_14_0_arm64.whl").rename(
-        wheels / "scipy-1.15.3-cp311-cp311-macosx_12_0_arm64.whl")
-    (z,) = B.build(tmp_path / "out", platforms=["macos-arm64"], wheels_dir=wheels,
-                   download=False)
+        wheels / "scipy-1.15.3-cp311-cp311-macosx_12_0_arm64.whl"
+    )
+    (z,) = B.build(tmp_path / "out", platforms=["macos-arm64"], wheels_dir=wheels, download=False)
     text, m = _zip_manifest(z)
     assert m["platforms"] == ["macos-arm64"]
     assert "Python 3.11 wheels (Blender 4.2.0 to before 5.1.0): minimum OS macOS 14.0" in text
@@ -169,8 +189,7 @@ def test_zip_states_minimum_os_and_refuses_a_newer_wheel(tmp_path):
     for f in wheels.glob("onnxruntime-*"):
         f.rename(f.with_name(f.name.replace("macosx_14_0", "macosx_15_0")))
     report = []
-    assert B.build(tmp_path / "out2", platforms=["macos-arm64"], wheels_dir=wheels,
-                   download=False, report=report) == []
+    assert B.build(tmp_path / "out2", platforms=["macos-arm64"], wheels_dir=wheels, download=False, report=report) == []
     assert report[0].startswith("skipping macos-arm64:") and "onnxruntime==1.32.0" in report[0]
     assert "scipy" not in report[0] and "pillow" not in report[0]
 
@@ -232,11 +251,17 @@ def test_zip_installs_enables_and_runs(built, tmp_path):
     script = tmp_path / "install.py"
     script.write_text(INSTALL_SCRIPT)
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(user)}
-    proc = subprocess.run([sys.executable, str(script), str(built), str(tmp_path), str(ROOT)],
-                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(built), str(tmp_path), str(ROOT)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
+    )
     line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")), None)
     assert line is not None, proc.stdout[-3000:] + proc.stderr[-3000:]
-    out = json.loads(line[len("RESULT "):])
+    out = json.loads(line[len("RESULT ") :])
     assert out["install"] == ["FINISHED"] and out["enabled"]
     assert out["import"] == ["FINISHED"] and out["detect"] == ["FINISHED"]
     assert len(out["changes"]) >= 1

@@ -1,6 +1,7 @@
 """The GLB's node extras are in glTF's frame (+Y up) like its positions, and always valid
 JSON (issue 26). The writer (addon/core/gltf.py) needs no Blender; the CLI's writer
 (``outputs.write_object_glb``) and the add-on's export both go through it."""
+
 import json
 import math
 import struct
@@ -21,7 +22,7 @@ def _strict_json(data: bytes) -> dict:
     def refuse(name):
         raise ValueError(f"{name} is not JSON")
 
-    return json.loads(data[20:20 + jlen], parse_constant=refuse)
+    return json.loads(data[20 : 20 + jlen], parse_constant=refuse)
 
 
 def _rot_z(deg, t):
@@ -43,12 +44,28 @@ def _moved_box():
     rng = np.random.default_rng(3)
     v = rng.uniform([1, 2, 3], [1.5, 2.8, 3.2], (40, 3))
     T = _rot_z(90, (0.5, -1.0, 0.25))
-    fields = {"id": 5, "type": "moved", "scan": "reference", "n_vertices": 40, "score": 0.75,
-              "bbox_min": v.min(0), "bbox_max": v.max(0), "centroid": v.mean(0), "match": 6,
-              "transform": T.reshape(-1)}
-    obj = GlbObject(name="005_moved", vertices=v, faces=np.array([[0, 1, 2]]),
-                    colors=np.full((40, 3), 0.5), change_id=5, scores=np.full(40, 0.75),
-                    scan_index=np.arange(40), extras=change_extras(fields))
+    fields = {
+        "id": 5,
+        "type": "moved",
+        "scan": "reference",
+        "n_vertices": 40,
+        "score": 0.75,
+        "bbox_min": v.min(0),
+        "bbox_max": v.max(0),
+        "centroid": v.mean(0),
+        "match": 6,
+        "transform": T.reshape(-1),
+    }
+    obj = GlbObject(
+        name="005_moved",
+        vertices=v,
+        faces=np.array([[0, 1, 2]]),
+        colors=np.full((40, 3), 0.5),
+        change_id=5,
+        scores=np.full(40, 0.75),
+        scan_index=np.arange(40),
+        extras=change_extras(fields),
+    )
     return obj, v, T
 
 
@@ -70,9 +87,14 @@ def test_extras_are_in_the_frame_of_the_positions():
     # Up is +Y: the rotation about the scan's up axis is one about glTF's +Y.
     np.testing.assert_allclose(M[:3, :3] @ [0, 1, 0], [0, 1, 0], atol=1e-12)
     # What is not a place stays as it was.
-    assert {k: extras[k] for k in ("change_id", "type", "scan", "n_vertices", "score", "match")} \
-        == {"change_id": 5, "type": "moved", "scan": "reference", "n_vertices": 40,
-            "score": 0.75, "match": 6}
+    assert {k: extras[k] for k in ("change_id", "type", "scan", "n_vertices", "score", "match")} == {
+        "change_id": 5,
+        "type": "moved",
+        "scan": "reference",
+        "n_vertices": 40,
+        "score": 0.75,
+        "match": 6,
+    }
 
 
 def test_read_glb_gives_the_scan_frame_back(tmp_path):

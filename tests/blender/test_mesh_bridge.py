@@ -1,4 +1,5 @@
 """Scan <-> Blender mesh object bridge (addon/blender/mesh.py)."""
+
 from __future__ import annotations
 
 import json
@@ -13,8 +14,13 @@ os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_ch
 bpy = pytest.importorskip("bpy")
 from mathutils import Matrix  # noqa: E402  (ships with bpy)
 
-from addon.blender.mesh import (FRAMES_PROPERTY, frames_from_json,  # noqa: E402
-                                frames_to_json, object_from_scan, scan_from_object)
+from addon.blender.mesh import (  # noqa: E402
+    FRAMES_PROPERTY,
+    frames_from_json,
+    frames_to_json,
+    object_from_scan,
+    scan_from_object,
+)
 from addon.core.errors import InputError  # noqa: E402
 from addon.core.geometry import look_at  # noqa: E402
 from addon.core.scan import Frames, Intrinsics, Scan  # noqa: E402
@@ -27,13 +33,15 @@ def empty_file():
 
 
 def _frames() -> Frames:
-    poses = np.stack([look_at((1.0, 2.0, 1.5), (0.0, 0.0, 0.5)),
-                      look_at((-1.0, 0.5, 1.2), (0.3, 0.1, 0.0))])
-    return Frames(intrinsics=Intrinsics(577.6, 578.7, 318.9, 242.7, 640, 480), poses=poses,
-                  color_paths=["a/frame-000000.color.jpg", "a/frame-000001.color.jpg"],
-                  depth_paths=["a/frame-000000.depth.pgm", "a/frame-000001.depth.pgm"],
-                  depth_intrinsics=Intrinsics(288.8, 289.3, 159.2, 121.1, 320, 240),
-                  names=["frame-000000", "frame-000001"])
+    poses = np.stack([look_at((1.0, 2.0, 1.5), (0.0, 0.0, 0.5)), look_at((-1.0, 0.5, 1.2), (0.3, 0.1, 0.0))])
+    return Frames(
+        intrinsics=Intrinsics(577.6, 578.7, 318.9, 242.7, 640, 480),
+        poses=poses,
+        color_paths=["a/frame-000000.color.jpg", "a/frame-000001.color.jpg"],
+        depth_paths=["a/frame-000000.depth.pgm", "a/frame-000001.depth.pgm"],
+        depth_intrinsics=Intrinsics(288.8, 289.3, 159.2, 121.1, 320, 240),
+        names=["frame-000000", "frame-000001"],
+    )
 
 
 def _random_scan(n=2000, m=3000, seed=0) -> Scan:
@@ -48,8 +56,12 @@ def _random_scan(n=2000, m=3000, seed=0) -> Scan:
 def _assert_frames_equal(a: Frames, b: Frames):
     assert a.intrinsics == b.intrinsics and a.depth_intrinsics == b.depth_intrinsics
     np.testing.assert_array_equal(a.poses, b.poses)
-    assert (a.color_paths, a.depth_paths, a.names, a.depth_shift) == \
-        (b.color_paths, b.depth_paths, b.names, b.depth_shift)
+    assert (a.color_paths, a.depth_paths, a.names, a.depth_shift) == (
+        b.color_paths,
+        b.depth_paths,
+        b.names,
+        b.depth_shift,
+    )
 
 
 def test_round_trip_keeps_vertices_bit_identical_and_order():
@@ -97,8 +109,9 @@ def test_collection_and_world_transform():
 def test_quads_corner_colors_and_no_colors():
     # A 2x1 strip of quads built by Blender's own API, corner-domain colours.
     mesh = bpy.data.meshes.new("strip")
-    mesh.from_pydata([(0, 0, 0), (1, 0, 0), (2, 0, 0), (0, 1, 0), (1, 1, 0), (2, 1, 0)], [],
-                     [(0, 1, 4, 3), (1, 2, 5, 4)])
+    mesh.from_pydata(
+        [(0, 0, 0), (1, 0, 0), (2, 0, 0), (0, 1, 0), (1, 1, 0), (2, 1, 0)], [], [(0, 1, 4, 3), (1, 2, 5, 4)]
+    )
     obj = bpy.data.objects.new("strip", mesh)
     bpy.context.scene.collection.objects.link(obj)
 
@@ -130,8 +143,7 @@ def test_quads_corner_colors_and_no_colors():
 def test_large_mesh_round_trips():
     n = 500_000
     rng = np.random.default_rng(2)
-    scan = Scan("big", rng.uniform(0, 5, (n, 3)), rng.integers(0, n, (n, 3)),
-                rng.uniform(0, 1, (n, 3)))
+    scan = Scan("big", rng.uniform(0, 5, (n, 3)), rng.integers(0, n, (n, 3)), rng.uniform(0, 1, (n, 3)))
     obj = object_from_scan(scan, "big")
     back = scan_from_object(obj)
     assert back.n_vertices == n and len(back.faces) == n

@@ -1,16 +1,17 @@
 """The panel accepts exactly what the validation does (issue 27): every parameter the panel
 sets has the limits and choices of its DetectParams metadata, the slider's ends validate
 and a step beyond them is refused; the progress bar counts the pipeline's own stages."""
+
 import dataclasses
 
 import pytest
 
 from tests.blender.test_addon import PKG  # noqa: F401  (loads the package as scan_changes)
 
-from scan_changes.addon.core import params as P  # noqa: E402
-from scan_changes.addon.core import pipeline  # noqa: E402
-from scan_changes.addon.core.errors import InputError  # noqa: E402
-from scan_changes.addon.ui import properties, run  # noqa: E402
+# isort: split
+from scan_changes.addon.core import params as P, pipeline
+from scan_changes.addon.core.errors import InputError
+from scan_changes.addon.ui import properties, run
 
 
 def _prop(name):
@@ -45,9 +46,9 @@ def test_panel_limits_and_choices_equal_validations(name):
     step = 1 if integer else s.step
     assert ("min" in kw) == (s.low is not None) and ("max" in kw) == (s.high is not None)
     if "min" in kw:
-        _validate(name, kw["min"])                          # the slider's end is valid
+        _validate(name, kw["min"])  # the slider's end is valid
         with pytest.raises(InputError):
-            _validate(name, kw["min"] - step)               # a step beyond it is not
+            _validate(name, kw["min"] - step)  # a step beyond it is not
         if not s.low_open:
             assert kw["min"] == s.low
     if "max" in kw:

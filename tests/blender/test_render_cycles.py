@@ -1,5 +1,6 @@
 """Cycles renderer: the analytic checks of tests/core/test_raycast.py, agreement with
 Embree on a room-sized mesh, the EXR reader, the camera mapping and scene hygiene."""
+
 from __future__ import annotations
 
 import os
@@ -13,17 +14,24 @@ os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_ch
 bpy = pytest.importorskip("bpy")
 pytest.importorskip("embreex")
 
+from addon.blender import register_renderers  # noqa: E402
 from addon.blender.exr import read_exr  # noqa: E402
 from addon.blender.render_cycles import CyclesRenderer, camera_settings  # noqa: E402
 from addon.core.errors import InputError  # noqa: E402
-from addon.blender import register_renderers  # noqa: E402
 from addon.core.rendering import make_renderer  # noqa: E402
 
 register_renderers()
 from addon.core.scan import Intrinsics  # noqa: E402
 from headless.bench import room_poses, room_scan  # noqa: E402
-from tests.core.test_raycast import (INTRINSICS, POSES, analytic_scan,  # noqa: E402
-                                     check_colors, check_cube, check_planes, check_silhouette)
+from tests.core.test_raycast import (  # noqa: E402
+    INTRINSICS,
+    POSES,
+    analytic_scan,
+    check_colors,
+    check_cube,
+    check_planes,
+    check_silhouette,
+)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -97,8 +105,7 @@ def test_agrees_with_embree_on_a_room():
             both = a.valid & b.valid
             assert both.mean() > 0.99  # inside the room nearly every pixel sees a surface
             diff = np.abs(a.depth - b.depth)[both]
-            assert np.median(diff) < 1e-3 and np.percentile(diff, 99) < 1e-3, \
-                (np.median(diff), np.percentile(diff, 99))
+            assert np.median(diff) < 1e-3 and np.percentile(diff, 99) < 1e-3, (np.median(diff), np.percentile(diff, 99))
             # Where they disagree about a surface, the pixel is on a depth edge.
             disagree = (diff > 1e-2).mean() + (a.valid != b.valid).mean()
             assert disagree < 2e-3, disagree
@@ -112,8 +119,9 @@ def test_close_removes_only_what_it_created():
     scene = bpy.context.scene
     mine = bpy.data.objects.new("user cube", bpy.data.meshes.new("user cube"))
     scene.collection.objects.link(mine)
-    before = {name: set(getattr(bpy.data, name).keys())
-              for name in ("scenes", "objects", "meshes", "materials", "cameras")}
+    before = {
+        name: set(getattr(bpy.data, name).keys()) for name in ("scenes", "objects", "meshes", "materials", "cameras")
+    }
     engine, camera = scene.render.engine, scene.camera
     renderer = make_renderer("cycles", analytic_scan(), INTRINSICS["square-pixels"])
     renderer.render(POSES["cube"])

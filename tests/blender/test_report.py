@@ -1,22 +1,23 @@
 """report.png rendered by Cycles: non-empty, and coloured where (and only where) things changed."""
+
 import os
 import tempfile
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_changes_bl_"))
 
-import bpy  # noqa: E402
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import bpy
+import cv2
+import numpy as np
+import pytest
 
-from addon.blender import results  # noqa: E402
-from addon.blender.mesh import object_from_scan  # noqa: E402
-from addon.blender.report import render_report, write_report  # noqa: E402
-from addon.core.errors import InputError  # noqa: E402
-from addon.core.outputs import TYPE_COLORS  # noqa: E402
-from addon.core.result import ChangeObject, DetectionResult  # noqa: E402
-from addon.core.scan import Scan  # noqa: E402
-from tests.scenes import box, merge, quad  # noqa: E402
+from addon.blender import results
+from addon.blender.mesh import object_from_scan
+from addon.blender.report import render_report, write_report
+from addon.core.errors import InputError
+from addon.core.outputs import TYPE_COLORS
+from addon.core.result import ChangeObject, DetectionResult
+from addon.core.scan import Scan
+from tests.scenes import box, merge, quad
 
 FLOOR_RGB = (0.5, 0.5, 0.5)
 GREY = 0.5 * 0.6 + 0.2  # change_colors' grey of an unchanged mid-grey vertex
@@ -24,9 +25,9 @@ GREY = 0.5 * 0.6 + 0.2  # change_colors' grey of an unchanged mid-grey vertex
 
 def _pair():
     floor = quad((0, 0, 0), (3, 0, 0), (0, 2, 0), 0.1)
-    gone = box((0.7, 1.0, 0.3), (0.6, 0.6, 0.6), 0.05)[:2]   # removed
-    new = box((2.2, 1.0, 0.3), (0.6, 0.6, 0.6), 0.05)[:2]    # added
-    ceiling = quad((0, 0, 2.6), (3, 0, 0), (0, 2, 0), 0.2)    # must be cut away
+    gone = box((0.7, 1.0, 0.3), (0.6, 0.6, 0.6), 0.05)[:2]  # removed
+    new = box((2.2, 1.0, 0.3), (0.6, 0.6, 0.6), 0.05)[:2]  # added
+    ceiling = quad((0, 0, 2.6), (3, 0, 0), (0, 2, 0), 0.2)  # must be cut away
     scans, parts = {}, {}
     for name, extra in (("reference", gone), ("rescan", new)):
         v, f, part = merge([floor, extra, ceiling])
@@ -45,7 +46,7 @@ def _pair():
 
 def _rgb_at(img, layout, scan, xy):
     c, r = layout.pixels(scan, [xy])[0].astype(int)
-    return img[r - 1:r + 2, c - 1:c + 2, ::-1].reshape(-1, 3).mean(axis=0) / 255.0
+    return img[r - 1 : r + 2, c - 1 : c + 2, ::-1].reshape(-1, 3).mean(axis=0) / 255.0
 
 
 def test_report_shows_changes_by_type(tmp_path):
@@ -70,14 +71,13 @@ def test_report_shows_changes_by_type(tmp_path):
     np.testing.assert_allclose(_rgb_at(img, layout, "rescan", added_xy), TYPE_COLORS["added"], atol=tol)
     # The same places in the other scan are plain floor (grey), as is the floor anywhere:
     # the ceiling above (z = 2.6 m) was cut away.
-    for scan, xy in (("rescan", removed_xy), ("reference", added_xy), ("reference", floor_xy),
-                     ("rescan", floor_xy)):
+    for scan, xy in (("rescan", removed_xy), ("reference", added_xy), ("reference", floor_xy), ("rescan", floor_xy)):
         np.testing.assert_allclose(_rgb_at(img, layout, scan, xy), (GREY,) * 3, atol=tol)
     # Labels: dark text at each centroid.
     for o in result.objects:
         c, r = layout.pixels(o.scan, [o.centroid])[0].astype(int)
         s = max(2, int(0.05 * layout.px_per_m))
-        assert img[r - s:r + s, c - s:c + s].min() < 60
+        assert img[r - s : r + s, c - s : c + s].min() < 60
     # Outside both panels: white background.
     assert (img[:3, :3] > 245).all()
 

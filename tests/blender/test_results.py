@@ -3,25 +3,26 @@
 Hand-made DetectionResults on small synthetic meshes: this tests the bridge on its own,
 independent of how well the pipeline detects (tests/blender/test_addon.py runs that).
 """
+
 import dataclasses
 import os
 import tempfile
 
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="scan_changes_bl_"))
 
-import bpy  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import bpy
+import numpy as np
+import pytest
 
-from addon.blender import export, results  # noqa: E402
-from addon.blender.mesh import object_from_scan  # noqa: E402
-from addon.core.colors import srgb_to_linear  # noqa: E402
-from addon.core.gltf import ATTRIBUTES, change_extras, read_glb  # noqa: E402
-from addon.core.errors import InputError  # noqa: E402
-from addon.core.outputs import TYPE_COLORS  # noqa: E402
-from addon.core.result import ChangeObject, DetectionResult  # noqa: E402
-from addon.core.scan import Scan  # noqa: E402
-from tests.scenes import two_box_room  # noqa: E402
+from addon.blender import export, results
+from addon.blender.mesh import object_from_scan
+from addon.core.colors import srgb_to_linear
+from addon.core.errors import InputError
+from addon.core.gltf import ATTRIBUTES, change_extras, read_glb
+from addon.core.outputs import TYPE_COLORS
+from addon.core.result import ChangeObject, DetectionResult
+from addon.core.scan import Scan
+from tests.scenes import two_box_room
 
 
 def _scans(seed):
@@ -49,16 +50,12 @@ def pair():
     T[1, 3] = 1.5
     objs = [
         change(1, "reference", "removed", np.flatnonzero(ref_part == 1), 0.9, ref.vertices),
-        change(2, "reference", "moved", np.flatnonzero(ref_part == 2), 0.8, ref.vertices,
-               match=3, transform=T),
-        change(3, "rescan", "moved", np.flatnonzero(res_part == 1), 0.7, res.vertices,
-               match=2, transform=T),
+        change(2, "reference", "moved", np.flatnonzero(ref_part == 2), 0.8, ref.vertices, match=3, transform=T),
+        change(3, "rescan", "moved", np.flatnonzero(res_part == 1), 0.7, res.vertices, match=2, transform=T),
         # With one floor vertex whose triangles all leave the object: a loose vertex.
-        change(4, "rescan", "added", np.sort(np.append(np.flatnonzero(res_part == 2), 0)), 0.6,
-               res.vertices),
+        change(4, "rescan", "added", np.sort(np.append(np.flatnonzero(res_part == 2), 0)), 0.6, res.vertices),
     ]
-    labels = {"reference": np.full(ref.n_vertices, -1, np.int32),
-              "rescan": np.full(res.n_vertices, -1, np.int32)}
+    labels = {"reference": np.full(ref.n_vertices, -1, np.int32), "rescan": np.full(res.n_vertices, -1, np.int32)}
     scores = {k: np.zeros(len(v), np.float32) for k, v in labels.items()}
     for o in objs:
         labels[o.scan][o.vertex_indices] = o.id
@@ -109,8 +106,9 @@ def test_attributes_on_scans_and_originals_untouched(pair):
         c = c.reshape(-1, 4)[:, :3]
         for o in pair["result"].objects:
             if o.scan == scan:
-                np.testing.assert_allclose(c[o.vertex_indices], np.broadcast_to(
-                    TYPE_COLORS[o.type], (len(o.vertex_indices), 3)), atol=1e-4)
+                np.testing.assert_allclose(
+                    c[o.vertex_indices], np.broadcast_to(TYPE_COLORS[o.type], (len(o.vertex_indices), 3)), atol=1e-4
+                )
         unchanged = pair["result"].labels[scan] < 0
         assert np.ptp(c[unchanged], axis=1).max() < 1e-4  # grey where nothing changed
 
@@ -121,8 +119,7 @@ def test_one_object_per_change_in_its_type_collection(pair):
     assert root is not None and root.name == "Changes"
     assert sorted(c.name for c in root.children) == ["Added", "Moved", "Removed"]
     by_type = {c.name: sorted(o.name for o in c.objects) for c in root.children}
-    assert by_type == {"Removed": ["001_removed"], "Moved": ["002_moved", "003_moved"],
-                       "Added": ["004_added"]}
+    assert by_type == {"Removed": ["001_removed"], "Moved": ["002_moved", "003_moved"], "Added": ["004_added"]}
     for o in pair["result"].objects:
         obj = made[o.id]
         src = pair["ref"] if o.scan == "reference" else pair["res"]
@@ -155,8 +152,7 @@ def test_second_run_replaces_and_clear_restores(pair):
     results.apply_result(pair["result"], pair["ref"], pair["res"])
     assert len(bpy.data.objects) == n_objects and len(bpy.data.meshes) == n_meshes
     assert sorted(c.name for c in bpy.data.collections) == ["Added", "Changes", "Moved", "Removed"]
-    assert [o.name for o in results.change_objects()] == ["001_removed", "002_moved",
-                                                          "003_moved", "004_added"]
+    assert [o.name for o in results.change_objects()] == ["001_removed", "002_moved", "003_moved", "004_added"]
     names = [a.name for a in pair["ref"].data.attributes]
     assert names.count(results.CHANGE_ID) == 1 and names.count(results.COLOR_ATTRIBUTE) == 1
 
@@ -204,8 +200,7 @@ def test_cut_mesh_keeps_quads_and_corner_colours():
     cut.color_attributes["C"].data.foreach_get("color", got)
     src = np.empty(4 * len(mesh.loops), np.float32)
     col.data.foreach_get("color", src)
-    keep = [li for p in mesh.polygons if all(v in set(idx) for v in p.vertices)
-            for li in p.loop_indices]
+    keep = [li for p in mesh.polygons if all(v in set(idx) for v in p.vertices) for li in p.loop_indices]
     np.testing.assert_array_equal(got.reshape(-1, 4), src.reshape(-1, 4)[keep])
 
 
@@ -280,7 +275,7 @@ def test_export_with_hidden_and_excluded_collections(pair, tmp_path):
     objs = results.change_objects()
     before = {p.name: p.read_bytes() for p in export.export_changes(objs, tmp_path / "a")}
     root = bpy.context.view_layer.layer_collection.children[results.COLLECTION]
-    root.children["Added"].exclude = True       # the user unticked a result collection
+    root.children["Added"].exclude = True  # the user unticked a result collection
     root.children["Removed"].hide_viewport = True
     objs[1].hide_set(True)
     objs[2].hide_select = True
@@ -347,8 +342,7 @@ def test_save_results_blend(pair, tmp_path):
     assert len(bpy.data.objects) == 0 and len(bpy.data.collections) == 0  # cleaned up
     with bpy.data.libraries.load(str(path)) as (src, _):
         names = sorted(src.objects)
-    assert names == ["001_removed", "002_moved", "003_moved", "004_added",
-                     "reference ref", "rescan res"]
+    assert names == ["001_removed", "002_moved", "003_moved", "004_added", "reference ref", "rescan res"]
 
 
 def test_result_read_back_from_scene(pair):
@@ -376,8 +370,11 @@ def _snapshot(pair):
     out = {}
     for key in ("ref", "res"):
         mesh = pair[key].data
-        out[key] = {a.name: _attr(mesh, a.name)[1].tobytes() for a in mesh.attributes
-                    if a.name in (results.CHANGE_ID, results.CHANGE_SCORE)}
+        out[key] = {
+            a.name: _attr(mesh, a.name)[1].tobytes()
+            for a in mesh.attributes
+            if a.name in (results.CHANGE_ID, results.CHANGE_SCORE)
+        }
         c = np.empty(4 * len(mesh.vertices), np.float32)
         mesh.color_attributes[results.COLOR_ATTRIBUTE].data.foreach_get("color", c)
         out[key]["colors"] = c.tobytes()
@@ -391,8 +388,7 @@ def test_prepared_apply_writes_the_same(pair):
     results.apply_result(pair["result"], pair["ref"], pair["res"])
     direct = _snapshot(pair)
     results.clear_results()
-    arrays = {"reference": results.source_arrays(pair["ref"].data),
-              "rescan": results.source_arrays(pair["res"].data)}
+    arrays = {"reference": results.source_arrays(pair["ref"].data), "rescan": results.source_arrays(pair["res"].data)}
     colors = {k: s.colors for k, s in pair["scans"].items()}
     prepared = results.prepare_result(pair["result"], arrays, colors)
     results.apply_result(pair["result"], pair["ref"], pair["res"], prepared=prepared)
@@ -400,6 +396,7 @@ def test_prepared_apply_writes_the_same(pair):
 
 
 # --------------------------------------------------------------------------- Edit Mode
+
 
 def _fewer_changes(result):
     """Another result on the same scans: only the removed box and the added one, rescored."""
@@ -466,12 +463,14 @@ def test_edit_mode_edit_that_breaks_the_result_keeps_the_previous_one(pair):
     assert len(pair["res"].data.vertices) == len(labels_before) - 1
     after = _snapshot(pair)
     assert after["ref"] == before["ref"]
-    assert {k: after[k] for k in after if k not in ("ref", "res")} == \
-        {k: before[k] for k in before if k not in ("ref", "res")}  # every change object
+    assert {k: after[k] for k in after if k not in ("ref", "res")} == {
+        k: before[k] for k in before if k not in ("ref", "res")
+    }  # every change object
     np.testing.assert_array_equal(_scan_labels(pair["res"])[0], labels_before[1:])
 
 
 # --------------------------------------------------------------------------- shared scans
+
 
 def _share_scans(pair, name="Second"):
     """A second scene showing the same two scan objects (their meshes are shared)."""
@@ -492,8 +491,7 @@ def test_clear_keeps_the_other_scenes_result_on_shared_scans(pair):
     results.clear_results(scene_a)
     assert results.change_objects(scene_a) == [] and results.results_collection(scene_a) is None
     # B's result is whole: its objects and the scan attributes it was computed with.
-    assert [(o["change_id"], o["type"]) for o in results.change_objects(scene_b)] == \
-        [(1, "removed"), (4, "added")]
+    assert [(o["change_id"], o["type"]) for o in results.change_objects(scene_b)] == [(1, "removed"), (4, "added")]
     back = results.result_from_scene(pair["ref"], pair["res"], scene_b)
     for scan in ("reference", "rescan"):
         np.testing.assert_array_equal(back.labels[scan], other.labels[scan])
@@ -535,8 +533,7 @@ def test_clear_in_a_linked_copy_leaves_the_original_scene_alone(pair):
 
     results.clear_results(scene_b)
     assert results.change_objects(scene_b) == [] and results.results_collection(scene_b) is None
-    assert [o.name for o in results.change_objects(scene_a)] == ["001_removed", "002_moved",
-                                                                 "003_moved", "004_added"]
+    assert [o.name for o in results.change_objects(scene_a)] == ["001_removed", "002_moved", "003_moved", "004_added"]
     back = results.result_from_scene(pair["ref"], pair["res"], scene_a)
     for scan in ("reference", "rescan"):
         np.testing.assert_array_equal(back.labels[scan], pair["result"].labels[scan])

@@ -1,4 +1,5 @@
 """The add-on preferences name the execution provider SAM runs on (issue 14)."""
+
 import bpy
 import pytest
 

@@ -7,6 +7,7 @@ takes Blender's command line and runs the script it names with the ``bpy`` modul
 Python, as ``blender -b`` would; the add-on is told to use it through
 :data:`~addon.ui.run.BLENDER_ENV`.
 """
+
 import json
 import os
 import sys
@@ -16,12 +17,23 @@ import numpy as np
 import pytest
 
 from tests.blender.test_addon import (  # noqa: F401  (fixtures)
-    ROOT, R, _draw, _ModalDriver, _raw, _worker_stops, registered, room, scene_with_room)
+    ROOT,
+    R,
+    _draw,
+    _ModalDriver,
+    _raw,
+    _worker_stops,
+    registered,
+    room,
+    scene_with_room,
+)
 
-from scan_changes.addon.ui import operators, panels, run as run_mod  # noqa: E402
-
+# isort: split
+# After test_addon: it loads the package as scan_changes.
+from scan_changes.addon.ui import operators, panels, run as run_mod
 
 # --------------------------------------------------------------------------- Cancel
+
 
 def test_cancel_button_stops_a_running_detect(scene_with_room):  # noqa: F811
     ref, res = scene_with_room
@@ -44,6 +56,7 @@ def test_cancel_button_stops_a_running_detect(scene_with_room):  # noqa: F811
 
 
 # --------------------------------------------------------------------------- Edit Mode
+
 
 def _edit(obj):
     view_layer = bpy.context.view_layer
@@ -96,6 +109,7 @@ def test_a_run_started_in_edit_mode_sees_the_edits(scene_with_room):  # noqa: F8
 
 # --------------------------------------------------------------------------- Repeat Last
 
+
 def test_detect_is_not_offered_for_repeat_or_redo():
     """Repeat Last (Shift+R), Repeat History and Adjust Last Operation (F9) re-run only
     operators registered with REGISTER, and they call the blocking ``execute`` on the UI
@@ -107,6 +121,7 @@ def test_detect_is_not_offered_for_repeat_or_redo():
 
 # --------------------------------------------------------------------------- cursor
 
+
 class _RecordingWM:
     """The window manager, recording the calls that change the mouse cursor as
     ``(name, args)``."""
@@ -117,9 +132,11 @@ class _RecordingWM:
     def __getattr__(self, name):
         attr = getattr(self._wm, name)
         if name.startswith("progress_"):
+
             def record(*args):
                 self._calls.append((name, args))
                 return attr(*args)
+
             return record
         return attr
 
@@ -148,6 +165,7 @@ def test_no_wait_cursor_while_blender_stays_usable(scene_with_room):  # noqa: F8
 
 # --------------------------------------------------------------------------- framing
 
+
 def _view3d_areas(screen):
     return [a for a in screen.areas if a.type == "VIEW_3D"]
 
@@ -175,16 +193,14 @@ def test_clicking_a_change_frames_it_in_the_users_3d_view_only(scene_with_room):
     with bpy.context.temp_override(window=window, screen=screen, area=used, region=sidebar):
         s.results_index = 0  # what clicking the row does
     assert bpy.context.view_layer.objects.active == cube and cube.select_get()
-    np.testing.assert_allclose(used.spaces.active.region_3d.view_location, (5.0, 3.0, 1.0),
-                               atol=1e-5)
+    np.testing.assert_allclose(used.spaces.active.region_3d.view_location, (5.0, 3.0, 1.0), atol=1e-5)
     np.testing.assert_allclose(other.spaces.active.region_3d.view_location, (0.0, 0.0, 0.0))
 
     # From anywhere but a 3D view (the outliner, a script) nothing is framed.
     used.spaces.active.region_3d.view_location = (0.0, 0.0, 0.0)
     s.results_index = -1
     outliner = next(a for a in screen.areas if a.type == "OUTLINER")
-    with bpy.context.temp_override(window=window, screen=screen, area=outliner,
-                                   region=_window_region(outliner)):
+    with bpy.context.temp_override(window=window, screen=screen, area=outliner, region=_window_region(outliner)):
         s.results_index = 0
     assert cube.select_get()
     for area in views:
@@ -193,13 +209,13 @@ def test_clicking_a_change_frames_it_in_the_users_3d_view_only(scene_with_room):
 
 # --------------------------------------------------------------------------- report
 
+
 def test_render_report_shows_progress_while_it_blocks(scene_with_room, tmp_path):  # noqa: F811
     """Cycles renders the report on the UI thread, so the progress counter shows, from 0
     to 100 through the stages and samples, and goes away at the end."""
     assert bpy.ops.scan_changes.detect() == {"FINISHED"}
     calls = []
-    op = type("Op", (), {"filepath": str(tmp_path / "r.png"), "width": 160,
-                         "report": lambda self, kind, msg: None})()
+    op = type("Op", (), {"filepath": str(tmp_path / "r.png"), "width": 160, "report": lambda self, kind, msg: None})()
     assert operators.SCANCHANGES_OT_report.execute(op, _Context(calls)) == {"FINISHED"}
     assert (tmp_path / "r.png").stat().st_size > 1000
     assert calls[0] == ("progress_begin", (0, 100)) and calls[-1] == ("progress_end", ())
@@ -274,7 +290,7 @@ def test_detect_through_the_blender_child(scene_with_room, tmp_path, monkeypatch
     assert argv[:5] == ["-b", "--factory-startup", "--python-exit-code", "1", "-P"]
     script = argv[5]
     assert os.path.basename(script) == "child.py" and not os.path.exists(script)  # cleaned up
-    root, package, folder = argv[argv.index("--") + 1:]
+    root, package, folder = argv[argv.index("--") + 1 :]
     assert (root, package) == (str(ROOT), "scan_changes")
     assert os.path.dirname(script) == folder
     # Its own session and process group (start_new_session): Ctrl-C in the terminal that
@@ -283,8 +299,7 @@ def test_detect_through_the_blender_child(scene_with_room, tmp_path, monkeypatch
 
     s = ctx.scene.scan_changes
     with R.original_colors_active(ref), R.original_colors_active(res):
-        direct = Detection(scan_from_object(ref), scan_from_object(res),
-                           params_from_settings(s)).run()
+        direct = Detection(scan_from_object(ref), scan_from_object(res), params_from_settings(s)).run()
     changes = R.change_objects()
     assert len(changes) == len(direct.objects) >= 1
     for want, obj in zip(direct.objects, changes):
@@ -294,8 +309,11 @@ def test_detect_through_the_blender_child(scene_with_room, tmp_path, monkeypatch
         np.testing.assert_array_equal(idx, want.vertex_indices)
 
 
-def test_a_blender_override_that_is_not_a_file_is_reported(scene_with_room, tmp_path,  # noqa: F811
-                                                           monkeypatch):
+def test_a_blender_override_that_is_not_a_file_is_reported(
+    scene_with_room,  # noqa: F811
+    tmp_path,
+    monkeypatch,
+):
     missing = tmp_path / "no-blender"
     monkeypatch.setenv("SCAN_CHANGES_BLENDER", str(missing))
     ctx = bpy.context
@@ -325,4 +343,3 @@ def test_child_command_uses_the_named_blender(tmp_path, monkeypatch):
     cmd = run_mod.child_command(str(tmp_path))  # the bpy module: no Blender binary
     assert cmd[:2] == [sys.executable, os.path.join(str(tmp_path), "child.py")]
     assert cmd[2:] == ["--", str(ROOT), "scan_changes", str(tmp_path)]
-

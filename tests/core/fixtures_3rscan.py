@@ -17,6 +17,7 @@ between the scans, box 8 is only in the reference (removed), box 9 only in the r
 inverse of the returned ``transform``. Frames are ray-cast from the analytic scene, so
 colour and depth images agree with the meshes and the poses.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,21 +27,27 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tests.scenes import quad  # noqa: E402
-
 from addon.core.geometry import look_at, pixel_rays, transform_points
 from addon.core.io_mesh import write_ply
 from addon.core.scan import Intrinsics
+from tests.scenes import quad
 
 REFERENCE_ID = "0a1b2c3d-0000-4000-8000-00000000ref0"
 RESCAN_ID = "0a1b2c3d-0000-4000-8000-0000000resc1"
 ROOM_LO, ROOM_HI = np.array([0.0, 0.0, 0.0]), np.array([4.0, 3.0, 2.5])
 # Palette (RGB 0..255) by objectId; a texel each in the meshes' texture.
-PALETTE = {1: (120, 100, 80), 2: (230, 230, 230), 3: (200, 60, 60), 4: (60, 160, 60),
-           5: (60, 60, 200), 6: (200, 200, 60), 7: (220, 120, 20), 8: (40, 200, 200),
-           9: (160, 40, 160)}
-LABELS = {1: "floor", 2: "ceiling", 3: "wall", 4: "wall", 5: "wall", 6: "wall",
-          7: "box", 8: "box", 9: "box"}
+PALETTE = {
+    1: (120, 100, 80),
+    2: (230, 230, 230),
+    3: (200, 60, 60),
+    4: (60, 160, 60),
+    5: (60, 60, 200),
+    6: (200, 200, 60),
+    7: (220, 120, 20),
+    8: (40, 200, 200),
+    9: (160, 40, 160),
+}
+LABELS = {1: "floor", 2: "ceiling", 3: "wall", 4: "wall", 5: "wall", 6: "wall", 7: "box", 8: "box", 9: "box"}
 # Boxes (objectId -> (min corner, max corner)) in the reference frame.
 REFERENCE_BOXES = {7: ((0.6, 0.5, 0.0), (1.1, 0.9, 0.6)), 8: ((2.8, 2.0, 0.0), (3.3, 2.5, 0.4))}
 RESCAN_BOXES = {7: ((1.9, 0.6, 0.0), (2.4, 1.0, 0.6)), 9: ((0.5, 2.1, 0.0), (0.9, 2.6, 0.5))}
@@ -63,8 +70,13 @@ def _box_surfaces(lo, hi):
     """Five faces of an axis-aligned box standing on the floor (no bottom): (o, u, v)."""
     (x0, y0, z0), (x1, y1, z1) = lo, hi
     dx, dy, dz = (x1 - x0, 0, 0), (0, y1 - y0, 0), (0, 0, z1 - z0)
-    return [((x0, y0, z1), dx, dy), ((x0, y0, z0), dz, dx), ((x0, y1, z0), dx, dz),
-            ((x0, y0, z0), dy, dz), ((x1, y0, z0), dz, dy)]
+    return [
+        ((x0, y0, z1), dx, dy),
+        ((x0, y0, z0), dz, dx),
+        ((x0, y1, z0), dx, dz),
+        ((x0, y0, z0), dy, dz),
+        ((x1, y0, z0), dz, dy),
+    ]
 
 
 def build_room(boxes: dict, step: float):
@@ -76,8 +88,14 @@ def build_room(boxes: dict, step: float):
     """
     (x0, y0, z0), (x1, y1, z1) = ROOM_LO, ROOM_HI
     X, Y, Z = (x1 - x0, 0, 0), (0, y1 - y0, 0), (0, 0, z1 - z0)
-    surfaces = [(1, (x0, y0, z0), X, Y), (2, (x0, y0, z1), Y, X), (3, (x0, y0, z0), Z, Y),
-                (4, (x1, y0, z0), Y, Z), (5, (x0, y0, z0), X, Z), (6, (x0, y1, z0), Z, X)]
+    surfaces = [
+        (1, (x0, y0, z0), X, Y),
+        (2, (x0, y0, z1), Y, X),
+        (3, (x0, y0, z0), Z, Y),
+        (4, (x1, y0, z0), Y, Z),
+        (5, (x0, y0, z0), X, Z),
+        (6, (x0, y1, z0), Z, X),
+    ]
     for oid, (lo, hi) in boxes.items():
         surfaces += [(oid, o, u, v) for o, u, v in _box_surfaces(lo, hi)]
     verts, faces, ids, offset = [], [], [], 0
@@ -95,16 +113,16 @@ def _write_textured_obj(folder: Path, vertices, faces, object_ids):
     keys = sorted(PALETTE)
     texture = np.array([[PALETTE[k] for k in keys]], np.uint8)  # (1, K, 3) RGB
     cv2.imwrite(str(folder / "mesh.refined_0.png"), texture[:, :, ::-1])
-    (folder / "mesh.refined.mtl").write_text(
-        "newmtl material_0\nKa 1 1 1\nKd 1 1 1\nmap_Kd mesh.refined_0.png\n")
+    (folder / "mesh.refined.mtl").write_text("newmtl material_0\nKa 1 1 1\nKd 1 1 1\nmap_Kd mesh.refined_0.png\n")
     slot = {k: i for i, k in enumerate(keys)}
     vt_of_vertex = np.array([slot[int(k)] for k in object_ids]) + 1
     lines = ["# tiny 3RScan fixture", "mtllib mesh.refined.mtl"]
     lines += [f"v {x!r} {y!r} {z!r}" for x, y, z in vertices.tolist()]
     lines += [f"vt {(i + 0.5) / len(keys)!r} 0.5" for i in range(len(keys))]
     lines.append("usemtl material_0")
-    lines += [f"f {a + 1}/{vt_of_vertex[a]} {b + 1}/{vt_of_vertex[b]} {c + 1}/{vt_of_vertex[c]}"
-              for a, b, c in faces.tolist()]
+    lines += [
+        f"f {a + 1}/{vt_of_vertex[a]} {b + 1}/{vt_of_vertex[b]} {c + 1}/{vt_of_vertex[c]}" for a, b, c in faces.tolist()
+    ]
     (folder / "mesh.refined.v2.obj").write_text("\n".join(lines) + "\n")
 
 
@@ -148,8 +166,9 @@ def camera_poses(n: int) -> np.ndarray:
     return np.stack(poses)
 
 
-def _write_sequence(folder: Path, boxes: dict, poses_ref: np.ndarray, to_own: np.ndarray,
-                    pose_scale: float, as_zip: bool):
+def _write_sequence(
+    folder: Path, boxes: dict, poses_ref: np.ndarray, to_own: np.ndarray, pose_scale: float, as_zip: bool
+):
     """Frames of one scan; poses are stored in the scan's own frame (``to_own @ pose``)."""
     files = {}
     fx, fy, cx, cy = COLOR_INTRINSICS.fx, COLOR_INTRINSICS.fy, COLOR_INTRINSICS.cx, COLOR_INTRINSICS.cy
@@ -163,7 +182,8 @@ def _write_sequence(folder: Path, boxes: dict, poses_ref: np.ndarray, to_own: np
         "m_calibrationColorExtrinsic = 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1 \n"
         f"m_calibrationDepthIntrinsic = {dfx} 0 {dcx} 0 0 {dfy} {dcy} 0 0 0 1 0 0 0 0 1 \n"
         "m_calibrationDepthExtrinsic = 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1 \n"
-        f"m_frames.size = {len(poses_ref)}\n").encode()
+        f"m_frames.size = {len(poses_ref)}\n"
+    ).encode()
     palette = np.zeros((max(PALETTE) + 1, 3), np.uint8)
     for k, rgb in PALETTE.items():
         palette[k] = rgb
@@ -186,25 +206,25 @@ def _write_sequence(folder: Path, boxes: dict, poses_ref: np.ndarray, to_own: np
             (folder / "sequence" / name).write_bytes(data)
 
 
-def _write_scan(root: Path, scan_id: str, boxes: dict, step: float, to_own: np.ndarray,
-                poses_ref, pose_scale: float, as_zip: bool):
+def _write_scan(
+    root: Path, scan_id: str, boxes: dict, step: float, to_own: np.ndarray, poses_ref, pose_scale: float, as_zip: bool
+):
     folder = root / scan_id
     folder.mkdir(parents=True)
     verts_ref, faces, ids = build_room(boxes, step)
     verts_own = transform_points(to_own, verts_ref)
     _write_textured_obj(folder, verts_own, faces, ids)
     colors = np.array([PALETTE[int(k)] for k in ids]) / 255.0
-    write_ply(folder / "labels.instances.annotated.v2.ply", verts_own, faces, colors,
-              vertex_properties={"objectId": ids})
-    groups = [{"id": int(k), "objectId": int(k), "label": LABELS[int(k)], "segments": []}
-              for k in np.unique(ids)]
+    write_ply(
+        folder / "labels.instances.annotated.v2.ply", verts_own, faces, colors, vertex_properties={"objectId": ids}
+    )
+    groups = [{"id": int(k), "objectId": int(k), "label": LABELS[int(k)], "segments": []} for k in np.unique(ids)]
     (folder / "semseg.v2.json").write_text(json.dumps({"scan_id": scan_id, "segGroups": groups}))
     _write_sequence(folder, boxes, poses_ref, to_own, pose_scale, as_zip)
     return verts_ref, verts_own, ids
 
 
-def make_tiny_3rscan(root, zip_sequence: bool = False, n_frames: int = 6,
-                     pose_scale: float = 1.0) -> dict:
+def make_tiny_3rscan(root, zip_sequence: bool = False, n_frames: int = 6, pose_scale: float = 1.0) -> dict:
     """Write the tiny 3RScan folder into ``root`` (created if missing).
 
     Parameters
@@ -233,25 +253,50 @@ def make_tiny_3rscan(root, zip_sequence: bool = False, n_frames: int = 6,
     T = true_transform()
     T_inv = np.linalg.inv(T)
     poses_ref = camera_poses(n_frames)
-    ref_verts, _, ref_ids = _write_scan(root, REFERENCE_ID, REFERENCE_BOXES, 0.25, np.eye(4),
-                                        poses_ref, pose_scale, zip_sequence)
-    res_verts_ref, res_verts_own, res_ids = _write_scan(root, RESCAN_ID, RESCAN_BOXES, 0.2, T_inv,
-                                                        poses_ref, pose_scale, zip_sequence)
-    (lo_a, hi_a), (lo_b, _) = REFERENCE_BOXES[7], RESCAN_BOXES[7]
+    ref_verts, _, ref_ids = _write_scan(
+        root, REFERENCE_ID, REFERENCE_BOXES, 0.25, np.eye(4), poses_ref, pose_scale, zip_sequence
+    )
+    res_verts_ref, res_verts_own, res_ids = _write_scan(
+        root, RESCAN_ID, RESCAN_BOXES, 0.2, T_inv, poses_ref, pose_scale, zip_sequence
+    )
+    (lo_a, _), (lo_b, _) = REFERENCE_BOXES[7], RESCAN_BOXES[7]
     move = np.eye(4)
     move[:3, 3] = np.subtract(lo_b, lo_a)  # box 7's motion, reference -> rescan place
-    index = [{"reference": REFERENCE_ID, "type": "validation", "scans": [{
-        "reference": RESCAN_ID,
-        "transform": T.T.reshape(-1).tolist(),  # column-major, as in 3RScan
-        "rigid": [{"instance_reference": 7, "instance_rescan": 7,
-                   "transform": move.T.reshape(-1).tolist()}],
-        "removed": [8], "nonrigid": []}]}]
+    index = [
+        {
+            "reference": REFERENCE_ID,
+            "type": "validation",
+            "scans": [
+                {
+                    "reference": RESCAN_ID,
+                    "transform": T.T.reshape(-1).tolist(),  # column-major, as in 3RScan
+                    "rigid": [
+                        {"instance_reference": 7, "instance_rescan": 7, "transform": move.T.reshape(-1).tolist()}
+                    ],
+                    "removed": [8],
+                    "nonrigid": [],
+                }
+            ],
+        }
+    ]
     (root / "3RScan.json").write_text(json.dumps(index, indent=1))
-    return {"root": root, "reference_id": REFERENCE_ID, "rescan_id": RESCAN_ID, "transform": T,
-            "reference_vertices": ref_verts, "rescan_vertices_own": res_verts_own,
-            "rescan_vertices_reference": res_verts_ref, "reference_object_ids": ref_ids,
-            "rescan_object_ids": res_ids, "reference_boxes": dict(REFERENCE_BOXES),
-            "rescan_boxes": dict(RESCAN_BOXES), "moved": [7], "removed": [8], "added": [9],
-            "rescan_poses_reference": poses_ref,
-            "rescan_poses_own": np.einsum("ij,njk->nik", T_inv, poses_ref),
-            "intrinsics": COLOR_INTRINSICS, "depth_intrinsics": DEPTH_INTRINSICS}
+    return {
+        "root": root,
+        "reference_id": REFERENCE_ID,
+        "rescan_id": RESCAN_ID,
+        "transform": T,
+        "reference_vertices": ref_verts,
+        "rescan_vertices_own": res_verts_own,
+        "rescan_vertices_reference": res_verts_ref,
+        "reference_object_ids": ref_ids,
+        "rescan_object_ids": res_ids,
+        "reference_boxes": dict(REFERENCE_BOXES),
+        "rescan_boxes": dict(RESCAN_BOXES),
+        "moved": [7],
+        "removed": [8],
+        "added": [9],
+        "rescan_poses_reference": poses_ref,
+        "rescan_poses_own": np.einsum("ij,njk->nik", T_inv, poses_ref),
+        "intrinsics": COLOR_INTRINSICS,
+        "depth_intrinsics": DEPTH_INTRINSICS,
+    }

@@ -1,4 +1,5 @@
 """Trimmed point-to-plane ICP refinement on a synthetic room with changed objects."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -13,8 +14,7 @@ ROOM = (5.0, 4.0, 2.5)
 def sample_box_faces(lo, hi, n, rng, faces=("x0", "x1", "y0", "y1", "z1")):
     """n random points (and outward normals) on the chosen faces of an axis-aligned box."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    spec = {"x0": (0, lo), "x1": (0, hi), "y0": (1, lo), "y1": (1, hi), "z0": (2, lo),
-            "z1": (2, hi)}
+    spec = {"x0": (0, lo), "x1": (0, hi), "y0": (1, lo), "y1": (1, hi), "z0": (2, lo), "z1": (2, hi)}
     areas = []
     for f in faces:
         ax = spec[f][0]
@@ -55,8 +55,8 @@ def room(n, rng, walls=("x0", "y1", "x1"), extent=None):
 
 TABLE = ((1.0, 1.0, 0.0), (2.2, 1.8, 0.75))
 SHELF = ((3.8, 3.4, 0.0), (4.8, 4.0, 1.8))
-REMOVED = ((0.4, 2.6, 0.0), (1.0, 3.2, 0.5))   # only in the reference
-ADDED = ((2.8, 0.8, 0.0), (3.6, 1.6, 0.9))     # only in the rescan
+REMOVED = ((0.4, 2.6, 0.0), (1.0, 3.2, 0.5))  # only in the reference
+ADDED = ((2.8, 0.8, 0.0), (3.6, 1.6, 0.9))  # only in the rescan
 
 
 def scan_pair(seed=0, n_ref=60000, n_mov=40000, noise=0.002, extent=None, walls=None):
@@ -88,8 +88,7 @@ def perturbation(t=(0.012, -0.014, 0.008), axis=(0.3, -0.5, 1.0), deg=0.5, pivot
 
 def residual_error(T):
     """(max displacement over the room's corners in metres, rotation angle in degrees)."""
-    corners = np.array([[x, y, z] for x in (0, ROOM[0]) for y in (0, ROOM[1])
-                        for z in (0, ROOM[2])])
+    corners = np.array([[x, y, z] for x in (0, ROOM[0]) for y in (0, ROOM[1]) for z in (0, ROOM[2])])
     disp = np.linalg.norm(transform_points(T, corners) - corners, axis=1).max()
     return disp, np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude())
 
@@ -102,16 +101,16 @@ def test_recovers_2cm_half_degree_with_10_percent_changed():
     pivot = np.array([[2.5, 2.0, 1.0]])
     shift = np.linalg.norm(transform_points(P, pivot) - pivot)
     assert shift == pytest.approx(0.020, abs=1e-4)  # 2 cm at the room centre, 0.5 deg
-    assert disp0 > 0.03                              # up to 3.6 cm at the room's corners
+    assert disp0 > 0.03  # up to 3.6 cm at the room's corners
     assert rot0 == pytest.approx(0.5)
     T, stats = refine_alignment(ref, nrm, transform_points(P, mov))
     disp, rot = residual_error(T @ P)
     assert stats["accepted"], stats["reason"]
     assert disp < 0.003 and rot < 0.05
     assert stats["rmse_after"] < 0.5 * stats["rmse_before"]
-    assert stats["rmse_after"] < 0.003               # noise is 2 mm per axis
+    assert stats["rmse_after"] < 0.003  # noise is 2 mm per axis
     assert stats["inlier_fraction"] > stats["inlier_fraction_before"]
-    assert stats["inlier_fraction"] > 0.8            # the added box is the outlier share
+    assert stats["inlier_fraction"] > 0.8  # the added box is the outlier share
     assert stats["rotation_deg"] == pytest.approx(0.5, abs=0.05)
     assert stats["degenerate_dims"] == 0
     assert stats["iterations"] <= 30
@@ -143,14 +142,14 @@ def test_unconstrained_direction_is_left_alone():
     assert stats["accepted"], stats["reason"]
     assert stats["degenerate_dims"] == 3
     out = transform_points(T @ P, mov)
-    assert np.abs(out[:, 2]).max() < 1e-4           # back on the floor
+    assert np.abs(out[:, 2]).max() < 1e-4  # back on the floor
     slide = np.linalg.norm(out[:, :2] - mov[:, :2], axis=1).max()
-    assert slide < 0.01                              # tilt-only motion, no drift in x, y
+    assert slide < 0.01  # tilt-only motion, no drift in x, y
 
 
 def test_guard_rejects_an_implausible_correction():
     ref, nrm, mov, _ = scan_pair(seed=4, n_ref=30000, n_mov=20000)
-    P = perturbation(t=(0.0, 0.0, 0.0), axis=(0, 0, 1), deg=8.0)   # beyond the 5 deg limit
+    P = perturbation(t=(0.0, 0.0, 0.0), axis=(0, 0, 1), deg=8.0)  # beyond the 5 deg limit
     T, stats = refine_alignment(ref, nrm, transform_points(P, mov), max_dist=0.4)
     assert not stats["accepted"]
     assert "too large" in stats["reason"]

@@ -1,4 +1,5 @@
 """The cloud-to-cloud baseline on hand-built point sets."""
+
 import json
 
 import numpy as np
@@ -6,8 +7,8 @@ import pytest
 
 from addon.core.c2c import TAU, detect_c2c, voxel_components
 from addon.core.errors import InputError
-from headless.benchmark.evaluate import PairTruth, Prediction, evaluate, ground_truth
 from addon.core.scan import Scan
+from headless.benchmark.evaluate import PairTruth, Prediction, evaluate, ground_truth
 
 
 def floor(x0, x1, y0, y1, step=0.02):
@@ -21,9 +22,13 @@ def box_surface(centre, size=0.4, step=0.02):
     a, b = np.meshgrid(s, s, indexing="ij")
     a, b = a.ravel(), b.ravel()
     h = b + size / 2
-    faces = [np.column_stack([a, b, np.full_like(a, size)]),
-             np.column_stack([a, np.full_like(a, -size / 2), h]), np.column_stack([a, np.full_like(a, size / 2), h]),
-             np.column_stack([np.full_like(a, -size / 2), a, h]), np.column_stack([np.full_like(a, size / 2), a, h])]
+    faces = [
+        np.column_stack([a, b, np.full_like(a, size)]),
+        np.column_stack([a, np.full_like(a, -size / 2), h]),
+        np.column_stack([a, np.full_like(a, size / 2), h]),
+        np.column_stack([np.full_like(a, -size / 2), a, h]),
+        np.column_stack([np.full_like(a, size / 2), a, h]),
+    ]
     return np.unique(np.round(np.concatenate(faces), 6), axis=0) + [centre[0], centre[1], 0.0]
 
 
@@ -34,8 +39,10 @@ def scan(name, parts, rng=None, noise=0.0, shift=(0.0, 0.0, 0.0)):
     if rng is not None:
         pts = pts + rng.normal(0, noise, pts.shape)
     ranges = np.cumsum([0] + [len(p) for p in parts])
-    return (Scan(name, pts + shift, np.zeros((0, 3), int), np.full((len(pts), 3), 0.5)),
-            [(int(a), int(b)) for a, b in zip(ranges[:-1], ranges[1:])])
+    return (
+        Scan(name, pts + shift, np.zeros((0, 3), int), np.full((len(pts), 3), 0.5)),
+        [(int(a), int(b)) for a, b in zip(ranges[:-1], ranges[1:])],
+    )
 
 
 def iou(a, b):
@@ -100,8 +107,9 @@ def test_grouping_on_the_grid_and_minimum_size():
     # Two boxes 30 cm apart stay two objects; 4 cm apart they merge (26-connectivity).
     ref, _ = scan("ref", [floor(0, 3, 0, 3)])
     for gap, n in ((0.30, 2), (0.04, 1)):
-        resc, _ = scan("resc", [floor(0, 3, 0, 3), box_surface((1.0, 1.0), 0.3),
-                                box_surface((1.0 + 0.3 + gap, 1.0), 0.3)])
+        resc, _ = scan(
+            "resc", [floor(0, 3, 0, 3), box_surface((1.0, 1.0), 0.3), box_surface((1.0 + 0.3 + gap, 1.0), 0.3)]
+        )
         assert len(detect_c2c(ref, resc).objects) == n, gap
     # A tiny cluster (a 4 cm cube at 1 cm spacing: 97 points) is dropped under min_vertices.
     resc, rng_ = scan("resc", [floor(0, 3, 0, 3), box_surface((1.0, 1.0), 0.04, 0.01) + [0, 0, 0.1]])

@@ -1,5 +1,6 @@
 """The confidence fit (headless/calibrate.py): a logistic model of the evidence whose
 probabilities match the observed rate, and the operating point it picks."""
+
 import numpy as np
 
 from addon.core.confidence import FEATURE_NAMES, probability
@@ -12,11 +13,26 @@ def _objects(rng, n, real):
     out = []
     for _ in range(n):
         seed = rng.beta(5, 3) if real else rng.beta(1, 12)
-        out.append({"type": "added", "score": 0.1, "evidence": {
-            "n_vertices": float(rng.integers(40, 800)), "voxels": 5.0, "extent_m": 0.4,
-            "thickness_m": 0.1, "other_distance_m": float(rng.uniform(0.05, 0.3) if real else rng.uniform(0.0, 0.04)),
-            "seed_share": seed, "vote_share": 0.5, "seen_views": 3.0, "border_share": 0.2,
-            "long_edge_share": 0.0, "mask_agreement": -1.0, "rank_score": 0.1}})
+        out.append(
+            {
+                "type": "added",
+                "score": 0.1,
+                "evidence": {
+                    "n_vertices": float(rng.integers(40, 800)),
+                    "voxels": 5.0,
+                    "extent_m": 0.4,
+                    "thickness_m": 0.1,
+                    "other_distance_m": float(rng.uniform(0.05, 0.3) if real else rng.uniform(0.0, 0.04)),
+                    "seed_share": seed,
+                    "vote_share": 0.5,
+                    "seen_views": 3.0,
+                    "border_share": 0.2,
+                    "long_edge_share": 0.0,
+                    "mask_agreement": -1.0,
+                    "rank_score": 0.1,
+                },
+            }
+        )
     return out
 
 
@@ -44,10 +60,12 @@ def test_operating_point_is_the_lowest_cut_inside_both_margins():
     iou[np.arange(4), np.arange(4)] = 0.9
     conf = {"r": np.array([0.9, 0.8, 0.6, 0.12, 0.5, 0.3, 0.1, 0.05]), "n": np.array([0.4])}
     one = [("rescan", np.arange(1))]
-    changed = PairPieces("r", iou, conf["r"], np.ones(8, bool), iou.max(0) >= 0.25, one * 8,
-                         {"reference": 10, "rescan": 10})
-    quiet = PairPieces("n", np.zeros((0, 1)), conf["n"], np.ones(1, bool), np.zeros(1, bool), one,
-                       {"reference": 10, "rescan": 10})
+    changed = PairPieces(
+        "r", iou, conf["r"], np.ones(8, bool), iou.max(0) >= 0.25, one * 8, {"reference": 10, "rescan": 10}
+    )
+    quiet = PairPieces(
+        "n", np.zeros((0, 1)), conf["n"], np.ones(1, bool), np.zeros(1, bool), one, {"reference": 10, "rescan": 10}
+    )
     # Alone, the changed pair's list reaches 70 % precision at 0.35 (3 of 4 listed are real).
     assert calibrate.operating_point([changed], {"r": conf["r"]})[0] == 0.35
     # The no-change pair's false change stays listed up to 0.40: 0.45 is the first quiet cut.
@@ -63,7 +81,7 @@ def test_operating_point_is_the_lowest_cut_inside_both_margins():
 def test_isotonic_map_fixes_an_underconfident_model():
     rng = np.random.default_rng(2)
     p = rng.uniform(0, 1, 4000)
-    y = rng.uniform(0, 1, 4000) < np.sqrt(p)          # the real rate is sqrt(p) > p
+    y = rng.uniform(0, 1, 4000) < np.sqrt(p)  # the real rate is sqrt(p) > p
     iso = calibrate.isotonic_map(p, y)
     mapped = np.interp([0.25, 0.64], iso["x"], iso["y"])
     assert np.allclose(mapped, [0.5, 0.8], atol=0.08)

@@ -1,4 +1,5 @@
 """The design the code cites lives in the repo: every ``DESIGN.md §N`` points at a section."""
+
 import re
 from pathlib import Path
 
@@ -11,8 +12,13 @@ def _sections():
 
 
 def _citations():
-    for path in [*ROOT.glob("addon/**/*.py"), *ROOT.glob("headless/**/*.py"), ROOT / "README.md",
-                 *ROOT.glob("docs/*.md"), ROOT / "requirements.txt"]:
+    for path in [
+        *ROOT.glob("addon/**/*.py"),
+        *ROOT.glob("headless/**/*.py"),
+        ROOT / "README.md",
+        *ROOT.glob("docs/*.md"),
+        ROOT / "requirements.txt",
+    ]:
         for m in re.finditer(r"(ARCHITECTURE|DESIGN)(\.md)? (§|section )(\d+)", path.read_text()):
             yield path.relative_to(ROOT).as_posix(), m.group(1), int(m.group(4))
 
@@ -27,10 +33,11 @@ def test_every_citation_points_into_the_design_in_the_repo():
 
 
 def test_every_run_parameter_is_in_the_design_table():
-    from addon.core.pipeline import DetectParams
     import dataclasses
 
+    from addon.core.pipeline import DetectParams
+
     text = DESIGN.read_text()
-    table = text[text.index("<!-- params:start -->"):text.index("<!-- params:end -->")]
+    table = text[text.index("<!-- params:start -->") : text.index("<!-- params:end -->")]
     missing = [f.name for f in dataclasses.fields(DetectParams) if f"`{f.name}`" not in table]
     assert missing == []

@@ -1,5 +1,6 @@
 """README.md and docs/*.md: every figure sits in a block a named command writes, every
 writer points at the file that holds its block, and the README stays short (issue 27)."""
+
 import re
 from pathlib import Path
 
@@ -34,24 +35,30 @@ def _marker_of(command: str) -> "str | None":
 
 # -- write_between_markers ----------------------------------------------------------------
 
+
 def test_write_between_markers_replaces_only_its_block(tmp_path):
     f = tmp_path / "page.md"
-    f.write_text("head\n<!-- a:start -->\nold\n<!-- a:end -->\nmiddle\n<!-- b:start -->\nb\n"
-                 "<!-- b:end -->\ntail\n", encoding="utf-8")
+    f.write_text(
+        "head\n<!-- a:start -->\nold\n<!-- a:end -->\nmiddle\n<!-- b:start -->\nb\n<!-- b:end -->\ntail\n",
+        encoding="utf-8",
+    )
     write_between_markers(f, "a", "\nnew 1\nnew 2\n")
     assert f.read_text(encoding="utf-8") == (
-        "head\n<!-- a:start -->\nnew 1\nnew 2\n<!-- a:end -->\nmiddle\n<!-- b:start -->\nb\n"
-        "<!-- b:end -->\ntail\n")
+        "head\n<!-- a:start -->\nnew 1\nnew 2\n<!-- a:end -->\nmiddle\n<!-- b:start -->\nb\n<!-- b:end -->\ntail\n"
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["page.md"]  # no temporary left
 
 
-@pytest.mark.parametrize("text, says", [
-    ("no block here\n", "has no <!-- a:start --> ... <!-- a:end --> markers"),
-    ("<!-- a:start -->\nx\n", "has no <!-- a:start --> ... <!-- a:end --> markers"),
-    ("<!-- a:end -->\nx\n<!-- a:start -->\n", "has <!-- a:end --> before <!-- a:start -->"),
-    ("<!-- a:start -->\n<!-- a:end -->\n<!-- a:start -->\n<!-- a:end -->\n", "one each"),
-    ("<!-- ab:start -->\n<!-- ab:end -->\n", "has no <!-- a:start -->"),
-])
+@pytest.mark.parametrize(
+    "text, says",
+    [
+        ("no block here\n", "has no <!-- a:start --> ... <!-- a:end --> markers"),
+        ("<!-- a:start -->\nx\n", "has no <!-- a:start --> ... <!-- a:end --> markers"),
+        ("<!-- a:end -->\nx\n<!-- a:start -->\n", "has <!-- a:end --> before <!-- a:start -->"),
+        ("<!-- a:start -->\n<!-- a:end -->\n<!-- a:start -->\n<!-- a:end -->\n", "one each"),
+        ("<!-- ab:start -->\n<!-- ab:end -->\n", "has no <!-- a:start -->"),
+    ],
+)
 def test_write_between_markers_refuses_a_file_without_exactly_one_block(tmp_path, text, says):
     f = tmp_path / "page.md"
     f.write_text(text, encoding="utf-8")
@@ -69,6 +76,7 @@ def test_write_between_markers_refuses_a_missing_file(tmp_path):
 
 
 # -- the pages ----------------------------------------------------------------------------
+
 
 def test_readme_is_short_and_the_pages_exist():
     assert len(README.read_text(encoding="utf-8").splitlines()) <= 250
@@ -89,9 +97,17 @@ def test_every_block_is_in_one_page_once():
     # where the generated figures live
     where = {n: p.relative_to(ROOT).as_posix() for n, p in seen.items()}
     assert {n for n in where if n.startswith("benchmark") and "headline" not in n} == {
-        "benchmark", "benchmark-tuning", "benchmark-tuning2", "benchmark-tuning3",
-        "benchmark-exact", "benchmark-report4", "benchmark-report5",
-        "benchmark-hololens9", "benchmark-hololens14", "benchmark-hololens18"}
+        "benchmark",
+        "benchmark-tuning",
+        "benchmark-tuning2",
+        "benchmark-tuning3",
+        "benchmark-exact",
+        "benchmark-report4",
+        "benchmark-report5",
+        "benchmark-hololens9",
+        "benchmark-hololens14",
+        "benchmark-hololens18",
+    }
     for name, page in where.items():
         if name.startswith("benchmark-headline"):
             assert page == "README.md"
@@ -130,9 +146,11 @@ def test_every_block_has_the_command_that_makes_it_beside_it():
 def test_each_tune_block_says_the_command_named_beside_it():
     """The ``made by`` line of an ablation is the command its block's first line records."""
     text = (ROOT / "docs" / "ablations.md").read_text(encoding="utf-8")
-    pairs = re.findall(r"made by: `\.venv/bin/python (headless/tune\.py [^`]*?) --readme "
-                       r"docs/ablations\.md --marker ([a-z0-9-]+)`\n\n<!-- \2:start -->\n(.*)\n",
-                       text)
+    pairs = re.findall(
+        r"made by: `\.venv/bin/python (headless/tune\.py [^`]*?) --readme "
+        r"docs/ablations\.md --marker ([a-z0-9-]+)`\n\n<!-- \2:start -->\n(.*)\n",
+        text,
+    )
     assert len(pairs) == len(_blocks(ROOT / "docs" / "ablations.md")) >= 18  # one per block
     for command, name, first in pairs:
         if name == "oracle-masks-creases":  # not yet run: an empty block

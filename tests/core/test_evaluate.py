@@ -1,4 +1,5 @@
 """The evaluator on hand-made cases: every number below is computed by hand."""
+
 import json
 import subprocess
 import sys
@@ -8,10 +9,19 @@ import numpy as np
 import pytest
 
 from addon.core.errors import InputError
-from headless.benchmark.evaluate import (PairTruth, Prediction, average_precision, evaluate, evaluate_root,
-                                 format_report, ground_truth, greedy_match, voxel_keys)
 from addon.core.io_mesh import write_ply
 from addon.core.result import ChangeObject, DetectionResult
+from headless.benchmark.evaluate import (
+    PairTruth,
+    Prediction,
+    average_precision,
+    evaluate,
+    evaluate_root,
+    format_report,
+    greedy_match,
+    ground_truth,
+    voxel_keys,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -36,9 +46,14 @@ def make_pair():
     ref_ids[:100], ref_ids[100:200], ref_ids[200:] = 5, 7, 9
     resc_ids = np.zeros(400, int)
     resc_ids[:100], resc_ids[100:200], resc_ids[200:250] = 7, 11, 12
-    entry = {"reference": "R1", "rigid": [{"instance_reference": 7, "instance_rescan": 7, "symmetry": 0,
-                                           "transform": np.eye(4).reshape(-1).tolist()}],
-             "removed": [5], "nonrigid": [12]}
+    entry = {
+        "reference": "R1",
+        "rigid": [
+            {"instance_reference": 7, "instance_rescan": 7, "symmetry": 0, "transform": np.eye(4).reshape(-1).tolist()}
+        ],
+        "removed": [5],
+        "nonrigid": [12],
+    }
     gt = ground_truth(entry, ref_ids, resc_ids, "R1")
     return PairTruth("R1", "REF", {"reference": ref, "rescan": resc}, gt), ref_ids, resc_ids
 
@@ -51,13 +66,20 @@ def test_ground_truth_types_and_exclusions():
     pair, _, _ = make_pair()
     got = {(g.scan, g.instance): g.type for g in pair.gt}
     # The door (nonrigid) and background (0) are not ground truth; the static 9 neither.
-    assert got == {("rescan", 11): "added", ("rescan", 7): "moved_new",
-                   ("reference", 5): "removed", ("reference", 7): "moved_old"}
+    assert got == {
+        ("rescan", 11): "added",
+        ("rescan", 7): "moved_new",
+        ("reference", 5): "removed",
+        ("reference", 7): "moved_old",
+    }
     sizes = {(g.scan, g.instance): len(g.vertices) for g in pair.gt}
     assert sizes == {("rescan", 11): 100, ("rescan", 7): 100, ("reference", 5): 100, ("reference", 7): 100}
     # Records may also be dicts (removed / nonrigid) in real files.
-    e2 = {"rigid": [], "removed": [{"instance_reference": 5}], "nonrigid": [{"instance_reference": 12,
-                                                                             "instance_rescan": 12}]}
+    e2 = {
+        "rigid": [],
+        "removed": [{"instance_reference": 5}],
+        "nonrigid": [{"instance_reference": 12, "instance_rescan": 12}],
+    }
     _, ref_ids, resc_ids = make_pair()
     got2 = {(g.scan, g.instance): g.type for g in ground_truth(e2, ref_ids, resc_ids, "R1")}
     # Without its rigid record, 7 is in both scans: unchanged, not added.
@@ -82,8 +104,14 @@ def test_perfect_prediction_scores_100_everywhere():
 def test_no_prediction_scores_0():
     pair, _, _ = make_pair()
     m = evaluate([pair], {})
-    for key in ("recall_vertex@0.20", "recall_vertex@0.50", "recall_voxel@0.25", "ap_vertex@0.25",
-                "ap_voxel@0.25", "recall_vertex@0.25/added"):
+    for key in (
+        "recall_vertex@0.20",
+        "recall_vertex@0.50",
+        "recall_voxel@0.25",
+        "ap_vertex@0.25",
+        "ap_voxel@0.25",
+        "recall_vertex@0.25/added",
+    ):
         assert m[key] == 0.0, key
     # The predecessor's per-scan mean says 100 here: the GT objects have only 100
     # points, so they are dropped and this scan "has no GT", scoring 1.0.
@@ -128,10 +156,12 @@ def test_average_precision_on_a_hand_computed_ranking():
 def test_ap_ranking_with_duplicates_and_misses():
     pair, _, _ = make_pair()
     by = {g.type: g for g in pair.gt}
-    preds = [Prediction("R1", "rescan", 1, 0.9, by["added"].vertices),                 # TP
-             Prediction("R1", "rescan", 2, 0.8, np.arange(300, 400)),                 # FP: background
-             Prediction("R1", "reference", 3, 0.7, by["removed"].vertices),           # TP
-             Prediction("R1", "rescan", 4, 0.6, by["added"].vertices[:60])]           # FP: duplicate
+    preds = [
+        Prediction("R1", "rescan", 1, 0.9, by["added"].vertices),  # TP
+        Prediction("R1", "rescan", 2, 0.8, np.arange(300, 400)),  # FP: background
+        Prediction("R1", "reference", 3, 0.7, by["removed"].vertices),  # TP
+        Prediction("R1", "rescan", 4, 0.6, by["added"].vertices[:60]),
+    ]  # FP: duplicate
     m = evaluate([pair], {"R1": preds})
     # 4 GT; ranked TP FP TP FP: 1/4 * 1 + 1/4 * 2/3 = 5/12.
     assert m["ap_vertex@0.25"] == pytest.approx(100 * 5 / 12, abs=1e-3)
@@ -175,6 +205,7 @@ def test_per_scan_mean_drops_small_objects_and_scores_empty_scans_one():
 
 # --------------------------------------------------------------------------- files
 
+
 def _write_root(tmp_path: Path, rescan_translation=(0.5, 0.2, 0.0)):
     """A two-scan 3RScan root; the rescan stored in its own frame (a yaw and a shift)."""
     root = tmp_path / "root"
@@ -186,14 +217,36 @@ def _write_root(tmp_path: Path, rescan_translation=(0.5, 0.2, 0.0)):
     stored = (pair.points["rescan"] - T[:3, 3]) @ T[:3, :3]  # = T^-1 p
     for sid, pts, ids in (("REF", pair.points["reference"], ref_ids), ("R1", stored, resc_ids)):
         (root / sid).mkdir(parents=True)
-        write_ply(root / sid / "labels.instances.annotated.v2.ply", pts, None, None,
-                  {"objectId": ids.astype(np.uint16)})
-    index = [{"reference": "REF", "type": "validation",
-              "scans": [{"reference": "R1", "transform": T.T.reshape(-1).tolist(), "rigid": [
-                  {"instance_reference": 7, "instance_rescan": 7, "symmetry": 0,
-                   "transform": np.eye(4).reshape(-1).tolist()}], "removed": [5], "nonrigid": [12]}]},
-             {"reference": "TEST", "type": "test", "scans": [{"reference": "T1", "transform":
-                                                                np.eye(4).reshape(-1).tolist()}]}]
+        write_ply(
+            root / sid / "labels.instances.annotated.v2.ply", pts, None, None, {"objectId": ids.astype(np.uint16)}
+        )
+    index = [
+        {
+            "reference": "REF",
+            "type": "validation",
+            "scans": [
+                {
+                    "reference": "R1",
+                    "transform": T.T.reshape(-1).tolist(),
+                    "rigid": [
+                        {
+                            "instance_reference": 7,
+                            "instance_rescan": 7,
+                            "symmetry": 0,
+                            "transform": np.eye(4).reshape(-1).tolist(),
+                        }
+                    ],
+                    "removed": [5],
+                    "nonrigid": [12],
+                }
+            ],
+        },
+        {
+            "reference": "TEST",
+            "type": "test",
+            "scans": [{"reference": "T1", "transform": np.eye(4).reshape(-1).tolist()}],
+        },
+    ]
     (root / "3RScan.json").write_text(json.dumps(index))
     return root, pair
 
@@ -276,24 +329,25 @@ def test_cli_prints_the_report_and_json(tmp_path):
     m = json.loads(subprocess.run(cli + ["--json"], capture_output=True, text=True, check=True).stdout)
     assert m["recall_vertex@0.25"] == 50.0 and m["recall_vertex@0.25/added"] == 100.0
     assert m["recall_vertex@0.25/removed"] == 0.0 and m["ap_vertex@0.25/rescan"] == 100.0
-    bad = subprocess.run(cli[:2] + ["--root", str(tmp_path / "x"), "--pred", str(pred)],
-                         capture_output=True, text=True)
+    bad = subprocess.run(cli[:2] + ["--root", str(tmp_path / "x"), "--pred", str(pred)], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "evaluate.py:" in bad.stderr
 
 
 def test_list_metrics_by_hand():
     """The listed predictions alone: precision, recall, and false changes on a no-change pair."""
     pair, _, _ = make_pair()
-    good = perfect(pair)[:2]                                        # 2 real changes listed
+    good = perfect(pair)[:2]  # 2 real changes listed
     noise = Prediction("R1", "rescan", 9, 0.8, np.arange(300, 330))  # a false one, listed
     hidden = Prediction("R1", "reference", 10, 0.05, pair.gt[2].vertices, listed=False)
     quiet = PairTruth("Q", "REF", {"reference": grid_points(10, 10), "rescan": grid_points(10, 10)}, [])
-    false_q = [Prediction("Q", "rescan", 1, 0.3, np.arange(0, 20)),            # 20 of 100
-               Prediction("Q", "reference", 2, 0.2, np.arange(0, 5), listed=False)]
+    false_q = [
+        Prediction("Q", "rescan", 1, 0.3, np.arange(0, 20)),  # 20 of 100
+        Prediction("Q", "reference", 2, 0.2, np.arange(0, 5), listed=False),
+    ]
     m = evaluate([pair, quiet], {"R1": good + [noise, hidden], "Q": false_q})
-    assert m["listed_per_pair"] == 2.0                  # (3 + 1) listed over 2 pairs
-    assert m["list_precision@0.25"] == 50.0             # 2 of the 4 listed are real
-    assert m["list_recall_vertex@0.25"] == 50.0         # the hidden one does not count
-    assert m["recall_vertex@0.25"] == 75.0              # ... but does unthresholded
+    assert m["listed_per_pair"] == 2.0  # (3 + 1) listed over 2 pairs
+    assert m["list_precision@0.25"] == 50.0  # 2 of the 4 listed are real
+    assert m["list_recall_vertex@0.25"] == 50.0  # the hidden one does not count
+    assert m["recall_vertex@0.25"] == 75.0  # ... but does unthresholded
     assert m["nochange_pairs"] == 1 and m["nochange_false_per_pair"] == 1.0
     assert m["nochange_false_per_pair_all"] == 2.0 and m["nochange_vertex_share"] == 20.0

@@ -1,5 +1,6 @@
 """A short round of the output-folder fuzzer (tests/fuzz_outputs.py): hostile manifests,
 the user's files, symlinks, edited results, full disks, Ctrl-C and crashes mid-commit."""
+
 import fuzz_outputs
 
 

@@ -4,6 +4,7 @@ allocation. The inputs, checks and limits live in ``tests/fuzz.py`` (shared with
 long runs); here each reader gets a few hundred deterministic examples, and the harness
 itself is tested, so a toothless check would show.
 """
+
 from __future__ import annotations
 
 import time
@@ -11,8 +12,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from addon.core.errors import InputError
 from addon.core.io_mesh import read_mesh
@@ -23,9 +23,18 @@ from tests import fuzz
 # numpy's RuntimeWarnings about those casts are expected here.
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
-FAST = settings(deadline=None, database=None, derandomize=True, print_blob=False,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                       HealthCheck.filter_too_much, HealthCheck.large_base_example])
+FAST = settings(
+    deadline=None,
+    database=None,
+    derandomize=True,
+    print_blob=False,
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.filter_too_much,
+        HealthCheck.large_base_example,
+    ],
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -62,6 +71,7 @@ def check_reader(name: str, examples: int, min_share: float = 0.02) -> Counter:
 
 # ----------------------------------------------------------------------------- the readers
 
+
 def test_ply_reader_holds_on_mutated_files():
     check_reader("ply", 400)
 
@@ -92,6 +102,7 @@ def test_transform_reader_holds_on_mutated_files():
 
 # ----------------------------------------------------------------------------- clean inputs load exactly
 
+
 @settings(FAST, max_examples=150)
 @given(fuzz.ply_documents(clean=True))
 def test_clean_ply_files_load_with_the_written_numbers(tmp_path_factory, document):
@@ -115,6 +126,7 @@ def test_clean_obj_files_load_with_the_written_vertices(tmp_path_factory, docume
 
 
 # ----------------------------------------------------------------------------- the harness has teeth
+
 
 def _target(run):
     return fuzz.Target("probe", "probe.txt", run, lambda t: None)
@@ -237,13 +249,15 @@ def test_cases_round_trip_through_the_corpus_format(tmp_path):
 def test_the_long_run_saves_each_new_bug_once_and_shrunk(tmp_path):
     """A planted bug (a crash on any input holding 'x'): the driver finds it, saves the
     shrunk input once, and goes on to the end of its budget."""
+
     def reader(root):
         if b"x" in (root / "probe.txt").read_bytes():
             raise KeyError("planted")
         return fuzz.Outcome("ok")
 
-    probe = fuzz.Target("probe", "probe.txt", reader,
-                        lambda t: st.binary(min_size=1, max_size=20).map(lambda b: {"probe.txt": b}))
+    probe = fuzz.Target(
+        "probe", "probe.txt", reader, lambda t: st.binary(min_size=1, max_size=20).map(lambda b: {"probe.txt": b})
+    )
     result = fuzz.fuzz(probe, examples=300, seconds=None, seed=1, corpus=tmp_path, chunk=100)
     saved = sorted((tmp_path / "probe").iterdir())
     assert [p.name.split("-")[:3] for p in saved] == [["found", "KeyError", "reader"]]

@@ -3,6 +3,7 @@ loads into a valid value or raises InputError. ``valid-*`` seeds must load,
 ``broken-*`` seeds must raise InputError, ``found-*`` cases (inputs the fuzzer once
 broke a reader with) may do either, but nothing else.
 """
+
 from __future__ import annotations
 
 import pytest
@@ -12,8 +13,13 @@ from tests import fuzz
 # Some cases reach an InputError through numpy casts of NaN or overflowing numbers.
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
-CASES = [(name, path) for name in sorted(fuzz.TARGETS) if (fuzz.CORPUS / name).is_dir()
-         for path in sorted((fuzz.CORPUS / name).iterdir()) if not path.name.startswith(".")]
+CASES = [
+    (name, path)
+    for name in sorted(fuzz.TARGETS)
+    if (fuzz.CORPUS / name).is_dir()
+    for path in sorted((fuzz.CORPUS / name).iterdir())
+    if not path.name.startswith(".")
+]
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -47,8 +53,11 @@ def test_seed_cases_on_disk_are_current():
     """The seeds on disk are what ``python tests/fuzz.py --write-seeds`` writes."""
     for reader, cases in fuzz.seed_cases().items():
         target = fuzz.TARGETS[reader]
-        on_disk = {p.name.split(".")[0]: target.load_case(p) for p in (fuzz.CORPUS / reader).iterdir()
-                   if p.name.startswith(("valid-", "broken-"))}
+        on_disk = {
+            p.name.split(".")[0]: target.load_case(p)
+            for p in (fuzz.CORPUS / reader).iterdir()
+            if p.name.startswith(("valid-", "broken-"))
+        }
         assert sorted(on_disk) == sorted(cases), reader
         for name, tree in cases.items():
             assert on_disk[name] == tree, f"{reader}/{name} differs from seed_cases(): run --write-seeds"

@@ -1,4 +1,5 @@
 """GHT (Barron, ECCV 2020): its stated reductions and the predecessor's parameters."""
+
 import numpy as np
 import pytest
 from skimage.filters import threshold_otsu
@@ -20,10 +21,10 @@ def brute_force_otsu(n, x):
     """Bin centre maximising the between-class variance, split by split (no cumsums)."""
     best, best_t = -np.inf, None
     for i in range(len(n) - 1):
-        a, b = n[: i + 1], n[i + 1:]
+        a, b = n[: i + 1], n[i + 1 :]
         if a.sum() == 0 or b.sum() == 0:
             continue
-        m0, m1 = (a * x[: i + 1]).sum() / a.sum(), (b * x[i + 1:]).sum() / b.sum()
+        m0, m1 = (a * x[: i + 1]).sum() / a.sum(), (b * x[i + 1 :]).sum() / b.sum()
         s = a.sum() * b.sum() * (m0 - m1) ** 2
         if s > best:
             best, best_t = s, x[i]
@@ -64,10 +65,9 @@ def test_ght_otsu_limit_scores_are_within_class_scatter():
     _, scores = ght(n, x, nu=1e30, tau=tau)
     d = []
     for i in range(len(n) - 1):
-        parts = [(n[: i + 1], x[: i + 1]), (n[i + 1:], x[i + 1:])]
-        d.append(sum((w * (v - (w * v).sum() / max(w.sum(), 1e-30)) ** 2).sum()
-                     for w, v in parts))
-    np.testing.assert_allclose(scores, -np.array(d) / tau ** 2, rtol=1e-6)
+        parts = [(n[: i + 1], x[: i + 1]), (n[i + 1 :], x[i + 1 :])]
+        d.append(sum((w * (v - (w * v).sum() / max(w.sum(), 1e-30)) ** 2).sum() for w, v in parts))
+    np.testing.assert_allclose(scores, -np.array(d) / tau**2, rtol=1e-6)
 
 
 def test_ght_large_kappa_is_weighted_percentile():
@@ -76,8 +76,7 @@ def test_ght_large_kappa_is_weighted_percentile():
     for omega in (0.1, 0.5, 0.8):
         t, _ = ght(n, x, kappa=1e30, omega=omega)
         p0 = np.cumsum(n)[:-1] / n.sum()
-        h = -omega * np.log(np.maximum(p0, 1e-30)) - (1 - omega) * np.log(
-            np.maximum(1 - p0, 1e-30))
+        h = -omega * np.log(np.maximum(p0, 1e-30)) - (1 - omega) * np.log(np.maximum(1 - p0, 1e-30))
         assert t == pytest.approx(x[:-1][np.argmin(h)])
         assert abs(p0[np.searchsorted(x, t)] - omega) < 0.05
 
@@ -97,10 +96,10 @@ def test_predecessor_parameters_land_between_the_modes():
     values = np.concatenate([np.abs(rng.normal(0, 10, 60000)), rng.normal(350, 40, 3000)])
     counts = np.bincount(np.floor(values).astype(np.int64))
     t, _ = ght(counts, np.arange(len(counts)) + 0.5, nu=1000, tau=300, kappa=0, omega=0)
-    t += 0.5                                          # the upper edge of the last class-0 bin
+    t += 0.5  # the upper edge of the last class-0 bin
     assert 40 < t < 250
-    assert np.mean(values[:60000] > t) < 0.001       # the unchanged mode stays below
-    assert np.mean(values[60000:] > t) > 0.99        # the change mode stays above
+    assert np.mean(values[:60000] > t) < 0.001  # the unchanged mode stays below
+    assert np.mean(values[60000:] > t) > 0.99  # the change mode stays above
 
 
 def test_bad_histograms_raise_input_error():

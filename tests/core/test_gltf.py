@@ -1,4 +1,5 @@
 """The one GLB writer (addon/core/gltf.py) without Blender: layout, Y-up, read-back."""
+
 import json
 import struct
 
@@ -10,12 +11,26 @@ from addon.core.gltf import ATTRIBUTES, GlbObject, change_extras, glb_bytes, rea
 
 def _obj(cid=7):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3], [5, 5, 5]], float)
-    return GlbObject(name=f"{cid:03d}_added", vertices=v, faces=np.array([[0, 1, 2], [0, 2, 3]]),
-                     colors=np.linspace(0, 1, 15).reshape(5, 3), change_id=cid,
-                     scores=np.full(5, 0.25), scan_index=np.array([10, 11, 12, 13, 99]),
-                     extras=change_extras({"id": cid, "type": "added", "scan": "rescan",
-                                           "vertex_indices": [10, 11, 12, 13, 99], "score": 0.25,
-                                           "bbox_min": np.zeros(3), "bbox_max": np.ones(3)}))
+    return GlbObject(
+        name=f"{cid:03d}_added",
+        vertices=v,
+        faces=np.array([[0, 1, 2], [0, 2, 3]]),
+        colors=np.linspace(0, 1, 15).reshape(5, 3),
+        change_id=cid,
+        scores=np.full(5, 0.25),
+        scan_index=np.array([10, 11, 12, 13, 99]),
+        extras=change_extras(
+            {
+                "id": cid,
+                "type": "added",
+                "scan": "rescan",
+                "vertex_indices": [10, 11, 12, 13, 99],
+                "score": 0.25,
+                "bbox_min": np.zeros(3),
+                "bbox_max": np.ones(3),
+            }
+        ),
+    )
 
 
 def test_layout_is_valid_glb():
@@ -24,7 +39,7 @@ def test_layout_is_valid_glb():
     assert (magic, version, total) == (b"glTF", 2, len(data))
     jlen, jtype = struct.unpack_from("<I4s", data, 12)
     assert jtype == b"JSON" and jlen % 4 == 0
-    doc = json.loads(data[20:20 + jlen])
+    doc = json.loads(data[20 : 20 + jlen])
     blen, btype = struct.unpack_from("<I4s", data, 20 + jlen)
     assert btype == b"BIN\0" and blen % 4 == 0 and 28 + jlen + blen == len(data)
     (prims,) = [m["primitives"] for m in doc["meshes"]]
@@ -45,8 +60,14 @@ def test_reads_back_what_was_written(tmp_path):
     np.testing.assert_array_equal(a["attributes"]["_SCAN_INDEX"], [10, 11, 12, 13, 99])
     np.testing.assert_array_equal(a["triangles"], [[0, 1, 2], [0, 2, 3]])
     np.testing.assert_array_equal(a["points"], [4])
-    assert a["extras"] == {"change_id": 7, "type": "added", "scan": "rescan", "score": 0.25,
-                           "bbox_min": [0.0, 0.0, 0.0], "bbox_max": [1.0, 1.0, 1.0]}
+    assert a["extras"] == {
+        "change_id": 7,
+        "type": "added",
+        "scan": "rescan",
+        "score": 0.25,
+        "bbox_min": [0.0, 0.0, 0.0],
+        "bbox_max": [1.0, 1.0, 1.0],
+    }
 
 
 def test_trimesh_reads_it():

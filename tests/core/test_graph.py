@@ -1,11 +1,11 @@
 """Mask labels per supervoxel, same-mask edges, photoconsistency weights."""
+
 import time
 
 import numpy as np
 import pytest
 
-from addon.core.graph import (mask_agreement, mask_labels_per_supervoxel, photo_weights,
-                              same_mask_edges)
+from addon.core.graph import mask_agreement, mask_labels_per_supervoxel, photo_weights, same_mask_edges
 
 
 def _image():
@@ -14,14 +14,8 @@ def _image():
     sv_of_vertex: v0,v1 -> sv0; v2 -> sv1; v3 -> sv2; v4 -> sv3 (never seen); v5 -> -1.
     """
     sv_of_vertex = np.array([0, 0, 1, 2, 3, -1], dtype=np.int64)
-    pixel_vertex = np.array([[0, 0, 1, 1, -1],
-                             [0, 1, 2, 2, 2],
-                             [3, 3, 3, 3, 5],
-                             [-1, -1, 2, 3, 5]], dtype=np.int64)
-    label_map = np.array([[7, 7, 7, 4, 4],
-                          [4, 4, 9, 9, -1],
-                          [-1, -1, -1, 8, 8],
-                          [3, 3, 9, -1, 8]], dtype=np.int32)
+    pixel_vertex = np.array([[0, 0, 1, 1, -1], [0, 1, 2, 2, 2], [3, 3, 3, 3, 5], [-1, -1, 2, 3, 5]], dtype=np.int64)
+    label_map = np.array([[7, 7, 7, 4, 4], [4, 4, 9, 9, -1], [-1, -1, -1, 8, 8], [3, 3, 9, -1, 8]], dtype=np.int32)
     return sv_of_vertex, pixel_vertex, label_map
 
 
@@ -46,8 +40,7 @@ def test_min_share_drops_a_supervoxel_mostly_outside_every_mask():
 
 def test_only_unlabelled_pixels_give_minus_one():
     sv_of_vertex, pixel_vertex, _ = _image()
-    out = mask_labels_per_supervoxel(sv_of_vertex, pixel_vertex,
-                                     np.full(pixel_vertex.shape, -1, np.int32), 4)
+    out = mask_labels_per_supervoxel(sv_of_vertex, pixel_vertex, np.full(pixel_vertex.shape, -1, np.int32), 4)
     assert out.tolist() == [-1, -1, -1, -1]
 
 
@@ -66,7 +59,7 @@ def test_mask_labels_match_a_naive_count_on_a_random_image():
             assert got[s] == -1
             continue
         counts = np.bincount(labelled)
-        best = int(np.argmax(counts))           # argmax: the smallest label among ties
+        best = int(np.argmax(counts))  # argmax: the smallest label among ties
         expected = best if counts[best] >= 0.3 * seen.sum() else -1
         assert got[s] == expected, s
 
@@ -83,9 +76,11 @@ def test_bad_images_raise():
 
 def test_same_mask_in_at_least_one_image():
     edges = np.array([[0, 1], [1, 2], [2, 3], [0, 3]])
-    images = [np.array([5, 5, -1, -1]),      # edge 0 same; -1 == -1 is not a shared mask
-              np.array([1, 2, 2, 3]),        # edge 1 same
-              np.array([4, 6, 7, 8])]        # nothing shared
+    images = [
+        np.array([5, 5, -1, -1]),  # edge 0 same; -1 == -1 is not a shared mask
+        np.array([1, 2, 2, 3]),  # edge 1 same
+        np.array([4, 6, 7, 8]),
+    ]  # nothing shared
     assert same_mask_edges(edges, images).tolist() == [True, True, False, False]
     same, both = mask_agreement(edges, images)
     assert same.tolist() == [1, 1, 0, 0]
@@ -115,13 +110,12 @@ def test_same_mask_edges_is_fast_and_matches_a_naive_loop():
 
 
 def test_photo_weights_on_the_0_255_scale():
-    colors = np.array([[0.5, 0.5, 0.5], [0.5, 0.5, 0.5 + 1 / 255],
-                       [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    colors = np.array([[0.5, 0.5, 0.5], [0.5, 0.5, 0.5 + 1 / 255], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
     edges = np.array([[0, 0], [0, 1], [2, 3]])
     w = photo_weights(edges, colors, gamma=2.0)
-    assert w[0] == pytest.approx(2.0)                   # identical colours: gamma
-    assert w[1] == pytest.approx(1.0)                   # one grey level: gamma / 2
-    assert w[2] == pytest.approx(2.0 / (3 * 255.0 ** 2 + 1))
+    assert w[0] == pytest.approx(2.0)  # identical colours: gamma
+    assert w[1] == pytest.approx(1.0)  # one grey level: gamma / 2
+    assert w[2] == pytest.approx(2.0 / (3 * 255.0**2 + 1))
     with pytest.raises(ValueError, match="0..255"):
         photo_weights(edges, colors * 255, gamma=2.0)
     with pytest.raises(ValueError, match="gamma"):

@@ -7,6 +7,7 @@ the rescan, removed only in the reference, moved in both, on the true surface), 
 z-test keeps an object behind a real surface out of the frames, that the fast and the
 incremental fusion equal the sensor tier's full fusion bit for bit, and determinism.
 """
+
 import hashlib
 import json
 
@@ -16,8 +17,7 @@ from scipy.spatial import cKDTree
 
 from addon.core.io_3rscan import load_3rscan_pair
 from addon.core.io_mesh import read_ply_properties
-from headless.benchmark import hololens as HL
-from headless.benchmark import rooms as S
+from headless.benchmark import hololens as HL, rooms as S
 from headless.benchmark.evaluate import evaluate_root
 from headless.benchmark.sensor import TSDF, surface_samples
 
@@ -50,8 +50,11 @@ def _labels(root, sid):
 
 
 def _hashes(root):
-    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_pairs_load_with_the_projects_loader(bench):
@@ -124,7 +127,10 @@ def test_inserted_objects_are_where_the_ground_truth_says(bench, tmp_path):
             mesh = thing.mesh.transformed(T)
             sp, _, _ = surface_samples(mesh.vertices, mesh.faces, np.zeros(len(mesh.vertices), np.int32), 0.005)
             d, _ = cKDTree(sp).query(pts[there])
-            assert np.median(d) < 0.012 and np.mean(d < 0.02) > 0.85 and d.max() <= 0.05 + 1e-6, (c, np.percentile(d, [50, 90, 100]))
+            assert np.median(d) < 0.012 and np.mean(d < 0.02) > 0.85 and d.max() <= 0.05 + 1e-6, (
+                c,
+                np.percentile(d, [50, 90, 100]),
+            )
             # ... standing on a real surface at its support height.
             assert abs(T[2, 3] - c["support_z"][role]) < 1e-9
     assert sorted(rec["removed"]) == sorted(c["id"] for c in changes if c["type"] == "removed")
@@ -134,8 +140,12 @@ def test_inserted_objects_are_where_the_ground_truth_says(bench, tmp_path):
         motion = np.array(r["transform"]).reshape(4, 4).T  # column-major
         assert np.allclose(motion @ np.array(c["poses"]["reference"]), np.array(c["poses"]["rescan"]))
     m = evaluate_root(root, tmp_path, rescans=[rid])
-    want = {"added": types.count("added"), "removed": types.count("removed"),
-            "moved_old": types.count("moved"), "moved_new": types.count("moved")}
+    want = {
+        "added": types.count("added"),
+        "removed": types.count("removed"),
+        "moved_old": types.count("moved"),
+        "moved_new": types.count("moved"),
+    }
     assert m["n_gt_by_type"] == want
 
 
@@ -184,7 +194,7 @@ def test_z_test_keeps_an_object_behind_a_real_wall_out_of_the_frames():
     best = None
     for v0 in range(40, 280, 10):
         for u0 in range(100, 460, 10):
-            patch = d[v0:v0 + 40, u0:u0 + 40]
+            patch = d[v0 : v0 + 40, u0 : u0 + 40]
             if (patch > 0).mean() > 0.85 and np.std(patch[patch > 0]) < 0.02:
                 holes = int((patch == 0).sum())
                 if best is None or holes > best[0]:
@@ -194,9 +204,11 @@ def test_z_test_keeps_an_object_behind_a_real_wall_out_of_the_frames():
     ray = P[:3, :3] @ np.array([(uc - intr.cx) / intr.fx, (vc - intr.cy) / intr.fy, 1.0])
     hit = P[:3, 3] + z * ray  # the wall point at the window's centre
     ray /= np.linalg.norm(ray)
-    box = S._box((-0.06, -0.06, 0), (0.06, 0.06, 0.12), 0.01).painted(S.tex_solid((0.8, 0.2, 0.2), np.random.default_rng(0)))
+    box = S._box((-0.06, -0.06, 0), (0.06, 0.06, 0.12), 0.01).painted(
+        S.tex_solid((0.8, 0.2, 0.2), np.random.default_rng(0))
+    )
     thing = S.Thing(1, "box", 29, box, np.array([0.06, 0.06]), 0.12, "small")
-    frames = (wall.color[j:j + 1], wall.depth[j:j + 1], wall.poses[j:j + 1], intr)
+    frames = (wall.color[j : j + 1], wall.depth[j : j + 1], wall.poses[j : j + 1], intr)
 
     def insert(shift, occ):
         pose = np.eye(4)
@@ -230,9 +242,16 @@ def test_fast_and_incremental_fusion_equal_the_sensor_tiers_full_fusion(seq):
     # Objects rendered in, then re-fused incrementally: the same as fusing the new frames.
     props = [p for p in _plan_cache[1] if "rescan" in p.poses]
     occluder = S._Caster(*HL._concat_meshes([meshes[r][:2] for r in parts]))
-    col, dep, _, changed = HL.insert_objects(seq.color[idx], seq.depth[idx], seq.poses[idx], seq.intr,
-                                             HL._object_scene(props, "rescan"), occluder, np.ones(len(idx)),
-                                             np.random.default_rng(2))
+    col, dep, _, changed = HL.insert_objects(
+        seq.color[idx],
+        seq.depth[idx],
+        seq.poses[idx],
+        seq.intr,
+        HL._object_scene(props, "rescan"),
+        occluder,
+        np.ones(len(idx)),
+        np.random.default_rng(2),
+    )
     assert changed.any()
     js = np.nonzero(changed)[0]
     inc = HL.refuse_part(base, seq, idx, {j: dep[j] for j in js})

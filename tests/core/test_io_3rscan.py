@@ -1,4 +1,5 @@
 """3RScan layout and generic pairs: transforms applied, frames in order, errors named."""
+
 from __future__ import annotations
 
 import json
@@ -11,9 +12,16 @@ import pytest
 
 from addon.core.errors import InputError
 from addon.core.geometry import backproject, transform_points
-from addon.core.io_3rscan import (find_rescan, list_rescans, load_3rscan_pair, load_frames,
-                                  load_generic_pair, read_3rscan_index, read_frames_json,
-                                  read_transform_file)
+from addon.core.io_3rscan import (
+    find_rescan,
+    list_rescans,
+    load_3rscan_pair,
+    load_frames,
+    load_generic_pair,
+    read_3rscan_index,
+    read_frames_json,
+    read_transform_file,
+)
 from addon.core.io_mesh import read_ply_properties, write_ply
 from tests.core.fixtures_3rscan import PALETTE, make_tiny_3rscan
 
@@ -24,8 +32,11 @@ def tiny(tmp_path):
 
 
 def _all_files(folder):
-    return sorted((p.relative_to(folder).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
-                  for p in folder.rglob("*") if p.is_file())
+    return sorted(
+        (p.relative_to(folder).as_posix(), p.stat().st_size, p.stat().st_mtime_ns)
+        for p in folder.rglob("*")
+        if p.is_file()
+    )
 
 
 def _check_pair(pair, tiny):
@@ -149,6 +160,7 @@ def test_without_frames(tiny):
 
 # ----------------------------------------------------------------------------- generic pairs
 
+
 def test_read_transform_file_forms(tmp_path):
     T = np.eye(4)
     c, s = np.cos(0.3), np.sin(0.3)
@@ -176,8 +188,17 @@ def test_read_transform_file_forms(tmp_path):
 
 def _frames_json(tmp_path, poses, intr, color_files):
     frames = [{"pose": p.ravel().tolist(), "color": c} for p, c in zip(poses, color_files)]
-    data = {"intrinsics": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
-                           "width": intr.width, "height": intr.height}, "frames": frames}
+    data = {
+        "intrinsics": {
+            "fx": intr.fx,
+            "fy": intr.fy,
+            "cx": intr.cx,
+            "cy": intr.cy,
+            "width": intr.width,
+            "height": intr.height,
+        },
+        "frames": frames,
+    }
     (tmp_path / "frames.json").write_text(json.dumps(data))
     return tmp_path / "frames.json"
 
@@ -193,8 +214,9 @@ def test_generic_pair_applies_the_transform_to_mesh_and_frames(tmp_path, tiny):
     images.mkdir()
     for i in range(6):
         (images / f"c{i}.jpg").write_bytes((seq / f"frame-{i:06d}.color.jpg").read_bytes())
-    frames_path = _frames_json(tmp_path, tiny["rescan_poses_own"], tiny["intrinsics"],
-                               [f"images/c{i}.jpg" for i in range(6)])
+    frames_path = _frames_json(
+        tmp_path, tiny["rescan_poses_own"], tiny["intrinsics"], [f"images/c{i}.jpg" for i in range(6)]
+    )
     pair = load_generic_pair(ref_ply, res_dir / "mesh.refined.v2.obj", tmp_path / "T.txt", frames_path)
     assert np.array_equal(pair.reference.vertices, tiny["reference_vertices"])
     assert np.abs(pair.rescan.vertices - tiny["rescan_vertices_reference"]).max() < 1e-9
@@ -209,8 +231,10 @@ def test_generic_pair_applies_the_transform_to_mesh_and_frames(tmp_path, tiny):
 
 
 def test_frames_json_errors_name_the_key(tmp_path, tiny):
-    good = {"intrinsics": {"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 3},
-            "frames": [{"pose": np.eye(4).ravel().tolist()}]}
+    good = {
+        "intrinsics": {"fx": 1, "fy": 1, "cx": 0, "cy": 0, "width": 4, "height": 3},
+        "frames": [{"pose": np.eye(4).ravel().tolist()}],
+    }
     assert len(read_frames_json(_write_json(tmp_path / "ok.json", good))) == 1
     broken = json.loads(json.dumps(good))
     del broken["intrinsics"]["cy"]
@@ -241,6 +265,7 @@ def _write_json(path, obj):
 
 # ----------------------------------------------------------------------------- bad input
 
+
 def _raises(match, fn, *args, names=None, **kw):
     with pytest.raises(InputError, match=match) as info:
         fn(*args, **kw)
@@ -270,8 +295,7 @@ def test_malformed_index(tiny):
 
 
 def test_unknown_rescan_id(tiny):
-    err = _raises("not listed", load_3rscan_pair, tiny["root"], "no-such-scan",
-                  names=tiny["root"] / "3RScan.json")
+    err = _raises("not listed", load_3rscan_pair, tiny["root"], "no-such-scan", names=tiny["root"] / "3RScan.json")
     assert "lists 1 rescan ids" in str(err) and tiny["rescan_id"] in str(err)
     _raises("is a reference scan", load_3rscan_pair, tiny["root"], tiny["reference_id"])
 
@@ -299,27 +323,27 @@ def test_non_rigid_pose_inside_zip(tmp_path):
     with zipfile.ZipFile(archive, "w") as zf:
         for n, d in files.items():
             zf.writestr(n, d)
-    _raises("not a rigid", load_frames, archive.parent, cache_dir=tmp_path / "c",
-            names=f"{archive}:frame-000001.pose.txt")
+    _raises(
+        "not a rigid", load_frames, archive.parent, cache_dir=tmp_path / "c", names=f"{archive}:frame-000001.pose.txt"
+    )
 
 
 def test_info_without_intrinsics(tiny):
     info = tiny["root"] / tiny["rescan_id"] / "sequence" / "_info.txt"
-    info.write_text("\n".join(l for l in info.read_text().splitlines()
-                              if not l.startswith("m_calibrationColorIntrinsic")))
+    info.write_text(
+        "\n".join(line for line in info.read_text().splitlines() if not line.startswith("m_calibrationColorIntrinsic"))
+    )
     _raises("no m_calibrationColorIntrinsic", load_3rscan_pair, tiny["root"], tiny["rescan_id"], names=info)
 
 
 def test_image_size_disagrees_with_info(tiny):
     seq = tiny["root"] / tiny["rescan_id"] / "sequence"
     cv2.imwrite(str(seq / "frame-000000.color.jpg"), np.zeros((40, 30, 3), np.uint8))
-    err = _raises("30x40 but _info.txt says 64x48", load_frames, seq.parent,
-                  names=seq / "frame-000000.color.jpg")
+    err = _raises("30x40 but _info.txt says 64x48", load_frames, seq.parent, names=seq / "frame-000000.color.jpg")
     assert err.path.endswith("frame-000000.color.jpg")
     cv2.imwrite(str(seq / "frame-000000.color.jpg"), np.zeros((48, 64, 3), np.uint8))
     cv2.imwrite(str(seq / "frame-000000.depth.pgm"), np.zeros((48, 64), np.uint16))
-    _raises("64x48 but _info.txt says 32x24", load_frames, seq.parent,
-            names=seq / "frame-000000.depth.pgm")
+    _raises("64x48 but _info.txt says 32x24", load_frames, seq.parent, names=seq / "frame-000000.depth.pgm")
 
 
 def test_missing_frame_image(tiny):

@@ -1,4 +1,5 @@
 """Mesh reading and writing: vertex order preserved exactly, colours, textures, errors."""
+
 from __future__ import annotations
 
 import cv2
@@ -6,8 +7,7 @@ import numpy as np
 import pytest
 
 from addon.core.errors import InputError
-from addon.core.io_mesh import (fan_triangulate, read_mesh, read_ply_properties, sample_bilinear,
-                                write_obj, write_ply)
+from addon.core.io_mesh import fan_triangulate, read_mesh, read_ply_properties, sample_bilinear, write_obj, write_ply
 
 
 def shuffled_mesh(n_side=12, seed=0):
@@ -29,6 +29,7 @@ def shuffled_mesh(n_side=12, seed=0):
 
 # ----------------------------------------------------------------------------- PLY
 
+
 def test_ply_binary_round_trip_keeps_vertex_order(tmp_path):
     verts, faces, colors = shuffled_mesh()
     ids = np.arange(len(verts), dtype=np.int32)[::-1].copy()
@@ -48,10 +49,21 @@ def test_ply_ascii_keeps_vertex_order_and_fan_triangulates(tmp_path):
     verts, _, _ = shuffled_mesh(n_side=4, seed=1)
     rgb = (np.arange(len(verts) * 3).reshape(-1, 3) * 5 % 256).astype(int)
     polys = [[0, 1, 2], [3, 4, 5, 6], [7, 8, 9, 10, 11]]  # triangle, quad, pentagon
-    lines = ["ply", "format ascii 1.0", "comment mixed polygons", f"element vertex {len(verts)}",
-             "property double x", "property double y", "property double z",
-             "property uchar red", "property uchar green", "property uchar blue",
-             f"element face {len(polys)}", "property list uchar int vertex_index", "end_header"]
+    lines = [
+        "ply",
+        "format ascii 1.0",
+        "comment mixed polygons",
+        f"element vertex {len(verts)}",
+        "property double x",
+        "property double y",
+        "property double z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        f"element face {len(polys)}",
+        "property list uchar int vertex_index",
+        "end_header",
+    ]
     lines += [f"{x!r} {y!r} {z!r} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(verts.tolist(), rgb.tolist())]
     lines += [f"{len(p)} " + " ".join(map(str, p)) for p in polys]
     (tmp_path / "a.ply").write_text("\n".join(lines) + "\n\n")
@@ -72,9 +84,11 @@ def test_ply_big_endian_float_colours(tmp_path):
         v[k] = colors[:, i]
     f = np.empty(len(faces), np.dtype([("n", "u1"), ("i", ">i4", (3,))]))
     f["n"], f["i"] = 3, faces
-    header = (f"ply\nformat binary_big_endian 1.0\nelement vertex {len(v)}\n"
-              + "".join(f"property float {k}\n" for k in ("x", "y", "z", "red", "green", "blue"))
-              + f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
+    header = (
+        f"ply\nformat binary_big_endian 1.0\nelement vertex {len(v)}\n"
+        + "".join(f"property float {k}\n" for k in ("x", "y", "z", "red", "green", "blue"))
+        + f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
     (tmp_path / "be.ply").write_bytes(header.encode() + v.tobytes() + f.tobytes())
     scan = read_mesh(tmp_path / "be.ply")
     assert np.array_equal(scan.vertices, verts.astype(np.float32).astype(np.float64))
@@ -85,9 +99,11 @@ def test_ply_big_endian_float_colours(tmp_path):
 def test_ply_binary_mixed_polygon_sizes(tmp_path):
     # Triangles and quads in one binary face element take the record-by-record path.
     verts = np.random.default_rng(3).random((8, 3))
-    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 8\nproperty float x\n"
-              "property float y\nproperty float z\nelement face 3\nproperty uchar flags\n"
-              "property list uchar uint vertex_indices\nend_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 8\nproperty float x\n"
+        "property float y\nproperty float z\nelement face 3\nproperty uchar flags\n"
+        "property list uchar uint vertex_indices\nend_header\n"
+    )
     body = verts.astype("<f4").tobytes()
     for poly in ([0, 1, 2], [3, 4, 5, 6], [7, 0, 3]):
         body += bytes([9, len(poly)]) + np.array(poly, "<u4").tobytes()
@@ -99,6 +115,7 @@ def test_ply_binary_mixed_polygon_sizes(tmp_path):
 
 
 # ----------------------------------------------------------------------------- OBJ
+
 
 def test_obj_vertex_colours_round_trip_keeps_vertex_order(tmp_path):
     verts, faces, colors = shuffled_mesh(seed=4)
@@ -134,8 +151,7 @@ f -1/-1 -4/-2 -3/-1
 
 
 def test_obj_mixed_corner_forms_in_one_file(tmp_path):
-    (tmp_path / "mix.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\n"
-                                      "f 1 2/1 3//1\nf 2/1/1 4 3\n")
+    (tmp_path / "mix.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nf 1 2/1 3//1\nf 2/1/1 4 3\n")
     scan = read_mesh(tmp_path / "mix.obj")
     assert scan.faces.tolist() == [[0, 1, 2], [1, 3, 2]]
 
@@ -143,8 +159,7 @@ def test_obj_mixed_corner_forms_in_one_file(tmp_path):
 def _write_textured(tmp_path, verts, faces, uvs, corner_uv, texture_rgb):
     """An OBJ + mtl + PNG; corner_uv[f][k] is the vt index (0-based) of face f's corner k."""
     cv2.imwrite(str(tmp_path / "tex.png"), texture_rgb[:, :, ::-1])
-    (tmp_path / "m.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd -s 1 1 1 tex.png\n"
-                                    "newmtl plain\nKd 1 0 0\n")
+    (tmp_path / "m.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd -s 1 1 1 tex.png\nnewmtl plain\nKd 1 0 0\n")
     lines = ["mtllib m.mtl"] + [f"v {x!r} {y!r} {z!r}" for x, y, z in verts.tolist()]
     lines += [f"vt {u!r} {v!r}" for u, v in uvs]
     lines.append("usemtl skin")
@@ -161,19 +176,26 @@ def test_obj_texture_sampled_bilinearly_and_averaged_per_vertex(tmp_path):
     # Vertex 0 at texel (row 3, col 0)'s centre; vertex 1 halfway between texel columns
     # 1 and 2 of row 1; vertex 2 is used with two different UVs (averaged); vertex 3
     # repeats past u = 1 (u = 1.25 == u = 0.25).
-    uvs = [(0.5 / 6, 0.5 / 4), (2.0 / 6, 1 - 1.5 / 4), (5.5 / 6, 1 - 0.5 / 4), (4.5 / 6, 1 - 2.5 / 4),
-           (1.25, 1 - 3.5 / 4)]
+    uvs = [
+        (0.5 / 6, 0.5 / 4),
+        (2.0 / 6, 1 - 1.5 / 4),
+        (5.5 / 6, 1 - 0.5 / 4),
+        (4.5 / 6, 1 - 2.5 / 4),
+        (1.25, 1 - 3.5 / 4),
+    ]
     corner_uv = [[2, 0, 1], [3, 1, 4]]
     _write_textured(tmp_path, verts, faces, uvs, corner_uv, tex)
     scan = read_mesh(tmp_path / "m.obj")
     assert np.array_equal(scan.vertices, verts)
     t = tex.astype(np.float64) / 255.0
-    expected = np.array([
-        t[3, 0],
-        (t[1, 1] + t[1, 2]) / 2,  # x = 2/6 * 6 - 0.5 = 1.5
-        (t[0, 5] + t[2, 4]) / 2,  # the mean of its two corners' samples
-        t[3, 1],  # u = 1.25 repeats as 0.25: x = 0.25 * 6 - 0.5 = 1.0
-    ])
+    expected = np.array(
+        [
+            t[3, 0],
+            (t[1, 1] + t[1, 2]) / 2,  # x = 2/6 * 6 - 0.5 = 1.5
+            (t[0, 5] + t[2, 4]) / 2,  # the mean of its two corners' samples
+            t[3, 1],  # u = 1.25 repeats as 0.25: x = 0.25 * 6 - 0.5 = 1.0
+        ]
+    )
     assert np.abs(scan.colors - expected).max() < 1e-6
 
 
@@ -201,6 +223,7 @@ def test_fan_triangulate():
 
 # ----------------------------------------------------------------------------- glTF
 
+
 def test_glb_round_trip_keeps_vertex_order_and_turns_y_up_into_z_up(tmp_path):
     import trimesh
 
@@ -217,9 +240,12 @@ def test_glb_round_trip_keeps_vertex_order_and_turns_y_up_into_z_up(tmp_path):
 
 # ----------------------------------------------------------------------------- bad input
 
+
 def _ply_header(n_vertex, n_face=0, fmt="ascii"):
-    return (f"ply\nformat {fmt} 1.0\nelement vertex {n_vertex}\nproperty float x\nproperty float y\n"
-            f"property float z\nelement face {n_face}\nproperty list uchar int vertex_indices\nend_header\n")
+    return (
+        f"ply\nformat {fmt} 1.0\nelement vertex {n_vertex}\nproperty float x\nproperty float y\n"
+        f"property float z\nelement face {n_face}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
 
 
 def _raises(path, match):
@@ -280,7 +306,7 @@ def test_truncated_binary_ply(tmp_path):
     (tmp_path / "cut.ply").write_bytes(data[:-7])
     _raises(tmp_path / "cut.ply", "truncated PLY.*'face'")
     header_end = data.index(b"end_header\n") + len(b"end_header\n")
-    (tmp_path / "cut2.ply").write_bytes(data[:header_end + 30])
+    (tmp_path / "cut2.ply").write_bytes(data[: header_end + 30])
     _raises(tmp_path / "cut2.ply", "truncated PLY.*'vertex'")
 
 

@@ -4,6 +4,7 @@
 they import neither ``bpy`` nor ``addon.blender`` / ``addon.ui``, so they run and test
 without Blender. Benchmark-only code lives in ``headless/benchmark`` and ``tests/``.
 """
+
 import ast
 from pathlib import Path
 
@@ -27,7 +28,7 @@ def _resolve(path: Path, module: str, level: int) -> str:
     if level == 0:
         return module
     package = path.relative_to(ROOT).with_suffix("").parts[:-1]
-    base = package[:len(package) - (level - 1)]
+    base = package[: len(package) - (level - 1)]
     return ".".join((*base, module) if module else base)
 
 
@@ -38,8 +39,7 @@ def test_pure_layers_never_import_bpy_the_bridge_or_the_ui():
             for module, level in _imports(path):
                 name = _resolve(path, module, level)
                 top = name.split(".")
-                if top[0] in ("bpy", "mathutils", "bmesh") or (
-                        top[0] == "addon" and len(top) > 1 and top[1] in UPPER):
+                if top[0] in ("bpy", "mathutils", "bmesh") or (top[0] == "addon" and len(top) > 1 and top[1] in UPPER):
                     offenders.append(f"{path.relative_to(ROOT)}: {name}")
     assert offenders == []
 

@@ -1,4 +1,5 @@
 """Label maps cached on disk per image content + segmenter + parameters."""
+
 import logging
 import os
 
@@ -25,7 +26,7 @@ class Counting(DefaultSegmenter):
 def scene(seed=0, shift=0):
     rng = np.random.default_rng(seed)
     img = np.full((60, 80, 3), 120, np.uint8) + rng.integers(0, 6, (60, 80, 3), dtype=np.uint8)
-    img[10 + shift:30 + shift, 20:50] = (200, 40, 40)
+    img[10 + shift : 30 + shift, 20:50] = (200, 40, 40)
     return img
 
 
@@ -48,17 +49,17 @@ def test_key_covers_pixels_shape_dtype_name_and_params(tmp_path):
     seg, img = Counting(), scene()
     k = MaskCache.key(seg, img)
     assert len(k) == 40 and k == MaskCache.key(seg, img.copy())
-    assert MaskCache.key(seg, scene(shift=1)) != k                       # other pixels
+    assert MaskCache.key(seg, scene(shift=1)) != k  # other pixels
     flat = img.reshape(30, 160, 3)
-    assert MaskCache.key(seg, flat) != k                                  # same bytes, other shape
+    assert MaskCache.key(seg, flat) != k  # same bytes, other shape
     depth = np.zeros((60, 80), np.float32)
     assert MaskCache.key(seg, depth) != MaskCache.key(seg, depth.astype(np.float64))  # dtype
-    assert MaskCache.key(Counting(color={"scale": 300.0}), img) != k      # other parameters
+    assert MaskCache.key(Counting(color={"scale": 300.0}), img) != k  # other parameters
 
     class Renamed(Counting):
         name = "other"
 
-    assert MaskCache.key(Renamed(), img) != k                             # other segmenter
+    assert MaskCache.key(Renamed(), img) != k  # other segmenter
     cache = MaskCache(tmp_path)
     cache.get(seg, img)
     cache.get(Counting(color={"scale": 300.0}), img)

@@ -1,5 +1,6 @@
 """What issue 27 took out of the add-on stays out: code the product never ran (or only the
 tests did) and a wheel requirement nothing imports."""
+
 import ast
 import sys
 from pathlib import Path
@@ -32,9 +33,15 @@ def test_every_bundled_requirement_is_imported_by_the_addon():
                 imported |= {a.name.split(".")[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                 imported.add(node.module.split(".")[0])
-    module_of = {"scipy": "scipy", "trimesh": "trimesh", "opencv-python-headless": "cv2",
-                 "onnxruntime": "onnxruntime", "pycut-pursuit": "pycut_pursuit",
-                 "scikit-image": "skimage", "embreex": "embreex"}
+    module_of = {
+        "scipy": "scipy",
+        "trimesh": "trimesh",
+        "opencv-python-headless": "cv2",
+        "onnxruntime": "onnxruntime",
+        "pycut-pursuit": "pycut_pursuit",
+        "scikit-image": "skimage",
+        "embreex": "embreex",
+    }
     assert set(B.REQUIRED) == set(module_of)
     assert {module_of[n] for n in B.REQUIRED} <= imported
     assert "networkx" not in imported  # bundled only as scikit-image's dependency

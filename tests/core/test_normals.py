@@ -1,4 +1,5 @@
 """Vertex normals: area-weighted face normals, PCA fallback, orientation, bad input."""
+
 import numpy as np
 import pytest
 import trimesh
@@ -62,7 +63,7 @@ def test_sphere_point_cloud_pca_within_2_degrees_and_points_to_centre():
     # Fibonacci sphere, radius 1 m, ~1.8 cm spacing.
     k = 40000
     i = np.arange(k) + 0.5
-    phi, theta = np.arccos(1 - 2 * i / k), np.pi * (1 + 5 ** 0.5) * i
+    phi, theta = np.arccos(1 - 2 * i / k), np.pi * (1 + 5**0.5) * i
     u = np.c_[np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)]
     n = vertex_normals(u, None, radius=0.1, max_nn=30)
     assert _angle_deg(n, -u).max() < 2.0  # bare cloud: towards the bounding-box centre
@@ -90,15 +91,17 @@ def test_degenerate_faces_fall_back_to_pca():
     assert np.isfinite(n).all() and np.allclose(np.abs(n[:, 2]), 1.0)
 
 
-@pytest.mark.parametrize("vertices, faces, fragment", [
-    (np.zeros((4, 2)), None, "(n, 3)"),
-    (np.array([[0, 0, 0], [1, 0, np.nan], [0, 1, 0]], float), None, "not finite"),
-    (np.eye(3), np.array([[0, 1, 3]]), "outside [0, 3)"),
-    (np.eye(3), np.array([[0.0, 1.0, 2.0]]), "integer"),
-])
+@pytest.mark.parametrize(
+    "vertices, faces, fragment",
+    [
+        (np.zeros((4, 2)), None, "(n, 3)"),
+        (np.array([[0, 0, 0], [1, 0, np.nan], [0, 1, 0]], float), None, "not finite"),
+        (np.eye(3), np.array([[0, 1, 3]]), "outside [0, 3)"),
+        (np.eye(3), np.array([[0.0, 1.0, 2.0]]), "integer"),
+    ],
+)
 def test_bad_input_raises_input_error(vertices, faces, fragment):
-    with pytest.raises(InputError, match=fragment.replace("(", r"\(").replace(")", r"\)")
-                       .replace("[", r"\[")):
+    with pytest.raises(InputError, match=fragment.replace("(", r"\(").replace(")", r"\)").replace("[", r"\[")):
         vertex_normals(vertices, faces)
 
 

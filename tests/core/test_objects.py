@@ -1,4 +1,5 @@
 """Connected components of changed points on a 10 cm grid, and the detection score."""
+
 import tracemalloc
 
 import numpy as np
@@ -16,11 +17,11 @@ def test_two_blobs_30cm_apart_are_two_objects_5cm_apart_one():
     rng = np.random.default_rng(0)
     a = blob(rng, [0.0, 0.0, 0.0])
     for gap, expected in ((0.30, 2), (0.05, 1)):
-        b = blob(rng, [0.2 + gap, 0.0, 0.0], n=300)       # nearest faces `gap` apart
+        b = blob(rng, [0.2 + gap, 0.0, 0.0], n=300)  # nearest faces `gap` apart
         objs = connected_objects(np.r_[a, b], min_points=10)
         assert len(objs) == expected, gap
         if expected == 2:
-            assert objs[0].tolist() == list(range(500))   # larger first, sorted indices
+            assert objs[0].tolist() == list(range(500))  # larger first, sorted indices
             assert objs[1].tolist() == list(range(500, 800))
         else:
             assert objs[0].tolist() == list(range(800))
@@ -46,8 +47,9 @@ def test_min_points_filter():
 
 def test_a_chain_of_parts_joins_into_one_object_and_voxel_size_matters():
     # A couch-like object split by the masks into 5 flat 20 cm parts with 4 cm gaps.
-    lattice = np.stack(np.meshgrid(np.arange(21) * 0.01, np.arange(21) * 0.01, [0.0],
-                                   indexing="ij"), -1).reshape(-1, 3)     # 1 cm spacing
+    lattice = np.stack(np.meshgrid(np.arange(21) * 0.01, np.arange(21) * 0.01, [0.0], indexing="ij"), -1).reshape(
+        -1, 3
+    )  # 1 cm spacing
     pts = np.concatenate([lattice + [0.24 * k, 0.0, 0.0] for k in range(5)])
     assert len(connected_objects(pts, voxel=0.10, min_points=10)) == 1
     # 1.5 cm voxels: each part stays connected (1 cm spacing), the 4 cm gaps separate.
@@ -103,12 +105,10 @@ def test_object_score_terms():
     assert object_score(cube, np.arange(20_000) < 12_000) == pytest.approx(64 / 72 * pt)
     assert object_score(cube, np.zeros(20_000, bool)) == 0.0
     # Bigger and better seeded objects rank higher, always within [0, 1].
-    scores = [object_score(blob(rng, [0, 0, 0], size=s, n=5000), np.ones(5000, bool))
-              for s in (0.05, 0.2, 0.5, 1.0)]
+    scores = [object_score(blob(rng, [0, 0, 0], size=s, n=5000), np.ones(5000, bool)) for s in (0.05, 0.2, 0.5, 1.0)]
     assert scores == sorted(scores) and 0.0 < scores[0] and scores[-1] < 1.0
     # An object split out of a larger grid object: the same terms times the split factor.
-    assert object_score(cube, quarter, split_factor=0.15) == pytest.approx(
-        0.15 * 64 / 72 * 0.5 * pt)
+    assert object_score(cube, quarter, split_factor=0.15) == pytest.approx(0.15 * 64 / 72 * 0.5 * pt)
     with pytest.raises(ValueError, match="seeded"):
         object_score(cube, np.ones(3, bool))
     with pytest.raises(ValueError, match="split_factor"):
@@ -139,8 +139,7 @@ def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_n
     lone = np.arange(2 * n_sv, 2 * n_sv + 4)
     sv_all = np.r_[sv_of_vertex, np.full(4, n_sv)]
     v_all = np.r_[vertices, np.c_[np.full(4, 10.0), np.zeros((4, 2))]]
-    parts, was_split = split_by_masks(piece + [lone], sv_all, edges, agreement, v_all,
-                                      min_supervoxels=8)
+    parts, was_split = split_by_masks(piece + [lone], sv_all, edges, agreement, v_all, min_supervoxels=8)
     assert [p.tolist() for p in parts] == [list(range(40, 90)), list(range(40)), lone.tolist()]
     assert was_split.tolist() == [True, True, False]
     # A vertex outside any supervoxel goes with its nearest part.
@@ -150,13 +149,11 @@ def test_split_by_masks_parts_the_masks_hold_apart_become_objects_fragments_do_n
     assert parts[1].tolist() == list(range(40))
     # The masks agreeing across the contact in half the views keep one object.
     agreement[19] = 0.5
-    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
-                                      min_supervoxels=8)
+    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=8)
     assert [p.tolist() for p in parts] == [list(range(90))] and not was_split.any()
     # Parts smaller than min_supervoxels are fragments: nothing is split.
     agreement[19] = 0.1
-    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
-                                      min_supervoxels=21)
+    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=21)
     assert [p.tolist() for p in parts] == [list(range(90))] and was_split.tolist() == [False]
     with pytest.raises(ValueError, match="agreement"):
         split_by_masks(piece, sv_of_vertex, edges, agreement[:-1], vertices)
@@ -168,13 +165,11 @@ def _box_on_table(size=0.3, height=0.3):
     from headless.benchmark.rooms import Mesh, _box, _grid
 
     def patch(x0, x1, y0, y1):  # the table top around the box, in four rectangles
-        return _grid(np.array([x0, y0, 0.75]), np.array([x1 - x0, 0, 0]),
-                     np.array([0, y1 - y0, 0]), 0.02)
+        return _grid(np.array([x0, y0, 0.75]), np.array([x1 - x0, 0, 0]), np.array([0, y1 - y0, 0]), 0.02)
 
     x0, y0 = round(0.6 - size / 2, 6), round(0.4 - size / 2, 6)
     x1, y1 = round(x0 + size, 6), round(y0 + size, 6)
-    top = Mesh.concat([patch(0, x0, 0, 0.8), patch(x1, 1.2, 0, 0.8),
-                       patch(x0, x1, 0, y0), patch(x0, x1, y1, 0.8)])
+    top = Mesh.concat([patch(0, x0, 0, 0.8), patch(x1, 1.2, 0, 0.8), patch(x0, x1, 0, y0), patch(x0, x1, y1, 0.8)])
     box = _box([x0, y0, 0.75], [x1, y1, 0.75 + height], 0.02, skip=("-z",))
     mesh = Mesh.concat([top, box])
     is_box = np.r_[np.zeros(len(top.vertices), bool), np.ones(len(box.vertices), bool)]
@@ -190,20 +185,17 @@ def test_split_by_masks_parts_an_object_from_the_table_it_stands_on_at_the_conca
     sv = vccs(vertices, np.full((len(vertices), 3), 0.5), normals, faces=faces)
     agreement = np.ones(len(sv.edges))  # masks that run from the box onto the table top
     piece = [np.arange(len(vertices))]
-    parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices,
-                                      min_supervoxels=10)
+    parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices, min_supervoxels=10)
     assert len(parts) == 1 and not was_split.any()
     apart = concave_edges(sv.edges, sv.centroids, sv.normals, 25.0)
-    parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices,
-                                      min_supervoxels=10, apart=apart)
+    parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices, min_supervoxels=10, apart=apart)
     assert len(parts) == 2 and was_split.all()
     box_part = max(parts, key=lambda q: is_box[q].sum())
     iou = is_box[box_part].sum() / (len(box_part) + is_box.sum() - is_box[box_part].sum())
     assert iou > 0.9
     # The box alone: its own edges are convex, it stays one object.
     only = np.flatnonzero(is_box)
-    parts, was_split = split_by_masks([only], sv.labels, sv.edges, agreement, vertices,
-                                      min_supervoxels=10, apart=apart)
+    parts, was_split = split_by_masks([only], sv.labels, sv.edges, agreement, vertices, min_supervoxels=10, apart=apart)
     assert len(parts) == 1 and not was_split.any()
     with pytest.raises(ValueError, match="apart"):
         split_by_masks(piece, sv.labels, sv.edges, agreement, vertices, apart=apart[:-1])
@@ -221,28 +213,49 @@ def test_split_by_masks_a_small_part_standing_on_the_rest_is_an_object_of_its_ow
     apart = np.zeros(n_sv - 1, dtype=bool)
     apart[23] = True
     heights = np.r_[np.full(24, 0.75), np.full(6, 0.80)]
-    parts, was_split = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
-                                      min_supervoxels=10, apart=apart, heights=heights,
-                                      min_standing=5)
+    parts, was_split = split_by_masks(
+        piece,
+        sv_of_vertex,
+        edges,
+        agreement,
+        vertices,
+        min_supervoxels=10,
+        apart=apart,
+        heights=heights,
+        min_standing=5,
+    )
     assert [p.tolist() for p in parts] == [list(range(48)), list(range(48, 60))]
     # The books are cut out of the grid object; the desk they stood on is still the desk.
     assert was_split.tolist() == [False, True]
     # Above min_standing the books are a fragment, and the piece stays whole; so it does
     # with the rule off (0), without heights, and where the books are level with the desk.
-    for kw in ({"heights": heights, "min_standing": 7}, {"heights": heights, "min_standing": 0},
-               {"min_standing": 5}, {"heights": np.full(30, 0.75), "min_standing": 5},
-               {"heights": np.r_[np.full(24, 0.75), np.full(6, 0.755)], "min_standing": 5}):
-        parts, _ = split_by_masks(piece, sv_of_vertex, edges, agreement, vertices,
-                                  min_supervoxels=10, apart=apart, **kw)
+    for kw in (
+        {"heights": heights, "min_standing": 7},
+        {"heights": heights, "min_standing": 0},
+        {"min_standing": 5},
+        {"heights": np.full(30, 0.75), "min_standing": 5},
+        {"heights": np.r_[np.full(24, 0.75), np.full(6, 0.755)], "min_standing": 5},
+    ):
+        parts, _ = split_by_masks(
+            piece, sv_of_vertex, edges, agreement, vertices, min_supervoxels=10, apart=apart, **kw
+        )
         assert len(parts) == 1, kw
     # A small part that also touches the desk where it does not rest on it (an edge to a
     # supervoxel as high as itself, which the masks alone cut) is a fragment too.
     edges2 = np.r_[edges, [[20, 27]]]
     heights2 = heights.copy()
     heights2[20] = 0.80
-    parts, _ = split_by_masks(piece, sv_of_vertex, edges2, np.r_[agreement, 0.0], vertices,
-                              min_supervoxels=10, apart=np.r_[apart, False], heights=heights2,
-                              min_standing=5)
+    parts, _ = split_by_masks(
+        piece,
+        sv_of_vertex,
+        edges2,
+        np.r_[agreement, 0.0],
+        vertices,
+        min_supervoxels=10,
+        apart=np.r_[apart, False],
+        heights=heights2,
+        min_standing=5,
+    )
     assert len(parts) == 1
     with pytest.raises(ValueError, match="heights"):
         split_by_masks(piece, sv_of_vertex, edges, agreement, vertices, heights=heights[:-1])
@@ -265,9 +278,17 @@ def test_split_by_masks_a_box_too_small_for_a_part_is_lifted_off_the_table_it_st
     piece = [np.arange(len(vertices))]
 
     def box_iou(min_standing):
-        parts, was_split = split_by_masks(piece, sv.labels, sv.edges, agreement, vertices,
-                                          min_supervoxels=10, apart=apart,
-                                          heights=sv.centroids[:, 2], min_standing=min_standing)
+        parts, was_split = split_by_masks(
+            piece,
+            sv.labels,
+            sv.edges,
+            agreement,
+            vertices,
+            min_supervoxels=10,
+            apart=apart,
+            heights=sv.centroids[:, 2],
+            min_standing=min_standing,
+        )
         k = max(range(len(parts)), key=lambda i: is_box[parts[i]].sum())
         q = parts[k]
         return len(parts), is_box[q].sum() / (len(q) + is_box.sum() - is_box[q].sum()), was_split

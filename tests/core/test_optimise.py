@@ -1,4 +1,5 @@
 """l0 cut pursuit on the supervoxel graph: decision rule, balance, cross-checks, speed."""
+
 import itertools
 from pathlib import Path
 
@@ -17,16 +18,22 @@ P, SMOOTH = opt.DEFAULT_UNARY_SEED, opt.DEFAULT_SMOOTHING
 RUN = DetectParams()
 #: The run's solver settings (the solver's own defaults are the same constants, and its
 #: switches are off unless asked for).
-RUN_DEFAULTS = dict(lam=RUN.lam, min_seed_share=RUN.min_seed_share, keep_seeds=RUN.keep_seeds,
-                    refine=RUN.refine_cut)
+RUN_DEFAULTS = dict(lam=RUN.lam, min_seed_share=RUN.min_seed_share, keep_seeds=RUN.keep_seeds, refine=RUN.refine_cut)
 #: The values the scenes of several tests below were built and measured at (the solver's
 #: defaults before issue 27): their noise seeds (2-3 %) are set against a share of 0.2.
 MEASURED_AT = dict(lam=0.15, min_seed_share=0.2)
 
 
-def exact_binary_cut(seeded, edges, edge_weights, node_weights=None, lam=opt.DEFAULT_LAM,
-                     unary=(P, 1 - P), smoothing=SMOOTH,
-                     min_seed_share=opt.DEFAULT_MIN_SEED_SHARE):
+def exact_binary_cut(
+    seeded,
+    edges,
+    edge_weights,
+    node_weights=None,
+    lam=opt.DEFAULT_LAM,
+    unary=(P, 1 - P),
+    smoothing=SMOOTH,
+    min_seed_share=opt.DEFAULT_MIN_SEED_SHARE,
+):
     """Exact minimiser of the binary version of the energy, by one min-cut (PyMaxflow).
 
     The same energy as :func:`optimise_changes` with every ``x_v`` restricted to two
@@ -38,14 +45,12 @@ def exact_binary_cut(seeded, edges, edge_weights, node_weights=None, lam=opt.DEF
     """
     import maxflow  # PyMaxflow: a development requirement (requirements-dev.txt)
 
-    prob = opt._prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing,
-                        min_seed_share)
+    prob = opt._prepare(seeded, edges, edge_weights, node_weights, lam, unary, smoothing, min_seed_share)
     cost_a, cost_c = opt._binary_costs(prob, smoothing, min_seed_share)
     g = maxflow.Graph[float]()
     nodes = g.add_nodes(len(prob.seeded))
     if len(prob.edges):
-        g.add_edges(nodes[prob.edges[:, 0]], nodes[prob.edges[:, 1]], prob.weights,
-                    prob.weights)
+        g.add_edges(nodes[prob.edges[:, 0]], nodes[prob.edges[:, 1]], prob.weights, prob.weights)
     # A node ending on the sink side has its source edge cut and pays the source
     # capacity: sink side = changed, paying cost_c.
     g.add_grid_tedges(nodes, cost_c, cost_a)
@@ -55,11 +60,16 @@ def exact_binary_cut(seeded, edges, edge_weights, node_weights=None, lam=opt.DEF
 
 # ---------------------------------------------------------------- helpers (independent code)
 
+
 def grid(nx, ny, offset=0):
     """(E, 2) edges of an nx x ny 8-neighbour grid (like supervoxels on a surface)."""
     ids = np.arange(nx * ny).reshape(nx, ny) + offset
-    pairs = [(ids[:-1, :], ids[1:, :]), (ids[:, :-1], ids[:, 1:]),
-             (ids[:-1, :-1], ids[1:, 1:]), (ids[:-1, 1:], ids[1:, :-1])]
+    pairs = [
+        (ids[:-1, :], ids[1:, :]),
+        (ids[:, :-1], ids[:, 1:]),
+        (ids[:-1, :-1], ids[1:, 1:]),
+        (ids[:-1, 1:], ids[1:, :-1]),
+    ]
     return np.concatenate([np.stack([a.ravel(), b.ravel()], 1) for a, b in pairs])
 
 
@@ -82,7 +92,7 @@ def l0_energy(labels, seeded, edges, w, nw, lam):
     if single:
         labels = np.unique(labels, return_inverse=True)[1].reshape(1, -1)
     nw = nw / nw.mean()
-    onehot = labels[:, :, None] == np.arange(labels.max() + 1)       # (B, n, K)
+    onehot = labels[:, :, None] == np.arange(labels.max() + 1)  # (B, n, K)
     mass = (onehot * nw[:, None]).sum(1)
     share = (onehot * (nw * seeded)[:, None]).sum(1) / np.where(mass > 0, mass, 1.0)
     x = 0.5 + (P - 0.5) * np.take_along_axis(share, labels, 1)
@@ -103,8 +113,7 @@ def random_graph(rng, n=40, k=4, n_masks=4):
     """kNN graph in the unit square, Voronoi "masks", a seed blob plus 3 % noise seeds."""
     pts = rng.random((n, 2))
     _, nb = cKDTree(pts).query(pts, k + 1)
-    e = np.unique(np.sort(np.stack([np.repeat(np.arange(n), k), nb[:, 1:].ravel()], 1), 1),
-                  axis=0)
+    e = np.unique(np.sort(np.stack([np.repeat(np.arange(n), k), nb[:, 1:].ravel()], 1), 1), axis=0)
     region = cKDTree(rng.random((n_masks, 2))).query(pts)[1]
     w = (region[e[:, 0]] == region[e[:, 1]]).astype(float)
     centre, radius = pts[rng.integers(n)], rng.uniform(0.1, 0.3)
@@ -114,15 +123,15 @@ def random_graph(rng, n=40, k=4, n_masks=4):
 
 # ------------------------------------------------------------------------ decision rule
 
+
 def test_seed_free_region_stays_unchanged_although_the_background_value_exceeds_half():
     rng = np.random.default_rng(0)
     pts = rng.random((3000, 2)) * [2.0, 1.0]
     _, nb = cKDTree(pts).query(pts, 7)
-    e = np.unique(np.sort(np.stack([np.repeat(np.arange(3000), 6), nb[:, 1:].ravel()], 1), 1),
-                  axis=0)
+    e = np.unique(np.sort(np.stack([np.repeat(np.arange(3000), 6), nb[:, 1:].ravel()], 1), 1), axis=0)
     right = pts[:, 0] > 1.0
-    w = (right[e[:, 0]] == right[e[:, 1]]).astype(float)    # two masks: left and right
-    seeded = right & (rng.random(3000) < 0.03)               # scattered noise, right only
+    w = (right[e[:, 0]] == right[e[:, 1]]).astype(float)  # two masks: left and right
+    seeded = right & (rng.random(3000) < 0.03)  # scattered noise, right only
     r = optimise_changes(seeded, e, w)
     assert not r.changed[~right].any()
     assert np.all(r.value[~right] == 0.5) and np.all(r.seed_share[~right] == 0)
@@ -137,14 +146,14 @@ def test_seed_free_region_stays_unchanged_although_the_background_value_exceeds_
 
 
 def test_floor_with_one_noisy_seed_is_not_flooded():
-    e = grid(30, 30)                                     # a 900-supervoxel same-mask floor
+    e = grid(30, 30)  # a 900-supervoxel same-mask floor
     w = np.ones(len(e))
     seeded = np.zeros(900, bool)
     seeded[15 * 30 + 15] = True
     r = optimise_changes(seeded, e, w)
-    assert not r.changed.any()                              # the noisy seed is absorbed too
+    assert not r.changed.any()  # the noisy seed is absorbed too
     assert r.seed_share.max() == pytest.approx(1 / 900)
-    assert (r.value > 0.5).all()                            # "x > 0.5" would flood the floor
+    assert (r.value > 0.5).all()  # "x > 0.5" would flood the floor
     # Still no flood with 2 % scattered noise seeds, nor with a huge lambda.
     rng = np.random.default_rng(1)
     noisy = rng.random(900) < 0.02
@@ -166,10 +175,10 @@ def _floor_and_object(seeds_on_object):
 
 
 def test_small_object_with_seeds_on_a_part_of_it_is_completed():
-    corner = [0, 1, 4, 5]                                   # a 2x2 corner: 25 % of the object
+    corner = [0, 1, 4, 5]  # a 2x2 corner: 25 % of the object
     seeded, edges, w = _floor_and_object(corner)
     r = optimise_changes(seeded, edges, w)
-    assert r.changed[900:].all()                            # all 16 supervoxels
+    assert r.changed[900:].all()  # all 16 supervoxels
     assert not r.changed[:900].any()
     assert r.seed_share[900] == pytest.approx(0.25)
     assert r.value[900] == pytest.approx(0.5 + 0.3 * 0.25)
@@ -182,9 +191,9 @@ def test_chain_one_seed_fills_its_same_mask_run_and_stops_at_mask_borders():
     n = 24
     e = chain(n)
     w = np.ones(n - 1)
-    w[[7, 11]] = 0                                          # borders 7|8 and 11|12
+    w[[7, 11]] = 0  # borders 7|8 and 11|12
     seeded = np.zeros(n, bool)
-    seeded[9] = True                                        # inside the run 8..11
+    seeded[9] = True  # inside the run 8..11
     r = optimise_changes(seeded, e, w)
     assert np.flatnonzero(r.changed).tolist() == [8, 9, 10, 11]
     # A single seed in the long run 12..23 is 1/12 < min_seed_share of it: noise, removed.
@@ -195,19 +204,20 @@ def test_chain_one_seed_fills_its_same_mask_run_and_stops_at_mask_borders():
 
 def test_decision_flips_at_the_seed_share_in_both_solvers():
     n = 40
-    k0 = round(opt.DEFAULT_MIN_SEED_SHARE * n)              # the default share (the run's)
+    k0 = round(opt.DEFAULT_MIN_SEED_SHARE * n)  # the default share (the run's)
     assert k0 / n == RUN.min_seed_share
-    e = np.array(list(itertools.combinations(range(n), 2)))    # one clique = one mask
+    e = np.array(list(itertools.combinations(range(n), 2)))  # one clique = one mask
     w = np.ones(len(e))
     for k in (k0 - 1, k0, k0 + 1):
         changed = optimise_changes(np.arange(n) < k, e, w, lam=10.0).changed
         assert changed.all() if k >= k0 else not changed.any()
-    for k in (k0 - 1, k0 + 1):          # (at exactly the share the binary model is at a tie)
+    for k in (k0 - 1, k0 + 1):  # (at exactly the share the binary model is at a tie)
         binary, _ = exact_binary_cut(np.arange(n) < k, e, w, lam=10.0)
         assert binary.all() if k > k0 else not binary.any()
 
 
 # -------------------------------------------------------------- invariances and solver quirks
+
 
 def test_scaling_node_weights_and_adding_unrelated_parts_change_nothing():
     rng = np.random.default_rng(4)
@@ -218,8 +228,7 @@ def test_scaling_node_weights_and_adding_unrelated_parts_change_nothing():
     assert np.array_equal(base.component, scaled.component)
     # A second, disconnected scene with 10x heavier supervoxels: the first is untouched.
     s2, e2, w2, nw2 = random_graph(rng, n=300, k=5, n_masks=3)
-    both = optimise_changes(np.r_[seeded, s2], np.r_[e, e2 + 200], np.r_[w, w2],
-                            np.r_[nw, 10 * nw2])
+    both = optimise_changes(np.r_[seeded, s2], np.r_[e, e2 + 200], np.r_[w, w2], np.r_[nw, 10 * nw2])
     assert np.array_equal(both.changed[:200], base.changed)
     assert base.changed.any() and not base.changed.all()
 
@@ -235,15 +244,15 @@ def test_an_edge_listed_in_both_orientations_counts_once():
         twice = optimise_changes(seeded, np.r_[e, e[:, ::-1]], np.r_[w, w], lam=lam)
         assert np.array_equal(once.changed, twice.changed)
         assert np.array_equal(once.component, twice.component)
-        differs |= not np.array_equal(once.component,
-                                      optimise_changes(seeded, e, w, lam=2 * lam).component)
-    assert differs                      # the check is not vacuous: weight does matter here
+        differs |= not np.array_equal(once.component, optimise_changes(seeded, e, w, lam=2 * lam).component)
+    assert differs  # the check is not vacuous: weight does matter here
 
 
 def test_a_seed_in_the_middle_of_a_chain_is_split_off_at_small_lambda():
     # cp_d0_dist 0.1.4 itself never splits this when unseeded rows are exactly (0.5, 0.5)
     # (its k-means++ ties); the module's 1e-6 offset is what makes this pass.
     from pycut_pursuit.cp_d0_dist import cp_d0_dist
+
     n = 10
     e = chain(n)
     seeded = np.zeros(n, bool)
@@ -252,14 +261,20 @@ def test_a_seed_in_the_middle_of_a_chain_is_split_off_at_small_lambda():
     assert np.flatnonzero(r.changed).tolist() == [5]
     assert len(np.unique(r.component)) == 3
     y = np.asfortranarray(np.stack([np.where(seeded, P, 0.5), np.where(seeded, 1 - P, 0.5)]))
-    comp, _ = cp_d0_dist(SMOOTH, y, np.r_[np.arange(n), n - 1].astype(np.uint32),
-                         e[:, 1].astype(np.uint32), np.full(n - 1, 0.01), verbose=False)
-    assert len(np.unique(comp)) == 1                        # the library quirk, documented
+    comp, _ = cp_d0_dist(
+        SMOOTH,
+        y,
+        np.r_[np.arange(n), n - 1].astype(np.uint32),
+        e[:, 1].astype(np.uint32),
+        np.full(n - 1, 0.01),
+        verbose=False,
+    )
+    assert len(np.unique(comp)) == 1  # the library quirk, documented
 
 
 def test_component_value_is_the_weighted_mean_of_the_unaries():
     rng = np.random.default_rng(5)
-    seeded, e, w, nw = random_graph(rng, n=100, k=5, n_masks=1)   # one mask: one component
+    seeded, e, w, nw = random_graph(rng, n=100, k=5, n_masks=1)  # one mask: one component
     r = optimise_changes(seeded, e, w, nw, lam=100.0)
     assert len(np.unique(r.component)) == 1
     expected = np.sum(nw * np.where(seeded, P, 0.5)) / nw.sum()
@@ -267,6 +282,7 @@ def test_component_value_is_the_weighted_mean_of_the_unaries():
 
 
 # ------------------------------------------------------------------- cross-checks (exact)
+
 
 def test_exact_binary_cut_is_the_brute_force_optimum():
     rng = np.random.default_rng(6)
@@ -284,8 +300,7 @@ def test_exact_binary_cut_is_the_brute_force_optimum():
         brute = unary + pair
         changed, energy = exact_binary_cut(seeded, e, w, nw, lam=lam)
         assert energy == pytest.approx(brute.min(), abs=1e-9)
-        assert brute[int(np.flatnonzero((labels == changed).all(1))[0])] == \
-            pytest.approx(brute.min(), abs=1e-9)
+        assert brute[int(np.flatnonzero((labels == changed).all(1))[0])] == pytest.approx(brute.min(), abs=1e-9)
 
 
 def test_l0_solver_agrees_with_the_exact_binary_min_cut():
@@ -302,8 +317,10 @@ def test_l0_solver_agrees_with_the_exact_binary_min_cut():
             # Where they differ, is the greedy solver just worse on its own energy?
             r = optimise_changes(seeded, e, w, nw, **MEASURED_AT)
             lam = MEASURED_AT["lam"]
-            disagree_lower.append(l0_energy(r.component, seeded, e, w, nw, lam)
-                                  <= l0_energy(parts(b, e, w), seeded, e, w, nw, lam) + 1e-12)
+            disagree_lower.append(
+                l0_energy(r.component, seeded, e, w, nw, lam)
+                <= l0_energy(parts(b, e, w), seeded, e, w, nw, lam) + 1e-12
+            )
     agree = np.array(agree)
     # Measured: mean 97.4 % of nodes (min 65 %), 86 graphs >= 95 %, 84 identical. The
     # binary model's fixed "changed" value makes absorbing unseeded supervoxels cheaper
@@ -316,8 +333,9 @@ def test_l0_solver_agrees_with_the_exact_binary_min_cut():
     # With a strong Potts term both reduce to a vote per mask and agree everywhere.
     for _ in range(30):
         seeded, e, w, nw = random_graph(rng)
-        assert np.array_equal(optimise_changes(seeded, e, w, nw, lam=1.0).changed,
-                              exact_binary_cut(seeded, e, w, nw, lam=1.0)[0])
+        assert np.array_equal(
+            optimise_changes(seeded, e, w, nw, lam=1.0).changed, exact_binary_cut(seeded, e, w, nw, lam=1.0)[0]
+        )
 
 
 def _set_partitions(n):
@@ -329,7 +347,7 @@ def _set_partitions(n):
 
 
 def test_l0_solver_reaches_the_exhaustive_optimum_on_tiny_graphs():
-    parts_all = _set_partitions(7)                          # 877 partitions
+    parts_all = _set_partitions(7)  # 877 partitions
     rng = np.random.default_rng(0)
     optimal, far = 0, 0
     for _ in range(100):
@@ -343,8 +361,7 @@ def test_l0_solver_reaches_the_exhaustive_optimum_on_tiny_graphs():
         nw = rng.uniform(0.5, 2.0, n)
         lam = rng.choice([0.05, 0.15, 0.3])
         best = l0_energy(parts_all, seeded, e, w, nw, lam).min()
-        got = l0_energy(optimise_changes(seeded, e, w, nw, lam=lam).component, seeded, e, w,
-                        nw, lam)
+        got = l0_energy(optimise_changes(seeded, e, w, nw, lam=lam).component, seeded, e, w, nw, lam)
         assert got >= best - 1e-9
         optimal += got <= best + 1e-9
         far += got > 1.1 * best
@@ -356,17 +373,17 @@ def test_l0_solver_reaches_the_exhaustive_optimum_on_tiny_graphs():
 
 # ------------------------------------------------------------------------ speed and errors
 
+
 def test_20k_supervoxels_100k_edges_under_two_seconds():
     rng = np.random.default_rng(0)
     S = 20_000
     pts = rng.random((S, 3)) * [20.0, 10.0, 1.0]
     _, nb = cKDTree(pts).query(pts, 11)
-    e = np.unique(np.sort(np.stack([np.repeat(np.arange(S), 10), nb[:, 1:].ravel()], 1), 1),
-                  axis=0)[:100_000]
+    e = np.unique(np.sort(np.stack([np.repeat(np.arange(S), 10), nb[:, 1:].ravel()], 1), 1), axis=0)[:100_000]
     region = cKDTree(rng.random((300, 3)) * [20.0, 10.0, 1.0]).query(pts)[1]
     w = (region[e[:, 0]] == region[e[:, 1]]).astype(float)
     seeded = rng.random(S) < 0.03
-    seeded |= region < 10                                   # ten fully seeded "objects"
+    seeded |= region < 10  # ten fully seeded "objects"
     nw = rng.integers(20, 200, S).astype(float)
     r = optimise_changes(seeded, e, w, nw, **MEASURED_AT)
     objects = region < 10
@@ -395,7 +412,7 @@ def test_too_big_a_connected_region_is_split_not_refused(monkeypatch):
     s = np.zeros(20, bool)
     s[[3, 4, 5, 12]] = True
     w = np.ones(19)
-    w[9] = 0                                                # two regions of 10
+    w[9] = 0  # two regions of 10
     expected = optimise_changes(s, chain(20), w, **MEASURED_AT)
     monkeypatch.setattr(opt, "MAX_COMPONENT_SIZE", 10)
     got = optimise_changes(s, chain(20), w, **MEASURED_AT)  # regions of 10 are fine
@@ -403,12 +420,12 @@ def test_too_big_a_connected_region_is_split_not_refused(monkeypatch):
     assert np.array_equal(got.changed, expected.changed)
     assert np.flatnonzero(got.changed).tolist() == [3, 4, 5]
     lines = []
-    cut = optimise_changes(s, chain(20), np.ones(19), log=lines.append,
-                           **MEASURED_AT)                   # one region of 20
+    cut = optimise_changes(s, chain(20), np.ones(19), log=lines.append, **MEASURED_AT)  # one region of 20
     assert cut.split_regions == (20,) and len(lines) == 1 and "20 supervoxels" in lines[0]
     # Pieces of at most 10: the chain cut once in the middle, as the zero weight did.
-    assert np.array_equal(cut.component[:10] == cut.component[0], np.ones(10, bool)) or \
-        len(np.unique(cut.component)) >= 2
+    assert (
+        np.array_equal(cut.component[:10] == cut.component[0], np.ones(10, bool)) or len(np.unique(cut.component)) >= 2
+    )
     assert np.bincount(cut.component).max() <= 10
     assert np.flatnonzero(cut.changed).tolist() == [3, 4, 5]
 
@@ -422,7 +439,7 @@ def test_region_of_70000_supervoxels_is_solved():
     the floor. The cut changes nothing a whole-region solve would decide: the seeded
     halves are found (as on a 10,000-supervoxel room solved whole), noise is not.
     """
-    nx, ny = 350, 200                                       # 70,000 supervoxels
+    nx, ny = 350, 200  # 70,000 supervoxels
     e = grid(nx, ny)
     ij = np.arange(nx * ny)
     x, y = ij // ny, ij % ny
@@ -453,8 +470,12 @@ def test_keep_seeds_an_object_whose_masks_bleed_into_the_floor_is_not_lost():
     # floor's component, whose seed share (8 / 916) is far under the threshold.
     floor = grid(30, 30)
     obj = grid(4, 4, offset=900)
-    contact = np.array([[900 + k, k] for k in range(4)] + [[900 + 4 * k, 30 * k] for k in range(4)]
-                       + [[903 + 4 * k, 30 * k + 3] for k in range(4)] + [[912 + k, 90 + k] for k in range(4)])
+    contact = np.array(
+        [[900 + k, k] for k in range(4)]
+        + [[900 + 4 * k, 30 * k] for k in range(4)]
+        + [[903 + 4 * k, 30 * k + 3] for k in range(4)]
+        + [[912 + k, 90 + k] for k in range(4)]
+    )
     edges = np.concatenate([floor, obj, contact])
     w = np.ones(len(edges))
     seeded = np.zeros(916, bool)
@@ -472,6 +493,7 @@ def test_keep_seeds_an_object_whose_masks_bleed_into_the_floor_is_not_lost():
 
 
 # ------------------------------------------------- refinement: objects the greedy split misses
+
 
 def bed_on_a_floor(weak_edges=4, seed=0):
     """A 20 x 20 "bed" (one mask, a quarter of it seeded along one side, as when a bed is
@@ -502,7 +524,7 @@ def test_binary_min_cut_reaches_the_exact_binary_optimum():
 
         assert binary_energy(mine) == pytest.approx(binary_energy(ref), abs=1e-3)
         assert binary_energy(ref) == pytest.approx(energy, abs=1e-6)
-        assert (mine == ref).mean() > 0.95     # ties closer than the rounding may differ
+        assert (mine == ref).mean() > 0.95  # ties closer than the rounding may differ
 
 
 def test_refine_completes_a_partly_seeded_object_the_greedy_split_leaves_in_the_floor():
@@ -530,8 +552,7 @@ def test_refine_leaves_a_floor_with_noise_seeds_alone():
     e = grid(60, 60)
     seeded = rng.random(3600) < 0.03
     for lam in (0.15, 0.3, 0.6):
-        r = optimise_changes(seeded, e, np.ones(len(e)), lam=lam, min_seed_share=RUN.min_seed_share,
-                             refine=True)
+        r = optimise_changes(seeded, e, np.ones(len(e)), lam=lam, min_seed_share=RUN.min_seed_share, refine=True)
         assert not r.changed.any()
 
 
@@ -540,8 +561,13 @@ def _benchmark_graph(name):
     connected region holding one object. Keys: seeded (S,) bool, edges (E, 2), weights
     (E,), node_weights (S,) (points per supervoxel), object (S,) bool (its supervoxels)."""
     d = np.load(Path(__file__).parent / "data" / name)
-    return (d["seeded"], d["edges"].astype(np.int64), d["weights"].astype(float),
-            d["node_weights"].astype(float), d["object"])
+    return (
+        d["seeded"],
+        d["edges"].astype(np.int64),
+        d["weights"].astype(float),
+        d["node_weights"].astype(float),
+        d["object"],
+    )
 
 
 def test_trim_cuts_a_flood_off_an_added_cabinet():
@@ -550,9 +576,9 @@ def test_trim_cuts_a_flood_off_an_added_cabinet():
     seeded, e, w, nw, obj = _benchmark_graph("graph_flood_cabinet.npz")
     flooded = optimise_changes(seeded, e, w, nw, **RUN_DEFAULTS)
     trimmed = optimise_changes(seeded, e, w, nw, trim_share=0.2, **RUN_DEFAULTS)
-    assert flooded.changed[~obj].mean() > 0.99          # the failure: all 680 flooded
+    assert flooded.changed[~obj].mean() > 0.99  # the failure: all 680 flooded
     assert trimmed.changed[~obj].sum() <= 5
-    assert trimmed.changed[obj].mean() > 0.95           # the cabinet stays changed
+    assert trimmed.changed[obj].mean() > 0.95  # the cabinet stays changed
 
 
 def test_trim_keeps_an_object_its_masks_complete():
@@ -581,7 +607,7 @@ def test_trim_keeps_an_object_its_masks_complete():
 def test_trim_share_below_the_min_seed_share_is_off_and_out_of_range_is_refused():
     seeded, e, w, nw, obj = _benchmark_graph("graph_flood_cabinet.npz")
     flooded = optimise_changes(seeded, e, w, nw, **RUN_DEFAULTS)
-    for off in (0.0, 0.05, 0.1):   # no changed component is seeded below the min share
+    for off in (0.0, 0.05, 0.1):  # no changed component is seeded below the min share
         r = optimise_changes(seeded, e, w, nw, trim_share=off, **RUN_DEFAULTS)
         assert np.array_equal(r.changed, flooded.changed), off
     for bad in (-0.1, 1.0, 1.5):
@@ -590,6 +616,7 @@ def test_trim_share_below_the_min_seed_share_is_off_and_out_of_range_is_refused(
 
 
 # ------------------------------------------------- enclosed regions: what the solver leaves out
+
 
 def chair_on_a_floor(seat_side=5):
     """A 20 x 20 floor and a chair whose four 2-supervoxel legs and 3 x ``seat_side`` back
@@ -638,7 +665,7 @@ def test_the_seat_a_changed_chair_encloses_is_filled_and_the_floor_is_not():
 
 def test_fill_enclaves_leaves_isolated_and_changed_supervoxels_alone_and_checks_input():
     changed = np.array([True, False, False, True, False])
-    e = np.array([[0, 1], [1, 2], [2, 3]])   # 1-2 enclosed by 0 and 3; 4 has no edge
+    e = np.array([[0, 1], [1, 2], [2, 3]])  # 1-2 enclosed by 0 and 3; 4 has no edge
     got = fill_enclaves(changed, e, np.ones(3, bool))
     assert got.tolist() == [False, True, True, False, False]
     assert not fill_enclaves(changed, np.zeros((0, 2), int), np.zeros(0, bool)).any()

@@ -1,4 +1,5 @@
 """The oracle-mask diagnostic: ground-truth instances in place of a segmenter's masks."""
+
 import numpy as np
 import pytest
 
@@ -16,7 +17,7 @@ def test_oracle_labels_keep_which_supervoxels_each_image_labels():
     sv_inst = np.array([5, 9, 4, 5])
     per_image = [np.array([0, 0, -1, 3]), np.array([-1, 2, 2, -1])]
     out = oracle_labels(per_image, sv_inst)
-    assert out[0].tolist() == [5, 9, -1, 5]   # sv 0 and 1 shared a mask; not any more
+    assert out[0].tolist() == [5, 9, -1, 5]  # sv 0 and 1 shared a mask; not any more
     assert out[1].tolist() == [-1, 9, 4, -1]
 
 

@@ -1,4 +1,5 @@
 """Output folders: written into, atomically, and never a file of the user's (issues 13, 29)."""
+
 import grp
 import json
 import os
@@ -10,11 +11,19 @@ import sys
 from pathlib import Path
 
 import pytest
-from fuzz_outputs import snapshot
 
 from addon.core.errors import InputError
-from addon.core.outputs import (MANIFEST, STAGING_PREFIX, atomic_dir, check_detect_output,
-                                check_output_dir, folder_state, manifest_complete, read_manifest)
+from addon.core.outputs import (
+    MANIFEST,
+    STAGING_PREFIX,
+    atomic_dir,
+    check_detect_output,
+    check_output_dir,
+    folder_state,
+    manifest_complete,
+    read_manifest,
+)
+from fuzz_outputs import snapshot
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -34,8 +43,6 @@ def tree(folder):
     return sorted(p.relative_to(folder).as_posix() for p in Path(folder).rglob("*"))
 
 
-
-
 def test_new_folder_then_previous_result_replaced(tmp_path):
     out = tmp_path / "out"
     assert folder_state(out) == "missing"
@@ -52,7 +59,7 @@ def test_new_folder_then_previous_result_replaced(tmp_path):
         (t / "changes.json").write_text("{}")
         (t / "objects").mkdir()
     assert folder_state(out) == "ours" and tree(out) == [MANIFEST, "changes.json", "objects"]
-    assert [p.name for p in tmp_path.iterdir()] == ["out"]   # nothing beside it
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # nothing beside it
 
 
 def test_users_file_survives_or_run_refused(tmp_path):
@@ -67,7 +74,7 @@ def test_users_file_survives_or_run_refused(tmp_path):
     write_result(out, names=("changes.json", "objects/7_moved.glb"), force=True)
     assert (out / "notes.txt").read_text() == "mine"
     assert tree(out) == [MANIFEST, "changes.json", "notes.txt", "objects", "objects/7_moved.glb"]
-    assert folder_state(out) == "users"   # still refused without --force
+    assert folder_state(out) == "users"  # still refused without --force
     with pytest.raises(InputError):
         check_output_dir(out, "detect")
 
@@ -83,7 +90,7 @@ def test_a_users_changes_json_and_report_without_manifest_are_the_users(tmp_path
             write_result(out, force=force)
     assert snapshot(out) == {"changes.json": b"my notes", "report.png": b"my picture"}
     with pytest.raises(InputError, match="not written by this tool"):
-        check_detect_output(out, force=True)   # refused before any work, even with --force
+        check_detect_output(out, force=True)  # refused before any work, even with --force
 
 
 def test_a_file_the_user_edited_is_no_longer_the_tools(tmp_path):
@@ -98,8 +105,9 @@ def test_a_file_the_user_edited_is_no_longer_the_tools(tmp_path):
     assert tree(out) == [MANIFEST, "changes.json", "report.png"]
 
 
-@pytest.mark.parametrize("name", ["../victim.txt", "/abs/victim.txt", "a/../../victim.txt",
-                                  "./x", "", "a//b", "a\\..\\b"])
+@pytest.mark.parametrize(
+    "name", ["../victim.txt", "/abs/victim.txt", "a/../../victim.txt", "./x", "", "a//b", "a\\..\\b"]
+)
 def test_hostile_manifest_is_refused_and_deletes_nothing(tmp_path, name):
     """Issue 29 item 1: the manifest is never trusted for paths."""
     victim = tmp_path / "victim.txt"
@@ -107,8 +115,11 @@ def test_hostile_manifest_is_refused_and_deletes_nothing(tmp_path, name):
     out = tmp_path / "out"
     out.mkdir()
     name = name.replace("/abs/victim.txt", str(victim))
-    (out / MANIFEST).write_text(json.dumps({"tool": "scan-changes", "version": 2, "files": {
-        name: {"kind": "detect", "size": 8, "sha256": "x"}}}))
+    (out / MANIFEST).write_text(
+        json.dumps(
+            {"tool": "scan-changes", "version": 2, "files": {name: {"kind": "detect", "size": 8, "sha256": "x"}}}
+        )
+    )
     for force in (False, True):
         with pytest.raises(InputError, match="not a plain name"):
             write_result(out, force=force)
@@ -120,8 +131,7 @@ def test_old_manifest_without_hashes_proves_nothing(tmp_path):
     victim = tmp_path / "out" / "mine.txt"
     victim.parent.mkdir()
     victim.write_text("mine")
-    (victim.parent / MANIFEST).write_text(json.dumps(
-        {"tool": "scan-changes", "files": {"mine.txt": "detect"}}))
+    (victim.parent / MANIFEST).write_text(json.dumps({"tool": "scan-changes", "files": {"mine.txt": "detect"}}))
     assert folder_state(victim.parent) == "users"
     write_result(victim.parent, force=True)
     assert victim.read_text() == "mine"
@@ -135,16 +145,15 @@ def test_existing_file_refused_even_with_force(tmp_path):
             write_result(out, force=force)
     assert out.read_text() == "a file"
     with pytest.raises(InputError, match="is a file, not a folder"):
-        check_output_dir(out / "sub")   # issue 29 item 12: --out file.txt/sub, before any work
+        check_output_dir(out / "sub")  # issue 29 item 12: --out file.txt/sub, before any work
 
 
 def test_other_kinds_of_the_tool_coexist(tmp_path):
     out = tmp_path / "out"
     write_result(out, kind="detect")
     write_result(out, names=("debug.json",), kind="debug")
-    assert tree(out) == [MANIFEST, "changes.json", "debug.json", "objects", "objects/1_added.glb",
-                         "report.png"]
-    write_result(out, names=("changes.json",), kind="detect")   # its own stale files only
+    assert tree(out) == [MANIFEST, "changes.json", "debug.json", "objects", "objects/1_added.glb", "report.png"]
+    write_result(out, names=("changes.json",), kind="detect")  # its own stale files only
     assert tree(out) == [MANIFEST, "changes.json", "debug.json"]
 
 
@@ -165,7 +174,7 @@ def test_folder_kept_symlink_mode_and_group(tmp_path):
     write_result(shared)
     write_result(shared)
     assert mode(shared) == 0o2775 and os.stat(shared).st_gid == gid
-    assert os.stat(shared / "changes.json").st_gid == gid   # setgid: files take the group
+    assert os.stat(shared / "changes.json").st_gid == gid  # setgid: files take the group
 
 
 def test_current_folder_can_be_the_output(tmp_path, monkeypatch):
@@ -189,7 +198,7 @@ def test_a_failed_write_leaves_the_previous_result(tmp_path):
         with atomic_dir(new) as t:
             (t / "changes.json").write_text("half")
             raise KeyboardInterrupt
-    assert not (tmp_path / "a").exists()   # the folders it made are gone again
+    assert not (tmp_path / "a").exists()  # the folders it made are gone again
 
 
 def test_manifest_during_the_commit_knows_old_and_new_files(tmp_path, monkeypatch):
@@ -203,7 +212,7 @@ def test_manifest_during_the_commit_knows_old_and_new_files(tmp_path, monkeypatc
 
     def crash_on_second(src, dst):
         calls.append(dst)
-        if len(calls) == 3:   # the pending manifest, one file, then the crash
+        if len(calls) == 3:  # the pending manifest, one file, then the crash
             raise SystemExit("power cut")
         real_replace(src, dst)
 
@@ -212,7 +221,7 @@ def test_manifest_during_the_commit_knows_old_and_new_files(tmp_path, monkeypatc
         write_result(out, names=("changes.json", "report.png", "objects/2_moved.glb"))
     monkeypatch.setattr(outputs.os, "replace", real_replace)
     assert not manifest_complete(out)
-    assert folder_state(out) == "ours"    # old and new files both recognised
+    assert folder_state(out) == "ours"  # old and new files both recognised
     write_result(out, names=("changes.json",))
     assert tree(out) == [MANIFEST, "changes.json"] and manifest_complete(out)
 
@@ -229,7 +238,7 @@ def slow(*a):
     real(*a)
 outputs._commit = slow
 try:
-    with outputs.atomic_dir({str(tmp_path / 'out')!r}) as t:
+    with outputs.atomic_dir({str(tmp_path / "out")!r}) as t:
         (t / "changes.json").write_text("new")
 except KeyboardInterrupt:
     print("interrupted after commit")
@@ -266,14 +275,16 @@ def test_staging_left_by_a_killed_run_is_not_a_users_file(tmp_path):
     assert folder_state(out) == "ours"
 
 
-needs_root_mount = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("mount") is None,
-                                      reason="mounting a tmpfs needs root")
+needs_root_mount = pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("mount") is None, reason="mounting a tmpfs needs root"
+)
 
 
 def _mount_tmpfs(where: Path, size: str) -> None:
     where.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True, text=True
+    )
     if done.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
 
@@ -285,7 +296,7 @@ def test_mount_point_and_full_disk(tmp_path):
     mnt = tmp_path / "mnt"
     _mount_tmpfs(mnt, "1m")
     try:
-        write_result(mnt)                              # EBUSY before: the folder was renamed
+        write_result(mnt)  # EBUSY before: the folder was renamed
         assert (mnt / "changes.json").exists()
         before = snapshot(mnt)
         with pytest.raises(InputError, match="No space left") as e:

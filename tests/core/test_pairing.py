@@ -6,6 +6,7 @@ samples the same coloured surface. The rescan side is sampled at another spacing
 carries 2 mm of noise: its vertices never coincide with the reference's, as in real
 scans. Each scan also holds a floor, so object vertex indices are offset as in a room.
 """
+
 import numpy as np
 import pytest
 import trimesh
@@ -29,15 +30,13 @@ def yaw_move(t, yaw_deg):
 
 
 def box(extents, centre):
-    return trimesh.creation.box(extents=extents,
-                                transform=trimesh.transformations.translation_matrix(centre))
+    return trimesh.creation.box(extents=extents, transform=trimesh.transformations.translation_matrix(centre))
 
 
 def chair():
     """Seat, four legs and a back: 0.45 x 0.45 footprint, 0.9 m tall, bottom at z = 0."""
     parts = [box([0.45, 0.45, 0.05], [0, 0, 0.45])]
-    parts += [box([0.04, 0.04, 0.43], [sx * 0.2, sy * 0.2, 0.215])
-              for sx in (-1, 1) for sy in (-1, 1)]
+    parts += [box([0.04, 0.04, 0.43], [sx * 0.2, sy * 0.2, 0.215]) for sx in (-1, 1) for sy in (-1, 1)]
     parts.append(box([0.45, 0.05, 0.42], [0, 0.2, 0.68]))
     return trimesh.util.concatenate(parts)
 
@@ -62,11 +61,18 @@ def wood(p):
 
 def pattern(phase=0.0, base=(0.5, 0.5, 0.5)):
     """Smooth colour waves of the local coordinates; a 180 deg turn changes them."""
+
     def f(p):
-        w = np.stack([np.sin(2 * np.pi * p[:, 0] / 0.25 + phase),
-                      np.sin(2 * np.pi * p[:, 1] / 0.2 + phase),
-                      np.sin(2 * np.pi * p[:, 2] / 0.3 + phase)], 1)
+        w = np.stack(
+            [
+                np.sin(2 * np.pi * p[:, 0] / 0.25 + phase),
+                np.sin(2 * np.pi * p[:, 1] / 0.2 + phase),
+                np.sin(2 * np.pi * p[:, 2] / 0.3 + phase),
+            ],
+            1,
+        )
         return np.asarray(base) + 0.3 * w
+
     return f
 
 
@@ -116,10 +122,16 @@ class Room:
         idx = self._append(side, world, f, c)
         seen = np.ones(len(v), bool) if keep is None else keep(v)
         idx, pts = idx[seen], world[seen]
-        obj = ChangeObject(id=len(self.objects) + 1, scan=side,
-                           type="removed" if side == "reference" else "added",
-                           vertex_indices=np.sort(idx), score=score, bbox_min=pts.min(0),
-                           bbox_max=pts.max(0), centroid=pts.mean(0))
+        obj = ChangeObject(
+            id=len(self.objects) + 1,
+            scan=side,
+            type="removed" if side == "reference" else "added",
+            vertex_indices=np.sort(idx),
+            score=score,
+            bbox_min=pts.min(0),
+            bbox_max=pts.max(0),
+            centroid=pts.mean(0),
+        )
         self.objects.append(obj)
         self.full_count[obj.id] = len(v)
         return obj
@@ -188,8 +200,10 @@ def test_moved_object_is_recovered(shape, move):
     out = pair_objects(ref, res, room.objects, fits=fits)
     dt, ang = check_moved(out, a, b, T_true, c)
     fit = fits[a.id, b.id]
-    print(f"{shape} {move}: {dt * 100:.2f} cm, {ang:.2f} deg, q {fit.quality:.3f}, "
-          f"overlap {fit.overlap:.3f}, rmse {fit.rmse * 1000:.2f} mm")
+    print(
+        f"{shape} {move}: {dt * 100:.2f} cm, {ang:.2f} deg, q {fit.quality:.3f}, "
+        f"overlap {fit.overlap:.3f}, rmse {fit.rmse * 1000:.2f} mm"
+    )
     # 2 mm noise, different sampling: a tight fit, most points inliers both ways.
     assert fit.rmse < 0.005 and min(fit.overlap_reference, fit.overlap_rescan) > 0.9
     # Pairing types the objects; it leaves their detection scores (0.5) alone.
@@ -206,8 +220,7 @@ def test_partial_view_still_pairs(side):
     # One side misses the 30 % of its vertices with the largest local x (one flank unseen).
     cut = lambda v: v[:, 0] < np.quantile(v[:, 0], 0.7)  # noqa: E731
     room = Room()
-    a, b = room.move(mesh, colour, T_old, T_true, **{"keep_ref" if side == "reference"
-                                                      else "keep_res": cut})
+    a, b = room.move(mesh, colour, T_old, T_true, **{"keep_ref" if side == "reference" else "keep_res": cut})
     partial = a if side == "reference" else b
     assert 0.62 < len(partial.vertex_indices) / room.full_count[partial.id] < 0.72
     ref, res = room.scans()
@@ -215,8 +228,10 @@ def test_partial_view_still_pairs(side):
     out = pair_objects(ref, res, room.objects, fits=fits)
     dt, ang = check_moved(out, a, b, T_true, c)
     fit = fits[a.id, b.id]
-    print(f"partial {side}: {dt * 100:.2f} cm, {ang:.2f} deg, q {fit.quality:.3f}, "
-          f"overlaps {fit.overlap_reference:.3f}/{fit.overlap_rescan:.3f}")
+    print(
+        f"partial {side}: {dt * 100:.2f} cm, {ang:.2f} deg, q {fit.quality:.3f}, "
+        f"overlaps {fit.overlap_reference:.3f}/{fit.overlap_rescan:.3f}"
+    )
     # The partial side is covered; the whole side only where the partial one saw it.
     other = fit.overlap_rescan if side == "reference" else fit.overlap_reference
     assert fit.overlap > 0.9 and other < 0.85
@@ -225,8 +240,9 @@ def test_partial_view_still_pairs(side):
 def test_different_shapes_are_not_paired():
     room = Room()
     a = room.place("reference", lamp(), pattern(base=(0.6, 0.6, 0.55)), yaw_move([-1, 0, 0], 0))
-    b = room.place("rescan", box([1.0, 0.6, 0.35], [0, 0, 0.175]),
-                   pattern(base=(0.6, 0.6, 0.55)), yaw_move([1, 0.5, 0], 30))
+    b = room.place(
+        "rescan", box([1.0, 0.6, 0.35], [0, 0, 0.175]), pattern(base=(0.6, 0.6, 0.55)), yaw_move([1, 0.5, 0], 30)
+    )
     ref, res = room.scans()
     fits = {}
     out = pair_objects(ref, res, room.objects, fits=fits)
@@ -235,16 +251,17 @@ def test_different_shapes_are_not_paired():
     assert "sizes differ" in fits[a.id, b.id].reason
     # Without the size gate the fit itself rejects them: a pole does not lie on a box.
     fit = fit_pair(ref, res, a, b, PairingParams(min_size_ratio=0.0))
-    print(f"lamp vs box: extent ratio {fits[a.id, b.id].size_ratio:.2f}, fit overlap "
-          f"{fit.overlap:.3f}, rmse {fit.rmse * 1000:.1f} mm")
+    print(
+        f"lamp vs box: extent ratio {fits[a.id, b.id].size_ratio:.2f}, fit overlap "
+        f"{fit.overlap:.3f}, rmse {fit.rmse * 1000:.1f} mm"
+    )
     assert not fit.accepted and fit.overlap < 0.6
 
 
 def test_different_colours_are_not_paired():
     room = Room()
     a = room.place("reference", box([0.5, 0.4, 0.45], [0, 0, 0.225]), red, yaw_move([-1, 0, 0], 0))
-    b = room.place("rescan", box([0.52, 0.4, 0.45], [0, 0, 0.225]), blue,
-                   yaw_move([1, 0.5, 0], 30))
+    b = room.place("rescan", box([0.52, 0.4, 0.45], [0, 0, 0.225]), blue, yaw_move([1, 0.5, 0], 30))
     ref, res = room.scans()
     fits = {}
     out = pair_objects(ref, res, room.objects, fits=fits)
@@ -252,8 +269,7 @@ def test_different_colours_are_not_paired():
     assert "colours differ" in fits[a.id, b.id].reason
     # Without the histogram gate the matched points' colours still disagree everywhere.
     fit = fit_pair(ref, res, a, b, PairingParams(min_color_similarity=0.0))
-    print(f"red vs blue: histogram similarity {fit.color_similarity:.3f}, fit overlap "
-          f"{fit.overlap:.3f}")
+    print(f"red vs blue: histogram similarity {fit.color_similarity:.3f}, fit overlap {fit.overlap:.3f}")
     assert not fit.accepted and fit.overlap < 0.1 and fit.color_similarity < 0.1
 
 
@@ -261,8 +277,7 @@ def test_white_and_black_boxes_are_not_paired():
     room = Room()
     shape = box([0.5, 0.4, 0.45], [0, 0, 0.225])
     a = room.place("reference", shape, pattern(base=(0.8, 0.8, 0.8)), yaw_move([-1, 0, 0], 0))
-    b = room.place("rescan", shape, lambda p: 0.25 * pattern(base=(0.8, 0.8, 0.8))(p),
-                   yaw_move([1, 0.5, 0], 30))
+    b = room.place("rescan", shape, lambda p: 0.25 * pattern(base=(0.8, 0.8, 0.8))(p), yaw_move([1, 0.5, 0], 30))
     ref, res = room.scans()
     fits = {}
     out = pair_objects(ref, res, room.objects, fits=fits)
@@ -282,7 +297,7 @@ def test_two_moves_and_a_distractor_are_assigned_right():
     ch_move = about(full_centroid(chair(), ch_old), [2.0, 1.6, 0], 40)
     box_move = about(full_centroid(box_mesh, box_old), [-0.5, 2.0, 0], -120)
     # The rescan was captured darker (exposure): its colours are 80 % of the reference's.
-    dim = lambda f: (lambda p: 0.8 * f(p))  # noqa: E731
+    dim = lambda f: lambda p: 0.8 * f(p)  # noqa: E731
     a1 = room.place("reference", chair(), wood, ch_old)
     a2 = room.place("reference", box_mesh, pattern(), box_old)
     # Distractor: an added box of the same size and palette but its own texture, listed
@@ -298,9 +313,11 @@ def test_two_moves_and_a_distractor_are_assigned_right():
     od = next(o for o in out if o.id == d.id)
     assert od.type == "added" and od.match is None and od.score == 0.5
     true, distractor = fits[a2.id, b2.id], fits[a2.id, d.id]
-    print(f"assignment: chair {e1[0] * 100:.2f} cm {e1[1]:.2f} deg, box {e2[0] * 100:.2f} cm "
-          f"{e2[1]:.2f} deg; box overlap true {true.overlap:.3f} vs distractor "
-          f"{distractor.overlap:.3f} (histogram similarity {distractor.color_similarity:.2f})")
+    print(
+        f"assignment: chair {e1[0] * 100:.2f} cm {e1[1]:.2f} deg, box {e2[0] * 100:.2f} cm "
+        f"{e2[1]:.2f} deg; box overlap true {true.overlap:.3f} vs distractor "
+        f"{distractor.overlap:.3f} (histogram similarity {distractor.color_similarity:.2f})"
+    )
     # The distractor passes the histogram gate; the texture of the fitted points rejects it.
     assert distractor.color_similarity > 0.5 and "overlap" in distractor.reason
     assert true.overlap > 0.9 and distractor.overlap < 0.4
@@ -323,8 +340,7 @@ def test_inputs_are_not_modified_and_small_objects_skipped():
 
 def test_bad_objects_raise_input_error():
     room = Room()
-    a, b = room.move(box([0.4, 0.4, 0.4], [0, 0, 0.2]), pattern(), yaw_move([0, 0, 0], 0),
-                     yaw_move([1, 0, 0], 20))
+    a, b = room.move(box([0.4, 0.4, 0.4], [0, 0, 0.2]), pattern(), yaw_move([0, 0, 0], 0), yaw_move([1, 0, 0], 20))
     ref, res = room.scans()
     b.vertex_indices = np.append(b.vertex_indices, res.n_vertices + 5)
     with pytest.raises(InputError, match=r"/data/rescan.ply: object 2: vertex indices outside"):
@@ -346,7 +362,7 @@ def test_faces_inside_an_object_found_from_its_own_vertices():
     ref, _ = room.scans()
     inc = _vertex_faces(ref)
     for size in (3, 200, ref.n_vertices // 3):
-        idx = rng.choice(ref.n_vertices, size, replace=False)   # unsorted, as objects may be
+        idx = rng.choice(ref.n_vertices, size, replace=False)  # unsorted, as objects may be
         inside = np.zeros(ref.n_vertices, bool)
         inside[idx] = True
         local = np.full(ref.n_vertices, -1)

@@ -1,6 +1,7 @@
 """The run's parameters have one source (issue 27): every DetectParams field's metadata, the
 validation made from it, DESIGN.md §4's table, the stage functions' defaults, the stage
 list, and the files a run opens checked before its first stage."""
+
 import dataclasses
 import inspect
 from pathlib import Path
@@ -27,7 +28,7 @@ def test_every_field_has_metadata():
             assert isinstance(d, str) and d in s.choices, f.name
         if s.low is not None or s.high is not None:
             assert isinstance(d, (int, float)) and not isinstance(d, bool), f.name
-            assert s.accepts(d), f.name          # the default lies in its own range
+            assert s.accepts(d), f.name  # the default lies in its own range
         if isinstance(d, (int, float)) and not isinstance(d, bool):
             assert s.low is not None, f"{f.name}: a number needs a range"
         assert s.file in ("", "onnx", "folder"), f.name
@@ -75,7 +76,7 @@ def test_design_table_is_made_from_the_metadata():
 
     text = DESIGN.read_text()
     start, end = "<!-- params:start -->\n", "<!-- params:end -->"
-    held = text[text.index(start) + len(start):text.index(end)]
+    held = text[text.index(start) + len(start) : text.index(end)]
     assert held == design_table(), "run .venv/bin/python headless/design_table.py"
     for name, s in specs().items():
         assert f"| `{name}` |" in held and s.source in held
@@ -85,8 +86,11 @@ def test_stage_functions_take_the_runs_defaults():
     d = DetectParams()
 
     def defaults(fn):
-        return {k: v.default for k, v in inspect.signature(fn).parameters.items()
-                if v.default is not inspect.Parameter.empty}
+        return {
+            k: v.default
+            for k, v in inspect.signature(fn).parameters.items()
+            if v.default is not inspect.Parameter.empty
+        }
 
     opt = defaults(optimise.optimise_changes)
     assert opt["lam"] == d.lam and opt["min_seed_share"] == d.min_seed_share
@@ -107,9 +111,11 @@ def test_the_stage_list_is_the_pipelines(tmp_path):
 
     assert pipeline.STAGES[0] == "check" and pipeline.STAGES[-1] == "done"
     room = changing_room()
-    run = pipeline.Detection(room["reference"], room["rescan"],
-                             DetectParams(renderer="embree", method="seeds", width=64,
-                                          max_views=4, refine_alignment=True))
+    run = pipeline.Detection(
+        room["reference"],
+        room["rescan"],
+        DetectParams(renderer="embree", method="seeds", width=64, max_views=4, refine_alignment=True),
+    )
     seen = []
     for stage, fraction in run.steps():
         assert stage in pipeline.STAGES and 0 <= fraction <= 1
@@ -121,11 +127,11 @@ def test_the_stage_list_is_the_pipelines(tmp_path):
 
 # ------------------------------------------------------------ files checked before any work
 
+
 def _onnx_pair(tmp_path):
     from tiny_sam_models import build_sam_decoder, build_sam_encoder
 
-    return (str(build_sam_encoder(tmp_path / "enc.onnx")),
-            str(build_sam_decoder(tmp_path / "dec.onnx")))
+    return (str(build_sam_encoder(tmp_path / "enc.onnx")), str(build_sam_decoder(tmp_path / "dec.onnx")))
 
 
 def test_sam_files_are_checked_before_the_first_stage(tmp_path):
@@ -135,9 +141,12 @@ def test_sam_files_are_checked_before_the_first_stage(tmp_path):
     text.write_text("not a model")
     empty = tmp_path / "empty.onnx"
     empty.write_bytes(b"")
-    for bad, needle in ((str(tmp_path / "missing.onnx"), "no such file"),
-                        (str(tmp_path), "not a file"),
-                        (str(text), "not an ONNX model"), (str(empty), "not an ONNX model")):
+    for bad, needle in (
+        (str(tmp_path / "missing.onnx"), "no such file"),
+        (str(tmp_path), "not a file"),
+        (str(text), "not an ONNX model"),
+        (str(empty), "not an ONNX model"),
+    ):
         with pytest.raises(InputError, match=needle) as e:
             DetectParams(segmenter="sam", sam_encoder=enc, sam_decoder=bad).validate()
         assert "--sam-decoder" in str(e.value) and bad in str(e.value)
@@ -146,8 +155,11 @@ def test_sam_files_are_checked_before_the_first_stage(tmp_path):
 
     room = changing_room()
     with pytest.raises(InputError, match="--sam-decoder"):
-        pipeline.Detection(room["reference"], room["rescan"], DetectParams(
-            renderer="embree", segmenter="sam", sam_encoder=enc, sam_decoder=str(text)))
+        pipeline.Detection(
+            room["reference"],
+            room["rescan"],
+            DetectParams(renderer="embree", segmenter="sam", sam_encoder=enc, sam_decoder=str(text)),
+        )
 
 
 def test_cache_folder_is_checked_before_the_first_stage(tmp_path):
@@ -172,8 +184,7 @@ def test_a_missing_frame_image_is_refused_in_the_check_stage(tmp_path):
         path.write_bytes(b"\xff\xd8")
         paths.append(str(path))
     Path(paths[len(paths) // 2]).unlink()
-    rescan = dataclasses.replace(room["rescan"],
-                                 frames=dataclasses.replace(frames, color_paths=paths))
+    rescan = dataclasses.replace(room["rescan"], frames=dataclasses.replace(frames, color_paths=paths))
     run = pipeline.Detection(room["reference"], rescan, DetectParams(renderer="embree"))
     steps = run.steps()
     assert next(steps) == ("check", 0.0)

@@ -1,4 +1,5 @@
 """Pixel -> vertex maps, by nearest-vertex search and by the hit triangle."""
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -10,7 +11,7 @@ from addon.core.scan import Intrinsics
 
 INTR = Intrinsics(fx=60.0, fy=62.0, cx=41.0, cy=28.5, width=80, height=60)
 POSE = look_at((0.1, 0.0, 1.0), (0.4, 2.0, 0.8))
-X0, Z0, STEP, NX, NZ = -1.5, 0.0, 0.05, 61, 41   # wall y = 2: x in [-1.5, 1.5], z in [0, 2]
+X0, Z0, STEP, NX, NZ = -1.5, 0.0, 0.05, 61, 41  # wall y = 2: x in [-1.5, 1.5], z in [0, 2]
 
 
 def wall_mesh():
@@ -21,16 +22,15 @@ def wall_mesh():
     faces = []
     for j in range(NZ - 1):
         for i in range(NX - 1):
-            faces += [[v(i, j), v(i + 1, j), v(i + 1, j + 1)],
-                      [v(i, j), v(i + 1, j + 1), v(i, j + 1)]]
+            faces += [[v(i, j), v(i + 1, j), v(i + 1, j + 1)], [v(i, j), v(i + 1, j + 1), v(i, j + 1)]]
     return verts, np.array(faces)
 
 
 def render_wall():
     """Analytic (depth, tri_id) of the wall seen from POSE."""
-    d = pixel_rays(INTR) @ POSE[:3, :3].T          # world ray per pixel, camera z = 1
+    d = pixel_rays(INTR) @ POSE[:3, :3].T  # world ray per pixel, camera z = 1
     o = POSE[:3, 3]
-    t = (2.0 - o[1]) / d[..., 1]                   # camera z of the hit (ray has z = 1)
+    t = (2.0 - o[1]) / d[..., 1]  # camera z of the hit (ray has z = 1)
     p = o + t[..., None] * d
     fx, fz = (p[..., 0] - X0) / STEP, (p[..., 2] - Z0) / STEP
     inside = (t > 0) & (fx >= 0) & (fx < NX - 1) & (fz >= 0) & (fz < NZ - 1)
@@ -44,13 +44,13 @@ def test_nearest_vertex_matches_brute_force_and_respects_max_dist():
     verts, _ = wall_mesh()
     depth, _ = render_wall()
     valid = np.isfinite(depth)
-    assert 0.3 < valid.mean() < 0.98                 # some pixels miss the wall
+    assert 0.3 < valid.mean() < 0.98  # some pixels miss the wall
     pix = pixel_vertices(depth, INTR, POSE, cKDTree(verts), max_dist=0.05)
     assert pix.dtype == np.int64 and pix.shape == (60, 80)
     assert (pix[~valid] == -1).all()
     pts = backproject(depth, INTR, POSE)[valid]
     brute = np.argmin(((pts[:, None] - verts[None]) ** 2).sum(-1), 1)
-    assert (pix[valid] == brute).all()               # grid spacing 5 cm: all within 3.6 cm
+    assert (pix[valid] == brute).all()  # grid spacing 5 cm: all within 3.6 cm
     # A tighter radius than the half-diagonal drops the pixels between vertices.
     tight = pixel_vertices(depth, INTR, POSE, cKDTree(verts), max_dist=0.01)
     kept = tight[valid] >= 0

@@ -8,6 +8,7 @@ colours; a vertical square at x = -3 facing +x, rotated 7 degrees in its plane. 
 expected value comes from closed-form ray / plane / box intersections through the pixel
 centres (OpenCV: integer pixel coordinates are centres).
 """
+
 from __future__ import annotations
 
 import sys
@@ -27,8 +28,7 @@ FLOOR_RGB = (0.5, 0.5, 0.5)
 CUBE_LO, CUBE_HI = np.array([2.6, -0.45, 0.0]), np.array([3.4, 0.35, 0.8])
 # One colour per cube face, in slab order (-x, +x, -y, +y, -z, +z); values near 0 and 1
 # exercise the sRGB transfer function of the Cycles path.
-CUBE_RGB = [(0.02, 0.5, 0.98), (0.9, 0.1, 0.3), (0.2, 0.7, 0.04),
-            (0.75, 0.75, 0.1), (0.3, 0.3, 0.3), (0.1, 0.35, 0.8)]
+CUBE_RGB = [(0.02, 0.5, 0.98), (0.9, 0.1, 0.3), (0.2, 0.7, 0.04), (0.75, 0.75, 0.1), (0.3, 0.3, 0.3), (0.1, 0.35, 0.8)]
 SQUARE_X, SQUARE_CENTRE, SQUARE_HALF, SQUARE_ANGLE = -3.0, np.array([0.05, 1.35]), 0.55, 7.0
 SQUARE_RGB = (0.85, 0.2, 0.6)
 # Surface labels of analytic renders.
@@ -70,8 +70,7 @@ def _square_corners() -> np.ndarray:
 
 def _quad(corners, rgb):
     """A quad with its own 4 vertices: (vertices, faces (2, 3), colours)."""
-    return (np.asarray(corners, float), np.array([[0, 1, 2], [0, 2, 3]]),
-            np.tile(np.asarray(rgb, np.float32), (4, 1)))
+    return (np.asarray(corners, float), np.array([[0, 1, 2], [0, 2, 3]]), np.tile(np.asarray(rgb, np.float32), (4, 1)))
 
 
 def _cube_quads():
@@ -91,8 +90,10 @@ def _cube_quads():
 def scene_parts():
     """[(label, vertices, faces, colours)] of the analytic scene, in scan order."""
     f = FLOOR_HALF
-    parts = [(FLOOR, *_quad([[-f, -f, 0], [f, -f, 0], [f, f, 0], [-f, f, 0]], FLOOR_RGB)),
-             (SQUARE, *_quad(_square_corners(), SQUARE_RGB))]
+    parts = [
+        (FLOOR, *_quad([[-f, -f, 0], [f, -f, 0], [f, f, 0], [-f, f, 0]], FLOOR_RGB)),
+        (SQUARE, *_quad(_square_corners(), SQUARE_RGB)),
+    ]
     parts += [(2 + i, *q) for i, q in enumerate(_cube_quads())]
     return parts
 
@@ -106,8 +107,9 @@ def analytic_scan(offset=(0.0, 0.0, 0.0)) -> Scan:
         colors.append(c)
         labels.append(np.full(len(fc), label))
         base += len(v)
-    scan = Scan(id="analytic", vertices=np.concatenate(verts), faces=np.concatenate(faces),
-                colors=np.concatenate(colors))
+    scan = Scan(
+        id="analytic", vertices=np.concatenate(verts), faces=np.concatenate(faces), colors=np.concatenate(colors)
+    )
     scan.labels = np.concatenate(labels)
     return scan
 
@@ -155,7 +157,7 @@ def interior(label: np.ndarray) -> np.ndarray:
     same = np.ones(label.shape, bool)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
-            same &= p[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] == label
+            same &= p[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w] == label
     return same
 
 
@@ -193,7 +195,7 @@ def check_cube(renderer, intr: Intrinsics) -> float:
 
 def _edge_distance_px(corners_uv: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """(H, W) distance in pixels from each pixel centre to the nearest edge of a polygon."""
-    v, u = np.mgrid[:intr.height, :intr.width]
+    v, u = np.mgrid[: intr.height, : intr.width]
     pts = np.stack([u, v], -1).astype(float)
     dist = np.full(u.shape, np.inf)
     for a, b in zip(corners_uv, np.roll(corners_uv, -1, 0)):
@@ -235,8 +237,7 @@ def check_silhouette(renderer, intr: Intrinsics, jitter_px: float) -> dict:
     assert len(rows) > 80
     assert np.abs(err).max() <= 0.5 + jitter_px, np.abs(err).max()
     assert abs(err.mean()) < 0.1, err.mean()
-    return {"rows": len(rows), "max_abs": float(np.abs(err).max()), "mean": float(err.mean()),
-            "flipped": flipped}
+    return {"rows": len(rows), "max_abs": float(np.abs(err).max()), "mean": float(err.mean()), "flipped": flipped}
 
 
 def check_colors(renderer, intr: Intrinsics, tol: int) -> int:
@@ -357,11 +358,9 @@ def test_bad_input_raises_input_error():
     with pytest.raises(InputError, match="unknown renderer"):
         make_renderer("povray", scan, intr)
     with pytest.raises(InputError, match="no faces"):
-        make_renderer("embree", Scan("empty", np.zeros((3, 3)), np.zeros((0, 3)),
-                                     np.zeros((3, 3))), intr)
+        make_renderer("embree", Scan("empty", np.zeros((3, 3)), np.zeros((0, 3)), np.zeros((3, 3))), intr)
     with pytest.raises(InputError, match="outside the 4 vertices"):
-        make_renderer("embree", Scan("bad", np.zeros((4, 3)), [[0, 1, 4]], np.zeros((4, 3))),
-                      intr)
+        make_renderer("embree", Scan("bad", np.zeros((4, 3)), [[0, 1, 4]], np.zeros((4, 3))), intr)
     nan_scan = analytic_scan()
     nan_scan.vertices[3, 1] = np.nan
     with pytest.raises(InputError, match="non-finite"):
@@ -373,10 +372,13 @@ def test_bad_input_raises_input_error():
             renderer.render(np.diag([2.0, 1.0, 1.0, 1.0]))
 
 
-@pytest.mark.parametrize("backend, package, module", [
-    ("embree", "embreex", "addon.core.raycast"),
-    ("cycles", "bpy", "addon.blender.render_cycles"),
-])
+@pytest.mark.parametrize(
+    "backend, package, module",
+    [
+        ("embree", "embreex", "addon.core.raycast"),
+        ("cycles", "bpy", "addon.blender.render_cycles"),
+    ],
+)
 def test_missing_package_is_named(monkeypatch, backend, package, module):
     from addon import blender
     from addon.core import rendering

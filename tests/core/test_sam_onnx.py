@@ -1,5 +1,6 @@
 """SAM / SAM2 through onnxruntime and the automatic mask generator, on tiny ONNX models
 with the official tensor names and shapes whose answers are known (tiny_sam_models)."""
+
 import sys
 
 import numpy as np
@@ -8,25 +9,34 @@ import pytest
 import tiny_sam_models as T
 from addon.core.errors import InputError
 from addon.segmenters import make_segmenter
-from addon.segmenters.amg import (AmgParams, MaskSet, crop_boxes, layer_point_grids, mask_boxes,
-                                  near_crop_edge, nms, point_grid, stability_score)
+from addon.segmenters.amg import (
+    AmgParams,
+    MaskSet,
+    crop_boxes,
+    layer_point_grids,
+    mask_boxes,
+    near_crop_edge,
+    nms,
+    point_grid,
+    stability_score,
+)
 from addon.segmenters.base import depth_to_rgb8
 from addon.segmenters.sam_onnx import OnnxSamPredictor, SamSegmenter
 
 H, W = 96, 128
 # (y0, y1, x0, x1, red, green, blue): red = mask strength, green = quality, blue/red = id.
-A = (10, 34, 12, 40, 1.0, 1.0, 0.2)       # an object on its own
-P = (50, 80, 20, 45, 1.0, 1.0, 0.6)       # P and Q: two parts of one group
+A = (10, 34, 12, 40, 1.0, 1.0, 0.2)  # an object on its own
+P = (50, 80, 20, 45, 1.0, 1.0, 0.6)  # P and Q: two parts of one group
 Q = (50, 80, 45, 70, 1.0, 1.0, 0.68)
 LOW_IOU = (15, 35, 80, 110, 1.0, 0.5, 0.9)  # predicted IoU 0.475 < 0.88
-FAINT = (55, 85, 90, 120, 0.52, 1.0, 1.0)   # logits 0.86 inside: stability 0 < 0.95
+FAINT = (55, 85, 90, 120, 0.52, 1.0, 1.0)  # logits 0.86 inside: stability 0 < 0.95
 SCENE = [A, P, Q, LOW_IOU, FAINT]
 BOX = {"A": [12, 10, 39, 33], "P": [20, 50, 44, 79], "Q": [45, 50, 69, 79], "PQ": [20, 50, 69, 79]}
 
 
 def rect(o, shape=(H, W)):
     m = np.zeros(shape, dtype=bool)
-    m[o[0]:o[1], o[2]:o[3]] = True
+    m[o[0] : o[1], o[2] : o[3]] = True
     return m
 
 
@@ -38,8 +48,7 @@ def models(tmp_path_factory):
         "sam_enc_pre": T.build_sam_encoder(d / "sam_encoder_preprocess.onnx", preprocess_inside=True),
         "sam_dec": T.build_sam_decoder(d / "sam_decoder.onnx"),
         "sam_dec_fast": T.build_sam_decoder(d / "sam_decoder_fast.onnx", official_upscale=False),
-        "sam_dec_single": T.build_sam_decoder(d / "sam_decoder_single.onnx", single_mask=True,
-                                              official_upscale=False),
+        "sam_dec_single": T.build_sam_decoder(d / "sam_decoder_single.onnx", single_mask=True, official_upscale=False),
         "sam2_enc": T.build_sam2_encoder(d / "sam2_encoder.onnx"),
         "sam2_dec": T.build_sam2_decoder(d / "sam2_decoder.onnx"),
         "dir": d,
@@ -84,9 +93,9 @@ def test_point_grids_and_crop_boxes_follow_sam():
 
 def test_stability_score_boxes_and_nms_numbers():
     logits = np.full((2, 10, 10), -5.0, dtype=np.float32)
-    logits[0, :1, :] = 2.0        # 10 pixels above +1
-    logits[0, 1, :5] = 0.5        # 5 between 0 and 1
-    logits[0, 1, 5:] = -0.5       # 5 between -1 and 0
+    logits[0, :1, :] = 2.0  # 10 pixels above +1
+    logits[0, 1, :5] = 0.5  # 5 between 0 and 1
+    logits[0, 1, 5:] = -0.5  # 5 between -1 and 0
     s = stability_score(logits, 0.0, 1.0)
     assert s[0] == pytest.approx(10 / 20) and s[1] == 0.0  # empty mask scores 0
     masks = np.zeros((2, 10, 12), dtype=bool)
@@ -97,8 +106,9 @@ def test_stability_score_boxes_and_nms_numbers():
     # IoU of the first two: 81 / 119 = 0.68.
     assert nms(boxes, scores, 0.7).tolist() == [1, 0, 2]
     assert nms(boxes, scores, 0.6).tolist() == [1, 2]
-    near = near_crop_edge(np.array([[30, 25, 50, 40], [5, 10, 30, 20], [50, 60, 62, 75]]),
-                          [0, 0, 80, 64], [0, 0, 128, 96], 20)
+    near = near_crop_edge(
+        np.array([[30, 25, 50, 40], [5, 10, 30, 20], [50, 60, 62, 75]]), [0, 0, 80, 64], [0, 0, 128, 96], 20
+    )
     assert near.tolist() == [False, False, True]  # 2nd touches x0 = image edge; 3rd nears y1 = 64
 
 
@@ -107,9 +117,15 @@ def test_label_map_paints_large_masks_first():
     big = np.ones((6, 6), dtype=bool)
     small = np.ones((3, 3), dtype=bool)
     twin = np.ones((2, 2), dtype=bool)
-    ms = MaskSet([small, big, twin, twin.copy()], np.array([[0, 0, 6, 6]] * 4),
-                 np.array([[1, 1, 3, 3], [0, 0, 5, 5], [4, 4, 5, 5], [4, 4, 5, 5]]),
-                 np.array([0.9, 0.9, 0.91, 0.95]), np.ones(4), np.zeros((4, 2)), (6, 6))
+    ms = MaskSet(
+        [small, big, twin, twin.copy()],
+        np.array([[0, 0, 6, 6]] * 4),
+        np.array([[1, 1, 3, 3], [0, 0, 5, 5], [4, 4, 5, 5], [4, 4, 5, 5]]),
+        np.array([0.9, 0.9, 0.91, 0.95]),
+        np.ones(4),
+        np.zeros((4, 2)),
+        (6, 6),
+    )
     lab = ms.label_map()
     # Order painted: big (area 36), small (9), then the twins (4; lower IoU first).
     assert lab[0, 0] == 0 and lab[1, 1] == 1 and lab[5, 5] == 2
@@ -214,15 +230,17 @@ def test_postprocessing_matches_official_upscaling(models):
         ours = pred.to_image(low.reshape(-1, *low.shape[2:]))
         scale = 1024 / max(shape)
         for k, (x, y) in enumerate(pts):
-            feeds = {"image_embeddings": pred._embedding["image_embeddings"],
-                     "point_coords": np.array([[[x * scale, y * scale], [0, 0]]], np.float32),
-                     "point_labels": np.array([[1, -1]], np.float32),
-                     "mask_input": np.zeros((1, 1, 256, 256), np.float32),
-                     "has_mask_input": np.zeros(1, np.float32),
-                     "orig_im_size": np.array(shape, np.float32)}
+            feeds = {
+                "image_embeddings": pred._embedding["image_embeddings"],
+                "point_coords": np.array([[[x * scale, y * scale], [0, 0]]], np.float32),
+                "point_labels": np.array([[1, -1]], np.float32),
+                "mask_input": np.zeros((1, 1, 256, 256), np.float32),
+                "has_mask_input": np.zeros(1, np.float32),
+                "orig_im_size": np.array(shape, np.float32),
+            }
             official = dec.run(["masks"], feeds)[0][0, 1:]  # tokens 1..3
             assert official.shape == (3, *shape)
-            agree = ((official > 0) == (ours[3 * k:3 * k + 3] > 0)).mean()
+            agree = ((official > 0) == (ours[3 * k : 3 * k + 3] > 0)).mean()
             assert agree > 0.999, (shape, agree)
 
 
@@ -279,8 +297,11 @@ def test_missing_and_corrupt_model_files(models, tmp_path):
 
 
 def test_other_tensor_names_are_reported(models, tmp_path):
-    odd = T.build_sam_decoder(tmp_path / "odd.onnx", official_upscale=False,
-                              rename={"image_embeddings": "embeddings", "point_coords": "coords"})
+    odd = T.build_sam_decoder(
+        tmp_path / "odd.onnx",
+        official_upscale=False,
+        rename={"image_embeddings": "embeddings", "point_coords": "coords"},
+    )
     with pytest.raises(InputError) as e:
         make_segmenter("sam", encoder=models["sam_enc"], decoder=odd)
     msg = str(e.value)
@@ -325,8 +346,10 @@ def test_label_maps_identical_to_the_full_resolution_generator(models, image):
     sam2, sam = (models["sam2_enc"], models["sam2_dec"]), (models["sam_enc"], models["sam_dec_fast"])
     assert np.array_equal(SamSegmenter(*sam2).segment(image), ref["test_sam2"])
     assert np.array_equal(SamSegmenter(*sam, points_per_side=8).segment(image), ref["test_sam_8"])
-    for key, seg, img in (("random_sam2", SamSegmenter(*sam2), T.random_scene(1, 120, 160, 12)),
-                          ("random_sam_16", SamSegmenter(*sam, points_per_side=16), T.random_scene(2, 90, 120, 10))):
+    for key, seg, img in (
+        ("random_sam2", SamSegmenter(*sam2), T.random_scene(1, 120, 160, 12)),
+        ("random_sam_16", SamSegmenter(*sam, points_per_side=16), T.random_scene(2, 90, 120, 10)),
+    ):
         assert np.array_equal(seg.segment(img), ref[key]), key
 
 
@@ -403,12 +426,16 @@ def test_provider_choice_prefers_a_gpu_then_the_cpu():
 
     assert pick_providers(["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
     assert pick_providers(["AzureExecutionProvider", "CPUExecutionProvider"]) == ["CPUExecutionProvider"]
-    assert pick_providers(["CoreMLExecutionProvider", "CPUExecutionProvider"]) == \
-        ["CoreMLExecutionProvider", "CPUExecutionProvider"]
+    assert pick_providers(["CoreMLExecutionProvider", "CPUExecutionProvider"]) == [
+        "CoreMLExecutionProvider",
+        "CPUExecutionProvider",
+    ]
     both = ["DmlExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
     assert pick_providers(both) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
-    assert pick_providers(["TensorrtExecutionProvider", "DmlExecutionProvider", "CPUExecutionProvider"]) == \
-        ["DmlExecutionProvider", "CPUExecutionProvider"]
+    assert pick_providers(["TensorrtExecutionProvider", "DmlExecutionProvider", "CPUExecutionProvider"]) == [
+        "DmlExecutionProvider",
+        "CPUExecutionProvider",
+    ]
 
 
 def test_threads_and_the_provider_in_use_are_reported(models):
@@ -433,13 +460,22 @@ def json_keys(d) -> set:
 def test_pipeline_prompts_seed_mode_at_each_views_seed_pixels(models):
     """DetectParams(sam_mode="seeds"): the pipeline hands every view its projected seed
     pixels, and changes.json names the mode, the provider and the threads."""
-    from addon.core.pipeline import DetectParams, Detection
+    from addon.core.pipeline import Detection, DetectParams
     from scenes import changing_room
 
     room = changing_room()
-    params = DetectParams(renderer="embree", refine_alignment=False, method="sam-color", segmenter="sam",
-                          sam_encoder=models["sam2_enc"], sam_decoder=models["sam2_dec"],
-                          sam_mode="seeds", sam_threads=1, max_views=3, width=96)
+    params = DetectParams(
+        renderer="embree",
+        refine_alignment=False,
+        method="sam-color",
+        segmenter="sam",
+        sam_encoder=models["sam2_enc"],
+        sam_decoder=models["sam2_dec"],
+        sam_mode="seeds",
+        sam_threads=1,
+        max_views=3,
+        width=96,
+    )
     seen = []
 
     class Recording(SamSegmenter):
@@ -458,8 +494,7 @@ def test_pipeline_prompts_seed_mode_at_each_views_seed_pixels(models):
             assert np.array_equal(seen[k * views + i], (pv >= 0) & side.seed[np.maximum(pv, 0)])
     assert sum(int(s.sum()) for s in seen) > 0
     info = result.params["segmenter"]
-    assert info["params"]["mode"] == "seeds" and info["runtime"] == {"provider": "CPUExecutionProvider",
-                                                                     "threads": 1}
+    assert info["params"]["mode"] == "seeds" and info["runtime"] == {"provider": "CPUExecutionProvider", "threads": 1}
     assert result.params["sam_mode"] == "seeds" and result.params["sam_threads"] == 1
     with pytest.raises(InputError, match="--sam-mode must be one of amg, seeds"):
         DetectParams(sam_mode="grid").validate()

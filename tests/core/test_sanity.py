@@ -1,4 +1,5 @@
 """Pre-run checks of a scan pair: wrong units, no overlap, bad frames, broken faces, too big."""
+
 from __future__ import annotations
 
 import re
@@ -23,8 +24,9 @@ def room():
 
 
 def scaled(scan: Scan, s: float) -> Scan:
-    return replace(scan, vertices=scan.vertices * s,
-                   frames=None if scan.frames is None else _scaled_frames(scan.frames, s))
+    return replace(
+        scan, vertices=scan.vertices * s, frames=None if scan.frames is None else _scaled_frames(scan.frames, s)
+    )
 
 
 def _scaled_frames(frames: Frames, s: float) -> Frames:
@@ -41,15 +43,17 @@ def raises(reference, rescan, **kw) -> InputError:
 
 # --------------------------------------------------------------------------- a good pair
 
+
 def test_a_good_pair_passes_untouched_with_numbers(room):
     ref, res = room
     before = [a.copy() for a in (ref.vertices, ref.faces, res.vertices, res.faces)]
     logged = []
     rep = check_pair(ref, res, log=logged.append)
     assert rep.overlap > 0.9  # only the cabinet moved
-    assert rep.scale_ratio == pytest.approx(np.linalg.norm(np.ptp(res.vertices, 0))
-                                            / np.linalg.norm(np.ptp(ref.vertices, 0)))
-    assert rep.diagonal_reference == pytest.approx(np.sqrt(4 ** 2 + 4 ** 2 + 2.5 ** 2), abs=1e-9)
+    assert rep.scale_ratio == pytest.approx(
+        np.linalg.norm(np.ptp(res.vertices, 0)) / np.linalg.norm(np.ptp(ref.vertices, 0))
+    )
+    assert rep.diagonal_reference == pytest.approx(np.sqrt(4**2 + 4**2 + 2.5**2), abs=1e-9)
     # Nothing dropped: the scans' own face arrays come back, not copies.
     assert rep.faces_reference is ref.faces and rep.faces_rescan is res.faces
     assert rep.dropped_rescan == {"repeated_index": 0, "zero_area": 0, "duplicate": 0}
@@ -60,6 +64,7 @@ def test_a_good_pair_passes_untouched_with_numbers(room):
 
 
 # --------------------------------------------------------------------------- units
+
 
 def test_a_rescan_in_millimetres_is_named_with_the_fix(room):
     ref, res = room
@@ -111,6 +116,7 @@ def test_a_partial_rescan_is_a_warning_not_an_error(room):
 
 # --------------------------------------------------------------------------- overlap
 
+
 def test_a_pair_that_was_never_aligned_has_disjoint_boxes(room):
     ref, res = room
     shifted = res.transformed(np.array([[1, 0, 0, 25.0], [0, 1, 0, -8.0], [0, 0, 1, 0], [0, 0, 0, 1]]))
@@ -137,8 +143,7 @@ def test_overlap_counts_big_triangles_as_surface():
     wall = (np.array([[0, 4, 0], [4, 4, 0], [4, 4, 2.5], [0, 4, 2.5]]), np.array([[0, 1, 2], [0, 2, 3]]))
     v, f, _ = merge([fl, wall])
     coarse = Scan("coarse", v, f, np.full((8, 3), 0.5), path=REF)
-    v, f, _ = merge([quad((0, 0, 0.02), (4, 0, 0), (0, 4, 0), 0.05),
-                     quad((0, 3.97, 0), (4, 0, 0), (0, 0, 2.5), 0.05)])
+    v, f, _ = merge([quad((0, 0, 0.02), (4, 0, 0), (0, 4, 0), 0.05), quad((0, 3.97, 0), (4, 0, 0), (0, 0, 2.5), 0.05)])
     dense = Scan("dense", v, f, np.full((len(v), 3), 0.5), path=RES)
     rep = check_pair(coarse, dense, log=lambda m: None)
     assert rep.overlap == 1.0  # every rescan vertex is 2-3 cm from the surface
@@ -155,6 +160,7 @@ def test_a_shifted_rescan_loses_overlap_gradually(room):
 
 
 # --------------------------------------------------------------------------- frames
+
 
 def test_no_frames_is_a_note_about_coverage_viewpoints(room):
     ref, res = room
@@ -192,6 +198,7 @@ def test_nan_and_non_rigid_poses_are_refused(room):
 
 
 # --------------------------------------------------------------------------- faces
+
 
 def _broken(res: Scan):
     """The rescan with known bad faces interleaved, and the expected counts."""
@@ -265,6 +272,7 @@ def test_duplicate_detection_agrees_between_the_packed_key_and_lexsort():
 
 # --------------------------------------------------------------------------- bad values, size
 
+
 def test_nan_vertices_colours_and_bad_indices_name_the_file(room):
     ref, res = room
     v = ref.vertices.copy()
@@ -287,8 +295,13 @@ def test_a_mesh_over_the_limit_is_refused_before_anything_is_allocated(room):
     ref, _ = room
     n = 5_000_000
     # 120 MB of vertices as a zero-stride view: the check must read only the length.
-    huge = Scan("huge", np.broadcast_to(np.zeros(3), (n, 3)), np.zeros((1, 3), np.int64),
-                np.broadcast_to(np.zeros(3, np.float32), (n, 3)), path=RES)
+    huge = Scan(
+        "huge",
+        np.broadcast_to(np.zeros(3), (n, 3)),
+        np.zeros((1, 3), np.int64),
+        np.broadcast_to(np.zeros(3, np.float32), (n, 3)),
+        path=RES,
+    )
     tracemalloc.start()
     try:
         err = raises(ref, huge)

@@ -1,4 +1,5 @@
 """Seeds by depth render-and-compare on analytic box scenes (both directions)."""
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -17,8 +18,8 @@ FLOOR = ((0.0, 0.0, -0.1), (4.0, 3.0, 0.0))
 BACK = ((0.0, 3.0, 0.0), (4.0, 3.1, 2.5))
 LEFT = ((-0.1, 0.0, 0.0), (0.0, 3.0, 2.5))
 RIGHT = ((4.0, 0.0, 0.0), (4.1, 3.0, 2.5))
-CABINET = ((0.3, 2.5, 0.0), (1.1, 3.0, 1.2))    # static furniture: silhouettes
-BOX = ((2.2, 1.6, 0.0), (2.9, 2.2, 0.6))        # the changed object
+CABINET = ((0.3, 2.5, 0.0), (1.1, 3.0, 1.2))  # static furniture: silhouettes
+BOX = ((2.2, 1.6, 0.0), (2.9, 2.2, 0.6))  # the changed object
 ROOM = [FLOOR, BACK, LEFT, RIGHT, CABINET]
 
 
@@ -40,8 +41,7 @@ def render(boxes, pose):
 def surface_vertices(box):
     """Vertices on a SPACING grid over the 6 faces of a box, (n, 3)."""
     lo, hi = np.array(box[0]), np.array(box[1])
-    axes = [np.linspace(lo[i], hi[i], max(2, int(round((hi[i] - lo[i]) / SPACING)) + 1))
-            for i in range(3)]
+    axes = [np.linspace(lo[i], hi[i], max(2, int(round((hi[i] - lo[i]) / SPACING)) + 1)) for i in range(3)]
     out = []
     for i in range(3):
         j, k = [a for a in range(3) if a != i]
@@ -53,13 +53,16 @@ def surface_vertices(box):
     return np.unique(np.round(np.concatenate(out), 6), axis=0)
 
 
-POSES = [look_at(eye, target) for eye, target in [
-    ((2.0, 0.2, 1.4), (2.2, 2.5, 0.5)),
-    ((1.0, 0.4, 1.6), (2.5, 2.0, 0.3)),
-    ((3.5, 0.3, 1.2), (2.3, 2.3, 0.4)),
-    ((2.6, 0.6, 0.9), (2.0, 3.0, 0.8)),
-    ((0.8, 0.8, 1.5), (0.9, 3.0, 0.6)),
-]]
+POSES = [
+    look_at(eye, target)
+    for eye, target in [
+        ((2.0, 0.2, 1.4), (2.2, 2.5, 0.5)),
+        ((1.0, 0.4, 1.6), (2.5, 2.0, 0.3)),
+        ((3.5, 0.3, 1.2), (2.3, 2.3, 0.4)),
+        ((2.6, 0.6, 0.9), (2.0, 3.0, 0.8)),
+        ((0.8, 0.8, 1.5), (0.9, 3.0, 0.6)),
+    ]
+]
 
 
 def scene(boxes, shift=(0.0, 0.0, 0.0)):
@@ -88,10 +91,10 @@ def test_added_box_seeds_rescan_side_only():
     seen_box = box & (res.rescan_seen > 0)
     assert seen_box.sum() > 500
     share = res.rescan_seed[seen_box].mean()
-    assert share > 0.5                              # most of the visible box is seeded
-    assert res.rescan_seed[~box].sum() == 0         # nothing in the static room
-    assert res.ref_seed.sum() == 0                  # nothing on the reference side
-    assert res.threshold == pytest.approx(0.10)     # the floor wins: noise-free renders
+    assert share > 0.5  # most of the visible box is seeded
+    assert res.rescan_seed[~box].sum() == 0  # nothing in the static room
+    assert res.ref_seed.sum() == 0  # nothing on the reference side
+    assert res.threshold == pytest.approx(0.10)  # the floor wins: noise-free renders
     # The box's top is seeded, its bottom rim (d < 10 cm against the floor) is not.
     vs = scene(ROOM + [BOX])[0]
     top = box & (np.abs(vs[:, 2] - 0.6) < 1e-6) & (res.rescan_seen > 0)
@@ -131,10 +134,8 @@ def test_edge_pixels_are_dropped():
     shift = (0.03, 0.0, 0.0)
     raw, _, _ = seeds_between(ROOM + [BOX], ROOM + [BOX], shift, edge_px=0)
     banded, _, _ = seeds_between(ROOM + [BOX], ROOM + [BOX], shift, edge_px=2)
-    n_raw = sum(raw.diagnostics["view_added_pixels"]) + sum(
-        raw.diagnostics["view_removed_pixels"])
-    n_banded = sum(banded.diagnostics["view_added_pixels"]) + sum(
-        banded.diagnostics["view_removed_pixels"])
+    n_raw = sum(raw.diagnostics["view_added_pixels"]) + sum(raw.diagnostics["view_removed_pixels"])
+    n_banded = sum(banded.diagnostics["view_added_pixels"]) + sum(banded.diagnostics["view_removed_pixels"])
     assert n_raw > 100
     assert n_banded < 0.05 * n_raw
     assert banded.diagnostics["n_edge_pixels"] > 1000
@@ -142,8 +143,8 @@ def test_edge_pixels_are_dropped():
 
 def test_depth_edges_band_width():
     z = np.full((20, 30), 3.0)
-    z[:, 15:] = 2.0                                   # a 1 m jump between columns 14 | 15
-    z[0, 0] = np.nan                                  # a miss is a border too
+    z[:, 15:] = 2.0  # a 1 m jump between columns 14 | 15
+    z[0, 0] = np.nan  # a miss is a border too
     for px in (1, 2, 3):
         e = depth_edges(z, edge_jump=0.05, edge_px=px)
         cols = np.flatnonzero(e[10])
@@ -160,8 +161,7 @@ def test_pixels_valid_in_one_render_are_not_seeds():
     wide_floor = ((0.0, 0.0, -0.1), (5.0, 3.0, 0.0))
     wide_back = ((0.0, 3.0, 0.0), (5.0, 3.1, 2.5))
     outside_box = ((4.3, 1.8, 0.0), (4.8, 2.4, 0.7))
-    res, _, own_s = seeds_between([FLOOR, BACK, LEFT, CABINET],
-                                  [wide_floor, wide_back, LEFT, CABINET, outside_box])
+    res, _, own_s = seeds_between([FLOOR, BACK, LEFT, CABINET], [wide_floor, wide_back, LEFT, CABINET, outside_box])
     box = own_s == 4
     assert res.rescan_seed[box].sum() == 0
     assert res.rescan_seed.sum() == 0 and res.ref_seed.sum() == 0
@@ -181,10 +181,9 @@ def test_view_share_vote():
     res = compute_seeds(zr, zs, pix, pix, H * W, H * W, edge_px=0, min_view_share=0.3)
     assert res.rescan_votes[:3].tolist() == [1, 2, 5]
     assert res.rescan_seen[:3].tolist() == [5, 5, 5]
-    assert res.rescan_seed[:3].tolist() == [False, True, True]   # 1/5 < 0.3 <= 2/5
+    assert res.rescan_seed[:3].tolist() == [False, True, True]  # 1/5 < 0.3 <= 2/5
     assert res.rescan_seed[3:].sum() == 0 and res.ref_seed.sum() == 0
-    res2 = compute_seeds(zr, zs, pix, pix, H * W, H * W, edge_px=0, min_view_share=0.3,
-                         min_votes=3)
+    res2 = compute_seeds(zr, zs, pix, pix, H * W, H * W, edge_px=0, min_view_share=0.3, min_votes=3)
     assert res2.rescan_seed[:3].tolist() == [False, False, True]
 
 
@@ -194,15 +193,15 @@ def test_ght_raises_threshold_above_floor_for_a_wide_unchanged_mode():
     rng = np.random.default_rng(0)
     H, W = 100, 100
     zr = [np.full((H, W), 3.0)]
-    zs = [3.0 - np.abs(rng.normal(0, 0.06, (H, W)))]   # rescan noise in front: d >= 0
-    zs[0][:20, :20] = 2.0                              # the change: d = 1 m
+    zs = [3.0 - np.abs(rng.normal(0, 0.06, (H, W)))]  # rescan noise in front: d >= 0
+    zs[0][:20, :20] = 2.0  # the change: d = 1 m
     pix = [np.arange(H * W).reshape(H, W)]
     res = compute_seeds(zr, zs, pix, pix, H * W, H * W, edge_px=0, min_view_share=0.3)
     assert 0.15 < res.threshold < 0.9
     assert res.diagnostics["ght_threshold_m"] == res.threshold
     seeded = res.rescan_seed.reshape(H, W)
     assert seeded[:20, :20].all()
-    assert seeded.sum() - 400 < 20                     # floor alone: ~1000 noise seeds
+    assert seeded.sum() - 400 < 20  # floor alone: ~1000 noise seeds
     assert (np.abs(zr[0] - zs[0]) > 0.10).sum() - 400 > 500
 
 

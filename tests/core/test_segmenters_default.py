@@ -1,4 +1,5 @@
 """The weights-free default segmenter on synthetic images of known shapes."""
+
 import json
 
 import cv2
@@ -39,12 +40,14 @@ def textured_scene(seed=0):
     texture = 15 * np.sin(xx / 3.0) * np.sin(yy / 4.0) + rng.normal(0, 8, (H, W))
     img = np.array([150, 130, 110], np.float32) + texture[..., None]
     shapes = []
-    for (y0, y1, x0, x1), colour in [((40, 100, 30, 110), (200, 40, 40)),
-                                     ((120, 200, 150, 230), (40, 60, 190)),
-                                     ((60, 150, 240, 300), (60, 170, 60)),
-                                     # low contrast: about 25 CIE-Lab units from the plane
-                                     ((165, 225, 30, 100), (120, 130, 160)),
-                                     ((20, 32, 250, 262), (30, 30, 30))]:  # a small one
+    for (y0, y1, x0, x1), colour in [
+        ((40, 100, 30, 110), (200, 40, 40)),
+        ((120, 200, 150, 230), (40, 60, 190)),
+        ((60, 150, 240, 300), (60, 170, 60)),
+        # low contrast: about 25 CIE-Lab units from the plane
+        ((165, 225, 30, 100), (120, 130, 160)),
+        ((20, 32, 250, 262), (30, 30, 30)),
+    ]:  # a small one
         m = np.zeros((H, W), bool)
         m[y0:y1, x0:x1] = True
         shapes.append((m, colour))
@@ -108,8 +111,12 @@ def raycast(intr, pose, boxes, wall_y=None):
 
 
 INTR = Intrinsics(fx=260, fy=260, cx=159.5, cy=119.5, width=W, height=H)
-BOXES = [([-0.8, 0.0, 0.0], [-0.3, 0.5, 0.5]), ([0.1, -0.2, 0.0], [0.5, 0.3, 0.3]),
-         ([0.7, 0.8, 0.0], [1.2, 1.2, 0.8]), ([-0.2, 1.0, 0.0], [0.2, 1.3, 0.15])]
+BOXES = [
+    ([-0.8, 0.0, 0.0], [-0.3, 0.5, 0.5]),
+    ([0.1, -0.2, 0.0], [0.5, 0.3, 0.3]),
+    ([0.7, 0.8, 0.0], [1.2, 1.2, 0.8]),
+    ([-0.2, 1.0, 0.0], [0.2, 1.3, 0.15]),
+]
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.002])
@@ -159,14 +166,17 @@ def rounded_corner_scan(radius=0.08, cell=0.02):
     0 floor / 1 fillet / 2 wall."""
     from addon.core.scan import Scan
 
-    t = np.r_[np.linspace(-1.5, 2.0 - radius, int((3.5 - radius) / cell) + 1)[:-1],
-              (2.0 - radius) + radius * np.sin(np.linspace(0, np.pi / 2, 12)),
-              np.full(int((1.5 - radius) / cell), 2.0)]
-    z = np.r_[np.zeros(int((3.5 - radius) / cell)),
-              radius * (1 - np.cos(np.linspace(0, np.pi / 2, 12))),
-              np.linspace(radius, 1.5, int((1.5 - radius) / cell) + 1)[1:]]
-    part = np.r_[np.zeros(int((3.5 - radius) / cell), int), np.ones(12, int),
-                 np.full(int((1.5 - radius) / cell), 2)]
+    t = np.r_[
+        np.linspace(-1.5, 2.0 - radius, int((3.5 - radius) / cell) + 1)[:-1],
+        (2.0 - radius) + radius * np.sin(np.linspace(0, np.pi / 2, 12)),
+        np.full(int((1.5 - radius) / cell), 2.0),
+    ]
+    z = np.r_[
+        np.zeros(int((3.5 - radius) / cell)),
+        radius * (1 - np.cos(np.linspace(0, np.pi / 2, 12))),
+        np.linspace(radius, 1.5, int((1.5 - radius) / cell) + 1)[1:],
+    ]
+    part = np.r_[np.zeros(int((3.5 - radius) / cell), int), np.ones(12, int), np.full(int((1.5 - radius) / cell), 2)]
     xs = np.linspace(-1.5, 1.5, 76)
     n = len(t)
     V = np.array([[x, y, h] for x in xs for y, h in zip(t, z)])

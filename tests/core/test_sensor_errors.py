@@ -7,6 +7,7 @@ magnitudes ``SensorModel`` cites, and against the same model with that error swi
 where a control is needed. Last, the benchmark's unchanged pair: empty ground truth,
 ``no_change: true``, two different trajectories.
 """
+
 import dataclasses as dc
 import json
 import math
@@ -16,13 +17,22 @@ import pytest
 from scipy.spatial import cKDTree
 
 from addon.core.geometry import look_at, pixel_rays
-from headless.benchmark import rooms as S
-from headless.benchmark import sensor as Z
+from headless.benchmark import rooms as S, sensor as Z
 
 MODEL = Z.SensorModel()
 #: Every structured error off: the tier before issue 24 (a control).
-CLEAN = dc.replace(MODEL, bias_per_m=0.0, wiggle_m=0.0, angle_bias=0.0, dark_bias=0.0, shiny_bias=0.0,
-                   soft_bias=0.0, multipath=0.0, flying_keep=0.0, loop_warp=(0.0, 0.0))
+CLEAN = dc.replace(
+    MODEL,
+    bias_per_m=0.0,
+    wiggle_m=0.0,
+    angle_bias=0.0,
+    dark_bias=0.0,
+    shiny_bias=0.0,
+    soft_bias=0.0,
+    multipath=0.0,
+    flying_keep=0.0,
+    loop_warp=(0.0, 0.0),
+)
 H, W = Z.DEPTH_INTR.height, Z.DEPTH_INTR.width
 
 
@@ -44,7 +54,7 @@ def _frames(g, caster, fn, P, model, n, seed=0, lum=0.6, shiny=False, soft=None)
 
 def _centre(exact, half=25):
     m = np.zeros((H, W), bool)
-    m[H // 2 - half:H // 2 + half, W // 2 - half:W // 2 + half] = True
+    m[H // 2 - half : H // 2 + half, W // 2 - half : W // 2 + half] = True
     return m & np.isfinite(exact)
 
 
@@ -98,9 +108,9 @@ def test_oblique_and_dark_shiny_and_soft_surfaces_read_deeper():
     d_dark = _mean_residual(dark, ex, mask) - base
     d_shiny = _mean_residual(shiny, ex, mask) - base
     d_soft = _mean_residual(soft, ex, mask) - base
-    assert 0.003 < d_dark < 0.008     # weak returns: several mm deeper
-    assert 0.003 < d_shiny < 0.008    # glass, screens, glazed ceramics
-    assert 0.0015 < d_soft < 0.0045   # textiles: subsurface scattering
+    assert 0.003 < d_dark < 0.008  # weak returns: several mm deeper
+    assert 0.003 < d_shiny < 0.008  # glass, screens, glazed ceramics
+    assert 0.0015 < d_soft < 0.0045  # textiles: subsurface scattering
     # The control: the clean sensor reads dark and bright alike.
     dark_c, _ = _frames(g, caster, fn, P0, CLEAN, 8, lum=0.15)
     front_c, _ = _frames(g, caster, fn, P0, CLEAN, 8)
@@ -130,8 +140,8 @@ def test_flying_pixels_between_foreground_and_background_at_depth_edges():
 
 
 def _corner():
-    a = S._grid((0, 0, -1.5), (0, 4, 0), (0, 0, 3), 0.05)   # wall x = 0
-    b = S._grid((0, 0, -1.5), (4, 0, 0), (0, 0, 3), 0.05)   # wall y = 0
+    a = S._grid((0, 0, -1.5), (0, 4, 0), (0, 0, 3), 0.05)  # wall x = 0
+    b = S._grid((0, 0, -1.5), (4, 0, 0), (0, 0, 3), 0.05)  # wall y = 0
     return _scene(a, b)
 
 
@@ -173,8 +183,7 @@ def test_loop_closure_warp_is_centimetres_across_the_room_and_millimetres_locall
     warp_only = dc.replace(MODEL, drift_m=0.0, drift_deg=0.0, jitter_m=0.0, jitter_deg=0.0)
     spans, local, amps = [], [], []
     for seed in range(6):
-        tracked, info = Z.tracked_poses(poses, warp_only, np.random.default_rng(seed), anchors=anchors,
-                                        extent=extent)
+        tracked, info = Z.tracked_poses(poses, warp_only, np.random.default_rng(seed), anchors=anchors, extent=extent)
         amps.append(info["loop_warp_m"])
         M = np.einsum("nij,njk->nik", tracked, np.linalg.inv(poses))  # each frame's map motion
         d = np.einsum("nij,nj->ni", M[:, :3, :3], anchors) + M[:, :3, 3] - anchors
@@ -249,8 +258,9 @@ def _board_sheets(yaw_deg):
         for k, yaw in enumerate((-yaw_deg, yaw_deg, -0.9 * yaw_deg, 0.9 * yaw_deg)):
             y = math.radians(yaw)
             P = look_at((1.8 * math.sin(y), side * 1.8 * math.cos(y), 0.03 * k), (0, 0, 0))
-            dep, _ = Z.simulate_depth(caster, P, fn, np.full(len(g.vertices), 0.6),
-                                      np.zeros(len(g.vertices), bool), g.faces, MODEL, rng)
+            dep, _ = Z.simulate_depth(
+                caster, P, fn, np.full(len(g.vertices), 0.6), np.zeros(len(g.vertices), bool), g.faces, MODEL, rng
+            )
             vol.integrate(dep, Z.DEPTH_INTR, P)
     v, f = vol.mesh()
     n = Z.vertex_normals(v, f)
@@ -275,6 +285,7 @@ def test_fusion_doubles_thin_surfaces_seen_from_both_sides():
 
 
 # --------------------------------------------------------------------------- the unchanged pair
+
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):

@@ -5,6 +5,7 @@ from one side only, reconstructed and written in the 3RScan layout; then rescann
 the box removed. The tests measure holes, noise, determinism, ground-truth transfer, the
 frames' format and that the project's own loader reads it all.
 """
+
 import hashlib
 import json
 import math
@@ -19,8 +20,7 @@ from scipy.spatial import cKDTree
 
 from addon.core.io_3rscan import load_3rscan_pair, load_frames
 from addon.core.io_mesh import read_ply_properties
-from headless.benchmark import rooms as S
-from headless.benchmark import sensor as Z
+from headless.benchmark import rooms as S, sensor as Z
 from headless.benchmark.evaluate import evaluate_root
 
 
@@ -40,8 +40,9 @@ def tiny_room():
 
 def _write(root, scan_id, layout, seed, to_stored=np.eye(4)):
     room, _, eyes, targets, light = TINY
-    return S._write_sensor_scan(root, scan_id, room, layout, eyes, targets, light, to_stored,
-                                np.random.default_rng(seed))
+    return S._write_sensor_scan(
+        root, scan_id, room, layout, eyes, targets, light, to_stored, np.random.default_rng(seed)
+    )
 
 
 TINY = tiny_room()
@@ -55,16 +56,32 @@ def scans(tmp_path_factory):
     ref = [_write(r, "ref", room.layout, seed=3) for r in roots]
     gone = {k: v for k, v in room.layout.items() if k != box}
     resc = _write(roots[0], "resc", gone, seed=4)
-    entry = [{"reference": "ref", "type": "validation", "ambiguity": [], "scans": [
-        {"reference": "resc", "transform": S._colmajor(np.eye(4)), "rigid": [], "removed": [box],
-         "nonrigid": []}]}]
+    entry = [
+        {
+            "reference": "ref",
+            "type": "validation",
+            "ambiguity": [],
+            "scans": [
+                {
+                    "reference": "resc",
+                    "transform": S._colmajor(np.eye(4)),
+                    "rigid": [],
+                    "removed": [box],
+                    "nonrigid": [],
+                }
+            ],
+        }
+    ]
     (roots[0] / "3RScan.json").write_text(json.dumps(entry))
     return roots, ref, resc
 
 
 def _hashes(root):
-    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and p.name != "3RScan.json"}
+    return {
+        str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != "3RScan.json"
+    }
 
 
 def test_deterministic_for_a_seed(scans):
@@ -125,7 +142,7 @@ def test_holes_where_the_sensor_never_looked(scans):
     bv, bn = mesh.vertices[ids == box], mesh.normals[ids == box]
     top = bv[:, 2].max()
     side = (bv[:, 2] > 0.08) & (bv[:, 2] < top - 0.08)
-    far = side & (bn[:, 1] > 0.9)    # faces +y: away from every eye
+    far = side & (bn[:, 1] > 0.9)  # faces +y: away from every eye
     near = side & (bn[:, 1] < -0.9)  # faces the eyes
     assert far.sum() > 30 and near.sum() > 30
     d_far, _ = rec.query(bv[far])
@@ -143,8 +160,8 @@ def test_holes_where_the_sensor_never_looked(scans):
     assert len(under) > 20
     d_ref, _ = rec.query(under)
     d_resc, _ = cKDTree(pair.rescan.vertices).query(under)
-    assert (d_ref > 0.04).mean() > 0.95      # under the box: never seen in the reference
-    assert (d_resc < 0.03).mean() > 0.8      # seen once the box is gone
+    assert (d_ref > 0.04).mean() > 0.95  # under the box: never seen in the reference
+    assert (d_resc < 0.03).mean() > 0.8  # seen once the box is gone
 
 
 def test_noise_grows_with_distance_squared_and_returns_are_lost_where_real_sensors_lose_them():
@@ -186,13 +203,18 @@ def test_dark_and_shiny_surfaces_lose_returns():
     P = S.look_at((0, 0, 0), (0, 1, 0))
     rng = np.random.default_rng(1)
     share = {}
-    for name, lum, shiny, dist in (("bright", 0.6, False, 2.0), ("dark", 0.08, False, 2.0),
-                                   ("shiny", 0.6, True, 2.0), ("far", 0.6, False, 5.0)):
+    for name, lum, shiny, dist in (
+        ("bright", 0.6, False, 2.0),
+        ("dark", 0.08, False, 2.0),
+        ("shiny", 0.6, True, 2.0),
+        ("far", 0.6, False, 5.0),
+    ):
         g = S._grid((-6, dist, -6), (12, 0, 0), (0, 0, 12), 0.1)  # a wall facing the camera
         caster = S._Caster(g.vertices, g.faces)
         fn = np.tile([0.0, -1.0, 0.0], (len(g.faces), 1))
-        dep, exact = Z.simulate_depth(caster, P, fn, np.full(len(g.vertices), lum),
-                                      np.full(len(g.vertices), shiny), g.faces, Z.SensorModel(), rng)
+        dep, exact = Z.simulate_depth(
+            caster, P, fn, np.full(len(g.vertices), lum), np.full(len(g.vertices), shiny), g.faces, Z.SensorModel(), rng
+        )
         share[name] = (dep > 0).sum() / np.isfinite(exact).sum()
     assert share["bright"] > 0.9
     assert share["dark"] < 0.3 and share["shiny"] < 0.4
@@ -228,8 +250,13 @@ def test_reconstruction_is_noisy_decimated_where_asked_and_carries_ground_truth(
 def test_decimation_makes_centimetre_triangles():
     rng = np.random.default_rng(0)
     g = S._grid((0, 0, 0), (2, 0, 0), (0, 2, 0), 0.01)
-    v, f, c = Z.decimate(g.vertices + rng.normal(0, 0.001, g.vertices.shape), g.faces,
-                         np.full((len(g.vertices), 3), 0.5, np.float32), 0.04, offset=(0.01, 0.01, 0.02))
+    v, f, c = Z.decimate(
+        g.vertices + rng.normal(0, 0.001, g.vertices.shape),
+        g.faces,
+        np.full((len(g.vertices), 3), 0.5, np.float32),
+        0.04,
+        offset=(0.01, 0.01, 0.02),
+    )
     e = np.linalg.norm(v[f[:, 0]] - v[f[:, 1]], axis=1)
     assert 0.03 < np.median(e) < 0.06 and len(v) < len(g.vertices) / 10
     assert f.min() >= 0 and f.max() < len(v) and len(np.unique(np.sort(f, 1), axis=0)) == len(f)
@@ -253,7 +280,10 @@ def test_tsdf_meshes_one_surface_per_wall():
 
 def test_synth_cli_rejects_an_unknown_realism(tmp_path):
     synth = Path(__file__).resolve().parents[2] / "headless" / "synth.py"
-    r = subprocess.run([sys.executable, str(synth), "--out", str(tmp_path / "b"), "--realism", "photoreal"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, str(synth), "--out", str(tmp_path / "b"), "--realism", "photoreal"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "realism" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "b").exists()

@@ -1,14 +1,15 @@
 """VCCS supervoxels: boundaries, adjacency, size scaling, labelling contract, speed."""
+
 import time
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from scenes import merge
 from addon.core.errors import InputError
 from addon.core.normals import vertex_normals
 from addon.core.supervoxels import Supervoxels, _Flow, scan_resolution, vccs
+from scenes import merge
 
 X, Y, Z = np.eye(3)
 
@@ -36,10 +37,14 @@ def box_on_floor(step=0.01):
     remap = np.cumsum(~under) - 1
     floor = (fv[~under], remap[ff[(~under)[ff].all(1)]])
     n = int(round(h / step)) + 1
-    parts = [floor,
-             sheet((x0, y0, z0), Z, Y, n, n, step), sheet((x0 + h, y0, z0), Y, Z, n, n, step),
-             sheet((x0, y0, z0), X, Z, n, n, step), sheet((x0, y0 + h, z0), Z, X, n, n, step),
-             sheet((x0, y0, z0 + h), X, Y, n, n, step)]
+    parts = [
+        floor,
+        sheet((x0, y0, z0), Z, Y, n, n, step),
+        sheet((x0 + h, y0, z0), Y, Z, n, n, step),
+        sheet((x0, y0, z0), X, Z, n, n, step),
+        sheet((x0, y0 + h, z0), Z, X, n, n, step),
+        sheet((x0, y0, z0 + h), X, Y, n, n, step),
+    ]
     v, f, part = merge(parts)
     on_box = part > 0
     colors = np.where(on_box[:, None], [0.8, 0.1, 0.1], [0.5, 0.5, 0.5])
@@ -83,8 +88,7 @@ def test_no_supervoxel_spans_box_and_floor(mode):
     cross = is_box_sv[sv.edges[:, 0]] != is_box_sv[sv.edges[:, 1]]
     assert 16 <= cross.sum() <= 80
     # Every cross edge involves a box supervoxel reaching down to the bottom rim.
-    bottom = np.bincount(sv.labels, weights=(on_box & (v[:, 2] < 0.02)).astype(float),
-                         minlength=sv.n) > 0
+    bottom = np.bincount(sv.labels, weights=(on_box & (v[:, 2] < 0.02)).astype(float), minlength=sv.n) > 0
     box_end = np.where(is_box_sv[sv.edges[cross, 0]], sv.edges[cross, 0], sv.edges[cross, 1])
     assert bottom[box_end].all()
 
@@ -128,7 +132,7 @@ def test_count_scales_as_area_over_seed_squared():
             sv = vccs(p, np.full((len(p), 3), 0.5), seed=seed, faces=f)
             check_contract(sv, len(p))
             counts[name, seed] = sv.n
-            expected = 4.0 / seed ** 2
+            expected = 4.0 / seed**2
             # A grid-aligned 2 m plane adds a partial row of cells per side.
             assert 0.85 * expected <= sv.n <= 1.5 * expected, (name, seed, sv.n)
         assert 3.0 <= counts[name, 0.1] / counts[name, 0.2] <= 5.0
@@ -154,8 +158,8 @@ def test_supervoxels_follow_a_colour_edge_the_grid_ignores():
 
 def test_every_vertex_labelled_with_noise_and_fragments():
     v, f = sheet((0, 0, 0), X, Y, 101, 101, 0.01)
-    far = np.array([[5, 5, 5], [5.004, 5, 5], [-3, 0, 1]])     # stray, far from all
-    speck = np.array([[0.5, 0.5, 0.03], [0.505, 0.5, 0.03]])   # 3 cm above the plane
+    far = np.array([[5, 5, 5], [5.004, 5, 5], [-3, 0, 1]])  # stray, far from all
+    speck = np.array([[0.5, 0.5, 0.03], [0.505, 0.5, 0.03]])  # 3 cm above the plane
     allv = np.vstack([v, far, speck])
     rng = np.random.default_rng(5)
     c = rng.uniform(0, 1, (len(allv), 3))
@@ -163,12 +167,12 @@ def test_every_vertex_labelled_with_noise_and_fragments():
     check_contract(sv, len(allv))
     n = len(v)
     # Far strays: their own supervoxels (one for the 4 mm pair, one for the lone point).
-    lf = sv.labels[n:n + 3]
+    lf = sv.labels[n : n + 3]
     assert lf[0] == lf[1] != lf[2] and sv.sizes[lf[0]] == 2 and sv.sizes[lf[2]] == 1
     assert not np.isin(sv.edges, lf).any()
     # The speck is noise next to a surface: it joins the supervoxel right below it.
     below = sv.labels[np.argmin(np.linalg.norm(v - [0.5, 0.5, 0], axis=1))]
-    assert (sv.labels[n + 3:] == below).all()
+    assert (sv.labels[n + 3 :] == below).all()
     # Centroids and colours are vertex means.
     for s in (lf[0], below):
         assert np.allclose(sv.centroids[s], allv[sv.labels == s].mean(0))
@@ -193,18 +197,19 @@ def test_growth_continues_until_connected_voxels_are_covered():
 
 
 def test_voxel_finer_than_scan_uses_scan_resolution():
-    v, f = sheet((0, 0, 0), X, Y, 101, 101, 0.02)   # 2 m plane, 2 cm spacing
+    v, f = sheet((0, 0, 0), X, Y, 101, 101, 0.02)  # 2 m plane, 2 cm spacing
     assert scan_resolution(v) == pytest.approx(0.02, rel=1e-6)
-    sv = vccs(v, np.full((len(v), 3), 0.5), voxel=0.008)   # no faces: 26-neighbourhood only
+    sv = vccs(v, np.full((len(v), 3), 0.5), voxel=0.008)  # no faces: 26-neighbourhood only
     assert sv.voxel == pytest.approx(0.02, rel=1e-6)
-    assert 0.85 * 400 <= sv.n <= 1.5 * 400   # not one supervoxel per vertex
-    sv = vccs(v, np.full((len(v), 3), 0.5), voxel=0.05)     # coarser than the scan: kept
+    assert 0.85 * 400 <= sv.n <= 1.5 * 400  # not one supervoxel per vertex
+    sv = vccs(v, np.full((len(v), 3), 0.5), voxel=0.05)  # coarser than the scan: kept
     assert sv.voxel == 0.05
 
 
 def test_mesh_edges_connect_a_sparsely_sampled_part():
     # 1 m^2 at 1 cm (sets the resolution) beside 1 m^2 at 5 cm, one Delaunay mesh.
     from scipy.spatial import Delaunay
+
     dense = np.stack(np.meshgrid(np.arange(101) * 0.01, np.arange(101) * 0.01), -1)
     coarse = np.stack(np.meshgrid(1.05 + np.arange(20) * 0.05, np.arange(21) * 0.05), -1)
     p2 = np.vstack([dense.reshape(-1, 2), coarse.reshape(-1, 2)])
@@ -234,42 +239,55 @@ def test_normal_sign_of_supervoxels_follows_mesh_winding():
 def test_150k_vertex_room_under_10_seconds(capsys):
     # A 5 x 4 x 2.5 m room (floor, 4 walls) at 2 cm with three boxes: ~170k vertices.
     s = 0.02
-    parts = [sheet((0, 0, 0), X, Y, 251, 201, s), sheet((0, 0, 0), Y, Z, 201, 126, s),
-             sheet((5, 0, 0), Z, Y, 126, 201, s), sheet((0, 0, 0), Z, X, 126, 251, s),
-             sheet((0, 4, 0), X, Z, 251, 126, s)]
+    parts = [
+        sheet((0, 0, 0), X, Y, 251, 201, s),
+        sheet((0, 0, 0), Y, Z, 201, 126, s),
+        sheet((5, 0, 0), Z, Y, 126, 201, s),
+        sheet((0, 0, 0), Z, X, 126, 251, s),
+        sheet((0, 4, 0), X, Z, 251, 126, s),
+    ]
     for bx, by, h in ((1.0, 1.0, 0.5), (3.0, 2.0, 0.8), (2.0, 3.0, 0.3)):
         n = int(round(h / s)) + 1
-        parts += [sheet((bx, by, s), Z, Y, n, n, s), sheet((bx + h, by, s), Y, Z, n, n, s),
-                  sheet((bx, by, s), X, Z, n, n, s), sheet((bx, by + h, s), Z, X, n, n, s),
-                  sheet((bx, by, s + h), X, Y, n, n, s)]
+        parts += [
+            sheet((bx, by, s), Z, Y, n, n, s),
+            sheet((bx + h, by, s), Y, Z, n, n, s),
+            sheet((bx, by, s), X, Z, n, n, s),
+            sheet((bx, by + h, s), Z, X, n, n, s),
+            sheet((bx, by, s + h), X, Y, n, n, s),
+        ]
     v, f, part = merge(parts)
     rng = np.random.default_rng(7)
-    c = np.clip(0.5 + 0.3 * (part[:, None] >= 5) * [0.6, -0.5, -0.5]
-                + rng.normal(0, 0.02, (len(v), 3)), 0, 1)
+    c = np.clip(0.5 + 0.3 * (part[:, None] >= 5) * [0.6, -0.5, -0.5] + rng.normal(0, 0.02, (len(v), 3)), 0, 1)
     assert len(v) >= 150_000
     t0 = time.perf_counter()
     sv = vccs(v, c, faces=f)
     elapsed = time.perf_counter() - t0
     with capsys.disabled():
-        print(f"\nVCCS on {len(v)} vertices: {elapsed:.2f} s, {sv.n} supervoxels, "
-              f"{len(sv.edges)} edges, voxel {sv.voxel:.4f} m")
+        print(
+            f"\nVCCS on {len(v)} vertices: {elapsed:.2f} s, {sv.n} supervoxels, "
+            f"{len(sv.edges)} edges, voxel {sv.voxel:.4f} m"
+        )
     check_contract(sv, len(v))
     area = 20 + 2 * (5 + 4) * 2.5 + sum(5 * h * h for h in (0.5, 0.8, 0.3))
     assert 0.85 * area / 0.01 <= sv.n <= 1.3 * area / 0.01
     assert elapsed < 10.0
 
 
-@pytest.mark.parametrize("kwargs, fragment", [
-    (dict(vertices=np.zeros((5, 2)), colors=np.zeros((5, 3))), "(n, 3)"),
-    (dict(vertices=np.zeros((0, 3)), colors=np.zeros((0, 3))), "no vertices"),
-    (dict(vertices=np.eye(3), colors=np.zeros((2, 3))), "colours must be (3, 3)"),
-    (dict(vertices=np.eye(3), colors=np.full((3, 3), 255.0)), "[0, 1]"),
-    (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), normals=np.zeros((3, 2))), "normals"),
-    (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), faces=np.array([[0, 1, 7]])), "outside"),
-    (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), seed=0.0), "seed resolution"),
-    (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), w_color=-1.0), "w_color"),
-])
+@pytest.mark.parametrize(
+    "kwargs, fragment",
+    [
+        (dict(vertices=np.zeros((5, 2)), colors=np.zeros((5, 3))), "(n, 3)"),
+        (dict(vertices=np.zeros((0, 3)), colors=np.zeros((0, 3))), "no vertices"),
+        (dict(vertices=np.eye(3), colors=np.zeros((2, 3))), "colours must be (3, 3)"),
+        (dict(vertices=np.eye(3), colors=np.full((3, 3), 255.0)), "[0, 1]"),
+        (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), normals=np.zeros((3, 2))), "normals"),
+        (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), faces=np.array([[0, 1, 7]])), "outside"),
+        (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), seed=0.0), "seed resolution"),
+        (dict(vertices=np.eye(3), colors=np.zeros((3, 3)), w_color=-1.0), "w_color"),
+    ],
+)
 def test_bad_input_raises_input_error(kwargs, fragment):
     import re
+
     with pytest.raises(InputError, match=re.escape(fragment)):
         vccs(**kwargs)

@@ -8,6 +8,7 @@ that exercise the uncovered-voxel path, exact ties on symmetric grids) and requi
 same result bit for bit: labels, supervoxel count, adjacency, sizes, centroids, colours,
 normals and voxel edge.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -24,8 +25,10 @@ from addon.core.normals import check_faces, check_vertices, vertex_normals
 
 # ----------------------------------------------------------------- frozen reference (02018e5)
 # The 13 offsets of one half of the 26-neighbourhood (the other half is their negatives).
-_HALF_26 = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-                     if (dx, dy, dz) > (0, 0, 0)], dtype=np.int64)
+_HALF_26 = np.array(
+    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)],
+    dtype=np.int64,
+)
 
 # At most this many vertices are queried for the resolution estimate (it is a median).
 _RES_SAMPLE = 20000
@@ -112,8 +115,7 @@ def _unique_pairs(e: np.ndarray, V: int) -> np.ndarray:
     return np.stack([code // V, code % V], 1)
 
 
-def _voxel_edges(keys: np.ndarray, strides: np.ndarray, vox: np.ndarray,
-                 faces: np.ndarray) -> np.ndarray:
+def _voxel_edges(keys: np.ndarray, strides: np.ndarray, vox: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Undirected voxel adjacency: 26-neighbourhood plus mesh edges; (E, 2) int64, a < b."""
     V = len(keys)
     pairs = []
@@ -132,8 +134,7 @@ def _group_mean(values: np.ndarray, group: np.ndarray, count: np.ndarray) -> np.
     """(G, d) mean of the (k, d) ``values`` per ``group`` (k,) in [0, G); rows with
     ``count`` 0 come back as 0."""
     G = len(count)
-    sums = np.stack([np.bincount(group, weights=values[:, j], minlength=G)
-                     for j in range(values.shape[1])], 1)
+    sums = np.stack([np.bincount(group, weights=values[:, j], minlength=G) for j in range(values.shape[1])], 1)
     return sums / np.maximum(count, 1)[:, None]
 
 
@@ -233,8 +234,9 @@ def _check_inputs(vertices, colors, normals, faces, voxel, seed, weights):
     if c.shape != (n, 3):
         raise InputError(None, f"colours must be ({n}, 3) like the vertices, got {c.shape}")
     if not np.isfinite(c).all() or c.min() < -1e-6 or c.max() > 1 + 1e-6:
-        raise InputError(None, "colours must be finite and in [0, 1] "
-                               f"(got range {np.nanmin(c):.3g} .. {np.nanmax(c):.3g})")
+        raise InputError(
+            None, f"colours must be finite and in [0, 1] (got range {np.nanmin(c):.3g} .. {np.nanmax(c):.3g})"
+        )
     f = check_faces(faces, n) if faces is not None else np.zeros((0, 3), np.int64)
     for name, val in (("voxel", voxel), ("seed", seed)):
         if not (np.isfinite(val) and val > 0):
@@ -256,9 +258,17 @@ def _check_inputs(vertices, colors, normals, faces, voxel, seed, weights):
     return v, c, nrm, f
 
 
-def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1,
-         w_color: float = 0.2, w_spatial: float = 0.4, w_normal: float = 1.0,
-         faces=None) -> Supervoxels:
+def vccs(
+    vertices,
+    colors,
+    normals=None,
+    voxel: float = 0.008,
+    seed: float = 0.1,
+    w_color: float = 0.2,
+    w_spatial: float = 0.4,
+    w_normal: float = 1.0,
+    faces=None,
+) -> Supervoxels:
     """Voxel Cloud Connectivity Segmentation of a scan's vertices.
 
     Parameters
@@ -289,9 +299,15 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
         Shapes that do not match, non-finite values, colours outside [0, 1], face indices
         out of range, non-positive resolutions, negative weights, no vertices.
     """
-    v, col, nrm_in, f = _check_inputs(vertices, colors, normals, faces, voxel, seed,
-                                      {"w_color": w_color, "w_spatial": w_spatial,
-                                       "w_normal": w_normal})
+    v, col, nrm_in, f = _check_inputs(
+        vertices,
+        colors,
+        normals,
+        faces,
+        voxel,
+        seed,
+        {"w_color": w_color, "w_spatial": w_spatial, "w_normal": w_normal},
+    )
     voxel = max(float(voxel), scan_resolution(v))
     seed = float(seed)
 
@@ -311,7 +327,7 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     tree = cKDTree(xyz)
     # PCL's pruning: a seed needs more than 5 % of the voxels a plane through a ball of
     # radius seed/2 would hold within that ball.
-    min_voxels = 0.05 * np.pi * (0.5 * seed) ** 2 / voxel ** 2
+    min_voxels = 0.05 * np.pi * (0.5 * seed) ** 2 / voxel**2
     seeds = _grid_seeds(xyz, np.arange(V), origin, seed)
     near = tree.query_ball_point(xyz[seeds], r=0.5 * seed, return_length=True)
     seeds = seeds[near > min_voxels]
@@ -333,10 +349,16 @@ def vccs(vertices, colors, normals=None, voxel: float = 0.008, seed: float = 0.1
     # Sign of the line: the majority of the vertex normals (the mesh winding, if any).
     raw = _group_mean(nrm_in, labels, np.ones(S))
     mean_n[np.einsum("ij,ij->i", mean_n, raw) < 0] *= -1.0
-    return Supervoxels(labels=labels, n=int(S), edges=sv_edges.astype(np.int64),
-                       centroids=_group_mean(v, labels, sizes.astype(np.float64)),
-                       colors=_group_mean(col, labels, sizes.astype(np.float64)),
-                       normals=mean_n, sizes=sizes.astype(np.int64), voxel=float(voxel))
+    return Supervoxels(
+        labels=labels,
+        n=int(S),
+        edges=sv_edges.astype(np.int64),
+        centroids=_group_mean(v, labels, sizes.astype(np.float64)),
+        colors=_group_mean(col, labels, sizes.astype(np.float64)),
+        normals=mean_n,
+        sizes=sizes.astype(np.int64),
+        voxel=float(voxel),
+    )
 
 
 def _shift_to_low_gradient(seeds, edges, src, dst, flow: _Flow, V: int) -> np.ndarray:
@@ -347,13 +369,15 @@ def _shift_to_low_gradient(seeds, edges, src, dst, flow: _Flow, V: int) -> np.nd
     surface's rim, which have fewer neighbours). Returns sorted unique seed voxels.
     """
     a, b = edges[:, 0], edges[:, 1]
-    g = flow.wc * np.linalg.norm(flow.rgb[a] - flow.rgb[b], axis=1) \
-        + flow.wn * (1.0 - np.abs(np.einsum("ij,ij->i", flow.nrm[a], flow.nrm[b])))
+    g = flow.wc * np.linalg.norm(flow.rgb[a] - flow.rgb[b], axis=1) + flow.wn * (
+        1.0 - np.abs(np.einsum("ij,ij->i", flow.nrm[a], flow.nrm[b]))
+    )
     deg = np.bincount(src, minlength=V)
     grad = np.bincount(src, weights=np.concatenate([g, g]), minlength=V)
     grad = np.where(deg > 0, grad / np.maximum(deg, 1), np.inf)
-    adj = sparse.csr_matrix((np.ones(len(src), np.float32), (src, dst)), shape=(V, V)) \
-        + sparse.identity(V, dtype=np.float32, format="csr")
+    adj = sparse.csr_matrix((np.ones(len(src), np.float32), (src, dst)), shape=(V, V)) + sparse.identity(
+        V, dtype=np.float32, format="csr"
+    )
     reach = (adj[seeds] @ adj).tocsr()
     rows = np.repeat(np.arange(len(seeds)), np.diff(reach.indptr))
     order = np.lexsort((grad[reach.indices], rows))
@@ -374,8 +398,7 @@ def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -
     local = np.full(len(un), -1, dtype=np.int64)
     local[ui] = np.arange(len(ui))
     inner = edges[un[edges[:, 0]] & un[edges[:, 1]]]
-    graph = sparse.coo_matrix((np.ones(len(inner)), (local[inner[:, 0]], local[inner[:, 1]])),
-                              shape=(len(ui), len(ui)))
+    graph = sparse.coo_matrix((np.ones(len(inner)), (local[inner[:, 0]], local[inner[:, 1]])), shape=(len(ui), len(ui)))
     n_comp, comp = csgraph.connected_components(graph, directed=False)
     own = np.ones(n_comp, bool)  # pieces that become supervoxels of their own
     owned = np.flatnonzero(~un)
@@ -383,8 +406,7 @@ def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -
         d, j = cKDTree(flow.xyz[owned]).query(flow.xyz[ui])
         order = np.lexsort((d, comp))
         nearest = order[np.r_[True, comp[order][1:] != comp[order][:-1]]]  # one per piece
-        join = (np.bincount(comp, minlength=n_comp) <= min_voxels) \
-            & (d[nearest] <= 0.5 * flow.seed)
+        join = (np.bincount(comp, minlength=n_comp) <= min_voxels) & (d[nearest] <= 0.5 * flow.seed)
         joined = join[comp]
         flow.owner[ui[joined]] = flow.owner[owned[j[nearest]]][comp[joined]]
         own = ~join
@@ -401,30 +423,33 @@ def _cover_unowned(flow: _Flow, edges, origin, min_voxels: float, n_iter: int) -
     _, first_of = np.unique(rest_comp[lacking], return_index=True)
     flow.add_seeds(np.unique(np.concatenate([seeds, rest[lacking][first_of]])))
     inner = inner[own[comp[local[inner[:, 0]]]]]
-    flow.grow(np.concatenate([inner[:, 0], inner[:, 1]]),
-              np.concatenate([inner[:, 1], inner[:, 0]]), n_iter)
+    flow.grow(np.concatenate([inner[:, 0], inner[:, 1]]), np.concatenate([inner[:, 1], inner[:, 0]]), n_iter)
 
 
 # ----------------------------------------------------------------------------- tests
 def _sheet(origin, u, v, nu, nv, step):
     from test_supervoxels import sheet
+
     return sheet(origin, u, v, nu, nv, step)
 
 
 def _box_on_floor():
     from test_supervoxels import box_on_floor
+
     v, f, c, _ = box_on_floor()
     return v, f, c
 
 
 def _bench_room(n_triangles):
     from headless.bench import room_scan
+
     s = room_scan(n_triangles)
     return s.vertices, s.faces, s.colors.astype(np.float64)
 
 
 def _changing_room(name):
     from scenes import changing_room
+
     s = changing_room()[name]
     return s.vertices, s.faces, s.colors
 
@@ -432,19 +457,26 @@ def _changing_room(name):
 def _textured_room():
     """Floor, two walls and two boxes at 3 cm with per-vertex colour noise."""
     from scenes import merge
+
     X, Y, Z = np.eye(3)
     s = 0.03
-    parts = [_sheet((0, 0, 0), X, Y, 101, 81, s), _sheet((0, 0, 0), Y, Z, 81, 61, s),
-             _sheet((0, 0, 0), Z, X, 61, 101, s)]
+    parts = [
+        _sheet((0, 0, 0), X, Y, 101, 81, s),
+        _sheet((0, 0, 0), Y, Z, 81, 61, s),
+        _sheet((0, 0, 0), Z, X, 61, 101, s),
+    ]
     for bx, by, h in ((1.0, 1.0, 0.51), (2.0, 1.5, 0.3)):
         n = int(round(h / s)) + 1
-        parts += [_sheet((bx, by, s), Z, Y, n, n, s), _sheet((bx + h, by, s), Y, Z, n, n, s),
-                  _sheet((bx, by, s), X, Z, n, n, s), _sheet((bx, by + h, s), Z, X, n, n, s),
-                  _sheet((bx, by, s + h), X, Y, n, n, s)]
+        parts += [
+            _sheet((bx, by, s), Z, Y, n, n, s),
+            _sheet((bx + h, by, s), Y, Z, n, n, s),
+            _sheet((bx, by, s), X, Z, n, n, s),
+            _sheet((bx, by + h, s), Z, X, n, n, s),
+            _sheet((bx, by, s + h), X, Y, n, n, s),
+        ]
     v, f, part = merge(parts)
     rng = np.random.default_rng(7)
-    c = np.clip(0.5 + 0.3 * (part[:, None] >= 3) * [0.6, -0.5, -0.5]
-                + rng.normal(0, 0.05, (len(v), 3)), 0, 1)
+    c = np.clip(0.5 + 0.3 * (part[:, None] >= 3) * [0.6, -0.5, -0.5] + rng.normal(0, 0.05, (len(v), 3)), 0, 1)
     return v, f, c
 
 
@@ -463,8 +495,7 @@ def _clusters():
     and whole pieces are left to the cover step (joined, or seeded on the grid)."""
     rng = np.random.default_rng(3)
     centres = rng.uniform(0, 2, (60, 3))
-    blobs = [c + rng.normal(0, 0.02 + 0.03 * (k % 3), (int(rng.integers(3, 400)), 3))
-             for k, c in enumerate(centres)]
+    blobs = [c + rng.normal(0, 0.02 + 0.03 * (k % 3), (int(rng.integers(3, 400)), 3)) for k, c in enumerate(centres)]
     v = np.vstack(blobs + [rng.uniform(0, 2, (300, 3))])
     c = rng.uniform(0, 1, (len(v), 3))
     return v, None, c
@@ -479,6 +510,7 @@ def _random_plane():
 
 def _delaunay():
     from scipy.spatial import Delaunay
+
     dense = np.stack(np.meshgrid(np.arange(101) * 0.01, np.arange(101) * 0.01), -1)
     coarse = np.stack(np.meshgrid(1.05 + np.arange(20) * 0.05, np.arange(21) * 0.05), -1)
     p2 = np.vstack([dense.reshape(-1, 2), coarse.reshape(-1, 2)])

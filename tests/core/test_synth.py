@@ -1,4 +1,5 @@
 """The synthetic benchmark: determinism, the 3RScan layout, and ground truth that holds."""
+
 import hashlib
 import json
 import math
@@ -11,20 +12,23 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from headless.benchmark import rooms as S
 from addon.core.c2c import detect_c2c
-from headless.benchmark.evaluate import evaluate_root
 from addon.core.geometry import backproject, is_rigid, transform_points
 from addon.core.io_3rscan import load_3rscan_pair
 from addon.core.io_mesh import read_mesh, read_ply_properties
+from headless.benchmark import rooms as S
+from headless.benchmark.evaluate import evaluate_root
 
 REPO = Path(__file__).resolve().parents[2]
 SEED = 5
 
 
 def file_hashes(root: Path) -> dict:
-    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -129,8 +133,10 @@ def test_changes_are_where_the_ground_truth_says(bench):
                 if c["shift_m"] > 0.3:
                     assert np.median(tree.query(new)[0]) > 0.1
         # Doors and curtains that changed are nonrigid, not ground truth.
-        sem = {g["objectId"]: g["label"] for g in
-               json.loads((root / e["reference"] / "semseg.v2.json").read_text())["segGroups"]}
+        sem = {
+            g["objectId"]: g["label"]
+            for g in json.loads((root / e["reference"] / "semseg.v2.json").read_text())["segGroups"]
+        }
         assert all(sem[i] in ("door", "curtain") for i in s["nonrigid"]) and s["nonrigid"]
     assert all_moves and sum(c["small"] for c in all_moves) >= math.ceil(len(all_moves) / 3)
 
@@ -183,8 +189,16 @@ def test_hidden_surfaces_are_culled():
     """Floor under a cabinet is never seen from standing height, so it is not in the mesh."""
     rng = np.random.default_rng(1)
     room = S.Room(0, "test", np.array([3.5, 3.0]), {}, {}, [])
-    S._add_static(room, ("floor", 2, S._grid((0, 0, 0), (3.5, 0, 0), (0, 3.0, 0), 0.03)
-                         .painted(S.tex_tiles((0.8, 0.8, 0.8), (0.6, 0.6, 0.6), (0.3, 0.3, 0.3), 0.4))))
+    S._add_static(
+        room,
+        (
+            "floor",
+            2,
+            S._grid((0, 0, 0), (3.5, 0, 0), (0, 3.0, 0), 0.03).painted(
+                S.tex_tiles((0.8, 0.8, 0.8), (0.6, 0.6, 0.6), (0.3, 0.3, 0.3), 0.4)
+            ),
+        ),
+    )
     cab = room.new_thing(S.build_cabinet(rng, "cabinet"), "furniture")
     room.layout[cab.id] = S.Placed(S._pose(1.75, 1.5, 0.0, 0.3))
     eyes, targets = S.trajectory((0.0, 3.5, 0.0, 3.0), 12, rng)

@@ -10,8 +10,8 @@ subdivided at 3 cm and face into the free space.
 projects inside the image (pixel centres) in front of the camera and is the first hit of
 an Embree ray from the eye towards it (within 5 mm).
 """
-from __future__ import annotations
 
+from __future__ import annotations
 
 import numpy as np
 import pytest
@@ -44,29 +44,36 @@ def leg_sides(cx, cy, spacing):
     """Four outward side quads of a square table leg from the floor to the table top."""
     lo = np.array([cx - LEG_W / 2, cy - LEG_W / 2, 0.0])
     x, y, z = np.diag([LEG_W, LEG_W, TABLE_Z])
-    return [quad(lo, z, y, spacing), quad(lo + x, y, z, spacing),
-            quad(lo, x, z, spacing), quad(lo + y, z, x, spacing)]
+    return [quad(lo, z, y, spacing), quad(lo + x, y, z, spacing), quad(lo, x, z, spacing), quad(lo + y, z, x, spacing)]
 
 
 def furnished_room(spacing=0.03):
     """dict(vertices (n, 3), faces (m, 3), legs = indices of the table-leg vertices)."""
     W, D, H = ROOM
-    parts = [quad((0, 0, 0), (W, 0, 0), (0, D, 0), spacing),           # floor, +z
-             quad((0, 0, 0), (0, 0, H), (W, 0, 0), spacing),           # wall y=0, +y
-             quad((0, D, 0), (W, 0, 0), (0, 0, H), spacing),           # wall y=D, -y
-             quad((0, 0, 0), (0, D, 0), (0, 0, H), spacing),           # wall x=0, +x
-             quad((W, 0, 0), (0, 0, H), (0, D, 0), spacing),           # wall x=W, -x
-             closed_box((*TABLE_C, TABLE_Z + 0.02), (*2 * TABLE_HALF, 0.04), spacing),
-             closed_box((WARDROBE_LO + WARDROBE_HI) / 2, WARDROBE_HI - WARDROBE_LO, spacing)]
+    parts = [
+        quad((0, 0, 0), (W, 0, 0), (0, D, 0), spacing),  # floor, +z
+        quad((0, 0, 0), (0, 0, H), (W, 0, 0), spacing),  # wall y=0, +y
+        quad((0, D, 0), (W, 0, 0), (0, 0, H), spacing),  # wall y=D, -y
+        quad((0, 0, 0), (0, D, 0), (0, 0, H), spacing),  # wall x=0, +x
+        quad((W, 0, 0), (0, 0, H), (0, D, 0), spacing),  # wall x=W, -x
+        closed_box((*TABLE_C, TABLE_Z + 0.02), (*2 * TABLE_HALF, 0.04), spacing),
+        closed_box((WARDROBE_LO + WARDROBE_HI) / 2, WARDROBE_HI - WARDROBE_LO, spacing),
+    ]
     leg_c = TABLE_HALF - LEG_INSET  # leg centres relative to the table centre
     outer = leg_c + LEG_W / 2
     gap = leg_c - LEG_W / 2 - 0.01  # the apron stops 1 cm short of the legs
     zc = TABLE_Z - APRON_H / 2
     for s in (-1, 1):
-        parts.append(closed_box((TABLE_C[0], TABLE_C[1] + s * (outer[1] - APRON_T / 2), zc),
-                                (2 * gap[0], APRON_T, APRON_H), spacing))
-        parts.append(closed_box((TABLE_C[0] + s * (outer[0] - APRON_T / 2), TABLE_C[1], zc),
-                                (APRON_T, 2 * gap[1], APRON_H), spacing))
+        parts.append(
+            closed_box(
+                (TABLE_C[0], TABLE_C[1] + s * (outer[1] - APRON_T / 2), zc), (2 * gap[0], APRON_T, APRON_H), spacing
+            )
+        )
+        parts.append(
+            closed_box(
+                (TABLE_C[0] + s * (outer[0] - APRON_T / 2), TABLE_C[1], zc), (APRON_T, 2 * gap[1], APRON_H), spacing
+            )
+        )
     first_leg = len(parts)
     for sx in (-1, 1):
         for sy in (-1, 1):
@@ -82,8 +89,9 @@ def fraction_seen(vertices, faces, index, poses, intr) -> float:
     seen = np.zeros(len(index), bool)
     for pose in poses:
         uv, z = project(pts, intr, pose)
-        inside = ((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1)
-                  & (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1))
+        inside = (
+            (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1)
+        )
         ray = pts - pose[:3, 3]
         dist = np.linalg.norm(ray, axis=1)
         t, _, _, _ = caster.cast_rays(np.broadcast_to(pose[:3, 3], ray.shape), ray / dist[:, None])
@@ -117,8 +125,10 @@ def test_coverage_sees_table_legs_a_handheld_sweep_misses(room, poses):
     v, f, legs = room["vertices"], room["faces"], room["legs"]
     covered = fraction_seen(v, f, legs, poses, intr)
     handheld = fraction_seen(v, f, legs, handheld_poses(), intr)
-    print(f"table-leg vertices seen: coverage {covered:.3f} ({len(poses)} poses), "
-          f"hand-held 1.5 m {handheld:.3f} (16 poses), of {len(legs)}")
+    print(
+        f"table-leg vertices seen: coverage {covered:.3f} ({len(poses)} poses), "
+        f"hand-held 1.5 m {handheld:.3f} (16 poses), of {len(legs)}"
+    )
     assert covered >= 0.90
     assert handheld <= covered - 0.2
     # Knee-height views are what reach under the apron.
@@ -155,8 +165,7 @@ def test_point_cloud_without_faces_uses_splats(room):
     v, f, legs = room["vertices"], room["faces"], room["legs"]
     cloud = coverage_poses(v)
     covered = fraction_seen(v, f, legs, cloud, default_intrinsics())
-    print(f"table-leg vertices seen from point-cloud coverage poses: {covered:.3f} "
-          f"({len(cloud)} poses)")
+    print(f"table-leg vertices seen from point-cloud coverage poses: {covered:.3f} ({len(cloud)} poses)")
     assert covered >= 0.90
     assert cKDTree(v).query(cloud[:, :3, 3])[0].min() >= 0.3
     assert np.array_equal(coverage_poses(v), cloud)
@@ -168,16 +177,17 @@ def test_rescan_is_covered_and_keeps_eyes_away_too(room, poses):
     cabinet = box(CABINET_C, CABINET_SIZE, 0.03)[:2]
     v2, f2, part = merge([(room["vertices"], room["faces"]), crate, cabinet])
     intr = default_intrinsics(200, 150, 60.0)
-    both = coverage_poses(room["vertices"], room["faces"], rescan_vertices=v2, rescan_faces=f2,
-                          intrinsics=intr)
+    both = coverage_poses(room["vertices"], room["faces"], rescan_vertices=v2, rescan_faces=f2, intrinsics=intr)
     new = cKDTree(v2)
     # Reference-only poses put eyes where the cabinet now stands: the rescan must matter.
     assert new.query(poses[:, :3, 3])[0].min() < 0.3
     assert new.query(both[:, :3, 3])[0].min() >= 0.3
     seen_crate = fraction_seen(v2, f2, np.flatnonzero(part == 1), both, intr)
     seen_cabinet = fraction_seen(v2, f2, np.flatnonzero(part == 2), both, intr)
-    print(f"rescan-only objects seen: crate {seen_crate:.3f}, cabinet {seen_cabinet:.3f} "
-          f"({len(both)} poses, 200x150 camera)")
+    print(
+        f"rescan-only objects seen: crate {seen_crate:.3f}, cabinet {seen_cabinet:.3f} "
+        f"({len(both)} poses, 200x150 camera)"
+    )
     assert seen_crate >= 0.90 and seen_cabinet >= 0.90
 
 
@@ -237,8 +247,7 @@ def test_frames_need_no_embreex_and_auto_says_what_is_missing():
             print("auto", e)
     """)
     root = Path(__file__).resolve().parents[2]
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root,
-                          timeout=300)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.splitlines()
     assert lines[0] == "frames 16"

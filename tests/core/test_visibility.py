@@ -1,5 +1,6 @@
 """'Never seen' is not 'empty': seeds need the other scan's own cameras to have looked
 through the place; a half-room rescan of an unchanged room gives no objects."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,10 +8,9 @@ import pytest
 
 pytest.importorskip("embreex")
 
-from addon.core.geometry import look_at
-from addon.core.pipeline import DetectParams, Detection
+from addon.core.geometry import look_at, pixel_rays
+from addon.core.pipeline import Detection, DetectParams
 from addon.core.raycast import RayCaster
-from addon.core.geometry import pixel_rays
 from addon.core.scan import Frames, Intrinsics, Scan
 from addon.core.visibility import frame_depths, seen_free
 from scenes import box, merge, quad
@@ -20,16 +20,27 @@ INTR = Intrinsics(200.0, 200.0, 159.5, 119.5, 320, 240)
 
 def _room(spacing=0.04):
     """Floor, four walls and two cabinets; (vertices, faces, colours)."""
-    parts = [quad((0, 0, 0), (4, 0, 0), (0, 4, 0), spacing),
-             quad((0, 0, 0), (4, 0, 0), (0, 0, 2.4), spacing),
-             quad((0, 4, 0), (4, 0, 0), (0, 0, 2.4), spacing),
-             quad((0, 0, 0), (0, 4, 0), (0, 0, 2.4), spacing),
-             quad((4, 0, 0), (0, 4, 0), (0, 0, 2.4), spacing),
-             box((2.0, 1.3, 0.4), (0.6, 0.5, 0.8), spacing)[:2],
-             box((2.2, 2.8, 0.35), (0.8, 0.4, 0.7), spacing)[:2]]
+    parts = [
+        quad((0, 0, 0), (4, 0, 0), (0, 4, 0), spacing),
+        quad((0, 0, 0), (4, 0, 0), (0, 0, 2.4), spacing),
+        quad((0, 4, 0), (4, 0, 0), (0, 0, 2.4), spacing),
+        quad((0, 0, 0), (0, 4, 0), (0, 0, 2.4), spacing),
+        quad((4, 0, 0), (0, 4, 0), (0, 0, 2.4), spacing),
+        box((2.0, 1.3, 0.4), (0.6, 0.5, 0.8), spacing)[:2],
+        box((2.2, 2.8, 0.35), (0.8, 0.4, 0.7), spacing)[:2],
+    ]
     v, f, part = merge(parts)
-    palette = np.array([(0.55, 0.45, 0.35), (0.85, 0.85, 0.8), (0.8, 0.82, 0.85),
-                        (0.75, 0.8, 0.7), (0.8, 0.75, 0.7), (0.2, 0.4, 0.8), (0.7, 0.3, 0.2)])
+    palette = np.array(
+        [
+            (0.55, 0.45, 0.35),
+            (0.85, 0.85, 0.8),
+            (0.8, 0.82, 0.85),
+            (0.75, 0.8, 0.7),
+            (0.8, 0.75, 0.7),
+            (0.2, 0.4, 0.8),
+            (0.7, 0.3, 0.2),
+        ]
+    )
     rng = np.random.default_rng(0)
     col = np.clip(palette[part] + rng.normal(0, 0.02, (len(v), 3)), 0, 1)
     return v, f, col
@@ -37,8 +48,7 @@ def _room(spacing=0.04):
 
 def _poses(x, look_dx, n=10):
     """Hand-held-like poses along y at ``x``, looking across the room by ``look_dx``."""
-    return np.stack([look_at((x, y, 1.5), (x + look_dx, 2.0 + 0.8 * (y - 2.0), 0.3))
-                     for y in np.linspace(0.6, 3.4, n)])
+    return np.stack([look_at((x, y, 1.5), (x + look_dx, 2.0 + 0.8 * (y - 2.0), 0.3)) for y in np.linspace(0.6, 3.4, n)])
 
 
 def _reconstruct(name, v, f, col, poses):
@@ -71,12 +81,16 @@ def test_seen_free_counts_views_that_looked_through_a_point():
     pose = look_at((0, 0, 1), (3, 0, 1))  # looks along +x at a wall 3 m away
     depth = np.full((INTR.height, INTR.width), 3.0, dtype=np.float32)
     depth[:, :20] = np.nan  # no measurement on the left edge
-    pts = np.array([[1.5, 0, 1],      # in front of the wall: seen free
-                    [2.98, 0, 1],     # on the wall (within the margin): not free
-                    [4.0, 0, 1],      # behind the wall: not free
-                    [1.5, 0, 3.5],    # outside the image: not judged
-                    [-1.0, 0, 1],     # behind the camera
-                    [1.5, 1.43, 1]])  # projects into the unmeasured strip
+    pts = np.array(
+        [
+            [1.5, 0, 1],  # in front of the wall: seen free
+            [2.98, 0, 1],  # on the wall (within the margin): not free
+            [4.0, 0, 1],  # behind the wall: not free
+            [1.5, 0, 3.5],  # outside the image: not judged
+            [-1.0, 0, 1],  # behind the camera
+            [1.5, 1.43, 1],
+        ]
+    )  # projects into the unmeasured strip
     assert (INTR.cx + INTR.fx * (-1.43) / 1.5) < 20  # (the last point's column)
     free = seen_free(pts, [(pose, INTR, depth)] * 2, margin=0.05)
     assert free.tolist() == [2, 0, 0, 0, 0, 0]

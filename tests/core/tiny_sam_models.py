@@ -28,6 +28,7 @@ generator must ignore), ``low_res_masks [1, 4, 256, 256]`` and the upscaled
 decoder is batched (``point_coords [B, N, 2]``) and returns low-resolution
 ``masks [B, 3, 256, 256]`` and ``iou_predictions [B, 3]`` (samexporter's export).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -75,8 +76,9 @@ class _Graph:
         return str(path)
 
     def slice(self, x, start, end, axis):
-        return self.op("Slice", [x, self.const([start], np.int64), self.const([end], np.int64),
-                                 self.const([axis], np.int64)])
+        return self.op(
+            "Slice", [x, self.const([start], np.int64), self.const([end], np.int64), self.const([axis], np.int64)]
+        )
 
     def pad_channels(self, x, have, want, rank=4):
         pads = [0] * (2 * rank)
@@ -105,8 +107,10 @@ def build_sam_encoder(path, preprocess_inside: bool = False) -> str:
         inp = helper.make_tensor_value_info("input_image", F, ["image_height", "image_width", 3])
         x = g.op("Div", [g.op("Sub", ["input_image", g.const(MEAN)]), g.const(STD)])
         chw = g.op("Transpose", [x], perm=[2, 0, 1])
-        hw = g.op("Slice", [g.op("Shape", ["input_image"]), g.const([0], np.int64),
-                            g.const([2], np.int64), g.const([0], np.int64)])
+        hw = g.op(
+            "Slice",
+            [g.op("Shape", ["input_image"]), g.const([0], np.int64), g.const([2], np.int64), g.const([0], np.int64)],
+        )
         missing = g.op("Sub", [g.const([1024, 1024], np.int64), hw])
         pads = g.op("Concat", [g.const([0, 0, 0, 0], np.int64), missing], axis=0)
         padded = g.op("Pad", [chw, pads])
@@ -128,9 +132,11 @@ def build_sam2_encoder(path) -> str:
     p8 = g.op("AveragePool", ["image"], kernel_shape=[8, 8], strides=[8, 8])
     g.op("Pad", [p8, g.const([0, 0, 0, 0, 0, 64 - 3, 0, 0], np.int64)], out="high_res_feats_1")
     inp = helper.make_tensor_value_info("image", F, [1, 3, 1024, 1024])
-    outs = [helper.make_tensor_value_info("high_res_feats_0", F, [1, 32, 256, 256]),
-            helper.make_tensor_value_info("high_res_feats_1", F, [1, 64, 128, 128]),
-            helper.make_tensor_value_info("image_embed", F, [1, 256, 64, 64])]
+    outs = [
+        helper.make_tensor_value_info("high_res_feats_0", F, [1, 32, 256, 256]),
+        helper.make_tensor_value_info("high_res_feats_1", F, [1, 64, 128, 128]),
+        helper.make_tensor_value_info("image_embed", F, [1, 256, 64, 64]),
+    ]
     return g.model([inp], outs, path)
 
 
@@ -142,8 +148,9 @@ def _masks_and_ious(g: _Graph, img01: str, point_coords: str):
     cell = g.op("Floor", [g.op("Div", [g.op("Add", [p, g.const(0.5)]), g.const(4.0)])])
     cell = g.op("Cast", [g.op("Clip", [cell, g.const(0.0), g.const(255.0)])], to=I64)
     ix, iy = g.slice(cell, 0, 1, 1), g.slice(cell, 1, 2, 1)
-    flat = g.op("Squeeze", [g.op("Add", [g.op("Mul", [iy, g.const(256, np.int64)]), ix]),
-                            g.const([1], np.int64)])  # [B]
+    flat = g.op(
+        "Squeeze", [g.op("Add", [g.op("Mul", [iy, g.const(256, np.int64)]), ix]), g.const([1], np.int64)]
+    )  # [B]
     table = g.op("Reshape", [img01, g.const([3, 256 * 256], np.int64)])
     vals = g.op("Transpose", [g.op("Gather", [table, flat], axis=1)], perm=[1, 0])  # [B, 3]
     shape4 = g.const([-1, 1, 1, 1], np.int64)
@@ -157,8 +164,10 @@ def _masks_and_ious(g: _Graph, img01: str, point_coords: str):
     dist = g.op("Abs", [g.op("Sub", [ratio, g.op("Reshape", [ratio_p, shape4])])])  # [B,1,256,256]
     # in * (strength - OUTSIDE) + OUTSIDE: a Where without onnxruntime's slow broadcasting one
     lift = g.op("Sub", [strength, g.const(OUTSIDE)])
-    part, group = (g.op("Add", [g.op("Mul", [g.op("Cast", [g.op("Less", [dist, g.const(tol)])], to=F), lift]),
-                                g.const(OUTSIDE)]) for tol in (PART_TOL, GROUP_TOL))
+    part, group = (
+        g.op("Add", [g.op("Mul", [g.op("Cast", [g.op("Less", [dist, g.const(tol)])], to=F), lift]), g.const(OUTSIDE)])
+        for tol in (PART_TOL, GROUP_TOL)
+    )
     return part, group, green_p
 
 
@@ -169,8 +178,9 @@ def _unnormalise(g: _Graph, x: str) -> str:
     return g.op("Add", [g.op("Mul", [x, std]), mean])
 
 
-def build_sam_decoder(path, single_mask: bool = False, official_upscale: bool = True,
-                      rename: dict | None = None) -> str:
+def build_sam_decoder(
+    path, single_mask: bool = False, official_upscale: bool = True, rename: dict | None = None
+) -> str:
     """The official segment-anything decoder interface (``scripts/export_onnx_model.py``).
 
     Inputs ``image_embeddings [1,256,64,64]``, ``point_coords [1,N,2]``,
@@ -205,23 +215,32 @@ def build_sam_decoder(path, single_mask: bool = False, official_upscale: bool = 
     scale = g.op("Div", [g.const(1024.0), g.op("ReduceMax", [orig], keepdims=0)])
     pre = g.op("Cast", [g.op("Floor", [g.op("Add", [g.op("Mul", [orig, scale]), g.const(0.5)])])], to=I64)
     if official_upscale:
-        up = g.op("Resize", [low, "", g.const([1.0, 1.0, 4.0, 4.0])], mode="linear",
-                  coordinate_transformation_mode="half_pixel")
+        up = g.op(
+            "Resize",
+            [low, "", g.const([1.0, 1.0, 4.0, 4.0])],
+            mode="linear",
+            coordinate_transformation_mode="half_pixel",
+        )
         cropped = g.op("Slice", [up, g.const([0, 0], np.int64), pre, g.const([2, 3], np.int64)])
     else:
         low_pre = g.op("Cast", [g.op("Ceil", [g.op("Div", [g.op("Cast", [pre], to=F), g.const(4.0)])])], to=I64)
         cropped = g.op("Slice", [low, g.const([0, 0], np.int64), low_pre, g.const([2, 3], np.int64)])
     sizes = g.op("Concat", [g.const([1, n_masks], np.int64), g.op("Cast", [orig], to=I64)], axis=0)
-    g.op("Resize", [cropped, "", "", sizes], out="masks", mode="linear",
-         coordinate_transformation_mode="half_pixel")
-    names = [(emb, [1, 256, 64, 64]), (coords, [1, "num_points", 2]),
-             (rename.get("point_labels", "point_labels"), [1, "num_points"]),
-             (rename.get("mask_input", "mask_input"), [1, 1, 256, 256]),
-             (rename.get("has_mask_input", "has_mask_input"), [1]), (orig, [2])]
+    g.op("Resize", [cropped, "", "", sizes], out="masks", mode="linear", coordinate_transformation_mode="half_pixel")
+    names = [
+        (emb, [1, 256, 64, 64]),
+        (coords, [1, "num_points", 2]),
+        (rename.get("point_labels", "point_labels"), [1, "num_points"]),
+        (rename.get("mask_input", "mask_input"), [1, 1, 256, 256]),
+        (rename.get("has_mask_input", "has_mask_input"), [1]),
+        (orig, [2]),
+    ]
     inputs = [helper.make_tensor_value_info(n, F, s) for n, s in names]
-    outputs = [helper.make_tensor_value_info("masks", F, [1, n_masks, "h", "w"]),
-               helper.make_tensor_value_info("iou_predictions", F, [1, n_masks]),
-               helper.make_tensor_value_info("low_res_masks", F, [1, n_masks, 256, 256])]
+    outputs = [
+        helper.make_tensor_value_info("masks", F, [1, n_masks, "h", "w"]),
+        helper.make_tensor_value_info("iou_predictions", F, [1, n_masks]),
+        helper.make_tensor_value_info("low_res_masks", F, [1, n_masks, 256, 256]),
+    ]
     return g.model(inputs, outputs, path)
 
 
@@ -236,13 +255,20 @@ def build_sam2_decoder(path) -> str:
     part, group, green = _masks_and_ious(g, img01, "point_coords")
     g.op("Concat", [part, part, group], out="masks", axis=1)
     g.op("Concat", [g.op("Mul", [green, g.const(f)]) for f in IOU_FACTORS], out="iou_predictions", axis=1)
-    names = [("image_embed", [1, 256, 64, 64]), ("high_res_feats_0", [1, 32, 256, 256]),
-             ("high_res_feats_1", [1, 64, 128, 128]), ("point_coords", ["num_labels", "num_points", 2]),
-             ("point_labels", ["num_labels", "num_points"]), ("mask_input", ["num_labels", 1, 256, 256]),
-             ("has_mask_input", ["num_labels"])]
+    names = [
+        ("image_embed", [1, 256, 64, 64]),
+        ("high_res_feats_0", [1, 32, 256, 256]),
+        ("high_res_feats_1", [1, 64, 128, 128]),
+        ("point_coords", ["num_labels", "num_points", 2]),
+        ("point_labels", ["num_labels", "num_points"]),
+        ("mask_input", ["num_labels", 1, 256, 256]),
+        ("has_mask_input", ["num_labels"]),
+    ]
     inputs = [helper.make_tensor_value_info(n, F, s) for n, s in names]
-    outputs = [helper.make_tensor_value_info("masks", F, ["num_labels", 3, 256, 256]),
-               helper.make_tensor_value_info("iou_predictions", F, ["num_labels", 3])]
+    outputs = [
+        helper.make_tensor_value_info("masks", F, ["num_labels", 3, 256, 256]),
+        helper.make_tensor_value_info("iou_predictions", F, ["num_labels", 3]),
+    ]
     return g.model(inputs, outputs, path)
 
 
@@ -263,6 +289,15 @@ def random_scene(seed: int, height: int, width: int, n: int) -> np.ndarray:
     objects = []
     for _ in range(n):
         y0, x0 = int(rng.integers(0, height - 10)), int(rng.integers(0, width - 10))
-        objects.append((y0, y0 + int(rng.integers(6, height // 3)), x0, x0 + int(rng.integers(6, width // 3)),
-                        1.0, float(rng.uniform(0.9, 1)), float(rng.uniform(0.05, 1))))
+        objects.append(
+            (
+                y0,
+                y0 + int(rng.integers(6, height // 3)),
+                x0,
+                x0 + int(rng.integers(6, width // 3)),
+                1.0,
+                float(rng.uniform(0.9, 1)),
+                float(rng.uniform(0.05, 1)),
+            )
+        )
     return draw(height, width, objects)

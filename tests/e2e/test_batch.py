@@ -1,4 +1,5 @@
 """Batches of pairs: a Dask cluster equals the serial run, killed workers, resume, faults."""
+
 import dataclasses
 import errno
 import json
@@ -17,8 +18,8 @@ import pytest
 
 from addon.core.errors import InputError
 from addon.core.pipeline import DetectParams
-from tests.core.fixtures_3rscan import make_tiny_3rscan
 from headless.batch import SUMMARY_NAME, output_problem, run_batch
+from tests.core.fixtures_3rscan import make_tiny_3rscan
 
 REPO = Path(__file__).resolve().parents[2]
 PARAMS = DetectParams(renderer="embree", max_views=6, width=96, method="seeds")
@@ -42,8 +43,9 @@ def make_batch_root(root: Path) -> list:
         scans.append({**base, "reference": rid})
     same = res[:-5] + "same4"
     shutil.copytree(root / ref, root / same)
-    scans.append({"reference": same, "transform": np.eye(4).reshape(-1).tolist(),
-                  "rigid": [], "removed": [], "nonrigid": []})
+    scans.append(
+        {"reference": same, "transform": np.eye(4).reshape(-1).tolist(), "rigid": [], "removed": [], "nonrigid": []}
+    )
     (root / "3RScan.json").write_text(json.dumps(index))
     return [res, *copies, same]
 
@@ -58,9 +60,17 @@ def batch_root(tmp_path_factory):
 def cluster():
     from distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, host="127.0.0.1",
-                      dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}) as c, \
-            Client(c) as client:
+    with (
+        LocalCluster(
+            n_workers=2,
+            processes=True,
+            threads_per_worker=1,
+            host="127.0.0.1",
+            dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+        ) as c,
+        Client(c) as client,
+    ):
         yield c, client
 
 
@@ -97,9 +107,9 @@ def test_serial_run_writes_every_pair_and_summary(batch_root, serial_run):
     assert len(objects_of(out / ids[0])) >= 1 and objects_of(out / ids[3]) == []
     assert objects_of(out / ids[1]) == objects_of(out / ids[0])
     # One progress line per pair, counting up, with the time left until the last.
-    per_pair = [l for l in lines if l.startswith("[")]
-    assert [re.match(r"\[(\d)/4\]", l).group(1) for l in per_pair] == ["1", "2", "3", "4"]
-    assert all("left, about" in l for l in per_pair[:3]) and "all pairs finished" in per_pair[3]
+    per_pair = [line for line in lines if line.startswith("[")]
+    assert [re.match(r"\[(\d)/4\]", line).group(1) for line in per_pair] == ["1", "2", "3", "4"]
+    assert all("left, about" in line for line in per_pair[:3]) and "all pairs finished" in per_pair[3]
     assert sorted(os.listdir(out)) == sorted(ids + [SUMMARY_NAME])
 
 
@@ -107,8 +117,7 @@ def test_dask_cluster_equals_serial(batch_root, serial_run, cluster, tmp_path):
     root, ids = batch_root
     serial_out = serial_run[0]
     c, client = cluster
-    summary = run_batch(root, ids, PARAMS, tmp_path / "out", scheduler=c.scheduler_address,
-                        progress=lambda line: None)
+    summary = run_batch(root, ids, PARAMS, tmp_path / "out", scheduler=c.scheduler_address, progress=lambda line: None)
     assert summary.exit_code == 0 and summary.totals["done"] == 4
     for rid in ids:
         assert objects_of(tmp_path / "out" / rid) == objects_of(serial_out / rid), rid
@@ -155,15 +164,14 @@ def test_local_workers_and_a_bad_pair(batch_root, tmp_path):
     root, ids = batch_root
     lines = []
     params = dataclasses.replace(PARAMS, renderer="cycles")
-    summary = run_batch(root, [ids[0], "not-a-rescan"], params, tmp_path / "out", workers=2,
-                        progress=lines.append)
+    summary = run_batch(root, [ids[0], "not-a-rescan"], params, tmp_path / "out", workers=2, progress=lines.append)
     assert summary.exit_code == 2
     rec = {r["rescan"]: r for r in summary.pairs}
     assert rec[ids[0]]["status"] == "done" and not rec[ids[0]]["worker"].endswith(f":{os.getpid()}")
     bad = rec["not-a-rescan"]
     assert bad["status"] == "failed" and bad["error"] == "input"
     assert "3RScan.json" in bad["reason"] and "not listed" in bad["reason"]
-    assert any("not-a-rescan: FAILED (input)" in l for l in lines)
+    assert any("not-a-rescan: FAILED (input)" in line for line in lines)
     assert json.loads((tmp_path / "out" / SUMMARY_NAME).read_text())["totals"]["failed_input"] == 1
 
 
@@ -195,7 +203,7 @@ def test_resume_skips_complete_pairs_and_reruns_corrupted(batch_root, serial_run
     out = tmp_path / "out"
     shutil.copytree(serial_run[0], out)
     a, b, c, d = ids
-    (out / a / "report.png").unlink()                       # incomplete
+    (out / a / "report.png").unlink()  # incomplete
     (out / b / "changes.json").write_text('{"version": 1, "resc')  # not the file the tool wrote
     # A writer killed while it moved files in: its manifest says the commit did not finish.
     manifest = json.loads((out / c / MANIFEST).read_text())
@@ -214,15 +222,14 @@ def test_resume_skips_complete_pairs_and_reruns_corrupted(batch_root, serial_run
         run_batch(root, ids, PARAMS, out, resume=True, progress=lines.append)
     summary = run_batch(root, ids, PARAMS, out, resume=True, progress=lines.append, force=True)
     rec = {r["rescan"]: r for r in summary.pairs}
-    assert {i: r["status"] for i, r in rec.items()} == {a: "done", b: "failed", c: "done",
-                                                        d: "skipped"}
+    assert {i: r["status"] for i, r in rec.items()} == {a: "done", b: "failed", c: "done", d: "skipped"}
     # b's changes.json is no longer the tool's: it is never overwritten.
     assert rec[b]["error"] == "input" and "not written by this tool" in rec[b]["reason"]
     assert (out / b / "changes.json").read_text() == '{"version": 1, "resc'
     assert f"{a}: run again: report.png is missing or empty" in lines
     assert any(line.startswith(f"{c}: run again: its last write did not finish") for line in lines)
     assert any(line.startswith("4 pairs: 1 complete already") for line in lines)
-    assert (out / d / "changes.json").stat().st_mtime_ns == mtimes[d]   # untouched
+    assert (out / d / "changes.json").stat().st_mtime_ns == mtimes[d]  # untouched
     for i in (a, c):
         assert (out / i / "changes.json").stat().st_mtime_ns > mtimes[i]
     assert all(output_problem(out / i, i) is None for i in (a, c, d))
@@ -314,10 +321,12 @@ except KeyboardInterrupt:
 def test_sigterm_leaves_no_partial_output_and_no_workers(batch_root, tmp_path):
     root, ids = batch_root
     out = tmp_path / "out"
-    script = SIGTERM_SCRIPT.format(repo=str(REPO), root=str(root), ids=ids, out=str(out),
-                                   params=dataclasses.asdict(PARAMS))
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, cwd=tmp_path)
+    script = SIGTERM_SCRIPT.format(
+        repo=str(REPO), root=str(root), ids=ids, out=str(out), params=dataclasses.asdict(PARAMS)
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=tmp_path
+    )
     try:
         for line in proc.stdout:  # wait until a pair finished, so that others are running
             if line.startswith("[1/4]"):

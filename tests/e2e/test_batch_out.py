@@ -1,4 +1,5 @@
 """The --all batch folder follows the output-folder rules (issue 13)."""
+
 import os
 import shutil
 
@@ -6,8 +7,8 @@ import pytest
 
 from addon.core.errors import InputError
 from headless.batch import SUMMARY_NAME, output_problem, run_batch
-from tests.core.fixtures_3rscan import make_tiny_3rscan
 from test_batch import PARAMS
+from tests.core.fixtures_3rscan import make_tiny_3rscan
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def test_batch_folder_with_a_users_file_refused_then_kept_with_force(tiny, tmp_p
     (out / "notes.txt").write_text("mine")
     with pytest.raises(InputError, match="notes.txt"):
         run_batch(root, [rid], PARAMS, out, progress=lambda line: None)
-    assert os.listdir(out) == ["notes.txt"]           # refused before any pair ran
+    assert os.listdir(out) == ["notes.txt"]  # refused before any pair ran
     summary = run_batch(root, [rid], PARAMS, out, progress=lambda line: None, force=True)
     assert summary.totals["done"] == 1
     assert (out / "notes.txt").read_text() == "mine" and output_problem(out / rid, rid) is None
@@ -41,7 +42,7 @@ def test_previous_batch_folder_rerun_and_a_file_refused(tiny, tmp_path):
     out = tmp_path / "out"
     run_batch(root, [rid], PARAMS, out, progress=lambda line: None)
     first = (out / rid / "changes.json").stat().st_mtime_ns
-    run_batch(root, [rid], PARAMS, out, progress=lambda line: None)   # ours: no --force needed
+    run_batch(root, [rid], PARAMS, out, progress=lambda line: None)  # ours: no --force needed
     assert (out / rid / "changes.json").stat().st_mtime_ns != first
     shutil.rmtree(out)
     out.write_text("a file")

@@ -1,4 +1,5 @@
 """The detect CLI: outputs on disk, exit codes, one-line errors, atomic writes."""
+
 import json
 import subprocess
 import sys
@@ -26,17 +27,26 @@ def generic_pair(tmp_path_factory):
     ref, res = room["reference"], room["rescan"]
     # Store the rescan in its own frame, as scanners do, with the true transform beside it.
     a = np.radians(20)
-    T = np.array([[np.cos(a), -np.sin(a), 0, 0.3], [np.sin(a), np.cos(a), 0, -0.2],
-                  [0, 0, 1, 0.05], [0, 0, 0, 1]])  # rescan -> reference
+    T = np.array(
+        [[np.cos(a), -np.sin(a), 0, 0.3], [np.sin(a), np.cos(a), 0, -0.2], [0, 0, 1, 0.05], [0, 0, 0, 1]]
+    )  # rescan -> reference
     Tinv = np.linalg.inv(T)
     own = res.transformed(Tinv)
     write_ply(d / "ref.ply", ref.vertices, ref.faces, ref.colors)
     write_ply(d / "rescan.ply", own.vertices, own.faces, own.colors)
     np.savetxt(d / "T.txt", T)
     intr = own.frames.intrinsics
-    frames = {"intrinsics": {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy,
-                             "width": intr.width, "height": intr.height},
-              "frames": [{"pose": p.reshape(-1).tolist()} for p in own.frames.poses]}
+    frames = {
+        "intrinsics": {
+            "fx": intr.fx,
+            "fy": intr.fy,
+            "cx": intr.cx,
+            "cy": intr.cy,
+            "width": intr.width,
+            "height": intr.height,
+        },
+        "frames": [{"pose": p.reshape(-1).tolist()} for p in own.frames.poses],
+    }
     (d / "frames.json").write_text(json.dumps(frames))
     return d, room, own
 
@@ -44,17 +54,30 @@ def generic_pair(tmp_path_factory):
 def test_detect_writes_every_output(generic_pair, tmp_path):
     d, room, own = generic_pair
     out = tmp_path / "out"
-    r = run_cli("detect", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
-                "--transform", str(d / "T.txt"), "--frames", str(d / "frames.json"),
-                "--renderer", "embree", "--out", str(out), "--debug", str(tmp_path / "why"))
+    r = run_cli(
+        "detect",
+        "--reference",
+        str(d / "ref.ply"),
+        "--rescan-mesh",
+        str(d / "rescan.ply"),
+        "--transform",
+        str(d / "T.txt"),
+        "--frames",
+        str(d / "frames.json"),
+        "--renderer",
+        "embree",
+        "--out",
+        str(out),
+        "--debug",
+        str(tmp_path / "why"),
+    )
     assert r.returncode == 0, r.stderr
     changes = json.loads((out / "changes.json").read_text())
     why = json.loads((tmp_path / "why" / "debug.json").read_text())
     flagged = [x for x in why["regions"] if x["kind"] == "changed"]
     assert sorted(x["id"] for x in flagged) == sorted(o["id"] for o in changes["objects"])
     # Each flagged object says why: its component's seed share, or its own kept seeds.
-    assert all(x["changed_supervoxels_by_share"] + x["changed_supervoxels_kept_seeds"] > 0
-               for x in flagged)
+    assert all(x["changed_supervoxels_by_share"] + x["changed_supervoxels_kept_seeds"] > 0 for x in flagged)
     assert changes["version"] == 1 and changes["objects"]
     types = {o["type"] for o in changes["objects"]}
     assert types <= {"added", "removed", "moved"}
@@ -72,17 +95,20 @@ def test_detect_writes_every_output(generic_pair, tmp_path):
     assert not list(tmp_path.glob(".out.tmp-*"))  # no temp folder left behind
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["detect", "--out", "x"], "name a scan pair"),
-    (["detect", "--reference", "missing.ply", "--rescan-mesh", "missing2.ply", "--out", "x"], "missing.ply"),
-    (["detect", "--3rscan", "nowhere", "--rescan", "abc", "--out", "x"], "nowhere"),
-    (["detect", "--method", "magic", "--out", "x"], "method"),
-    (["detect", "--lam", "-1", "--reference", "a", "--rescan-mesh", "b", "--out", "x"], "lam"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["detect", "--out", "x"], "name a scan pair"),
+        (["detect", "--reference", "missing.ply", "--rescan-mesh", "missing2.ply", "--out", "x"], "missing.ply"),
+        (["detect", "--3rscan", "nowhere", "--rescan", "abc", "--out", "x"], "nowhere"),
+        (["detect", "--method", "magic", "--out", "x"], "method"),
+        (["detect", "--lam", "-1", "--reference", "a", "--rescan-mesh", "b", "--out", "x"], "lam"),
+    ],
+)
 def test_bad_input_exit_2_one_line(args, needle, tmp_path):
     r = run_cli(*args, cwd=tmp_path)
     assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and needle in lines[0], r.stderr
     assert "Traceback" not in r.stderr
 

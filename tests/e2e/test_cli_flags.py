@@ -1,5 +1,6 @@
 """Every flag does what it says (issue 13): booleans, validation before work, --max-views,
 output folders the CLI refuses."""
+
 import dataclasses
 import json
 import os
@@ -28,11 +29,10 @@ def value_of(field):
     if t is bool:
         return st.booleans()
     if t is int:
-        return st.integers(-10**9, 10**9)
+        return st.integers(-(10**9), 10**9)
     if t is float:
         return st.floats(allow_nan=False, allow_infinity=False)
-    return st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\0"),
-                   max_size=20)
+    return st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\0"), max_size=20)
 
 
 FIELDS = dataclasses.fields(DetectParams)
@@ -87,28 +87,40 @@ def test_boolean_flags_both_ways_and_no_bool_from_text():
         assert getattr(parse(f"--{flag}"), name) is True
 
 
-@pytest.mark.parametrize("flag,value,needle", [
-    ("--lam", "0", "--lam must be a positive number"),
-    ("--lam", "nan", "--lam"),
-    ("--voxel", "-0.1", "--voxel"),
-    ("--photo-gamma", "0", "--photo-gamma"),
-    ("--c2c-tau", "0", "--c2c-tau"),
-    ("--min-seed-share", "0", "--min-seed-share must lie in (0, 1]"),
-    ("--seed-view-share", "1.5", "--seed-view-share"),
-    ("--unary-seed", "0.5", "--unary-seed"),
-    ("--max-views", "0", "--max-views"),
-    ("--min-vertices", "0", "--min-vertices"),
-    ("--mask-weight", "most", "--mask-weight"),
-    ("--split-min-supervoxels", "0", "--split-min-supervoxels must be >= 1"),
-    ("--split-min-standing", "-1", "--split-min-standing must be >= 0 (0: off)"),
-    ("--enclave-max-supervoxels", "-1", "--enclave-max-supervoxels must be >= 0 (0: off)"),
-])
+@pytest.mark.parametrize(
+    "flag,value,needle",
+    [
+        ("--lam", "0", "--lam must be a positive number"),
+        ("--lam", "nan", "--lam"),
+        ("--voxel", "-0.1", "--voxel"),
+        ("--photo-gamma", "0", "--photo-gamma"),
+        ("--c2c-tau", "0", "--c2c-tau"),
+        ("--min-seed-share", "0", "--min-seed-share must lie in (0, 1]"),
+        ("--seed-view-share", "1.5", "--seed-view-share"),
+        ("--unary-seed", "0.5", "--unary-seed"),
+        ("--max-views", "0", "--max-views"),
+        ("--min-vertices", "0", "--min-vertices"),
+        ("--mask-weight", "most", "--mask-weight"),
+        ("--split-min-supervoxels", "0", "--split-min-supervoxels must be >= 1"),
+        ("--split-min-standing", "-1", "--split-min-standing must be >= 0 (0: off)"),
+        ("--enclave-max-supervoxels", "-1", "--enclave-max-supervoxels must be >= 0 (0: off)"),
+    ],
+)
 def test_bad_values_refused_before_any_work(generic_pair, tmp_path, flag, value, needle):  # noqa: F811
     d, _, _ = generic_pair
     with pytest.raises(InputError) as e:  # a choice at parsing, a range by validate()
-        args = build_parser().parse_args(["detect", "--reference", str(d / "ref.ply"),
-                                          "--rescan-mesh", str(d / "rescan.ply"),
-                                          "--out", str(tmp_path / "o"), f"{flag}={value}"])
+        args = build_parser().parse_args(
+            [
+                "detect",
+                "--reference",
+                str(d / "ref.ply"),
+                "--rescan-mesh",
+                str(d / "rescan.ply"),
+                "--out",
+                str(tmp_path / "o"),
+                f"{flag}={value}",
+            ]
+        )
         params_from_args(args)
     assert needle in str(e.value)
     with pytest.raises(InputError, match="must be float"):
@@ -118,8 +130,19 @@ def test_bad_values_refused_before_any_work(generic_pair, tmp_path, flag, value,
 def test_lam_0_refused_by_the_cli_before_loading(generic_pair, tmp_path):  # noqa: F811
     d, _, _ = generic_pair
     t0 = time.perf_counter()
-    r = run_cli("detect", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
-                "--renderer", "embree", "--lam", "0", "--out", str(tmp_path / "o"))
+    r = run_cli(
+        "detect",
+        "--reference",
+        str(d / "ref.ply"),
+        "--rescan-mesh",
+        str(d / "rescan.ply"),
+        "--renderer",
+        "embree",
+        "--lam",
+        "0",
+        "--out",
+        str(tmp_path / "o"),
+    )
     assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
     assert "--lam must be a positive number" in r.stderr
     assert r.stdout == ""  # no stage started (not even the pair's name line)
@@ -131,9 +154,23 @@ def test_users_file_in_out_survives(generic_pair, tmp_path):  # noqa: F811
     out = tmp_path / "results"
     out.mkdir()
     (out / "notes.txt").write_text("my notes")
-    base = ["detect", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
-            "--transform", str(d / "T.txt"), "--renderer", "embree", "--method", "seeds",
-            "--max-views", "4", "--width", "96"]
+    base = [
+        "detect",
+        "--reference",
+        str(d / "ref.ply"),
+        "--rescan-mesh",
+        str(d / "rescan.ply"),
+        "--transform",
+        str(d / "T.txt"),
+        "--renderer",
+        "embree",
+        "--method",
+        "seeds",
+        "--max-views",
+        "4",
+        "--width",
+        "96",
+    ]
     r = run_cli(*base, "--out", str(out))
     assert r.returncode == 2 and "notes.txt" not in r.stderr and "--force" in r.stderr
     assert r.stdout == "" and os.listdir(out) == ["notes.txt"]
@@ -148,9 +185,19 @@ def test_users_file_in_out_survives(generic_pair, tmp_path):  # noqa: F811
 
 def test_no_pair_moves_and_max_views_with_auto_viewpoints(generic_pair, tmp_path):  # noqa: F811
     d, _, _ = generic_pair
-    pair = ["detect", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
-            "--transform", str(d / "T.txt"), "--frames", str(d / "frames.json"),
-            "--renderer", "embree"]
+    pair = [
+        "detect",
+        "--reference",
+        str(d / "ref.ply"),
+        "--rescan-mesh",
+        str(d / "rescan.ply"),
+        "--transform",
+        str(d / "T.txt"),
+        "--frames",
+        str(d / "frames.json"),
+        "--renderer",
+        "embree",
+    ]
     types = {}
     for flag in ("--pair-moves", "--no-pair-moves"):
         out = tmp_path / flag
@@ -165,8 +212,7 @@ def test_no_pair_moves_and_max_views_with_auto_viewpoints(generic_pair, tmp_path
     assert {"added", "removed"} <= set(types["--no-pair-moves"])
 
     out = tmp_path / "auto"
-    r = run_cli(*pair, "--viewpoints", "auto", "--max-views", "5", "--method", "seeds",
-                "--out", str(out))
+    r = run_cli(*pair, "--viewpoints", "auto", "--max-views", "5", "--method", "seeds", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "changes.json").read_text())["params"]["views"] == 5
 
@@ -177,11 +223,15 @@ def test_rejected_alignment_is_not_reported_as_refined(monkeypatch):
 
     room = changing_room()
     lines = []
-    monkeypatch.setattr(align, "refine_alignment", lambda *a, **k: (
-        np.eye(4), {"accepted": False, "reason": "too few points", "translation_m": 0.3,
-                    "rotation_deg": 4.0}))
-    run = Detection(room["reference"], room["rescan"], DetectParams(renderer="embree"),
-                    log=lines.append)
+    monkeypatch.setattr(
+        align,
+        "refine_alignment",
+        lambda *a, **k: (
+            np.eye(4),
+            {"accepted": False, "reason": "too few points", "translation_m": 0.3, "rotation_deg": 4.0},
+        ),
+    )
+    run = Detection(room["reference"], room["rescan"], DetectParams(renderer="embree"), log=lines.append)
     run._refine_alignment()
     assert not any("refined" in line for line in lines)
     assert any("alignment kept as given" in line and "too few points" in line for line in lines)
@@ -189,9 +239,21 @@ def test_rejected_alignment_is_not_reported_as_refined(monkeypatch):
 
 def test_render_out_follows_the_folder_rules(generic_pair, tmp_path):  # noqa: F811
     d, _, _ = generic_pair
-    base = ["render", "--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply"),
-            "--transform", str(d / "T.txt"), "--renderer", "embree", "--max-views", "2",
-            "--width", "64"]
+    base = [
+        "render",
+        "--reference",
+        str(d / "ref.ply"),
+        "--rescan-mesh",
+        str(d / "rescan.ply"),
+        "--transform",
+        str(d / "T.txt"),
+        "--renderer",
+        "embree",
+        "--max-views",
+        "2",
+        "--width",
+        "64",
+    ]
     out = tmp_path / "renders"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
@@ -212,8 +274,19 @@ def test_blender_command_line_shares_the_flags():
     """``blender -c scan_changes detect`` parses with the same flag builder as headless/run.py."""
     from addon import cli
 
-    argv = ["detect", "--reference", "a.ply", "--rescan-mesh", "b.ply", "--out", "o",
-            "--no-pair-moves", "--lam", "0.3", "--force"]
+    argv = [
+        "detect",
+        "--reference",
+        "a.ply",
+        "--rescan-mesh",
+        "b.ply",
+        "--out",
+        "o",
+        "--no-pair-moves",
+        "--lam",
+        "0.3",
+        "--force",
+    ]
     ours = cli.build_parser().parse_args(argv)
     theirs = build_parser().parse_args(argv)
     assert params_from_args(ours) == params_from_args(theirs)

@@ -1,10 +1,11 @@
 """Explanations of a run (run.py detect --debug): why an object was flagged, why seeds were lost."""
+
 import json
 
 import pytest
 
 from addon.core.explain import explain_region, explain_run
-from addon.core.pipeline import DetectParams, Detection
+from addon.core.pipeline import Detection, DetectParams
 from scenes import changing_room
 
 

@@ -5,13 +5,14 @@ demo's OBJ to float64). Before positions were rounded in the pipeline, that diff
 at most 0.24 um moved vertices across VCCS voxel edges and changed the demo's result by
 one object (15 changes from the command line, 16 in Blender).
 """
+
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from addon.core.io_3rscan import load_3rscan_pair
-from addon.core.pipeline import DetectParams, Detection
+from addon.core.pipeline import Detection, DetectParams
 
 DEMO = Path(__file__).resolve().parents[2] / "assets" / "demo"
 RESCAN = "e25ba4c4-b70f-7fb9-532a-9b4f0cd51606"

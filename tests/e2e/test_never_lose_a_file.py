@@ -1,6 +1,7 @@
 """Issue 29, "Never lose a file, round two": the command line as a careful and a hostile
 user drive it. Every refused run exits 2 with one line, before any work, and leaves every
 file of the user's byte-identical."""
+
 import json
 import os
 import shutil
@@ -11,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fuzz_outputs import snapshot
 
 from addon.core.io_mesh import write_ply
 from addon.core.outputs import MANIFEST
+from fuzz_outputs import snapshot
 from tests.core.fixtures_3rscan import make_tiny_3rscan
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -23,10 +24,7 @@ FAST = ["--renderer", "embree", "--method", "seeds", "--max-views", "4", "--widt
 
 
 def run_cli(*args, cwd=None, timeout=600):
-    return subprocess.run(RUN + [str(a) for a in args], capture_output=True, text=True,
-                          cwd=cwd, timeout=timeout)
-
-
+    return subprocess.run(RUN + [str(a) for a in args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
 
 
 def refused(r, needle):
@@ -68,8 +66,15 @@ def test_hostile_manifest_deletes_nothing_outside(tiny, tmp_path):
     abs_victim.write_text("two")
     out = tmp_path / "out"
     out.mkdir()
-    (out / MANIFEST).write_text(json.dumps({"tool": "scan-changes", "version": 2, "files": {
-        "../victim.txt": {"kind": "detect"}, str(abs_victim): {"kind": "detect"}}}))
+    (out / MANIFEST).write_text(
+        json.dumps(
+            {
+                "tool": "scan-changes",
+                "version": 2,
+                "files": {"../victim.txt": {"kind": "detect"}, str(abs_victim): {"kind": "detect"}},
+            }
+        )
+    )
     refused(detect(tiny, "--out", out, "--force"), "not a plain name")
     assert victim.read_text() == "one" and abs_victim.read_text() == "two"
 
@@ -87,7 +92,7 @@ def test_debug_and_save_blend_never_overwrite_a_users_file(tiny, tmp_path):
     refused(detect(tiny, "--out", tmp_path / "o1", "--debug", why, "--force"), "debug.json")
     refused(detect(tiny, "--out", tmp_path / "o2", "--save-blend", blend, "--force"), "scene.blend")
     refused(detect(tiny, "--out", tmp_path / "o3", "--debug", a_file), "not a folder")
-    assert snapshot(tmp_path) == before      # nothing written, no output folder made
+    assert snapshot(tmp_path) == before  # nothing written, no output folder made
 
 
 def test_debug_and_blend_rerun_replace_their_own_files(tiny, tmp_path):
@@ -111,7 +116,7 @@ def test_out_is_written_into_not_replaced(tiny, tmp_path):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "link").is_symlink() and (real / "changes.json").is_file()
     assert os.stat(real).st_mode & 0o7777 == 0o2775
-    assert sorted(os.listdir(tmp_path)) == ["link", "real"]     # no .elink.old-PID beside it
+    assert sorted(os.listdir(tmp_path)) == ["link", "real"]  # no .elink.old-PID beside it
     here = tmp_path / "here"
     here.mkdir()
     r = detect(tiny, "--out", ".", cwd=here)
@@ -137,14 +142,26 @@ def test_output_paths_refused_before_any_work(tiny, tmp_path):
 def test_width_and_views_bounded_by_memory(tiny, tmp_path):
     """Item 9: --width 100000 was a 55.9 GiB allocation traceback at render."""
     refused(detect(tiny, "--out", tmp_path / "o", "--width", "100000"), "--width")
-    r = run_cli("detect", "--3rscan", tiny[0], "--rescan", tiny[1], "--renderer", "embree",
-                "--width", "8000", "--max-views", "2000", "--out", tmp_path / "o")
+    r = run_cli(
+        "detect",
+        "--3rscan",
+        tiny[0],
+        "--rescan",
+        tiny[1],
+        "--renderer",
+        "embree",
+        "--width",
+        "8000",
+        "--max-views",
+        "2000",
+        "--out",
+        tmp_path / "o",
+    )
     refused(r, "GiB")
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("value, needle", [(1.5, "neither 0-1 nor"), (-0.2, "negative"),
-                                           (300.0, "neither 0-1 nor")])
+@pytest.mark.parametrize("value, needle", [(1.5, "neither 0-1 nor"), (-0.2, "negative"), (300.0, "neither 0-1 nor")])
 def test_colours_out_of_range_are_refused_not_clipped(tmp_path, value, needle):
     """Item 10: float colours above 1 were clipped to white, rc 0."""
     from scenes import changing_room
@@ -154,13 +171,19 @@ def test_colours_out_of_range_are_refused_not_clipped(tmp_path, value, needle):
     colors = ref.colors.astype(np.float64).copy()
     colors[0] = value
     ply = tmp_path / "ref.ply"
-    write_ply(ply, ref.vertices, ref.faces, None,
-              vertex_properties={"red": colors[:, 0].astype(np.float32),
-                                 "green": colors[:, 1].astype(np.float32),
-                                 "blue": colors[:, 2].astype(np.float32)})
+    write_ply(
+        ply,
+        ref.vertices,
+        ref.faces,
+        None,
+        vertex_properties={
+            "red": colors[:, 0].astype(np.float32),
+            "green": colors[:, 1].astype(np.float32),
+            "blue": colors[:, 2].astype(np.float32),
+        },
+    )
     write_ply(tmp_path / "res.ply", res.vertices, res.faces, res.colors)
-    r = run_cli("detect", "--reference", ply, "--rescan-mesh", tmp_path / "res.ply",
-                "--out", tmp_path / "out", *FAST)
+    r = run_cli("detect", "--reference", ply, "--rescan-mesh", tmp_path / "res.ply", "--out", tmp_path / "out", *FAST)
     refused(r, needle)
     assert "ref.ply" in r.stderr
 
@@ -169,9 +192,17 @@ def test_whole_number_float_colours_read_as_0_255(tmp_path):
     from addon.core.io_mesh import read_mesh
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)
-    write_ply(tmp_path / "m.ply", v, np.array([[0, 1, 2]]), None, vertex_properties={
-        "red": np.array([255, 0, 51], np.float32), "green": np.zeros(3, np.float32),
-        "blue": np.zeros(3, np.float32)})
+    write_ply(
+        tmp_path / "m.ply",
+        v,
+        np.array([[0, 1, 2]]),
+        None,
+        vertex_properties={
+            "red": np.array([255, 0, 51], np.float32),
+            "green": np.zeros(3, np.float32),
+            "blue": np.zeros(3, np.float32),
+        },
+    )
     assert np.allclose(read_mesh(tmp_path / "m.ply").colors[:, 0], [1.0, 0.0, 0.2])
 
 
@@ -192,23 +223,45 @@ def test_messages_name_the_real_problem(tiny, tmp_path):
     (tmp_path / "T.txt").write_text("nan 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
     write_ply(tmp_path / "a.ply", v, np.array([[0, 1, 2], [0, 1, 3]]))
-    refused(run_cli("detect", "--reference", tmp_path / "a.ply", "--rescan-mesh", tmp_path / "a.ply",
-                    "--transform", tmp_path / "T.txt", "--out", tmp_path / "o"), "NaN")
+    refused(
+        run_cli(
+            "detect",
+            "--reference",
+            tmp_path / "a.ply",
+            "--rescan-mesh",
+            tmp_path / "a.ply",
+            "--transform",
+            tmp_path / "T.txt",
+            "--out",
+            tmp_path / "o",
+        ),
+        "NaN",
+    )
     # A 2-vertex mesh with --frames blamed frames.json.
     write_ply(tmp_path / "two.ply", v[:2], None)
-    frames = {"intrinsics": {"fx": 40, "fy": 40, "cx": 32, "cy": 24, "width": 64, "height": 48},
-              "frames": [{"pose": np.eye(4).reshape(-1).tolist()}]}
+    frames = {
+        "intrinsics": {"fx": 40, "fy": 40, "cx": 32, "cy": 24, "width": 64, "height": 48},
+        "frames": [{"pose": np.eye(4).reshape(-1).tolist()}],
+    }
     (tmp_path / "frames.json").write_text(json.dumps(frames))
-    r = run_cli("detect", "--reference", tmp_path / "a.ply", "--rescan-mesh", tmp_path / "two.ply",
-                "--frames", tmp_path / "frames.json", "--out", tmp_path / "o")
+    r = run_cli(
+        "detect",
+        "--reference",
+        tmp_path / "a.ply",
+        "--rescan-mesh",
+        tmp_path / "two.ply",
+        "--frames",
+        tmp_path / "frames.json",
+        "--out",
+        tmp_path / "o",
+    )
     refused(r, "two.ply")
     assert "frames.json" not in r.stderr
     # A rescan listed twice was dropped silently.
     twice = _index_with(root, tmp_path / "a", lambda ix: ix[0]["scans"].append(dict(ix[0]["scans"][0])))
     refused(run_cli("detect", "--3rscan", twice, "--all", "--out", tmp_path / "o"), "listed twice")
     # A scan folder "../outside" was read from outside the root.
-    outside = _index_with(root, tmp_path / "b",
-                          lambda ix: ix[0]["scans"][0].update(reference="../outside"))
+    outside = _index_with(root, tmp_path / "b", lambda ix: ix[0]["scans"][0].update(reference="../outside"))
     for args in (["--rescan", "../outside"], ["--all"]):
         r = run_cli("detect", "--3rscan", outside, *args, "--out", tmp_path / "o")
         refused(r, "not a plain folder name")
@@ -226,8 +279,20 @@ def test_resume_redoes_pairs_made_otherwise(tiny, tmp_path):
     """Item 11: --resume skipped pairs computed with other parameters."""
     root, rid = tiny
     out = tmp_path / "batch"
-    base = ["detect", "--3rscan", root, "--all", "--out", out, "--renderer", "embree",
-            "--max-views", "4", "--width", "64"]
+    base = [
+        "detect",
+        "--3rscan",
+        root,
+        "--all",
+        "--out",
+        out,
+        "--renderer",
+        "embree",
+        "--max-views",
+        "4",
+        "--width",
+        "64",
+    ]
     r = run_cli(*base, "--method", "seeds", "--resume")
     assert r.returncode == 0, r.stderr
     first = json.loads((out / rid / "changes.json").read_text())
@@ -255,17 +320,38 @@ def test_workers_bounded_and_sigint_stops_a_cluster_run(tiny, tmp_path):
     stop them in 40 s."""
     import signal
 
-    root = _index_with(tiny[0], tmp_path, lambda ix: ix[0]["scans"].extend(
-        dict(ix[0]["scans"][0], reference=f"{tiny[1]}-{i}") for i in range(4)))
+    root = _index_with(
+        tiny[0],
+        tmp_path,
+        lambda ix: ix[0]["scans"].extend(dict(ix[0]["scans"][0], reference=f"{tiny[1]}-{i}") for i in range(4)),
+    )
     for i in range(4):
         shutil.copytree(root / tiny[1], root / f"{tiny[1]}-{i}")
     log = tmp_path / "stderr.txt"
     with open(log, "w") as err:
-        proc = subprocess.Popen(RUN + ["detect", "--3rscan", str(root), "--all", "--workers", "64",
-                                       "--out", str(tmp_path / "out"), "--renderer", "embree",
-                                       "--max-views", "4", "--width", "64"],
-                                stdout=subprocess.PIPE, stderr=err, text=True,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            RUN
+            + [
+                "detect",
+                "--3rscan",
+                str(root),
+                "--all",
+                "--workers",
+                "64",
+                "--out",
+                str(tmp_path / "out"),
+                "--renderer",
+                "embree",
+                "--max-views",
+                "4",
+                "--width",
+                "64",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+            start_new_session=True,
+        )
     try:
         lines = []
         for line in proc.stdout:
@@ -273,9 +359,9 @@ def test_workers_bounded_and_sigint_stops_a_cluster_run(tiny, tmp_path):
             if "to run in" in line:
                 break
         assert any("--workers 64 lowered to" in line for line in lines), lines
-        time.sleep(4)                            # the cluster starting or its first pairs
+        time.sleep(4)  # the cluster starting or its first pairs
         t0 = time.perf_counter()
-        os.killpg(proc.pid, signal.SIGINT)       # Ctrl-C reaches the whole process group
+        os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the whole process group
         rc = proc.wait(timeout=60)
         took = time.perf_counter() - t0
     finally:

@@ -1,8 +1,9 @@
 """End to end on a small synthetic room: the method finds a moved cabinet's both places."""
+
 import numpy as np
 import pytest
 
-from addon.core.pipeline import DetectParams, Detection
+from addon.core.pipeline import Detection, DetectParams
 from scenes import changing_room
 
 
@@ -23,8 +24,9 @@ def room():
 @pytest.fixture(scope="module")
 def results(room):
     params = DetectParams(renderer="embree", refine_alignment=False)
-    run = Detection(room["reference"], room["rescan"], params,
-                    methods=["sam-depth", "sam-color", "seeds", "photo", "c2c"])
+    run = Detection(
+        room["reference"], room["rescan"], params, methods=["sam-depth", "sam-color", "seeds", "photo", "c2c"]
+    )
     stages = [s for s, _ in run.steps()]
     assert stages[-1] == "done"
     return run.results
@@ -58,8 +60,7 @@ def test_result_contract(room, results):
 
 def test_no_change_no_objects():
     room = changing_room(move=(0.0, 0.0, 0.0))
-    run = Detection(room["reference"], room["rescan"],
-                    DetectParams(renderer="embree", refine_alignment=False))
+    run = Detection(room["reference"], room["rescan"], DetectParams(renderer="embree", refine_alignment=False))
     res = run.run()
     changed = sum(len(o.vertex_indices) for o in res.objects)
     print("changed vertices on an unchanged pair:", changed)
