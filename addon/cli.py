@@ -183,7 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def detect(args) -> dict:
     """Run one pair and write its outputs; returns the summary dict."""
-    from .blender.report import write_report
+    from .blender.report_cycles import write_report
     from .core.outputs import check_detect_output
 
     params = params_from_args(args)

@@ -391,7 +391,7 @@ def pairing_scene(n_objects: int, seed: int = 0, moved_share: float = 0.5, spaci
     import trimesh
     from trimesh.remesh import subdivide_to_size
 
-    from addon.core.result import ChangeObject
+    from addon.core.detection_result import ChangeObject
 
     rng = np.random.default_rng(seed)
     palette = np.array(

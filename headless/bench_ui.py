@@ -61,8 +61,8 @@ def scene_room(spacing: float):
 
 
 def drive(renderer: str) -> dict:
+    from scan_changes.addon.ui.detection_run import BackgroundRun, DetectionRun
     from scan_changes.addon.ui.operators import SCANCHANGES_OT_detect as Op
-    from scan_changes.addon.ui.run import BackgroundRun, DetectionRun
 
     s = bpy.context.scene.scan_changes
     s.renderer, s.pose_source = renderer, "SCAN"

@@ -146,7 +146,7 @@ DRIVER = textwrap.dedent(r"""
         # window event loop a background Blender lacks): the pipeline, Cycles included, in
         # a background process, a timer polling it every 0.1 s, the result applied at the
         # end. Each main-thread stretch is timed.
-        from bl_ext.user_default.scan_changes.addon.ui.run import BackgroundRun, DetectionRun
+        from bl_ext.user_default.scan_changes.addon.ui.detection_run import BackgroundRun, DetectionRun
         s = scene.scan_changes
         s.renderer, s.pose_source = "cycles", "SCAN"
         t0 = time.perf_counter()
@@ -170,7 +170,7 @@ DRIVER = textwrap.dedent(r"""
         check(len(s.results) >= 1, "no changes found")
     step("detect", detect)
     def export():
-        from bl_ext.user_default.scan_changes.addon.blender.results import change_objects
+        from bl_ext.user_default.scan_changes.addon.blender.scene_results import change_objects
         objs = change_objects(scene)
         # Users hide and exclude things: the export must not care.
         lc = next(c for c in bpy.context.view_layer.layer_collection.children

@@ -103,7 +103,7 @@ def _reset_blender():
 def _report_writer():
     """Blender's rendered report.png where bpy imports, else the plain top-view drawing."""
     try:
-        from addon.blender.report import write_report
+        from addon.blender.report_cycles import write_report
     except ImportError:
         return None
     return write_report
@@ -130,7 +130,7 @@ def detect_one(
 
     run, summary = run_detection(pair, params, out_dir, force, report_writer=_report_writer(), inputs=inputs)
     if save_blend:
-        from addon.blender.results import save_results_blend
+        from addon.blender.scene_results import save_results_blend
 
         path = Path(save_blend)
         with atomic_dir(path.parent, blend_kind(path), force=True) as tmp:

@@ -6,7 +6,7 @@
 2. Runs every method on every pair; the stages the methods share (alignment, supervoxels,
    renders, seeds, masks) run once per pair. Predictions go to ``OUT/<method>/<rescan>/
    changes.json``.
-3. Evaluates each method with ``headless/evaluate.py``'s library and writes a table
+3. Evaluates each method with ``headless/benchmark/evaluate.py``'s library and writes a table
    (like the paper's Table 1, plus seconds per pair and where each method's masks came
    from) into README.md between the markers ``<!-- NAME:start -->`` and
    ``<!-- NAME:end -->`` (``--marker NAME``, default ``benchmark``).

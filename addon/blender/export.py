@@ -20,7 +20,7 @@ import numpy as np
 from ..core.errors import InputError
 from ..core.gltf import GlbObject, change_extras, write_glb
 from .mesh import corner_vertices, positions
-from .results import CHANGE_ID_PROP, CHANGE_SCORE, COLOR_ATTRIBUTE, SCAN_INDEX
+from .scene_results import CHANGE_ID_PROP, CHANGE_SCORE, COLOR_ATTRIBUTE, SCAN_INDEX
 
 COMBINED_NAME = "changes.glb"
 

@@ -27,9 +27,9 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from .detection_result import ChangeObject, DetectionResult
 from .errors import InputError
 from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES
-from .result import ChangeObject, DetectionResult
 from .scan import Scan
 
 #: Default C2C distance threshold, metres: above vertex noise plus a small registration

@@ -48,8 +48,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .detection_result import ChangeObject, DetectionResult
 from .errors import InputError
-from .result import ChangeObject, DetectionResult
 from .scan import Scan
 
 if TYPE_CHECKING:  # imported where used: writing GLBs is the only use
@@ -536,7 +536,7 @@ def write_outputs(
         Write into a folder that holds files the tool did not write (they are kept).
     """
     from .io_mesh import write_ply
-    from .report import draw_report
+    from .report_opencv import draw_report
 
     shown = result.listed_only()  # unlisted objects live in changes.json alone
     types = {o.id: o.type for o in shown.objects}

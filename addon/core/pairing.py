@@ -68,11 +68,11 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from trimesh.registration import procrustes
 
+from .detection_result import ChangeObject
 from .errors import InputError
 from .geometry import transform_points
 from .normals import vertex_normals
 from .objects import MIN_OBJECT_VERTICES
-from .result import ChangeObject
 from .scan import Scan
 
 _HIST_BINS = 4  # per RGB channel: coarse, so small shading changes stay in a bin

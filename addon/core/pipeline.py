@@ -4,7 +4,7 @@ One run is a :class:`Detection`. Its :meth:`Detection.steps` generator advances 
 stage and yields ``(stage, fraction)`` so the Blender modal operator can show progress and
 cancel (closing the generator stops the run; nothing is written by this module), and the
 headless CLI can print progress. When the generator is exhausted ``Detection.result``
-holds the :class:`~addon.core.result.DetectionResult`.
+holds the :class:`~addon.core.detection_result.DetectionResult`.
 
 Stages (DESIGN.md §1, :data:`STAGES`), per scan of the pair:
 
@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .detection_result import ChangeObject, DetectionResult
 from .errors import InputError
 
 # DetectParams and its metadata live in params.py; they are imported from here as well
@@ -49,7 +50,6 @@ from .params import (  # noqa: F401
     check_render_memory,
     flag as _flag,
 )
-from .result import ChangeObject, DetectionResult
 from .scan import Frames, Intrinsics, Scan
 
 #: The mask kinds each mask method uses.

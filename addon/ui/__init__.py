@@ -20,7 +20,7 @@ def _import_menu_entry(self, context):
 
 @bpy.app.handlers.persistent
 def _cancel_on_load(*_args):
-    from .run import cancel_active_run
+    from .detection_run import cancel_active_run
 
     cancel_active_run("cancelled by loading a file")
 
@@ -55,7 +55,7 @@ def register():
 
 
 def unregister():
-    from .run import cancel_active_run
+    from .detection_run import cancel_active_run
 
     cancel_active_run("stopped: the add-on was disabled")
     while _cli:

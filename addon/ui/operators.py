@@ -159,7 +159,7 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from .run import BackgroundRun
+        from .detection_run import BackgroundRun
 
         s = getattr(context.scene, "scan_changes", None)
         return (
@@ -171,7 +171,7 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
         )
 
     def _start(self, context):
-        from .run import DetectionRun
+        from .detection_run import DetectionRun
 
         self._run = DetectionRun(context)
 
@@ -215,7 +215,7 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _begin_modal(self, context):
-        from .run import BackgroundRun
+        from .detection_run import BackgroundRun
 
         self._bg = BackgroundRun(self._run).start()
         # No progress_begin: it turns the cursor into a progress counter, which would say
@@ -241,7 +241,7 @@ class SCANCHANGES_OT_detect(bpy.types.Operator):
         _redraw_panels(context)
 
     def modal(self, context, event):
-        """Only polls: the pipeline runs in a background process (see ui/run.py)."""
+        """Only polls: the pipeline runs in a background process (see ui/detection_run.py)."""
         bg = self._bg
         if event.type == "ESC" and event.value == "PRESS":
             bg.cancel("cancelled")
@@ -274,12 +274,12 @@ class SCANCHANGES_OT_cancel(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from .run import BackgroundRun
+        from .detection_run import BackgroundRun
 
         return BackgroundRun.active is not None
 
     def execute(self, context):
-        from .run import BackgroundRun
+        from .detection_run import BackgroundRun
 
         run = BackgroundRun.active
         if run is None:
@@ -303,7 +303,7 @@ class SCANCHANGES_OT_clear(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from ..blender.results import clear_results
+        from ..blender.scene_results import clear_results
 
         s = context.scene.scan_changes
         s.min_confidence_value = s.min_confidence  # the slider keeps its place
@@ -323,12 +323,12 @@ class SCANCHANGES_OT_list_results(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from ..blender.results import change_objects
+        from ..blender.scene_results import change_objects
 
         return bool(change_objects(context.scene))
 
     def execute(self, context):
-        from .run import fill_results_list
+        from .detection_run import fill_results_list
 
         fill_results_list(context.scene)
         return {"FINISHED"}
@@ -353,7 +353,7 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from ..blender.results import change_objects
+        from ..blender.scene_results import change_objects
 
         return bool(change_objects(context.scene))
 
@@ -366,7 +366,7 @@ class SCANCHANGES_OT_export(bpy.types.Operator):
 
     def execute(self, context):
         from ..blender.export import export_changes
-        from ..blender.results import shown_change_objects
+        from ..blender.scene_results import shown_change_objects
 
         try:
             if not self.directory:
@@ -398,7 +398,7 @@ class SCANCHANGES_OT_report(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from ..blender.results import change_objects
+        from ..blender.scene_results import change_objects
 
         return bool(change_objects(context.scene))
 
@@ -416,8 +416,8 @@ class SCANCHANGES_OT_report(bpy.types.Operator):
 
     def execute(self, context):
         """Renders on the UI thread (seconds): the cursor counts the progress meanwhile."""
-        from ..blender.report import render_report, report_path
-        from ..blender.results import result_from_scene
+        from ..blender.report_cycles import render_report, report_path
+        from ..blender.scene_results import result_from_scene
 
         s = context.scene.scan_changes
         wm = context.window_manager

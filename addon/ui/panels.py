@@ -3,7 +3,7 @@
 import bpy
 
 from ..blender.mesh import FRAMES_PROPERTY
-from ..blender.results import change_objects
+from ..blender.scene_results import change_objects
 from .preferences import get_preferences
 
 _TYPE_ICONS = {"added": "ADD", "removed": "REMOVE", "moved": "ARROW_LEFTRIGHT"}
@@ -66,7 +66,7 @@ class SCANCHANGES_PT_main(_Panel, bpy.types.Panel):
             col.prop(s, "renderer")
 
         layout.separator()
-        from .run import BackgroundRun
+        from .detection_run import BackgroundRun
 
         active = BackgroundRun.active
         if active is not None:  # a run in progress: its stage, overall progress, Cancel

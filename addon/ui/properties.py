@@ -92,7 +92,7 @@ class ScanChangesResultItem(bpy.types.PropertyGroup):
 def _get_min_confidence(self):
     """The threshold the scene's result shows at (stored with the result, so a saved file
     or another scene showing it agrees), else the last value set."""
-    from ..blender.results import result_threshold
+    from ..blender.scene_results import result_threshold
 
     threshold = result_threshold(self.id_data)
     return self.min_confidence_value if threshold is None else threshold
@@ -100,7 +100,7 @@ def _get_min_confidence(self):
 
 def _set_min_confidence(self, value):
     """Moving the slider filters the result in place (no run: :func:`.run.show_confidence`)."""
-    from .run import show_confidence
+    from .detection_run import show_confidence
 
     lim = panel_limits("min_confidence")
     value = min(lim["max"], max(lim["min"], float(value)))

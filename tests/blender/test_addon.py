@@ -40,7 +40,7 @@ def _load_package():
 
 
 PKG = _load_package()
-from scan_changes.addon.blender import results as R  # noqa: E402
+from scan_changes.addon.blender import scene_results as R  # noqa: E402
 from scan_changes.addon.blender.mesh import FRAMES_PROPERTY, object_from_scan  # noqa: E402
 from scan_changes.addon.ui.operators import SCANCHANGES_OT_detect as DetectOp  # noqa: E402
 
@@ -214,7 +214,7 @@ def test_detect_writes_results_and_keeps_scans(scene_with_room, room):
     # Exactly what the pipeline finds when called directly on the same scans and settings.
     from scan_changes.addon.blender.mesh import scan_from_object
     from scan_changes.addon.core.pipeline import Detection
-    from scan_changes.addon.ui.run import params_from_settings
+    from scan_changes.addon.ui.detection_run import params_from_settings
 
     with R.original_colors_active(ref), R.original_colors_active(res):
         direct = Detection(scan_from_object(ref), scan_from_object(res), params_from_settings(s)).run()
@@ -262,7 +262,7 @@ def _labels(obj):
 
 def test_cancelled_run_leaves_scene_unchanged(scene_with_room):
     """What the modal operator does on Esc: advance a few timer ticks, then cancel."""
-    from scan_changes.addon.ui.run import DetectionRun
+    from scan_changes.addon.ui.detection_run import DetectionRun
 
     ref, res = scene_with_room
     before = {o.name: (_raw(o.data), sorted(a.name for a in o.data.attributes)) for o in (ref, res)}
@@ -401,7 +401,7 @@ def test_scan_deleted_during_a_run_is_reported_not_applied(scene_with_room):
 
 
 def test_cancel_keeps_previous_results(scene_with_room):
-    from scan_changes.addon.ui.run import DetectionRun
+    from scan_changes.addon.ui.detection_run import DetectionRun
 
     assert bpy.ops.scan_changes.detect() == {"FINISHED"}
     names = [o.name for o in R.change_objects()]
@@ -542,7 +542,7 @@ def test_panels_draw_what_the_issue_asks(scene_with_room):
     assert ("prop", "frames_path") in main
     assert ("label", "Set the SAM model files in the add-on preferences") in main
     assert ("prop", "sam_mode") in main  # the seed-prompted mode is offered with SAM
-    from scan_changes.addon.ui.run import params_from_settings
+    from scan_changes.addon.ui.detection_run import params_from_settings
 
     s.sam_mode = "seeds"
     models = Path(tempfile.mkdtemp(prefix="scan_changes_models_"))

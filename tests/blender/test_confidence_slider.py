@@ -18,16 +18,16 @@ from tests.scenes import two_box_room
 
 # isort: split
 # After test_addon: it loads the package as scan_changes.
-from scan_changes.addon.blender import results as R
+from scan_changes.addon.blender import scene_results as R
 from scan_changes.addon.blender.mesh import object_from_scan
 from scan_changes.addon.core.colors import srgb_to_linear
+from scan_changes.addon.core.detection_result import ChangeObject, DetectionResult
 from scan_changes.addon.core.gltf import read_glb
 from scan_changes.addon.core.outputs import TYPE_COLORS, change_colors
 from scan_changes.addon.core.pipeline import DetectParams
-from scan_changes.addon.core.result import ChangeObject, DetectionResult
 from scan_changes.addon.core.scan import Scan
 from scan_changes.addon.ui import panels
-from scan_changes.addon.ui.run import fill_results_list, params_from_settings
+from scan_changes.addon.ui.detection_run import fill_results_list, params_from_settings
 
 SCORES = {1: 0.9, 2: 0.9, 3: 0.3, 4: 0.6}
 BITFLAG = 1 << 30  # UIList.bitflag_filter_item
@@ -270,10 +270,10 @@ def test_export_and_report_take_what_the_slider_shows(scene, tmp_path, monkeypat
     assert bpy.ops.scan_changes.export(directory=str(tmp_path / "one"), combined=True) == {"FINISHED"}
     assert [n["extras"]["change_id"] for n in read_glb(tmp_path / "one" / "changes.glb")] == [1, 2, 4]
 
-    from scan_changes.addon.blender import report
+    from scan_changes.addon.blender import report_cycles
 
     seen = []
-    monkeypatch.setattr(report, "render_report", lambda path, ref, res, result, **kw: seen.append(result))
+    monkeypatch.setattr(report_cycles, "render_report", lambda path, ref, res, result, **kw: seen.append(result))
     assert bpy.ops.scan_changes.report(filepath=str(tmp_path / "r.png")) == {"FINISHED"}
     (result,) = seen
     assert [(o.id, o.type, o.match) for o in result.objects] == [

@@ -8,10 +8,10 @@ import stat
 import pytest
 
 # First: it points Blender at a throw-away user folder before bpy is imported.
-from tests.blender.test_results import pair  # noqa: F401  (the fixture)
+from tests.blender.test_scene_results import pair  # noqa: F401  (the fixture)
 
 # isort: split
-from addon.blender import export, results
+from addon.blender import export, scene_results
 from addon.core import gltf
 from addon.core.errors import InputError
 from addon.core.gltf import read_glb
@@ -33,10 +33,10 @@ def _tree(folder):
 
 
 def test_export_writes_next_to_the_users_files(pair, tmp_path):  # noqa: F811
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     folder = _users_folder(tmp_path)
     before = _tree(folder)
-    paths = export.export_changes(results.change_objects(), folder)
+    paths = export.export_changes(scene_results.change_objects(), folder)
     assert [p.name for p in paths] == NAMES
     after = _tree(folder)
     # The four GLBs were added; everything else is byte for byte as it was; no manifest
@@ -48,14 +48,14 @@ def test_export_writes_next_to_the_users_files(pair, tmp_path):  # noqa: F811
         assert path.name.startswith(f"{node['extras']['change_id']}_")
         assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~_umask()
 
-    (combined,) = export.export_changes(results.change_objects(), folder, combined=True)
+    (combined,) = export.export_changes(scene_results.change_objects(), folder, combined=True)
     assert combined.name == "changes.glb" and len(read_glb(combined)) == 4
     assert sorted(set(_tree(folder)) - set(after)) == ["changes.glb"]  # the others stay
 
 
 def test_a_taken_name_is_refused_unless_replace(pair, tmp_path):  # noqa: F811
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    objs = results.change_objects()
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    objs = scene_results.change_objects()
     folder = _users_folder(tmp_path)
     (folder / "2_moved.glb").write_bytes(b"someone's file")
     before = _tree(folder)
@@ -85,8 +85,8 @@ def test_a_taken_name_is_refused_unless_replace(pair, tmp_path):  # noqa: F811
 def test_each_file_is_written_atomically(pair, tmp_path, monkeypatch):  # noqa: F811
     """A failure while writing the third file: the two before it are complete, the third
     keeps its old content, and no temporary file is left."""
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    objs = results.change_objects()
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    objs = scene_results.change_objects()
     folder = tmp_path / "out"
     folder.mkdir()
     (folder / "3_moved.glb").write_bytes(b"old")
@@ -110,8 +110,8 @@ def test_each_file_is_written_atomically(pair, tmp_path, monkeypatch):  # noqa: 
 
 
 def test_missing_folder_is_made_and_a_file_is_refused(pair, tmp_path):  # noqa: F811
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    objs = results.change_objects()
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    objs = scene_results.change_objects()
     paths = export.export_changes(objs, tmp_path / "new" / "deeper")
     assert sorted(os.listdir(tmp_path / "new" / "deeper")) == NAMES and len(paths) == 4
     a_file = tmp_path / "a_file"

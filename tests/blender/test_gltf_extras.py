@@ -9,9 +9,9 @@ import struct
 import numpy as np
 import pytest
 
+from addon.core.detection_result import ChangeObject
 from addon.core.gltf import GlbObject, change_extras, glb_bytes, read_glb, write_glb
 from addon.core.outputs import write_object_glb
-from addon.core.result import ChangeObject
 from addon.core.scan import Scan
 
 

@@ -11,7 +11,7 @@ from tests.blender.test_addon import PKG  # noqa: F401  (loads the package as sc
 # isort: split
 from scan_changes.addon.core import params as P, pipeline
 from scan_changes.addon.core.errors import InputError
-from scan_changes.addon.ui import properties, run
+from scan_changes.addon.ui import detection_run, properties
 
 
 def _prop(name):
@@ -69,8 +69,8 @@ def test_confidence_slider_limits_are_the_metadatas():
 
 
 def test_pose_sources_are_the_viewpoints():
-    assert set(run._VIEWPOINTS.values()) == set(P.spec("viewpoints").choices)
-    assert {k for k, *_ in properties.POSE_SOURCES} == set(run._VIEWPOINTS)
+    assert set(detection_run._VIEWPOINTS.values()) == set(P.spec("viewpoints").choices)
+    assert {k for k, *_ in properties.POSE_SOURCES} == set(detection_run._VIEWPOINTS)
 
 
 def test_panel_fields_are_detect_params_fields():
@@ -79,12 +79,12 @@ def test_panel_fields_are_detect_params_fields():
 
 
 def test_progress_counts_the_pipelines_stages_check_included():
-    assert run.STAGES is pipeline.STAGES and run.STAGES[0] == "check"
+    assert detection_run.STAGES is pipeline.STAGES and detection_run.STAGES[0] == "check"
 
     class _Run:
         done, stage, fraction = False, "check", 0.5
 
-    progress = run.DetectionRun.progress.fget
+    progress = detection_run.DetectionRun.progress.fget
     at_check = progress(_Run())
     _Run.stage, _Run.fraction = "poses", 0.0
     assert 0 < at_check < progress(_Run())  # "check" moves the bar

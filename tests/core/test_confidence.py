@@ -6,8 +6,8 @@ import math
 import numpy as np
 
 from addon.core.confidence import FEATURE_NAMES, features, probability
+from addon.core.detection_result import ChangeObject, DetectionResult
 from addon.core.outputs import write_outputs
-from addon.core.result import ChangeObject, DetectionResult
 from addon.core.scan import Scan
 
 EVIDENCE = {

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from addon.core.detection_result import ChangeObject, DetectionResult
 from addon.core.errors import InputError
 from addon.core.io_mesh import write_ply
-from addon.core.result import ChangeObject, DetectionResult
 from headless.benchmark.evaluate import (
     PairTruth,
     Prediction,
@@ -323,14 +323,14 @@ def test_cli_prints_the_report_and_json(tmp_path):
     root, pair = _write_root(tmp_path)
     pred = tmp_path / "pred"
     _write_changes(pred, pair, _objects(pair)[:2])  # the two rescan-side objects
-    cli = [sys.executable, str(REPO / "headless" / "evaluate.py"), "--root", str(root), "--pred", str(pred)]
+    cli = [sys.executable, str(REPO / "headless" / "score.py"), "--root", str(root), "--pred", str(pred)]
     out = subprocess.run(cli, capture_output=True, text=True, check=True).stdout
     assert "R@0.25  50.00" in out and "pooled over objects" in out and "per-scan mean" in out
     m = json.loads(subprocess.run(cli + ["--json"], capture_output=True, text=True, check=True).stdout)
     assert m["recall_vertex@0.25"] == 50.0 and m["recall_vertex@0.25/added"] == 100.0
     assert m["recall_vertex@0.25/removed"] == 0.0 and m["ap_vertex@0.25/rescan"] == 100.0
     bad = subprocess.run(cli[:2] + ["--root", str(tmp_path / "x"), "--pred", str(pred)], capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "evaluate.py:" in bad.stderr
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "score.py:" in bad.stderr
 
 
 def test_list_metrics_by_hand():

@@ -12,9 +12,9 @@ import pytest
 import trimesh
 from trimesh.remesh import subdivide_to_size
 
+from addon.core.detection_result import ChangeObject
 from addon.core.errors import InputError
 from addon.core.pairing import PairingParams, fit_pair, pair_objects
-from addon.core.result import ChangeObject
 from addon.core.scan import Scan
 
 REF_EDGE, RES_EDGE, NOISE = 0.02, 0.027, 0.002

@@ -5,7 +5,7 @@ frame, shifted side by side), each change labelled with its id at its centroid, 
 over each panel and a legend below. Cycles renders it in a temporary scene holding
 temporary objects that *share* the scans' meshes (nothing is copied or modified): a view
 layer material override emits each mesh's ``Changes`` colour attribute
-(:mod:`.results`), so the picture shows exactly what the viewport shows. Text has no such
+(:mod:`.scene_results`), so the picture shows exactly what the viewport shows. Text has no such
 attribute and comes out black on the white background.
 
 Rooms usually have a ceiling: geometry higher than :data:`CUT_HEIGHT` above the floor
@@ -22,10 +22,10 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from ..core.detection_result import SCANS, TYPES, DetectionResult
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, atomic_file
-from ..core.result import SCANS, TYPES, DetectionResult
-from .results import COLOR_ATTRIBUTE
+from .scene_results import COLOR_ATTRIBUTE
 
 CUT_HEIGHT = 2.0  # metres above the floor kept in the top view
 
@@ -313,7 +313,7 @@ def write_report(path, reference, rescan, result: DetectionResult, **kw) -> None
     """``report_writer`` for :func:`addon.core.outputs.write_outputs`: renders the report
     from two :class:`Scan` objects (temporary Blender objects, removed afterwards)."""
     from .mesh import object_from_scan
-    from .results import apply_result, clear_results
+    from .scene_results import apply_result, clear_results
 
     scene = bpy.context.scene
     made = []

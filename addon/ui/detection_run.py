@@ -28,7 +28,7 @@ import bpy
 import numpy as np
 
 from ..blender.mesh import read_mesh, scan_from_raw
-from ..blender.results import apply_result, original_colors_active, prepare_result, source_arrays
+from ..blender.scene_results import apply_result, original_colors_active, prepare_result, source_arrays
 from ..core.errors import InputError
 from ..core.pipeline import STAGES, Detection, DetectParams
 from .preferences import get_preferences
@@ -219,7 +219,7 @@ def fill_results_list(scene) -> None:
     """The results list (and summary) of ``scene`` from its change objects: one row per
     detection, ``listed`` as shown (the list hides the others), types as shown. Rows are
     updated in place while the changes are the same ones (the active row stays)."""
-    from ..blender.results import LISTED_PROP, change_objects
+    from ..blender.scene_results import LISTED_PROP, change_objects
 
     settings = scene.scan_changes
     objs = change_objects(scene)
@@ -243,11 +243,11 @@ def fill_results_list(scene) -> None:
 
 def show_confidence(scene, threshold: float) -> bool:
     """The confidence slider's work, no run: ``scene``'s result shown at ``threshold``
-    (:func:`~..blender.results.filter_results`: scan colours and labels, the change
+    (:func:`~..blender.scene_results.filter_results`: scan colours and labels, the change
     objects' visibility and collections) and its results list filtered. False when there
     is nothing to filter or the scans no longer fit the result (said on the console: a
     slider cannot report)."""
-    from ..blender.results import filter_results, results_collection
+    from ..blender.scene_results import filter_results, results_collection
 
     if results_collection(scene) is None:
         return False
@@ -298,7 +298,7 @@ CHILD_SCRIPT = "child.py"
 #: of the running Blender's own (``bpy.app.binary_path``, empty in the ``bpy`` module).
 BLENDER_ENV = "SCAN_CHANGES_BLENDER"
 _ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-_PACKAGE = __name__[: -len(".addon.ui.run")] if __name__.endswith(".addon.ui.run") else ""
+_PACKAGE = __name__[: -len(".addon.ui.detection_run")] if __name__.endswith(".addon.ui.detection_run") else ""
 
 
 def blender_executable() -> str:

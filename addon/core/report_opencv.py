@@ -9,8 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .detection_result import DetectionResult
 from .outputs import TYPE_COLORS, change_colors
-from .result import DetectionResult
 from .scan import Scan
 
 

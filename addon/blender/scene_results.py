@@ -40,9 +40,9 @@ import bpy
 import numpy as np
 
 from ..core.colors import linear_to_srgb, srgb_to_linear
+from ..core.detection_result import SCANS, TYPES, ChangeObject, DetectionResult
 from ..core.errors import InputError
 from ..core.outputs import TYPE_COLORS, change_colors
-from ..core.result import SCANS, TYPES, ChangeObject, DetectionResult
 from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"

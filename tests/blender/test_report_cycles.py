@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from addon.blender import results
+from addon.blender import scene_results
 from addon.blender.mesh import object_from_scan
-from addon.blender.report import render_report, write_report
+from addon.blender.report_cycles import render_report, write_report
+from addon.core.detection_result import ChangeObject, DetectionResult
 from addon.core.errors import InputError
 from addon.core.outputs import TYPE_COLORS
-from addon.core.result import ChangeObject, DetectionResult
 from addon.core.scan import Scan
 from tests.scenes import box, merge, quad
 
@@ -54,7 +54,7 @@ def test_report_shows_changes_by_type(tmp_path):
     scans, result = _pair()
     ref = object_from_scan(scans["reference"], "reference")
     res = object_from_scan(scans["rescan"], "rescan")
-    results.apply_result(result, ref, res)
+    scene_results.apply_result(result, ref, res)
     n_objects = len(bpy.data.objects)
     path = tmp_path / "report.png"
     layout = render_report(path, ref, res, result, width=480, samples=4)
@@ -106,13 +106,13 @@ def test_a_path_without_png_gets_it(tmp_path):
     scans, result = _pair()
     ref = object_from_scan(scans["reference"], "reference")
     res = object_from_scan(scans["rescan"], "rescan")
-    results.apply_result(result, ref, res)
+    scene_results.apply_result(result, ref, res)
     layout = render_report(tmp_path / "top", ref, res, result, width=200, samples=1)
     assert os.listdir(tmp_path) == ["top.png"]
     img = cv2.imread(str(tmp_path / "top.png"), cv2.IMREAD_COLOR)
     assert img.shape == (layout.height, layout.width, 3)
 
-    from addon.blender.report import report_path  # what the operator reports
+    from addon.blender.report_cycles import report_path  # what the operator reports
 
     assert report_path(tmp_path / "top") == tmp_path / "top.png"
     assert report_path(tmp_path / "top.PNG") == tmp_path / "top.PNG"

@@ -5,7 +5,7 @@ while Render Report blocks, and the ``blender -b`` child that every real Blender
 The child path runs for real: a stand-in ``blender`` executable (written by the test)
 takes Blender's command line and runs the script it names with the ``bpy`` module of this
 Python, as ``blender -b`` would; the add-on is told to use it through
-:data:`~addon.ui.run.BLENDER_ENV`.
+:data:`~addon.ui.detection_run.BLENDER_ENV`.
 """
 
 import json
@@ -30,7 +30,7 @@ from tests.blender.test_addon import (  # noqa: F401  (fixtures)
 
 # isort: split
 # After test_addon: it loads the package as scan_changes.
-from scan_changes.addon.ui import operators, panels, run as run_mod
+from scan_changes.addon.ui import detection_run as run_mod, operators, panels
 
 # --------------------------------------------------------------------------- Cancel
 
@@ -90,7 +90,7 @@ def test_a_run_started_in_edit_mode_sees_the_edits(scene_with_room):  # noqa: F8
     """Edits not yet stored in the mesh (still in Edit Mode) are what the run reads."""
     import bmesh
 
-    from scan_changes.addon.ui.run import DetectionRun
+    from scan_changes.addon.ui.detection_run import DetectionRun
 
     ref, res = scene_with_room
     n = len(res.data.vertices)
@@ -275,7 +275,7 @@ def test_detect_through_the_blender_child(scene_with_room, tmp_path, monkeypatch
     gets, the child in its own session, and the result equal to the pipeline's."""
     from scan_changes.addon.blender.mesh import scan_from_object
     from scan_changes.addon.core.pipeline import Detection
-    from scan_changes.addon.ui.run import params_from_settings
+    from scan_changes.addon.ui.detection_run import params_from_settings
 
     exe, log = _standin(tmp_path), tmp_path / "calls.jsonl"
     monkeypatch.setenv("SCAN_CHANGES_BLENDER", str(exe))

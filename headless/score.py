@@ -1,7 +1,7 @@
 """Score change detections against a 3RScan-layout benchmark (real or synthetic).
 
-    python headless/evaluate.py --root ROOT --pred OUT [--json] [--split validation]
-                                [--rescan ID ...] [--objects]
+    python headless/score.py --root ROOT --pred OUT [--json] [--split validation]
+                             [--rescan ID ...] [--objects]
 
 Reads ``OUT/<rescan_id>/changes.json`` for every rescan in ``ROOT/3RScan.json`` and prints
 Recall@0.20/0.25/0.50 and AP@0.25 with IoU on vertex sets and on a 10 cm voxel grid,
@@ -24,7 +24,7 @@ from addon.core.errors import InputError
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
-        print(f"evaluate.py: {message}", file=sys.stderr)
+        print(f"score.py: {message}", file=sys.stderr)
         sys.exit(2)
 
 
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     try:
         m = evaluate_root(a.root, a.pred, split=a.split, rescans=a.rescan)
     except InputError as e:
-        print(f"evaluate.py: {e}", file=sys.stderr)
+        print(f"score.py: {e}", file=sys.stderr)
         return 2
     print(json.dumps(m) if a.json else format_report(m, per_object=a.objects))
     return 0

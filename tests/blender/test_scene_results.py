@@ -14,13 +14,13 @@ import bpy
 import numpy as np
 import pytest
 
-from addon.blender import export, results
+from addon.blender import export, scene_results
 from addon.blender.mesh import object_from_scan
 from addon.core.colors import srgb_to_linear
+from addon.core.detection_result import ChangeObject, DetectionResult
 from addon.core.errors import InputError
 from addon.core.gltf import ATTRIBUTES, change_extras, read_glb
 from addon.core.outputs import TYPE_COLORS
-from addon.core.result import ChangeObject, DetectionResult
 from addon.core.scan import Scan
 from tests.scenes import two_box_room
 
@@ -72,7 +72,7 @@ def _raw(mesh):
     mesh.loops.foreach_get("vertex_index", cv)
     cols = {}
     for a in mesh.color_attributes:
-        if a.name != results.COLOR_ATTRIBUTE:
+        if a.name != scene_results.COLOR_ATTRIBUTE:
             c = np.empty(4 * len(a.data), np.float32)
             a.data.foreach_get("color", c)
             cols[a.name] = c.tobytes()
@@ -89,20 +89,20 @@ def _attr(mesh, name, field="value"):
 
 def test_attributes_on_scans_and_originals_untouched(pair):
     before = {k: _raw(pair[k].data) for k in ("ref", "res")}
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     for key, scan in (("ref", "reference"), ("res", "rescan")):
         mesh = pair[key].data
         assert _raw(mesh) == before[key]  # positions, faces, colours bit-identical
-        a, ids = _attr(mesh, results.CHANGE_ID)
+        a, ids = _attr(mesh, scene_results.CHANGE_ID)
         assert (a.data_type, a.domain) == ("INT", "POINT")
         np.testing.assert_array_equal(ids, pair["result"].labels[scan])
-        a, sc = _attr(mesh, results.CHANGE_SCORE)
+        a, sc = _attr(mesh, scene_results.CHANGE_SCORE)
         assert (a.data_type, a.domain) == ("FLOAT", "POINT")
         np.testing.assert_allclose(sc, pair["result"].scores[scan])
-        assert mesh.color_attributes.active_color_name == results.COLOR_ATTRIBUTE
-        assert mesh[results.PREVIOUS_COLOR] == "Col"
+        assert mesh.color_attributes.active_color_name == scene_results.COLOR_ATTRIBUTE
+        assert mesh[scene_results.PREVIOUS_COLOR] == "Col"
         c = np.empty(4 * len(mesh.vertices), np.float32)
-        mesh.color_attributes[results.COLOR_ATTRIBUTE].data.foreach_get("color_srgb", c)
+        mesh.color_attributes[scene_results.COLOR_ATTRIBUTE].data.foreach_get("color_srgb", c)
         c = c.reshape(-1, 4)[:, :3]
         for o in pair["result"].objects:
             if o.scan == scan:
@@ -114,8 +114,8 @@ def test_attributes_on_scans_and_originals_untouched(pair):
 
 
 def test_one_object_per_change_in_its_type_collection(pair):
-    made = results.apply_result(pair["result"], pair["ref"], pair["res"])
-    root = results.results_collection()
+    made = scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    root = scene_results.results_collection()
     assert root is not None and root.name == "Changes"
     assert sorted(c.name for c in root.children) == ["Added", "Moved", "Removed"]
     by_type = {c.name: sorted(o.name for o in c.objects) for c in root.children}
@@ -138,49 +138,49 @@ def test_one_object_per_change_in_its_type_collection(pair):
         assert obj["change_id"] == o.id and obj["type"] == o.type and obj["scan"] == o.scan
         assert obj["n_vertices"] == n and abs(obj["score"] - o.score) < 1e-6
         np.testing.assert_allclose(list(obj["centroid"]), o.centroid)
-        _, ids = _attr(obj.data, results.CHANGE_ID)
+        _, ids = _attr(obj.data, scene_results.CHANGE_ID)
         assert (ids == o.id).all()
-        _, sidx = _attr(obj.data, results.SCAN_INDEX)
+        _, sidx = _attr(obj.data, scene_results.SCAN_INDEX)
         np.testing.assert_array_equal(sidx, o.vertex_indices)
         assert obj.data.color_attributes.active_color_name == "Col"
     assert made[2]["match"] == 3 and list(made[2]["transform"])[7] == 1.5
 
 
 def test_second_run_replaces_and_clear_restores(pair):
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     n_objects, n_meshes = len(bpy.data.objects), len(bpy.data.meshes)
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     assert len(bpy.data.objects) == n_objects and len(bpy.data.meshes) == n_meshes
     assert sorted(c.name for c in bpy.data.collections) == ["Added", "Changes", "Moved", "Removed"]
-    assert [o.name for o in results.change_objects()] == ["001_removed", "002_moved", "003_moved", "004_added"]
+    assert [o.name for o in scene_results.change_objects()] == ["001_removed", "002_moved", "003_moved", "004_added"]
     names = [a.name for a in pair["ref"].data.attributes]
-    assert names.count(results.CHANGE_ID) == 1 and names.count(results.COLOR_ATTRIBUTE) == 1
+    assert names.count(scene_results.CHANGE_ID) == 1 and names.count(scene_results.COLOR_ATTRIBUTE) == 1
 
-    results.clear_results()
+    scene_results.clear_results()
     assert len(bpy.data.objects) == 2 and len(bpy.data.meshes) == 2
     assert len(bpy.data.collections) == 0
     for key in ("ref", "res"):
         mesh = pair[key].data
         assert mesh.color_attributes.active_color_name == "Col"
-        assert results.CHANGE_ID not in mesh.attributes and results.PREVIOUS_COLOR not in mesh
+        assert scene_results.CHANGE_ID not in mesh.attributes and scene_results.PREVIOUS_COLOR not in mesh
 
 
 def test_scan_colours_read_back_while_results_are_shown(pair):
     from addon.blender.mesh import scan_from_object
 
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    with results.original_colors_active(pair["ref"]):
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    with scene_results.original_colors_active(pair["ref"]):
         colors = scan_from_object(pair["ref"], world=False).colors
     np.testing.assert_allclose(colors, pair["scans"]["reference"].colors, atol=5e-4)
-    assert pair["ref"].data.color_attributes.active_color_name == results.COLOR_ATTRIBUTE
+    assert pair["ref"].data.color_attributes.active_color_name == scene_results.COLOR_ATTRIBUTE
 
 
 def test_bad_results_raise_input_error(pair):
     r = pair["result"]
     r.labels["rescan"] = r.labels["rescan"][:-1]
     with pytest.raises(InputError, match="vertices but the rescan result labels"):
-        results.apply_result(r, pair["ref"], pair["res"])
-    assert results.results_collection() is None  # nothing was written
+        scene_results.apply_result(r, pair["ref"], pair["res"])
+    assert scene_results.results_collection() is None  # nothing was written
 
 
 def test_cut_mesh_keeps_quads_and_corner_colours():
@@ -193,7 +193,7 @@ def test_cut_mesh_keeps_quads_and_corner_colours():
     co = np.empty(3 * len(mesh.vertices), np.float32)
     mesh.vertices.foreach_get("co", co)
     idx = np.flatnonzero(co.reshape(-1, 3)[:, 0] < 0.1)  # three vertex columns: two quad columns
-    cut = results.cut_mesh(mesh, idx, "cut")
+    cut = scene_results.cut_mesh(mesh, idx, "cut")
     assert len(cut.vertices) == len(idx) == 15
     assert len(cut.polygons) == 8 and all(p.loop_total == 4 for p in cut.polygons)
     got = np.empty(4 * len(cut.loops), np.float32)
@@ -222,9 +222,9 @@ def _world(obj, local):
 def test_export_one_glb_per_object_reads_back(pair, tmp_path):
     import trimesh
 
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     pair["ref"].select_set(True)
-    objs = results.change_objects()
+    objs = scene_results.change_objects()
     paths = export.export_changes(objs, tmp_path / "glb")
     assert [p.name for p in paths] == ["1_removed.glb", "2_moved.glb", "3_moved.glb", "4_added.glb"]
     assert pair["ref"].select_get() and not objs[0].select_get()  # selection untouched
@@ -255,8 +255,8 @@ def test_export_one_glb_per_object_reads_back(pair, tmp_path):
 
 
 def test_export_combined_and_errors(pair, tmp_path):
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    (path,) = export.export_changes(results.change_objects(), tmp_path, combined=True)
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    (path,) = export.export_changes(scene_results.change_objects(), tmp_path, combined=True)
     assert path.name == "changes.glb"
     nodes = read_glb(path)
     assert [n["extras"]["change_id"] for n in nodes] == [1, 2, 3, 4]
@@ -271,10 +271,10 @@ def test_export_combined_and_errors(pair, tmp_path):
 def test_export_with_hidden_and_excluded_collections(pair, tmp_path):
     """Unticked (excluded) collections, hidden and unselectable objects export the same
     bytes; the scene, the selection and the preferences are left alone."""
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    objs = results.change_objects()
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    objs = scene_results.change_objects()
     before = {p.name: p.read_bytes() for p in export.export_changes(objs, tmp_path / "a")}
-    root = bpy.context.view_layer.layer_collection.children[results.COLLECTION]
+    root = bpy.context.view_layer.layer_collection.children[scene_results.COLLECTION]
     root.children["Added"].exclude = True  # the user unticked a result collection
     root.children["Removed"].hide_viewport = True
     objs[1].hide_set(True)
@@ -291,8 +291,8 @@ def test_cli_and_addon_write_the_same_glb(pair, tmp_path):
     """The CLI's objects/<id>_<type>.glb and the add-on's export: one format, one content."""
     from addon.core.outputs import write_object_glb
 
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    paths = export.export_changes(results.change_objects(), tmp_path / "addon")
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    paths = export.export_changes(scene_results.change_objects(), tmp_path / "addon")
     (tmp_path / "cli").mkdir()
     for change, path in zip(sorted(pair["result"].objects, key=lambda o: o.id), paths):
         scan = pair["scans"][change.scan]
@@ -312,25 +312,27 @@ def test_cli_and_addon_write_the_same_glb(pair, tmp_path):
 
 def test_two_scenes_keep_their_own_results(pair):
     scene_a = bpy.context.scene
-    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
     scene_b = bpy.data.scenes.new("Second")
     coll = bpy.data.collections.new("Scans B")
     scene_b.collection.children.link(coll)
     scans = pair["scans"]
     ref_b = object_from_scan(scans["reference"], "reference B", coll)
     res_b = object_from_scan(scans["rescan"], "rescan B", coll)
-    results.apply_result(pair["result"], ref_b, res_b, scene_b)
-    assert len(results.change_objects(scene_a)) == len(results.change_objects(scene_b)) == 4
-    assert not set(results.change_objects(scene_a)) & set(results.change_objects(scene_b))
-    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)  # a re-run in A
-    assert len(results.change_objects(scene_b)) == 4
-    results.clear_results(scene_a)
-    assert results.change_objects(scene_a) == [] and results.results_collection(scene_a) is None
-    assert len(results.change_objects(scene_b)) == 4
-    assert results.CHANGE_ID in ref_b.data.attributes and results.CHANGE_ID not in pair["ref"].data.attributes
-    assert results.result_meshes(scene_b) and not results.result_meshes(scene_a)
-    results.clear_results(scene_b)
-    assert not results.result_meshes()
+    scene_results.apply_result(pair["result"], ref_b, res_b, scene_b)
+    assert len(scene_results.change_objects(scene_a)) == len(scene_results.change_objects(scene_b)) == 4
+    assert not set(scene_results.change_objects(scene_a)) & set(scene_results.change_objects(scene_b))
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)  # a re-run in A
+    assert len(scene_results.change_objects(scene_b)) == 4
+    scene_results.clear_results(scene_a)
+    assert scene_results.change_objects(scene_a) == [] and scene_results.results_collection(scene_a) is None
+    assert len(scene_results.change_objects(scene_b)) == 4
+    assert (
+        scene_results.CHANGE_ID in ref_b.data.attributes and scene_results.CHANGE_ID not in pair["ref"].data.attributes
+    )
+    assert scene_results.result_meshes(scene_b) and not scene_results.result_meshes(scene_a)
+    scene_results.clear_results(scene_b)
+    assert not scene_results.result_meshes()
     bpy.data.scenes.remove(scene_b)
 
 
@@ -338,7 +340,7 @@ def test_save_results_blend(pair, tmp_path):
     scans = pair["scans"]
     bpy.ops.wm.read_homefile(use_empty=True)
     path = tmp_path / "out" / "result.blend"
-    results.save_results_blend(path, scans["reference"], scans["rescan"], pair["result"])
+    scene_results.save_results_blend(path, scans["reference"], scans["rescan"], pair["result"])
     assert len(bpy.data.objects) == 0 and len(bpy.data.collections) == 0  # cleaned up
     with bpy.data.libraries.load(str(path)) as (src, _):
         names = sorted(src.objects)
@@ -346,8 +348,8 @@ def test_save_results_blend(pair, tmp_path):
 
 
 def test_result_read_back_from_scene(pair):
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
-    back = results.result_from_scene(pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
+    back = scene_results.result_from_scene(pair["ref"], pair["res"])
     want = pair["result"].to_json()
     got = back.to_json()
     assert (got["reference"], got["rescan"]) == ("reference", "rescan")  # the objects' names
@@ -361,9 +363,9 @@ def test_result_read_back_from_scene(pair):
     for scan in ("reference", "rescan"):
         np.testing.assert_array_equal(back.labels[scan], pair["result"].labels[scan])
         np.testing.assert_allclose(back.scores[scan], pair["result"].scores[scan])
-    results.clear_results()
+    scene_results.clear_results()
     with pytest.raises(InputError, match="no _change_id attribute"):
-        results.result_from_scene(pair["ref"], pair["res"])
+        scene_results.result_from_scene(pair["ref"], pair["res"])
 
 
 def _snapshot(pair):
@@ -373,25 +375,28 @@ def _snapshot(pair):
         out[key] = {
             a.name: _attr(mesh, a.name)[1].tobytes()
             for a in mesh.attributes
-            if a.name in (results.CHANGE_ID, results.CHANGE_SCORE)
+            if a.name in (scene_results.CHANGE_ID, scene_results.CHANGE_SCORE)
         }
         c = np.empty(4 * len(mesh.vertices), np.float32)
-        mesh.color_attributes[results.COLOR_ATTRIBUTE].data.foreach_get("color", c)
+        mesh.color_attributes[scene_results.COLOR_ATTRIBUTE].data.foreach_get("color", c)
         out[key]["colors"] = c.tobytes()
-    for o in results.change_objects():
+    for o in scene_results.change_objects():
         out[o.name] = (_raw(o.data), len(o.data.polygons), dict(o.items()).keys())
     return out
 
 
 def test_prepared_apply_writes_the_same(pair):
     """The UI computes the numpy half off the main thread (prepare_result): same scene."""
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     direct = _snapshot(pair)
-    results.clear_results()
-    arrays = {"reference": results.source_arrays(pair["ref"].data), "rescan": results.source_arrays(pair["res"].data)}
+    scene_results.clear_results()
+    arrays = {
+        "reference": scene_results.source_arrays(pair["ref"].data),
+        "rescan": scene_results.source_arrays(pair["res"].data),
+    }
     colors = {k: s.colors for k, s in pair["scans"].items()}
-    prepared = results.prepare_result(pair["result"], arrays, colors)
-    results.apply_result(pair["result"], pair["ref"], pair["res"], prepared=prepared)
+    prepared = scene_results.prepare_result(pair["result"], arrays, colors)
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"], prepared=prepared)
     assert _snapshot(pair) == direct
 
 
@@ -419,16 +424,16 @@ def _enter_edit_mode(obj):
 
 
 def _scan_labels(obj):
-    return _attr(obj.data, results.CHANGE_ID)[1], _attr(obj.data, results.CHANGE_SCORE)[1]
+    return _attr(obj.data, scene_results.CHANGE_ID)[1], _attr(obj.data, scene_results.CHANGE_SCORE)[1]
 
 
 def test_result_applied_while_a_scan_is_in_edit_mode(pair):
     """A run that ends while the user edits a scan: the result is written, the user is
     back in Edit Mode, and leaving it keeps the result (issue 26)."""
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     _enter_edit_mode(pair["res"])
     new = _fewer_changes(pair["result"])
-    made = results.apply_result(new, pair["ref"], pair["res"])
+    made = scene_results.apply_result(new, pair["ref"], pair["res"])
     assert sorted(made) == [1, 4]
     assert pair["res"].mode == "EDIT" and bpy.context.view_layer.objects.active == pair["res"]
     bpy.ops.object.mode_set(mode="OBJECT")
@@ -437,10 +442,10 @@ def test_result_applied_while_a_scan_is_in_edit_mode(pair):
         ids, scores = _scan_labels(pair[key])
         np.testing.assert_array_equal(ids, new.labels[scan])
         np.testing.assert_allclose(scores, new.scores[scan])
-        assert [a.name for a in mesh.attributes].count(results.CHANGE_ID) == 1
-        assert mesh.color_attributes.active_color_name == results.COLOR_ATTRIBUTE
-        assert mesh[results.PREVIOUS_COLOR] == "Col"
-    assert [o.name for o in results.change_objects()] == ["001_removed", "004_added"]
+        assert [a.name for a in mesh.attributes].count(scene_results.CHANGE_ID) == 1
+        assert mesh.color_attributes.active_color_name == scene_results.COLOR_ATTRIBUTE
+        assert mesh[scene_results.PREVIOUS_COLOR] == "Col"
+    assert [o.name for o in scene_results.change_objects()] == ["001_removed", "004_added"]
 
 
 def test_edit_mode_edit_that_breaks_the_result_keeps_the_previous_one(pair):
@@ -448,7 +453,7 @@ def test_edit_mode_edit_that_breaks_the_result_keeps_the_previous_one(pair):
     a clear message before anything is removed; the previous result stays whole."""
     import bmesh
 
-    results.apply_result(pair["result"], pair["ref"], pair["res"])
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     before = _snapshot(pair)
     labels_before = _scan_labels(pair["res"])[0]
     _enter_edit_mode(pair["res"])
@@ -457,7 +462,7 @@ def test_edit_mode_edit_that_breaks_the_result_keeps_the_previous_one(pair):
     bm.verts.remove(bm.verts[0])
     bmesh.update_edit_mesh(pair["res"].data)
     with pytest.raises(InputError, match="'rescan' has 1[0-9]+ vertices but the rescan result"):
-        results.apply_result(_fewer_changes(pair["result"]), pair["ref"], pair["res"])
+        scene_results.apply_result(_fewer_changes(pair["result"]), pair["ref"], pair["res"])
     assert pair["res"].mode == "EDIT"  # still where the user left it
     bpy.ops.object.mode_set(mode="OBJECT")
     assert len(pair["res"].data.vertices) == len(labels_before) - 1
@@ -484,41 +489,44 @@ def test_clear_keeps_the_other_scenes_result_on_shared_scans(pair):
     scene_a = bpy.context.scene
     scene_b = _share_scans(pair)
     other = _fewer_changes(pair["result"])
-    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
-    results.apply_result(other, pair["ref"], pair["res"], scene_b)  # B's own run, same meshes
-    assert len(results.change_objects(scene_a)) == 4 and len(results.change_objects(scene_b)) == 2
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
+    scene_results.apply_result(other, pair["ref"], pair["res"], scene_b)  # B's own run, same meshes
+    assert len(scene_results.change_objects(scene_a)) == 4 and len(scene_results.change_objects(scene_b)) == 2
 
-    results.clear_results(scene_a)
-    assert results.change_objects(scene_a) == [] and results.results_collection(scene_a) is None
+    scene_results.clear_results(scene_a)
+    assert scene_results.change_objects(scene_a) == [] and scene_results.results_collection(scene_a) is None
     # B's result is whole: its objects and the scan attributes it was computed with.
-    assert [(o["change_id"], o["type"]) for o in results.change_objects(scene_b)] == [(1, "removed"), (4, "added")]
-    back = results.result_from_scene(pair["ref"], pair["res"], scene_b)
+    assert [(o["change_id"], o["type"]) for o in scene_results.change_objects(scene_b)] == [
+        (1, "removed"),
+        (4, "added"),
+    ]
+    back = scene_results.result_from_scene(pair["ref"], pair["res"], scene_b)
     for scan in ("reference", "rescan"):
         np.testing.assert_array_equal(back.labels[scan], other.labels[scan])
     for key in ("ref", "res"):
         mesh = pair[key].data
-        assert mesh.color_attributes.active_color_name == results.COLOR_ATTRIBUTE
-        assert mesh[results.PREVIOUS_COLOR] == "Col"
+        assert mesh.color_attributes.active_color_name == scene_results.COLOR_ATTRIBUTE
+        assert mesh[scene_results.PREVIOUS_COLOR] == "Col"
 
     # A runs again on the shared scans: one set of attributes, the scans' own colour
     # remembered (not "Changes").
-    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
     for key in ("ref", "res"):
         mesh = pair[key].data
         names = [a.name for a in mesh.attributes]
-        assert names.count(results.CHANGE_ID) == names.count(results.COLOR_ATTRIBUTE) == 1
-        assert mesh[results.PREVIOUS_COLOR] == "Col"
-    results.clear_results(scene_b)
-    assert len(results.change_objects(scene_a)) == 4
+        assert names.count(scene_results.CHANGE_ID) == names.count(scene_results.COLOR_ATTRIBUTE) == 1
+        assert mesh[scene_results.PREVIOUS_COLOR] == "Col"
+    scene_results.clear_results(scene_b)
+    assert len(scene_results.change_objects(scene_a)) == 4
     np.testing.assert_array_equal(_scan_labels(pair["ref"])[0], pair["result"].labels["reference"])
 
-    results.clear_results(scene_a)  # the last result on these scans: they are as imported
+    scene_results.clear_results(scene_a)  # the last result on these scans: they are as imported
     for key in ("ref", "res"):
         mesh = pair[key].data
-        assert results.CHANGE_ID not in mesh.attributes and results.PREVIOUS_COLOR not in mesh
-        assert results.COLOR_ATTRIBUTE not in mesh.color_attributes
+        assert scene_results.CHANGE_ID not in mesh.attributes and scene_results.PREVIOUS_COLOR not in mesh
+        assert scene_results.COLOR_ATTRIBUTE not in mesh.color_attributes
         assert mesh.color_attributes.active_color_name == "Col"
-    assert not results.result_meshes() and len(bpy.data.collections) == 0
+    assert not scene_results.result_meshes() and len(bpy.data.collections) == 0
     bpy.data.scenes.remove(scene_b)
 
 
@@ -526,15 +534,20 @@ def test_clear_in_a_linked_copy_leaves_the_original_scene_alone(pair):
     """Scene > New > Linked Copy after a run: both scenes show one Changes collection;
     Clear in the copy takes it out of the copy only."""
     scene_a = bpy.context.scene
-    results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
+    scene_results.apply_result(pair["result"], pair["ref"], pair["res"], scene_a)
     assert bpy.ops.scene.new(type="LINK_COPY") == {"FINISHED"}
     scene_b = bpy.context.scene
-    assert scene_b != scene_a and results.change_objects(scene_b) == results.change_objects(scene_a)
+    assert scene_b != scene_a and scene_results.change_objects(scene_b) == scene_results.change_objects(scene_a)
 
-    results.clear_results(scene_b)
-    assert results.change_objects(scene_b) == [] and results.results_collection(scene_b) is None
-    assert [o.name for o in results.change_objects(scene_a)] == ["001_removed", "002_moved", "003_moved", "004_added"]
-    back = results.result_from_scene(pair["ref"], pair["res"], scene_a)
+    scene_results.clear_results(scene_b)
+    assert scene_results.change_objects(scene_b) == [] and scene_results.results_collection(scene_b) is None
+    assert [o.name for o in scene_results.change_objects(scene_a)] == [
+        "001_removed",
+        "002_moved",
+        "003_moved",
+        "004_added",
+    ]
+    back = scene_results.result_from_scene(pair["ref"], pair["res"], scene_a)
     for scan in ("reference", "rescan"):
         np.testing.assert_array_equal(back.labels[scan], pair["result"].labels[scan])
     bpy.context.window.scene = scene_a
