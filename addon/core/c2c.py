@@ -30,11 +30,13 @@ from scipy.spatial import cKDTree
 from .detection_result import ChangeObject, DetectionResult
 from .errors import InputError
 from .objects import DEFAULT_VOXEL, MIN_OBJECT_VERTICES
+from .params import default
 from .scan import Scan
 
 #: Default C2C distance threshold, metres: above vertex noise plus a small registration
-#: error (~1-2 cm), below the thickness of most objects that could be added.
-TAU = 0.05
+#: error (~1-2 cm), below the thickness of most objects that could be added (the run's
+#: ``c2c_tau``).
+TAU = default("c2c_tau")
 SCORE_SCALE = 500.0
 
 
@@ -97,9 +99,9 @@ def detect_c2c(
     reference, rescan : Scan
         Both **in the reference frame** (map the rescan by its alignment first).
     tau : float
-        C2C distance threshold in metres (default 0.05 m).
+        C2C distance threshold in metres (default: the run's ``c2c_tau``).
     voxel : float
-        Grid cell in metres for grouping changed vertices (default 0.10 m).
+        Grid cell in metres for grouping changed vertices (default: the run's ``voxel``).
     min_vertices : int
         Smallest object kept.
     crop : bool

@@ -17,13 +17,16 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-#: Grid step of the connected-component analysis (metres), as in the paper.
-DEFAULT_VOXEL = 0.10
+from .params import default
+
+# The run's defaults (DetectParams is their one source; the comments say why each).
+#: Grid step of the connected-component analysis (metres), as in the paper (``voxel``).
+DEFAULT_VOXEL = default("voxel")
 #: The smallest object kept, in vertices, for every method (the c2c baseline too). Chosen
 #: on the sensor tier's tuning seed: decimated reconstructions (3-5 cm cells) hold ~30
 #: vertices on a 0.05 m^2 object face, and objects of 32-34 vertices were being dropped
 #: at 80 (README, "What the method does on reconstructed scans").
-MIN_OBJECT_VERTICES = 30
+MIN_OBJECT_VERTICES = default("min_vertices")
 #: Size (occupied voxels) at which the size term of :func:`object_score` is one half.
 SCORE_HALF_VOXELS = 8.0
 #: Seeded share of an object's points at which the seed term of :func:`object_score` is 1.
@@ -160,21 +163,21 @@ def object_score(
 #: Chosen on the sensor tier's tuning seeds 0 and 2 (DESIGN.md §8): 4 and 6 cut objects into
 #: fragments (R@0.50 -1.8 on seed 0), 12 kept a real object joined (R@0.25 -1.8 on seed 2),
 #: 10 ranked best with :data:`SPLIT_SCORE_FACTOR`.
-SPLIT_MIN_SUPERVOXELS = 10
+SPLIT_MIN_SUPERVOXELS = default("split_min_supervoxels")
 #: Concave creases (degrees between the supervoxel normals) that part a grid object even
 #: where the masks hold both sides in one mask (:func:`graph.concave_edges`). On the
 #: sensor tier the depth masks often run from a box or books over the crease onto the table
 #: they stand on. Chosen on the tuning seeds 0 and 2 (``sam-depth`` R@0.50 83.9 -> 85.7 on
 #: both, for every angle from 15 to 30; 10 lost an object at R@0.25 on seed 2, 45 and 60
 #: changed nothing): 25, the middle of that range.
-SPLIT_CONCAVE_DEG = 25.0
+SPLIT_CONCAVE_DEG = default("split_concave_deg")
 #: Supervoxels enough for a *standing* part: one that rests on the rest of its grid object,
 #: every edge leaving it (inside the object) going down to a lower supervoxel (books on a
 #: desk, a box on a table), which is rarely a fragment of the object under it. Chosen on
 #: the tuning seeds 0, 2 and 3 with the creases at 25 degrees (R@0.25, ``sam-depth`` /
 #: ``sam-color``): off 89.3 / 85.7, 89.3 / 87.5, 83.6 / 82.1; 4 and 5 the same, 89.3 / 87.5,
 #: 91.1 / 89.3, 89.6 / 89.6; 6 lost objects on seeds 0 and 3. 0: off.
-SPLIT_MIN_STANDING = 5
+SPLIT_MIN_STANDING = default("split_min_standing")
 #: How much lower (metres) the supervoxel across every edge leaving a part must be for the
 #: part to stand on the rest. Chosen on the tuning seeds 0, 2 and 3: 0 and 0.01 gave the
 #: same, 0.03 lost ``sam-color`` an object on seed 3, 0.05 one to four objects on seeds 2
@@ -188,7 +191,7 @@ STANDING_DROP = 0.01
 #: seeds 0 / 2, flood trim off) 70.2 / 56.9 at 1, 73.9 / 63.9 at 0.5, 75.5 / 67.0 at 0.15,
 #: 73.2 / 66.4 at 0.05. Scaling only the smaller parts (the largest kept its score) gave
 #: 73.8 / 64.9.
-SPLIT_SCORE_FACTOR = 0.15
+SPLIT_SCORE_FACTOR = default("split_score")
 
 
 def split_by_masks(

@@ -138,17 +138,18 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .errors import InputError
+from .params import default
 
 #: Potts weight of a same-mask edge, in units of one average supervoxel's fidelity
-#: (the run's ``lam``: :class:`~.params.DetectParams` takes its default from here).
-DEFAULT_LAM = 0.3
+#: (the run's ``lam``: taken from :class:`~.params.DetectParams`, like the others below).
+DEFAULT_LAM = default("lam")
 #: Smoothing of the KL loss (``loss`` argument of cp_d0_dist, 0 < s < 1).
 DEFAULT_SMOOTHING = 0.01
 #: A component is changed when at least this node-weighted share of it is seeded (the
 #: run's ``min_seed_share``).
-DEFAULT_MIN_SEED_SHARE = 0.1
+DEFAULT_MIN_SEED_SHARE = default("min_seed_share")
 #: P(changed) of a seeded supervoxel (the paper's 0.8; the run's ``unary_seed``).
-DEFAULT_UNARY_SEED = 0.8
+DEFAULT_UNARY_SEED = default("unary_seed")
 #: Largest connected component cp_d0_dist can take (uint16 component ids).
 MAX_COMPONENT_SIZE = 65534
 #: Offset of the unseeded row away from the exact 0.5 tie (see the module docstring).
@@ -159,7 +160,7 @@ _KMPP_INITS = 100
 _MAX_SPLIT_SIZE = 256
 #: Largest unchanged region (supervoxels) that :func:`fill_enclaves` fills (the run's
 #: ``enclave_max_supervoxels``).
-ENCLAVE_MAX_SUPERVOXELS = 60
+ENCLAVE_MAX_SUPERVOXELS = default("enclave_max_supervoxels")
 #: Share of a region's enclosing edges the masks must hold for it to be filled.
 ENCLAVE_HELD_SHARE = 0.5
 

@@ -12,8 +12,10 @@ its default came from. Everything else is made from it:
   ``tests/core/test_params.py`` checks the file holds it).
 
 A default that a stage function also takes (the solver's ``lam``, the object grid's
-``voxel`` ...) is defined once, as a constant in that stage's module, and named here: the
-function and the run cannot differ.
+``voxel``, the supervoxels' ``sv_voxel`` ...) is defined here only: the stage module
+derives its constant from this class (``optimise.DEFAULT_LAM = default("lam")``) and its
+function takes that, so the function and the run cannot differ. ``min_confidence``'s
+default is the fitted one, read from ``data/confidence.json`` (:mod:`.confidence`).
 """
 
 from __future__ import annotations
@@ -25,19 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .c2c import TAU as C2C_TAU
+# The fitted default of min_confidence (confidence.py imports nothing of the add-on; the
+# stage modules import this module for their defaults, so it imports none of them).
 from .confidence import MIN_CONFIDENCE
 from .errors import InputError
-from .objects import (
-    DEFAULT_VOXEL,
-    MIN_OBJECT_VERTICES,
-    SPLIT_CONCAVE_DEG,
-    SPLIT_MIN_STANDING,
-    SPLIT_MIN_SUPERVOXELS,
-    SPLIT_SCORE_FACTOR,
-)
-from .optimise import DEFAULT_LAM, DEFAULT_MIN_SEED_SHARE, DEFAULT_UNARY_SEED, ENCLAVE_MAX_SUPERVOXELS
-from .seeds import SEED_MIN_DIFF
 
 METHODS = ("sam-color", "sam-depth", "sam-both", "seeds", "photo", "c2c")
 RENDERERS = ("cycles", "embree")
@@ -201,7 +194,7 @@ class DetectParams:
         True, "Refine alignment", "refine the rescan-to-reference alignment (trimmed ICP)", "design (§7)"
     )
     seed_threshold: float = _p(
-        SEED_MIN_DIFF,
+        0.10,
         "Seed depth difference",
         "depth difference that makes a pixel a seed (floor under the GHT threshold)",
         "pred. (floor under the GHT threshold, ν = 1000, τ = 300, κ = 0, ω = 0 in mm)",
@@ -242,7 +235,7 @@ class DetectParams:
         **_POSITIVE,
     )
     unary_seed: float = _p(
-        DEFAULT_UNARY_SEED,
+        0.8,
         "Seed unary",
         "changed-probability given to seed supervoxels",
         "paper (others 0.5)",
@@ -252,7 +245,7 @@ class DetectParams:
         high_open=True,
     )
     lam: float = _p(
-        DEFAULT_LAM,
+        0.3,
         "Potts weight",
         "weight of same-mask edges, per mean supervoxel (how far a seed spreads)",
         "tuned (per mean supervoxel) with `min_seed_share` on the sensor tier's tuning seed, "
@@ -276,7 +269,7 @@ class DetectParams:
         choices=MASK_WEIGHTS,
     )
     min_seed_share: float = _p(
-        DEFAULT_MIN_SEED_SHARE,
+        0.1,
         "Seed share",
         "a component is changed when this share of it is seeded",
         "tuned with `lam` (above); 0.35 was worse with the first masks; the solver's own default is the same constant",
@@ -310,7 +303,7 @@ class DetectParams:
         note="0: off",
     )
     enclave_max_supervoxels: int = _p(
-        ENCLAVE_MAX_SUPERVOXELS,
+        60,
         "Enclave size",
         "an unchanged region of at most this many supervoxels that changed ones enclose and "
         "the masks hold to them is changed too (mask methods)",
@@ -332,7 +325,7 @@ class DetectParams:
         "in two or more separate parts is split into them",
     )
     split_min_supervoxels: int = _p(
-        SPLIT_MIN_SUPERVOXELS,
+        10,
         "Split part size",
         "supervoxels a part needs to be split off as an object of its own",
         "tuned (§8) on tuning seeds 0 and 2 with `split_score`: the size a part needs to be "
@@ -341,7 +334,7 @@ class DetectParams:
         low=1,
     )
     split_concave_deg: float = _p(
-        SPLIT_CONCAVE_DEG,
+        25.0,
         "Split crease angle",
         "grid objects are also parted at concave creases sharper than this (an object where it stands on another)",
         "tuned (§8) on tuning seeds 0 and 2: a concave crease between supervoxels whose "
@@ -356,7 +349,7 @@ class DetectParams:
         note="0: off",
     )
     split_min_standing: int = _p(
-        SPLIT_MIN_STANDING,
+        5,
         "Standing part size",
         "a part standing on the rest (every edge leaving it goes down) is split off from this many supervoxels",
         "tuned (§8) on tuning seeds 0, 2 and 3 with `split_concave_deg` 25: a part that "
@@ -369,7 +362,7 @@ class DetectParams:
         note="0: off",
     )
     split_score: float = _p(
-        SPLIT_SCORE_FACTOR,
+        0.15,
         "Split score factor",
         "score factor of objects split from one grid object (they rank lower)",
         "tuned (§8) on tuning seeds 0 and 2: score factor of every object cut out of a larger "
@@ -385,7 +378,7 @@ class DetectParams:
         **_POSITIVE,
     )
     c2c_tau: float = _p(
-        C2C_TAU,
+        0.05,
         "C2C distance",
         "the c2c baseline's distance threshold",
         "design (the c2c baseline's distance)",
@@ -393,7 +386,7 @@ class DetectParams:
         **_POSITIVE,
     )
     voxel: float = _p(
-        DEFAULT_VOXEL,
+        0.10,
         "Object grid",
         "grid of the connected components that form objects",
         "paper (object grid)",
@@ -403,7 +396,7 @@ class DetectParams:
         **_POSITIVE,
     )
     min_vertices: int = _p(
-        MIN_OBJECT_VERTICES,
+        30,
         "Smallest object",
         "objects with fewer vertices are dropped",
         "tuned on the sensor tier (smallest object, every method; decimated scans hold ~30 vertices on a small object)",

@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
+from .params import default
 from .scan import Scan
 
 # A room-sized scan is between these bounding-box diagonals (metres).
@@ -52,6 +53,8 @@ THIN_M = 1e-6
 WARN_DROPPED = 0.01
 # Faces are measured in chunks: bounded temporaries that stay in cache (measured fastest).
 CHUNK = 1 << 16
+#: Vertices a scan may hold at the most (the run's ``max_vertices``).
+MAX_VERTICES = default("max_vertices")
 
 
 @dataclass
@@ -102,7 +105,7 @@ class PairReport:
 
 
 def check_pair(
-    reference: Scan, rescan: Scan, *, max_vertices: int = 3_000_000, log: Callable[[str], None] = print
+    reference: Scan, rescan: Scan, *, max_vertices: int = MAX_VERTICES, log: Callable[[str], None] = print
 ) -> PairReport:
     """Check a scan pair (rescan already in the reference frame) before a run.
 

@@ -43,10 +43,13 @@ from scipy.ndimage import binary_dilation
 
 from .errors import InputError
 from .ght import ght
+from .params import default
 
-#: Depth differences below this many metres are never seeds (the predecessor's 0.10 m floor
-#: under the GHT threshold).
-SEED_MIN_DIFF = 0.10
+#: Depth differences below this many metres are never seeds (the predecessor's floor under
+#: the GHT threshold; the run's ``seed_threshold``).
+SEED_MIN_DIFF = default("seed_threshold")
+#: Share of its views that must seed a vertex (the run's ``seed_view_share``).
+SEED_VIEW_SHARE = default("seed_view_share")
 
 #: GHT histogram units per metre; the predecessor's tau=300 is read in these units.
 GHT_UNITS_PER_M = 1000.0
@@ -168,7 +171,7 @@ def compute_seeds(
     ght_params: dict | None = None,
     edge_px: int = 2,
     edge_jump: float = 0.05,
-    min_view_share: float = 0.3,
+    min_view_share: float = SEED_VIEW_SHARE,
     min_votes: int = 1,
 ) -> SeedResult:
     """Seed vertices of both scans from renders of both at the same poses.

@@ -58,6 +58,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .normals import check_faces, check_vertices, vertex_normals
+from .params import default
 
 # The 13 offsets of one half of the 26-neighbourhood (the other half is their negatives).
 _HALF_26 = np.array(
@@ -67,6 +68,10 @@ _HALF_26 = np.array(
 
 # At most this many vertices are queried for the resolution estimate (it is a median).
 _RES_SAMPLE = 20000
+
+#: Voxel edge and seed resolution, metres (the run's ``sv_voxel`` and ``sv_seed``).
+SV_VOXEL = default("sv_voxel")
+SV_SEED = default("sv_seed")
 
 
 @dataclass
@@ -440,8 +445,8 @@ def vccs(
     vertices,
     colors,
     normals=None,
-    voxel: float = 0.008,
-    seed: float = 0.1,
+    voxel: float = SV_VOXEL,
+    seed: float = SV_SEED,
     w_color: float = 0.2,
     w_spatial: float = 0.4,
     w_normal: float = 1.0,

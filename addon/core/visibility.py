@@ -25,10 +25,14 @@ import numpy as np
 from scipy.ndimage import minimum_filter
 
 from .errors import InputError
+from .params import default
 from .scan import Frames, Intrinsics
 
 #: Frames used at the most (evenly spaced along the sequence): enough to cover a room.
 MAX_FRAMES = 120
+#: Free space this far (metres) in front of a view's surface counts as seen free (the run's
+#: ``seen_margin``).
+SEEN_MARGIN = default("seen_margin")
 
 
 def read_depth_frame(path: str, shift: float) -> np.ndarray:
@@ -82,7 +86,7 @@ def frame_depths(frames: Frames, render: Optional[Callable] = None, max_frames: 
         yield pose, intr, depth
 
 
-def seen_free(points: np.ndarray, views, margin: float = 0.05, near: float = 0.1) -> np.ndarray:
+def seen_free(points: np.ndarray, views, margin: float = SEEN_MARGIN, near: float = 0.1) -> np.ndarray:
     """How many of a scan's views looked through each point (saw free space there).
 
     Parameters

@@ -575,7 +575,7 @@ def test_trim_cuts_a_flood_off_an_added_cabinet():
     # masks bleed onto the floor and two walls; 785 supervoxels in one same-mask region.
     seeded, e, w, nw, obj = _benchmark_graph("graph_flood_cabinet.npz")
     flooded = optimise_changes(seeded, e, w, nw, **RUN_DEFAULTS)
-    trimmed = optimise_changes(seeded, e, w, nw, trim_share=0.2, **RUN_DEFAULTS)
+    trimmed = optimise_changes(seeded, e, w, nw, trim_share=RUN.trim_share, **RUN_DEFAULTS)
     assert flooded.changed[~obj].mean() > 0.99  # the failure: all 680 flooded
     assert trimmed.changed[~obj].sum() <= 5
     assert trimmed.changed[obj].mean() > 0.95  # the cabinet stays changed
@@ -587,20 +587,20 @@ def test_trim_keeps_an_object_its_masks_complete():
     # region): the trim at 0.2 looks at it and keeps it whole, the many same-mask edges
     # inside it hold it together.
     seeded, e, w, nw, obj = _benchmark_graph("graph_bed_moved_in_plane_rescan.npz")
-    for trim in (0.0, 0.2):
+    for trim in (0.0, RUN.trim_share):
         r = optimise_changes(seeded, e, w, nw, trim_share=trim, **RUN_DEFAULTS)
         assert r.changed[obj].mean() > 0.95, trim
     # In the reference 25 % of it is seeded, in a region of 2525 supervoxels with the
     # floor: kept at 0.2, but a trim at 0.3 cuts most of it away. The limit of the rule,
     # and why the default is 0.2 (R@0.50 fell at 0.3 on the tuning seed).
     seeded, e, w, nw, obj = _benchmark_graph("graph_bed_moved_in_plane.npz")
-    kept = optimise_changes(seeded, e, w, nw, trim_share=0.2, **RUN_DEFAULTS)
+    kept = optimise_changes(seeded, e, w, nw, trim_share=RUN.trim_share, **RUN_DEFAULTS)
     assert kept.changed[obj].mean() > 0.95 and kept.changed[~obj].sum() == 0
     cut = optimise_changes(seeded, e, w, nw, trim_share=0.3, **RUN_DEFAULTS)
     assert cut.changed[obj].mean() < 0.5
     # The synthetic bed of the refinement test too: trimming takes nothing from it.
     seeded, e, w, nb = bed_on_a_floor()
-    r = optimise_changes(seeded, e, w, np.ones(len(seeded)), trim_share=0.2, **RUN_DEFAULTS)
+    r = optimise_changes(seeded, e, w, np.ones(len(seeded)), trim_share=RUN.trim_share, **RUN_DEFAULTS)
     assert r.changed[:nb].mean() > 0.95
 
 

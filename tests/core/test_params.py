@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core import c2c, objects, optimise, params as P, pipeline, seeds
+from addon.core import c2c, objects, optimise, params as P, pipeline, sanity, seeds, supervoxels, visibility
 from addon.core.errors import InputError
 from addon.core.params import DetectParams, Spec, flag, specs
 
@@ -101,9 +101,47 @@ def test_stage_functions_take_the_runs_defaults():
     split = defaults(objects.split_by_masks)
     assert split["min_supervoxels"] == d.split_min_supervoxels
     assert defaults(objects.object_score)["voxel"] == d.voxel
-    assert defaults(seeds.compute_seeds)["min_diff"] == d.seed_threshold
+    seed = defaults(seeds.compute_seeds)
+    assert (seed["min_diff"], seed["min_view_share"]) == (d.seed_threshold, d.seed_view_share)
+    assert defaults(visibility.seen_free)["margin"] == d.seen_margin
+    sv = defaults(supervoxels.vccs)
+    assert (sv["voxel"], sv["seed"]) == (d.sv_voxel, d.sv_seed)
+    assert defaults(sanity.check_pair)["max_vertices"] == d.max_vertices
     cc = defaults(c2c.detect_c2c)
     assert (cc["tau"], cc["voxel"], cc["min_vertices"]) == (d.c2c_tau, d.voxel, d.min_vertices)
+
+
+def test_stage_modules_take_their_defaults_from_detect_params():
+    """No stage module retypes a run default: params.py imports none of them (only the
+    fitted confidence), so each constant can only be DetectParams' own."""
+    import ast
+
+    text = (ROOT / "addon" / "core" / "params.py").read_text()
+    imported = {
+        node.module for node in ast.walk(ast.parse(text)) if isinstance(node, ast.ImportFrom) and node.level == 1
+    }
+    assert imported == {"confidence", "errors"}
+    for module, name, field in [
+        (seeds, "SEED_MIN_DIFF", "seed_threshold"),
+        (seeds, "SEED_VIEW_SHARE", "seed_view_share"),
+        (visibility, "SEEN_MARGIN", "seen_margin"),
+        (supervoxels, "SV_VOXEL", "sv_voxel"),
+        (supervoxels, "SV_SEED", "sv_seed"),
+        (sanity, "MAX_VERTICES", "max_vertices"),
+        (optimise, "DEFAULT_LAM", "lam"),
+        (optimise, "DEFAULT_MIN_SEED_SHARE", "min_seed_share"),
+        (optimise, "DEFAULT_UNARY_SEED", "unary_seed"),
+        (optimise, "ENCLAVE_MAX_SUPERVOXELS", "enclave_max_supervoxels"),
+        (objects, "DEFAULT_VOXEL", "voxel"),
+        (objects, "MIN_OBJECT_VERTICES", "min_vertices"),
+        (objects, "SPLIT_MIN_SUPERVOXELS", "split_min_supervoxels"),
+        (objects, "SPLIT_CONCAVE_DEG", "split_concave_deg"),
+        (objects, "SPLIT_MIN_STANDING", "split_min_standing"),
+        (objects, "SPLIT_SCORE_FACTOR", "split_score"),
+        (c2c, "TAU", "c2c_tau"),
+    ]:
+        source = (ROOT / "addon" / "core" / f"{module.__name__.rsplit('.', 1)[1]}.py").read_text()
+        assert f'{name} = default("{field}")' in source, (module.__name__, name)
 
 
 def test_the_stage_list_is_the_pipelines(tmp_path):
