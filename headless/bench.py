@@ -325,6 +325,10 @@ def _detect_worker(cfg_json: str) -> int:
     return 0
 
 
+#: The timed stages both detect tables start with (masks: the depth kind's seconds).
+_FIRST_STAGES = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth"]
+
+
 def bench_detect(args) -> int:
     """Seconds per stage and peak memory of one detection per renderer (fresh processes)."""
     import json
@@ -339,18 +343,7 @@ def bench_detect(args) -> int:
             [sys.executable, __file__, "_detect_worker", cfg], capture_output=True, text=True, check=True
         )
         rows.append((renderer, json.loads(out.stdout.strip().splitlines()[-1])))
-    stages = [
-        "check",
-        "poses",
-        "align",
-        "supervoxels",
-        "render",
-        "seeds",
-        "masks_depth",
-        "masks_color",
-        "optimise",
-        "objects",
-    ]
+    stages = [*_FIRST_STAGES, "masks_color", "optimise", "objects"]
     n = rows[0][1]["vertices"]
     lines = [
         f"{args.method}, {n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, "
@@ -504,18 +497,7 @@ def bench_pairing(args) -> int:
 
 # --------------------------------------------------------------------------- large pair
 
-LARGE_STAGES = [
-    "check",
-    "poses",
-    "align",
-    "supervoxels",
-    "render",
-    "seeds",
-    "masks_depth",
-    "optimise",
-    "objects",
-    "write",
-]
+LARGE_STAGES = [*_FIRST_STAGES, "optimise", "objects", "write"]
 
 
 def bench_large(args) -> int:

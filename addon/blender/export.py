@@ -89,7 +89,7 @@ def export_changes(objects, directory, combined: bool = False, replace: bool = F
     Parameters
     ----------
     objects : list of bpy.types.Object
-        Change objects (from :func:`~.results.change_objects`).
+        Change objects (from :func:`~.scene_results.change_objects`).
     directory : path
         The folder to write into; made (with its parents) when missing. Only the files
         named below are written there, each one atomically (a temporary file beside it,

@@ -177,7 +177,7 @@ def render_report(
     labels: bool = True,
     progress=None,
 ) -> ReportLayout:
-    """Render ``path`` (PNG) for a result applied with :func:`.results.apply_result`.
+    """Render ``path`` (PNG) for a result applied with :func:`.scene_results.apply_result`.
 
     Parameters
     ----------

@@ -5,6 +5,7 @@ import bpy
 from ..blender.mesh import FRAMES_PROPERTY
 from ..blender.scene_results import change_objects
 from .preferences import get_preferences
+from .properties import PARAMETERS_PANEL_FIELDS
 
 _TYPE_ICONS = {"added": "ADD", "removed": "REMOVE", "moved": "ARROW_LEFTRIGHT"}
 
@@ -92,17 +93,7 @@ class SCANCHANGES_PT_parameters(_Panel, bpy.types.Panel):
         s = context.scene.scan_changes
         col = self.layout.column()
         col.use_property_split = True
-        for name in (
-            "width",
-            "max_views",
-            "refine_alignment",
-            "seed_threshold",
-            "seed_view_share",
-            "unary_seed",
-            "lam",
-            "voxel",
-            "min_vertices",
-        ):
+        for name in PARAMETERS_PANEL_FIELDS:
             col.prop(s, name)
 
 

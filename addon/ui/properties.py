@@ -99,7 +99,7 @@ def _get_min_confidence(self):
 
 
 def _set_min_confidence(self, value):
-    """Moving the slider filters the result in place (no run: :func:`.run.show_confidence`)."""
+    """Moving the slider filters the result in place (no run: :func:`.detection_run.show_confidence`)."""
     from .detection_run import show_confidence
 
     lim = panel_limits("min_confidence")
@@ -184,13 +184,8 @@ class ScanChangesSettings(bpy.types.PropertyGroup):
 
 classes = (ScanChangesResultItem, ScanChangesSettings)
 
-# DetectParams fields the panel sets directly (same names); the rest are built in
-# :func:`.run.params_from_settings` (segmenter files, viewpoints, cache).
-PARAM_FIELDS = (
-    "method",
-    "segmenter",
-    "sam_mode",
-    "renderer",
+#: The Parameters sub-panel's fields, in its order.
+PARAMETERS_PANEL_FIELDS = (
     "width",
     "max_views",
     "refine_alignment",
@@ -200,5 +195,7 @@ PARAM_FIELDS = (
     "lam",
     "voxel",
     "min_vertices",
-    "min_confidence",
 )
+# DetectParams fields the panel sets directly (same names); the rest are built in
+# :func:`.detection_run.params_from_settings` (segmenter files, viewpoints, cache).
+PARAM_FIELDS = ("method", "segmenter", "sam_mode", "renderer", *PARAMETERS_PANEL_FIELDS, "min_confidence")

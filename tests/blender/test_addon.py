@@ -6,6 +6,7 @@ exactly as in Blender. The operator runs the real pipeline on a small synthetic 
 (``tests/scenes.changing_room``: a cabinet moves) with the fast embree renderer.
 """
 
+import dataclasses
 import importlib.util
 import json
 import os
@@ -118,14 +119,7 @@ def test_import_two_meshes_aligned_with_frames(tmp_path, room):
     (tmp_path / "frames.json").write_text(
         json.dumps(
             {
-                "intrinsics": {
-                    "fx": intr.fx,
-                    "fy": intr.fy,
-                    "cx": intr.cx,
-                    "cy": intr.cy,
-                    "width": intr.width,
-                    "height": intr.height,
-                },
+                "intrinsics": dataclasses.asdict(intr),
                 "frames": [{"pose": p.reshape(-1).tolist()} for p in own_poses],
             }
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import zipfile
@@ -189,14 +190,7 @@ def test_read_transform_file_forms(tmp_path):
 def _frames_json(tmp_path, poses, intr, color_files):
     frames = [{"pose": p.ravel().tolist(), "color": c} for p, c in zip(poses, color_files)]
     data = {
-        "intrinsics": {
-            "fx": intr.fx,
-            "fy": intr.fy,
-            "cx": intr.cx,
-            "cy": intr.cy,
-            "width": intr.width,
-            "height": intr.height,
-        },
+        "intrinsics": dataclasses.asdict(intr),
         "frames": frames,
     }
     (tmp_path / "frames.json").write_text(json.dumps(data))

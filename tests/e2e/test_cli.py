@@ -1,5 +1,6 @@
 """The detect CLI: outputs on disk, exit codes, one-line errors, atomic writes."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -37,18 +38,21 @@ def generic_pair(tmp_path_factory):
     np.savetxt(d / "T.txt", T)
     intr = own.frames.intrinsics
     frames = {
-        "intrinsics": {
-            "fx": intr.fx,
-            "fy": intr.fy,
-            "cx": intr.cx,
-            "cy": intr.cy,
-            "width": intr.width,
-            "height": intr.height,
-        },
+        "intrinsics": dataclasses.asdict(intr),
         "frames": [{"pose": p.reshape(-1).tolist()} for p in own.frames.poses],
     }
     (d / "frames.json").write_text(json.dumps(frames))
     return d, room, own
+
+
+def pair_flags(d, transform=True, frames=False):
+    """The :func:`generic_pair` flags: both meshes, the rescan's transform, its frames."""
+    flags = ["--reference", str(d / "ref.ply"), "--rescan-mesh", str(d / "rescan.ply")]
+    if transform:
+        flags += ["--transform", str(d / "T.txt")]
+    if frames:
+        flags += ["--frames", str(d / "frames.json")]
+    return flags
 
 
 def test_detect_writes_every_output(generic_pair, tmp_path):
@@ -56,14 +60,7 @@ def test_detect_writes_every_output(generic_pair, tmp_path):
     out = tmp_path / "out"
     r = run_cli(
         "detect",
-        "--reference",
-        str(d / "ref.ply"),
-        "--rescan-mesh",
-        str(d / "rescan.ply"),
-        "--transform",
-        str(d / "T.txt"),
-        "--frames",
-        str(d / "frames.json"),
+        *pair_flags(d, frames=True),
         "--renderer",
         "embree",
         "--out",

@@ -14,7 +14,7 @@ from addon.core.errors import InputError
 from addon.core.params import specs
 from addon.core.pipeline import Detection, DetectParams
 from headless.run import build_parser, params_from_args
-from test_cli import generic_pair, run_cli  # noqa: F401  (the fixture)
+from test_cli import generic_pair, pair_flags, run_cli  # noqa: F401  (the fixture)
 
 # Every field with choices (the metadata's), so the round trip never feeds argparse a
 # value its choices refuse.
@@ -112,10 +112,7 @@ def test_bad_values_refused_before_any_work(generic_pair, tmp_path, flag, value,
         args = build_parser().parse_args(
             [
                 "detect",
-                "--reference",
-                str(d / "ref.ply"),
-                "--rescan-mesh",
-                str(d / "rescan.ply"),
+                *pair_flags(d, transform=False),
                 "--out",
                 str(tmp_path / "o"),
                 f"{flag}={value}",
@@ -132,10 +129,7 @@ def test_lam_0_refused_by_the_cli_before_loading(generic_pair, tmp_path):  # noq
     t0 = time.perf_counter()
     r = run_cli(
         "detect",
-        "--reference",
-        str(d / "ref.ply"),
-        "--rescan-mesh",
-        str(d / "rescan.ply"),
+        *pair_flags(d, transform=False),
         "--renderer",
         "embree",
         "--lam",
@@ -156,12 +150,7 @@ def test_users_file_in_out_survives(generic_pair, tmp_path):  # noqa: F811
     (out / "notes.txt").write_text("my notes")
     base = [
         "detect",
-        "--reference",
-        str(d / "ref.ply"),
-        "--rescan-mesh",
-        str(d / "rescan.ply"),
-        "--transform",
-        str(d / "T.txt"),
+        *pair_flags(d),
         "--renderer",
         "embree",
         "--method",
@@ -187,14 +176,7 @@ def test_no_pair_moves_and_max_views_with_auto_viewpoints(generic_pair, tmp_path
     d, _, _ = generic_pair
     pair = [
         "detect",
-        "--reference",
-        str(d / "ref.ply"),
-        "--rescan-mesh",
-        str(d / "rescan.ply"),
-        "--transform",
-        str(d / "T.txt"),
-        "--frames",
-        str(d / "frames.json"),
+        *pair_flags(d, frames=True),
         "--renderer",
         "embree",
     ]
@@ -241,12 +223,7 @@ def test_render_out_follows_the_folder_rules(generic_pair, tmp_path):  # noqa: F
     d, _, _ = generic_pair
     base = [
         "render",
-        "--reference",
-        str(d / "ref.ply"),
-        "--rescan-mesh",
-        str(d / "rescan.ply"),
-        "--transform",
-        str(d / "T.txt"),
+        *pair_flags(d),
         "--renderer",
         "embree",
         "--max-views",

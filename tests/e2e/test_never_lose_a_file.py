@@ -20,7 +20,9 @@ from tests.core.fixtures_3rscan import make_tiny_3rscan
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN = [sys.executable, str(ROOT / "headless" / "run.py")]
-FAST = ["--renderer", "embree", "--method", "seeds", "--max-views", "4", "--width", "64"]
+#: A small render; FAST adds the quickest method.
+SMALL = ["--renderer", "embree", "--max-views", "4", "--width", "64"]
+FAST = [*SMALL, "--method", "seeds"]
 
 
 def run_cli(*args, cwd=None, timeout=600):
@@ -286,12 +288,7 @@ def test_resume_redoes_pairs_made_otherwise(tiny, tmp_path):
         "--all",
         "--out",
         out,
-        "--renderer",
-        "embree",
-        "--max-views",
-        "4",
-        "--width",
-        "64",
+        *SMALL,
     ]
     r = run_cli(*base, "--method", "seeds", "--resume")
     assert r.returncode == 0, r.stderr
@@ -340,12 +337,7 @@ def test_workers_bounded_and_sigint_stops_a_cluster_run(tiny, tmp_path):
                 "64",
                 "--out",
                 str(tmp_path / "out"),
-                "--renderer",
-                "embree",
-                "--max-views",
-                "4",
-                "--width",
-                "64",
+                *SMALL,
             ],
             stdout=subprocess.PIPE,
             stderr=err,
