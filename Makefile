@@ -40,38 +40,40 @@ test-extension: setup
 test-fast: setup
 	$(PY) -m pytest -q tests/core
 
-# The tuning runs and the confidence fit; every choice is made here, on tuning seeds only
-# (real-frame seeds 0-5; 1, 4 and 5 were the first report seeds, looked at once and then
-# made tuning seeds, see docs/benchmark.md). Writes addon/core/data/confidence.json: each
-# method's logistic model (chosen by leave-one-run-out) and the default min_confidence
+# The tuning runs and the confidence fit; every choice is made here, on tuning seeds only:
+# real-frame seeds 0-5, 9, 14 and 18 (1, 4, 5 and then 9, 14, 18 were report seeds, each
+# set looked at once and then made tuning seeds, see docs/benchmark.md) and sensor-tier
+# seeds 0 and 2. Writes addon/core/data/confidence.json: each method's logistic model
+# (chosen by leave-one-run-out over both tiers' runs) and the default min_confidence
 # (headless/calibrate.py).
 TUNE_METHODS := sam-depth,seeds
-TUNE_RUNS := $(foreach s,0 1 2 3 4 5,out/bench_hololens_seed$(s):out/bench_hololens_seed$(s)_tune)
+TUNE_RUNS := $(foreach s,0 1 2 3 4 5 9 14 18,out/bench_hololens_seed$(s):out/bench_hololens_seed$(s)_tune) \
+	$(foreach s,0 2,out/bench_sensor_seed$(s):out/bench_sensor_seed$(s)_tune)
 calibrate: setup
-	for s in 0 1 2 3 4 5; do $(PY) headless/run_benchmark.py --realism hololens --seed $$s --root out/bench_hololens_seed$$s --out out/bench_hololens_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
+	for s in 0 1 2 3 4 5 9 14 18; do $(PY) headless/run_benchmark.py --realism hololens --seed $$s --root out/bench_hololens_seed$$s --out out/bench_hololens_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
+	for s in 0 2; do $(PY) headless/run_benchmark.py --realism sensor --seed $$s --root out/bench_sensor_seed$$s --out out/bench_sensor_seed$${s}_tune --methods $(TUNE_METHODS) || exit 1; done
 	$(PY) headless/calibrate.py --method sam-depth --set-default --write --runs $(TUNE_RUNS)
 	$(PY) headless/calibrate.py --method seeds --write --runs $(TUNE_RUNS)
 
-# The benchmark: synthetic changing rooms, every method, tables in docs/benchmark.md; the
-# headline in README.md pools the report seeds (no choice looked at them) of the sensor tier
-# (every scan reconstructed from simulated depth frames: 1, 4, 5) and of the real-frame tier
-# (9, 14, 18: each shares about half its frames with any tuning seed's), with 95 % bootstrap
-# intervals. Sensor seeds 4 and 5 and the real-frame tier run the
-# default method, its seeds-only ablation (the two with a fitted confidence) and the c2c
-# baseline; the exact tier (ray-cast surfaces) is the last table.
+# The benchmark. README's headlines pool the report seeds (no choice looked at them), with
+# 95 % bootstrap intervals: the sensor tier (every scan reconstructed from simulated depth
+# frames; seeds 1, 4, 5) and the real-frame tier (23, 25, 38: each shares about half its
+# frames with any tuning seed's), each running the default method, its seeds-only ablation
+# (the two with a fitted confidence) and the c2c baseline. Then every method on the sensor
+# tuning seeds 0, 2, 3 and on the exact tier (ray-cast surfaces); tables in docs/benchmark.md.
 REPORT_METHODS := sam-depth,seeds,c2c
 benchmark: setup
-	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --readme docs/benchmark.md --marker benchmark
+	$(PY) headless/run_benchmark.py --realism sensor --root out/bench_sensor --out out/bench_sensor_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark
 	$(PY) headless/run_benchmark.py --realism sensor --seed 4 --root out/bench_sensor_seed4 --out out/bench_sensor_seed4_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-report4
 	$(PY) headless/run_benchmark.py --realism sensor --seed 5 --root out/bench_sensor_seed5 --out out/bench_sensor_seed5_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-report5
 	$(PY) headless/pool_seeds.py --methods $(REPORT_METHODS) --readme README.md --marker benchmark-headline --runs out/bench_sensor:out/bench_sensor_run out/bench_sensor_seed4:out/bench_sensor_seed4_run out/bench_sensor_seed5:out/bench_sensor_seed5_run
+	$(PY) headless/run_benchmark.py --realism hololens --seed 23 --root out/bench_hololens_seed23 --out out/bench_hololens_seed23_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens23
+	$(PY) headless/run_benchmark.py --realism hololens --seed 25 --root out/bench_hololens_seed25 --out out/bench_hololens_seed25_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens25
+	$(PY) headless/run_benchmark.py --realism hololens --seed 38 --root out/bench_hololens_seed38 --out out/bench_hololens_seed38_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens38
+	$(PY) headless/pool_seeds.py --methods $(REPORT_METHODS) --readme README.md --marker benchmark-headline-hololens --runs out/bench_hololens_seed23:out/bench_hololens_seed23_run out/bench_hololens_seed25:out/bench_hololens_seed25_run out/bench_hololens_seed38:out/bench_hololens_seed38_run
 	$(PY) headless/run_benchmark.py --realism sensor --seed 0 --root out/bench_sensor_seed0 --out out/bench_sensor_seed0_run --readme docs/benchmark.md --marker benchmark-tuning
 	$(PY) headless/run_benchmark.py --realism sensor --seed 2 --root out/bench_sensor_seed2 --out out/bench_sensor_seed2_run --readme docs/benchmark.md --marker benchmark-tuning2
 	$(PY) headless/run_benchmark.py --realism sensor --seed 3 --root out/bench_sensor_seed3 --out out/bench_sensor_seed3_run --readme docs/benchmark.md --marker benchmark-tuning3
-	$(PY) headless/run_benchmark.py --realism hololens --seed 9 --root out/bench_hololens_seed9 --out out/bench_hololens_seed9_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens9
-	$(PY) headless/run_benchmark.py --realism hololens --seed 14 --root out/bench_hololens_seed14 --out out/bench_hololens_seed14_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens14
-	$(PY) headless/run_benchmark.py --realism hololens --seed 18 --root out/bench_hololens_seed18 --out out/bench_hololens_seed18_run --methods $(REPORT_METHODS) --readme docs/benchmark.md --marker benchmark-hololens18
-	$(PY) headless/pool_seeds.py --methods $(REPORT_METHODS) --readme README.md --marker benchmark-headline-hololens --runs out/bench_hololens_seed9:out/bench_hololens_seed9_run out/bench_hololens_seed14:out/bench_hololens_seed14_run out/bench_hololens_seed18:out/bench_hololens_seed18_run
 	$(PY) headless/run_benchmark.py --realism exact --root out/bench_data --out out/bench --readme docs/benchmark.md --marker benchmark-exact
 
 # Speed and memory of the stages (each rewrites its block in docs/speed.md).

@@ -104,9 +104,9 @@ def test_every_block_is_in_one_page_once():
         "benchmark-exact",
         "benchmark-report4",
         "benchmark-report5",
-        "benchmark-hololens9",
-        "benchmark-hololens14",
-        "benchmark-hololens18",
+        "benchmark-hololens23",
+        "benchmark-hololens25",
+        "benchmark-hololens38",
     }
     for name, page in where.items():
         if name.startswith("benchmark-headline"):
