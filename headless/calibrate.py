@@ -18,14 +18,15 @@ with its held-out AP@0.25 and reliability, is printed: it is what unseen seeds c
 
 The operating point is chosen on the same tuning seeds (:func:`operating_point`), from
 the chosen model's held-out predictions: the lowest threshold at which the no-change
-pairs and the list's precision are well inside the issue's targets. ``--set-default`` makes it the run's default ``min_confidence``
-(``confidence.json``'s ``min_confidence``).
+pairs and the list's precision are well inside the issue's targets. ``--set-default``
+makes it the run's default ``min_confidence`` (``confidence.json``'s ``min_confidence``).
 
 Only tuning seeds go in. Usage::
 
     .venv/bin/python headless/calibrate.py --method sam-depth \\
         --runs out/bench_sensor_seed0:out/bench_sensor_seed0_run ... [--write]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,8 +57,9 @@ def with_confidence(pieces: list, confidence: dict, threshold: float) -> list:
     listed at ``threshold``."""
     import dataclasses
 
-    return [dataclasses.replace(p, scores=confidence[p.rescan], listed=confidence[p.rescan] >= threshold)
-            for p in pieces]
+    return [
+        dataclasses.replace(p, scores=confidence[p.rescan], listed=confidence[p.rescan] >= threshold) for p in pieces
+    ]
 
 
 def operating_point(pieces: list, confidence: dict) -> tuple:
@@ -87,8 +89,12 @@ def fit(objects: list, labels: np.ndarray, C: float = 1.0) -> dict:
     X = feature_matrix(objects)
     scaler = StandardScaler().fit(X)
     model = LogisticRegression(C=C, max_iter=5000).fit(scaler.transform(X), labels)
-    return {"mean": scaler.mean_.tolist(), "scale": scaler.scale_.tolist(),
-            "coef": model.coef_[0].tolist(), "intercept": float(model.intercept_[0])}
+    return {
+        "mean": scaler.mean_.tolist(),
+        "scale": scaler.scale_.tolist(),
+        "coef": model.coef_[0].tolist(),
+        "intercept": float(model.intercept_[0]),
+    }
 
 
 def isotonic_map(p: np.ndarray, y: np.ndarray) -> dict:
@@ -134,11 +140,17 @@ def log_loss(p: np.ndarray, y: np.ndarray) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--method", required=True)
-    ap.add_argument("--runs", nargs="+", required=True, metavar="ROOT:PRED_DIR",
-                    help="tuning-seed benchmark roots and the folder holding <method>/<rescan>/changes.json")
+    ap.add_argument(
+        "--runs",
+        nargs="+",
+        required=True,
+        metavar="ROOT:PRED_DIR",
+        help="tuning-seed benchmark roots and the folder holding <method>/<rescan>/changes.json",
+    )
     ap.add_argument("--write", action="store_true", help=f"write the model into {DATA_PATH}")
-    ap.add_argument("--set-default", action="store_true",
-                    help="also make this method's operating point the default min_confidence")
+    ap.add_argument(
+        "--set-default", action="store_true", help="also make this method's operating point the default min_confidence"
+    )
     args = ap.parse_args(argv)
 
     from addon.core.confidence import probability
@@ -181,12 +193,16 @@ def main(argv=None) -> int:
     # The operating point from the held-out predictions: what a seed the model did not see
     # gets (the in-sample list is cleaner than any new seed's).
     threshold, rows = operating_point(pieces, held)
-    print("held-out: threshold | listed per pair | list precision | list R@0.25 | R@0.25 | AP@0.25 | "
-          "false per no-change pair | their cover %")
+    print(
+        "held-out: threshold | listed per pair | list precision | list R@0.25 | R@0.25 | AP@0.25 | "
+        "false per no-change pair | their cover %"
+    )
     for t, m in rows:
-        print(f"{t:.2f} | {m['listed_per_pair']:.1f} | {m['list_precision']:.1f} | {m['list_recall@0.25']:.1f} | "
-              f"{m['recall@0.25']:.1f} | {m['ap@0.25']:.1f} | {m['nochange_false_per_pair']:.2f} | "
-              f"{m['nochange_cover']:.2f}")
+        print(
+            f"{t:.2f} | {m['listed_per_pair']:.1f} | {m['list_precision']:.1f} | {m['list_recall@0.25']:.1f} | "
+            f"{m['recall@0.25']:.1f} | {m['ap@0.25']:.1f} | {m['nochange_false_per_pair']:.2f} | "
+            f"{m['nochange_cover']:.2f}"
+        )
     if threshold is None:
         print("no threshold meets the operating point's conditions; nothing is written")
         return 1
@@ -198,8 +214,14 @@ def main(argv=None) -> int:
         current.setdefault("version", 2)
         current.setdefault("methods", {})
         current["methods"][args.method] = dict(
-            model, features=list(FEATURE_NAMES), C=C, operating_point=threshold,
-            fitted_on=[r.split(":")[0] for r in args.runs], n_detections=int(len(y)), n_real=int(y.sum()))
+            model,
+            features=list(FEATURE_NAMES),
+            C=C,
+            operating_point=threshold,
+            fitted_on=[r.split(":")[0] for r in args.runs],
+            n_detections=int(len(y)),
+            n_real=int(y.sum()),
+        )
         if args.set_default:
             current["min_confidence"] = threshold
             current["min_confidence_from"] = args.method

@@ -13,6 +13,7 @@ of their scan at least 0.25, the matching threshold).
 
 Pure numpy; no bpy.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -91,12 +92,16 @@ def load_run(root, pred_dir) -> tuple:
                 continue
             resc_pts, resc_ids = _read_labels(root / rid)
             T = column_major_transform(rec.get("transform", np.eye(4).reshape(-1).tolist()))
-            pairs.append(PairTruth(rid, ref_id, {"reference": ref_pts,
-                                                 "rescan": _to_reference(T, resc_pts, ref_pts)},
-                                   ground_truth(rec, ref_ids, resc_ids, rid)))
+            pairs.append(
+                PairTruth(
+                    rid,
+                    ref_id,
+                    {"reference": ref_pts, "rescan": _to_reference(T, resc_pts, ref_pts)},
+                    ground_truth(rec, ref_ids, resc_ids, rid),
+                )
+            )
             objects[rid] = json.loads(changes.read_text())["objects"]
-            predictions[rid] = load_predictions(changes, rid, {"reference": len(ref_pts),
-                                                               "rescan": len(resc_pts)})
+            predictions[rid] = load_predictions(changes, rid, {"reference": len(ref_pts), "rescan": len(resc_pts)})
     return pairs, predictions, objects
 
 
@@ -108,10 +113,17 @@ def pair_pieces(pairs: list, predictions: dict) -> list:
         iv, _ = iou_matrices(pair, preds)
         iv = iv if iv.size else np.zeros((len(pair.gt), len(preds)))
         listed = np.array([p.listed for p in preds], bool)
-        out.append(PairPieces(pair.rescan, iv, np.array([p.score for p in preds], np.float64), listed,
-                              (iv.max(0) >= AP_THRESHOLD) if iv.shape[0] else np.zeros(len(preds), bool),
-                              [(p.scan, np.asarray(p.vertices)) for p in preds],
-                              {scan: len(pair.points[scan]) for scan in SCANS}))
+        out.append(
+            PairPieces(
+                pair.rescan,
+                iv,
+                np.array([p.score for p in preds], np.float64),
+                listed,
+                (iv.max(0) >= AP_THRESHOLD) if iv.shape[0] else np.zeros(len(preds), bool),
+                [(p.scan, np.asarray(p.vertices)) for p in preds],
+                {scan: len(pair.points[scan]) for scan in SCANS},
+            )
+        )
     return out
 
 
@@ -121,24 +133,30 @@ def figures(pieces: list) -> dict:
     ``nochange_false_per_pair``, ``nochange_cover`` (the largest share of a scan's vertices
     the listed false changes of one no-change pair cover, percent)."""
     n_gt = sum(p.iou.shape[0] for p in pieces)
-    best = np.concatenate([p.iou.max(1) if p.iou.shape[1] else np.zeros(p.iou.shape[0]) for p in pieces] or [np.zeros(0)])
-    lbest = np.concatenate([p.iou[:, p.listed].max(1) if p.listed.any() else np.zeros(p.iou.shape[0])
-                            for p in pieces] or [np.zeros(0)])
+    best = np.concatenate(
+        [p.iou.max(1) if p.iou.shape[1] else np.zeros(p.iou.shape[0]) for p in pieces] or [np.zeros(0)]
+    )
+    lbest = np.concatenate(
+        [p.iou[:, p.listed].max(1) if p.listed.any() else np.zeros(p.iou.shape[0]) for p in pieces] or [np.zeros(0)]
+    )
     tp = greedy_match([p.iou for p in pieces], [p.scores for p in pieces])
     ltp = greedy_match([p.iou[:, p.listed] for p in pieces], [p.scores[p.listed] for p in pieces])
     n_listed = int(sum(p.listed.sum() for p in pieces))
     nochange = [p for p in pieces if p.iou.shape[0] == 0]
     pct = lambda x: 100.0 * float(x)  # noqa: E731
-    return {"pairs": len(pieces), "n_gt": n_gt,
-            "recall@0.25": pct(np.mean(best > AP_THRESHOLD)) if n_gt else float("nan"),
-            "recall@0.50": pct(np.mean(best > 0.5)) if n_gt else float("nan"),
-            "ap@0.25": pct(average_precision(tp, n_gt)) if n_gt else float("nan"),
-            "listed_per_pair": n_listed / len(pieces) if pieces else float("nan"),
-            "list_precision": pct(ltp.mean()) if n_listed else float("nan"),
-            "list_recall@0.25": pct(np.mean(lbest > AP_THRESHOLD)) if n_gt else float("nan"),
-            "nochange_pairs": len(nochange),
-            "nochange_false_per_pair": float(np.mean([p.listed.sum() for p in nochange])) if nochange else float("nan"),
-            "nochange_cover": pct(max(p.cover() for p in nochange)) if nochange else float("nan")}
+    return {
+        "pairs": len(pieces),
+        "n_gt": n_gt,
+        "recall@0.25": pct(np.mean(best > AP_THRESHOLD)) if n_gt else float("nan"),
+        "recall@0.50": pct(np.mean(best > 0.5)) if n_gt else float("nan"),
+        "ap@0.25": pct(average_precision(tp, n_gt)) if n_gt else float("nan"),
+        "listed_per_pair": n_listed / len(pieces) if pieces else float("nan"),
+        "list_precision": pct(ltp.mean()) if n_listed else float("nan"),
+        "list_recall@0.25": pct(np.mean(lbest > AP_THRESHOLD)) if n_gt else float("nan"),
+        "nochange_pairs": len(nochange),
+        "nochange_false_per_pair": float(np.mean([p.listed.sum() for p in nochange])) if nochange else float("nan"),
+        "nochange_cover": pct(max(p.cover() for p in nochange)) if nochange else float("nan"),
+    }
 
 
 def bootstrap(pieces: list, resamples: int = RESAMPLES, seed: int = 0) -> dict:
@@ -166,7 +184,7 @@ def reliability(pieces: list, bins=BINS, min_count: int = MIN_BIN) -> list:
     share rests on a handful of detections; empty bins are left out."""
     s = np.concatenate([p.scores for p in pieces] or [np.zeros(0)])
     r = np.concatenate([p.real for p in pieces] or [np.zeros(0, bool)])
-    groups, cur = [], None          # [lo, hi, mask] rows; cur: a row still too short
+    groups, cur = [], None  # [lo, hi, mask] rows; cur: a row still too short
     for lo, hi in zip(bins[:-1], bins[1:]):
         sel = (s >= lo) & ((s < hi) if hi < bins[-1] else (s <= hi))
         if cur is None and not sel.any():
@@ -175,7 +193,7 @@ def reliability(pieces: list, bins=BINS, min_count: int = MIN_BIN) -> list:
         if cur[2].sum() >= min_count:
             groups.append(cur)
             cur = None
-    if cur is not None:             # the short end joins the row before it
+    if cur is not None:  # the short end joins the row before it
         if groups:
             groups[-1] = [groups[-1][0], cur[1], groups[-1][2] | cur[2]]
         else:
