@@ -121,14 +121,14 @@ def run_detection(pair, params: DetectParams, out_dir: Path, force: bool = False
 
     Prints a line per stage. Returns ``(run, summary)``: the finished
     :class:`~.core.pipeline.Detection` and ``{"objects", "added", "removed", "moved",
-    "seconds"}``. ``force``: see :func:`~.core.outputs.write_outputs`. ``inputs``: a
+    "seconds"}``. ``force``: see :func:`~.core.output_folder.write_outputs`. ``inputs``: a
     fingerprint of the input files (``io_3rscan.pair_fingerprint``), kept in
     ``changes.json`` as ``params["inputs"]`` for ``--resume``.
     """
     import numpy as np
 
     from .blender import register_renderers
-    from .core.outputs import check_detect_output, write_outputs
+    from .core.output_folder import check_detect_output, write_outputs
     from .core.pipeline import Detection
 
     # The loaded scans tell how much the outputs will take: refused now, not after the run.
@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
 def detect(args) -> dict:
     """Run one pair and write its outputs; returns the summary dict."""
     from .blender.report_cycles import write_report
-    from .core.outputs import check_detect_output
+    from .core.output_folder import check_detect_output
 
     params = params_from_args(args)
     out = Path(args.out)

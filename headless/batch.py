@@ -8,7 +8,7 @@ Called by ``headless/run.py detect --3rscan ROOT --all --out OUT`` with::
 
 Each task is one pair, a pure function of ``(root, rescan_id, params dict, out)``
 (:func:`run_pair`): load the pair, run ``detect_one`` into ``OUT/<rescan_id>/`` (written
-atomically by ``addon/core/outputs.py``), return the pair's record. It runs anywhere the
+atomically by ``addon/core/output_folder.py``), return the pair's record. It runs anywhere the
 repo, the venv, ROOT and OUT are reachable under the same paths.
 
 How the pairs are run
@@ -75,7 +75,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from addon.core.errors import InputError  # noqa: E402
-from addon.core.outputs import write_json_atomic  # noqa: E402
+from addon.core.output_folder import write_json_atomic  # noqa: E402
 from addon.core.pipeline import DetectParams  # noqa: E402
 
 SUMMARY_NAME = "batch_summary.json"
@@ -124,7 +124,7 @@ def run_pair(root: str, rescan_id: str, params: dict, out: str, force: bool = Fa
     params : dict, ``dataclasses.asdict(DetectParams)``
     out : str, the batch's output folder
     force : bool, write ``OUT/<rescan_id>/`` even when it holds files this tool did not
-        write (they are kept; see ``addon.core.outputs``)
+        write (they are kept; see ``addon.core.output_folder``)
 
     Returns
     -------
@@ -247,7 +247,7 @@ def output_problem(folder, rescan_id: str, params: "dict | None" = None, inputs:
     (``io_3rscan.pair_fingerprint``), the result must also have been made with the same
     parameters (but :data:`RESULT_NEUTRAL`) from the same input files.
     """
-    from addon.core.outputs import manifest_complete
+    from addon.core.output_folder import manifest_complete
 
     folder = Path(folder)
     try:
@@ -311,9 +311,9 @@ def _skipped_record(folder: Path, rescan_id: str) -> dict:
 
 def _sweep(out: Path, ids) -> None:
     """Remove what killed workers left in ``out``: staging folders inside the pair folders
-    (``addon.core.outputs`` commits only complete results), pair folders they made and left
+    (``addon.core.output_folder`` commits only complete results), pair folders they made and left
     empty, and summary temp files."""
-    from addon.core.outputs import sweep_staging
+    from addon.core.output_folder import sweep_staging
 
     sweep_staging(out)
     for rid in ids:
@@ -327,7 +327,7 @@ def _sweep(out: Path, ids) -> None:
 
 def _batch_leftover(name: str) -> bool:
     """A hidden entry a batch (or a killed worker) leaves in OUT: staging folders, temp files."""
-    from addon.core.outputs import STAGING_PREFIX
+    from addon.core.output_folder import STAGING_PREFIX
 
     return name.startswith(STAGING_PREFIX) or (name.startswith(f".{SUMMARY_NAME}.") and name.endswith(".tmp"))
 
@@ -337,9 +337,9 @@ def _prepare_out(out: Path, force: bool = False) -> None:
 
     An existing OUT must be empty or hold only what batches write (the summary, pair
     folders the tool wrote, leftovers of killed workers); anything else is refused unless
-    ``force`` (then nothing of it is deleted: see ``addon.core.outputs``).
+    ``force`` (then nothing of it is deleted: see ``addon.core.output_folder``).
     """
-    from addon.core.outputs import check_output_dir, folder_state
+    from addon.core.output_folder import check_output_dir, folder_state
 
     if out.exists() and out.is_dir():
         for entry in sorted(os.listdir(out)):
@@ -696,7 +696,7 @@ def run_batch(
                 # process group: headless/run.py); it kills them and closes the cluster.
                 # A Ctrl-C while the cluster starts waits until it has started (a cluster
                 # half started cannot be closed).
-                from addon.core.outputs import signals_deferred
+                from addon.core.output_folder import signals_deferred
 
                 cluster = None
                 try:

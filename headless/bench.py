@@ -304,7 +304,7 @@ def _detect_worker(cfg_json: str) -> int:
     if cfg.get("write"):  # end to end: the outputs on disk too (the bpy-free report)
         import tempfile
 
-        from addon.core.outputs import write_outputs
+        from addon.core.output_folder import write_outputs
 
         t1 = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="bench-large-") as tmp:

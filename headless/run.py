@@ -123,10 +123,10 @@ def detect_one(
     ``save_blend``: also save a .blend with the result there. ``debug_dir``: also write
     ``debug_dir/debug.json`` explaining every flagged object and every lost seed cluster
     (:func:`addon.core.explain.explain_run`). Both follow the output folders' rules
-    (``addon/core/outputs.py``): written atomically, never over a file of the user's.
+    (``addon/core/output_folder.py``): written atomically, never over a file of the user's.
     ``inputs``: see :func:`addon.cli.run_detection`.
     """
-    from addon.core.outputs import atomic_dir, write_json_atomic
+    from addon.core.output_folder import atomic_dir, write_json_atomic
 
     run, summary = run_detection(pair, params, out_dir, force, report_writer=_report_writer(), inputs=inputs)
     if save_blend:
@@ -156,7 +156,7 @@ def blend_kind(path: Path) -> str:
 
 def check_outputs(args) -> None:
     """Every path ``detect`` will write, refused before any work (one line, exit 2)."""
-    from addon.core.outputs import check_detect_output, check_output_dir
+    from addon.core.output_folder import check_detect_output, check_output_dir
 
     check_detect_output(Path(args.out), args.force)
     if args.debug:
@@ -213,7 +213,7 @@ def cmd_render(args) -> int:
     from addon.core.rendering import make_renderer
 
     register_renderers()
-    from addon.core.outputs import atomic_dir, check_output_dir
+    from addon.core.output_folder import atomic_dir, check_output_dir
     from addon.core.pipeline import MAX_VIEWS, MAX_WIDTH, check_render_memory
     from addon.core.viewpoints import coverage_poses, default_intrinsics
 

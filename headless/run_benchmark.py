@@ -156,7 +156,7 @@ def _run_pair(args) -> dict:
     """Run ``methods`` on one rescan and write its predictions; returns seconds per method."""
     root, out, rid, methods, params = args
     from addon.core.io_3rscan import load_3rscan_pair
-    from addon.core.outputs import write_json_atomic
+    from addon.core.output_folder import write_json_atomic
 
     if params.renderer == "cycles":  # a spawned worker starts without the Cycles backend
         from addon.blender import register_renderers

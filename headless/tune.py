@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     ap.add_argument("--prepared", default="", help="pickle to keep the prepared runs in and reuse (module docstring)")
     args = ap.parse_args(argv)
 
-    from addon.core.outputs import write_json_atomic
+    from addon.core.output_folder import write_json_atomic
     from headless.benchmark.evaluate import evaluate_root
 
     methods = args.methods.split(",")

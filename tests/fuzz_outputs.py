@@ -1,6 +1,6 @@
 """Fuzzing the output folders: whatever the folder holds, no file of the user's is lost.
 
-The property, for :func:`addon.core.outputs.atomic_dir` (every output of the tool goes
+The property, for :func:`addon.core.output_folder.atomic_dir` (every output of the tool goes
 through it): whatever the output folder is before the run (missing, empty, the user's
 files, a previous result, both, a hostile or an old manifest, an edited result, symlinks
 out of it, a file where the folder should be, odd modes, a killed run's staging folder),
@@ -41,7 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from addon.core import outputs  # noqa: E402
+from addon.core import output_folder  # noqa: E402
 from addon.core.errors import InputError  # noqa: E402
 
 NAMES = [
@@ -102,7 +102,7 @@ def build(base: Path, state: str, names: list, salt: int):
         return out, ours
     out.mkdir()
     if state in ("ours", "ours+users", "edited", "staging"):
-        with outputs.atomic_dir(out) as tmp:
+        with output_folder.atomic_dir(out) as tmp:
             for n in names:
                 _write(tmp / n, b"old " + n.encode())
         ours = set(names)
@@ -115,18 +115,24 @@ def build(base: Path, state: str, names: list, salt: int):
         # It records the victims' real sizes and hashes: only the path check stops it.
         digest = hashlib.sha256(victim.read_bytes()).hexdigest()
         entry = {"kind": "detect", "size": victim.stat().st_size, "sha256": digest}
-        (out / outputs.MANIFEST).write_text(
+        (out / output_folder.MANIFEST).write_text(
             json.dumps(
-                {"tool": outputs.TOOL, "version": 2, "files": {"../outside/victim.txt": entry, str(victim): entry}}
+                {
+                    "tool": output_folder.TOOL,
+                    "version": 2,
+                    "files": {"../outside/victim.txt": entry, str(victim): entry},
+                }
             )
         )
     if state == "old-manifest":
         _write(out / "changes.json", b"old tool's")
-        (out / outputs.MANIFEST).write_text(json.dumps({"tool": outputs.TOOL, "files": {"changes.json": "detect"}}))
+        (out / output_folder.MANIFEST).write_text(
+            json.dumps({"tool": output_folder.TOOL, "files": {"changes.json": "detect"}})
+        )
     if state == "symlink-inside":
         (out / "objects").symlink_to(base / "outside")
     if state == "staging":
-        _write(out / f"{outputs.STAGING_PREFIX}77-x" / "changes.json", b"{")
+        _write(out / f"{output_folder.STAGING_PREFIX}77-x" / "changes.json", b"{")
     if state == "readonly-file":
         _write(out / "report.png", b"read-only of the user's")
         os.chmod(out / "report.png", 0o444)
@@ -155,8 +161,8 @@ def _users(out_rel: str, before: dict, ours: set) -> dict:
             continue
         sub = rel[len(out_rel) + 1 :]
         if (
-            sub == outputs.MANIFEST
-            or sub.startswith(outputs.STAGING_PREFIX)
+            sub == output_folder.MANIFEST
+            or sub.startswith(output_folder.STAGING_PREFIX)
             or sub in ours
             or (sub.endswith("objects") and v is None)
         ):
@@ -185,8 +191,8 @@ def check_case(case: dict) -> str:
         outcome = "ok"
         try:
             if case["fault"] == "commit-crash":
-                outputs.os.replace = crashing_replace
-            with outputs.atomic_dir(out, force=case["force"]) as staging:
+                output_folder.os.replace = crashing_replace
+            with output_folder.atomic_dir(out, force=case["force"]) as staging:
                 for n in case["new"]:
                     _write(staging / n, b"new " + n.encode())
                 if case["fault"] == "writer-enospc":
@@ -201,7 +207,7 @@ def check_case(case: dict) -> str:
         except Crash:
             outcome = "crashed"
         finally:
-            outputs.os.replace = real_replace
+            output_folder.os.replace = real_replace
         after = snapshot(base)
         for rel, v in users.items():
             assert after.get(rel, "gone") == v, f"{case}: the user's {rel} changed ({outcome})"
@@ -211,21 +217,23 @@ def check_case(case: dict) -> str:
             assert after == before, f"{case}: {outcome} but the folder changed"
         if outcome != "crashed" and folder.is_dir():
             leftover = [
-                n for n in os.listdir(folder) if n.startswith(outputs.STAGING_PREFIX) and case["state"] != "staging"
+                n
+                for n in os.listdir(folder)
+                if n.startswith(output_folder.STAGING_PREFIX) and case["state"] != "staging"
             ]
             assert not leftover, f"{case}: staging left: {leftover}"
         if outcome == "ok":
-            files, pending = outputs.read_manifest(folder)
-            assert not pending and outputs.manifest_complete(folder)
+            files, pending = output_folder.read_manifest(folder)
+            assert not pending and output_folder.manifest_complete(folder)
             for n in case["new"]:
                 assert (folder / n).read_bytes() == b"new " + n.encode(), f"{case}: {n}"
-                assert outputs._is_ours(folder, n, files[n])
+                assert output_folder._is_ours(folder, n, files[n])
             stale = [
                 r for r, e in files.items() if not r.endswith("/") and r not in case["new"] and e["kind"] == "detect"
             ]
             assert not stale, f"{case}: stale files still recorded: {stale}"
         if outcome == "crashed" and folder.is_dir():
-            outputs.folder_state(folder)  # the folder can still be read (no exception)
+            output_folder.folder_state(folder)  # the folder can still be read (no exception)
         return outcome
 
 

@@ -93,7 +93,7 @@ def export_changes(objects, directory, combined: bool = False, replace: bool = F
     directory : path
         The folder to write into; made (with its parents) when missing. Only the files
         named below are written there, each one atomically (a temporary file beside it,
-        flushed, then renamed onto the name: :func:`~..core.outputs.atomic_file`); nothing
+        flushed, then renamed onto the name: :func:`~..core.output_folder.atomic_file`); nothing
         else in the folder is read, changed or removed, and no list of files is left.
     combined : bool
         One file ``changes.glb`` holding every object, instead of one ``<id>_<type>.glb``

@@ -24,7 +24,7 @@ from mathutils import Matrix
 
 from ..core.detection_result import SCANS, TYPES, DetectionResult
 from ..core.errors import InputError
-from ..core.outputs import TYPE_COLORS, atomic_file
+from ..core.output_folder import TYPE_COLORS, atomic_file
 from .scene_results import COLOR_ATTRIBUTE
 
 CUT_HEIGHT = 2.0  # metres above the floor kept in the top view
@@ -310,7 +310,7 @@ def render_report(
 
 
 def write_report(path, reference, rescan, result: DetectionResult, **kw) -> None:
-    """``report_writer`` for :func:`addon.core.outputs.write_outputs`: renders the report
+    """``report_writer`` for :func:`addon.core.output_folder.write_outputs`: renders the report
     from two :class:`Scan` objects (temporary Blender objects, removed afterwards)."""
     from .mesh import object_from_scan
     from .scene_results import apply_result, clear_results

@@ -42,7 +42,7 @@ import numpy as np
 from ..core.colors import linear_to_srgb, srgb_to_linear
 from ..core.detection_result import SCANS, TYPES, ChangeObject, DetectionResult
 from ..core.errors import InputError
-from ..core.outputs import TYPE_COLORS, change_colors
+from ..core.output_folder import TYPE_COLORS, change_colors
 from .mesh import corner_vertices, positions
 
 CHANGE_ID = "_change_id"

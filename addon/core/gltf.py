@@ -206,10 +206,10 @@ def glb_bytes(objects: list) -> bytes:
 
 
 def write_glb(path, objects: list) -> None:
-    """Write :func:`glb_bytes` to ``path`` atomically (:func:`~.outputs.atomic_file`: a
+    """Write :func:`glb_bytes` to ``path`` atomically (:func:`~.output_folder.atomic_file`: a
     temporary file beside it, flushed, then renamed onto ``path``; on any error ``path``
     keeps what it held)."""
-    from .outputs import atomic_file
+    from .output_folder import atomic_file
 
     with atomic_file(path) as tmp:
         tmp.write_bytes(glb_bytes(objects))

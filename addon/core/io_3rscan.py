@@ -414,7 +414,7 @@ def pair_fingerprint(root, rescan_id: str) -> dict:
     of both meshes and, per scan, a sha256 over its sequence's file names and sizes (frames
     are many and large: a changed, added or removed frame changes its size or the list).
     """
-    from .outputs import file_sha256
+    from .output_folder import file_sha256
 
     root = Path(root)
     ref_id, entry = find_rescan(root, rescan_id)

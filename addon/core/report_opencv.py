@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from .detection_result import DetectionResult
-from .outputs import TYPE_COLORS, change_colors
+from .output_folder import TYPE_COLORS, change_colors
 from .scan import Scan
 
 

@@ -23,7 +23,7 @@ from scan_changes.addon.blender.mesh import object_from_scan
 from scan_changes.addon.core.colors import srgb_to_linear
 from scan_changes.addon.core.detection_result import ChangeObject, DetectionResult
 from scan_changes.addon.core.gltf import read_glb
-from scan_changes.addon.core.outputs import TYPE_COLORS, change_colors
+from scan_changes.addon.core.output_folder import TYPE_COLORS, change_colors
 from scan_changes.addon.core.pipeline import DetectParams
 from scan_changes.addon.core.scan import Scan
 from scan_changes.addon.ui import panels

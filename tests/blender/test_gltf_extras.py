@@ -1,6 +1,6 @@
 """The GLB's node extras are in glTF's frame (+Y up) like its positions, and always valid
 JSON (issue 26). The writer (addon/core/gltf.py) needs no Blender; the CLI's writer
-(``outputs.write_object_glb``) and the add-on's export both go through it."""
+(``output_folder.write_object_glb``) and the add-on's export both go through it."""
 
 import json
 import math
@@ -11,7 +11,7 @@ import pytest
 
 from addon.core.detection_result import ChangeObject
 from addon.core.gltf import GlbObject, change_extras, glb_bytes, read_glb, write_glb
-from addon.core.outputs import write_object_glb
+from addon.core.output_folder import write_object_glb
 from addon.core.scan import Scan
 
 
@@ -107,7 +107,7 @@ def test_read_glb_gives_the_scan_frame_back(tmp_path):
 
 
 def test_cli_objects_have_their_box_around_their_positions(tmp_path):
-    """outputs.write_object_glb (the CLI's objects/<id>_<type>.glb): the change's box from
+    """output_folder.write_object_glb (the CLI's objects/<id>_<type>.glb): the change's box from
     the pipeline and the positions cut from the scan agree in the file."""
     import trimesh
 

@@ -15,7 +15,7 @@ from addon.blender.mesh import object_from_scan
 from addon.blender.report_cycles import render_report, write_report
 from addon.core.detection_result import ChangeObject, DetectionResult
 from addon.core.errors import InputError
-from addon.core.outputs import TYPE_COLORS
+from addon.core.output_folder import TYPE_COLORS
 from addon.core.scan import Scan
 from tests.scenes import box, merge, quad
 

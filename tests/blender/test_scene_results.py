@@ -20,7 +20,7 @@ from addon.core.colors import srgb_to_linear
 from addon.core.detection_result import ChangeObject, DetectionResult
 from addon.core.errors import InputError
 from addon.core.gltf import ATTRIBUTES, change_extras, read_glb
-from addon.core.outputs import TYPE_COLORS
+from addon.core.output_folder import TYPE_COLORS
 from addon.core.scan import Scan
 from tests.scenes import two_box_room
 
@@ -289,7 +289,7 @@ def test_export_with_hidden_and_excluded_collections(pair, tmp_path):
 
 def test_cli_and_addon_write_the_same_glb(pair, tmp_path):
     """The CLI's objects/<id>_<type>.glb and the add-on's export: one format, one content."""
-    from addon.core.outputs import write_object_glb
+    from addon.core.output_folder import write_object_glb
 
     scene_results.apply_result(pair["result"], pair["ref"], pair["res"])
     paths = export.export_changes(scene_results.change_objects(), tmp_path / "addon")

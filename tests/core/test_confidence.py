@@ -7,7 +7,7 @@ import numpy as np
 
 from addon.core.confidence import FEATURE_NAMES, features, probability
 from addon.core.detection_result import ChangeObject, DetectionResult
-from addon.core.outputs import write_outputs
+from addon.core.output_folder import write_outputs
 from addon.core.scan import Scan
 
 EVIDENCE = {

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from addon.core.errors import InputError
-from addon.core.outputs import (
+from addon.core.output_folder import (
     MANIFEST,
     STAGING_PREFIX,
     atomic_dir,
@@ -203,7 +203,7 @@ def test_a_failed_write_leaves_the_previous_result(tmp_path):
 
 def test_manifest_during_the_commit_knows_old_and_new_files(tmp_path, monkeypatch):
     """A crash between two renames leaves a folder the next run still knows as the tool's."""
-    from addon.core import outputs
+    from addon.core import output_folder
 
     out = tmp_path / "out"
     write_result(out)
@@ -216,10 +216,10 @@ def test_manifest_during_the_commit_knows_old_and_new_files(tmp_path, monkeypatc
             raise SystemExit("power cut")
         real_replace(src, dst)
 
-    monkeypatch.setattr(outputs.os, "replace", crash_on_second)
+    monkeypatch.setattr(output_folder.os, "replace", crash_on_second)
     with pytest.raises(SystemExit):
         write_result(out, names=("changes.json", "report.png", "objects/2_moved.glb"))
-    monkeypatch.setattr(outputs.os, "replace", real_replace)
+    monkeypatch.setattr(output_folder.os, "replace", real_replace)
     assert not manifest_complete(out)
     assert folder_state(out) == "ours"  # old and new files both recognised
     write_result(out, names=("changes.json",))
@@ -231,14 +231,14 @@ def test_sigint_during_the_commit_waits_for_it(tmp_path):
     script = f"""
 import os, signal, sys
 sys.path.insert(0, {str(ROOT)!r})
-from addon.core import outputs
-real = outputs._commit
+from addon.core import output_folder
+real = output_folder._commit
 def slow(*a):
     os.kill(os.getpid(), signal.SIGINT)
     real(*a)
-outputs._commit = slow
+output_folder._commit = slow
 try:
-    with outputs.atomic_dir({str(tmp_path / "out")!r}) as t:
+    with output_folder.atomic_dir({str(tmp_path / "out")!r}) as t:
         (t / "changes.json").write_text("new")
 except KeyboardInterrupt:
     print("interrupted after commit")

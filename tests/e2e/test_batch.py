@@ -197,7 +197,7 @@ def test_internal_error_fails_one_pair_exit_1(batch_root, tmp_path, monkeypatch)
 
 
 def test_resume_skips_complete_pairs_and_reruns_corrupted(batch_root, serial_run, tmp_path):
-    from addon.core.outputs import MANIFEST, STAGING_PREFIX
+    from addon.core.output_folder import MANIFEST, STAGING_PREFIX
 
     root, ids = batch_root
     out = tmp_path / "out"

@@ -111,7 +111,7 @@ def test_bad_input_exit_2_one_line(args, needle, tmp_path):
 
 
 def test_interrupted_write_keeps_previous_results(tmp_path):
-    from addon.core.outputs import atomic_dir
+    from addon.core.output_folder import atomic_dir
 
     out = tmp_path / "res"
     with atomic_dir(out) as t:

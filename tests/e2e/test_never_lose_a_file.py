@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from addon.core.io_mesh import write_ply
-from addon.core.outputs import MANIFEST
+from addon.core.output_folder import MANIFEST
 from fuzz_outputs import snapshot
 from tests.core.fixtures_3rscan import make_tiny_3rscan
 
