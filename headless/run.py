@@ -215,7 +215,7 @@ def cmd_render(args) -> int:
     register_renderers()
     from addon.core.output_folder import atomic_dir, check_output_dir
     from addon.core.pipeline import MAX_VIEWS, MAX_WIDTH, check_render_memory
-    from addon.core.viewpoints import coverage_poses, default_intrinsics
+    from addon.core.viewpoints import render_poses
 
     if not (16 <= args.width <= MAX_WIDTH and 1 <= args.max_views <= MAX_VIEWS):
         raise InputError(
@@ -232,23 +232,8 @@ def cmd_render(args) -> int:
     if len(pairs) != 1:
         raise InputError(None, "render takes one pair (no --all)")
     pair = pairs[0][1]()
-    frames = pair.rescan.frames
-    if frames is not None and len(frames):
-        idx = np.unique(np.linspace(0, len(frames) - 1, min(args.max_views, len(frames))).round().astype(int))
-        src = frames.intrinsics
-        intr = src.scaled(args.width, max(8, round(args.width * src.height / src.width)))
-        poses = frames.poses[idx]
-    else:
-        intr = default_intrinsics(args.width, round(args.width * 0.75))
-        ref, res = pair.reference, pair.rescan
-        poses = coverage_poses(
-            ref.vertices,
-            ref.faces,
-            rescan_vertices=res.vertices,
-            rescan_faces=res.faces,
-            intrinsics=intr,
-            max_views=args.max_views,
-        )
+    # The pipeline's own poses stage (viewpoints "frames": the coverage ones without frames).
+    intr, poses, _ = render_poses(pair.reference, pair.rescan, pair.rescan.frames, "frames", args.width, args.max_views)
     with atomic_dir(out, "render", args.force) as tmp:
         for name, scan in (("reference", pair.reference), ("rescan", pair.rescan)):
             with make_renderer(args.renderer, scan, intr) as r:

@@ -50,7 +50,7 @@ from .params import (  # noqa: F401
     check_render_memory,
     flag as _flag,
 )
-from .scan import Frames, Intrinsics, Scan
+from .scan import Intrinsics, Scan
 
 #: The mask kinds each mask method uses.
 MASK_KINDS = {"sam-color": ("color",), "sam-depth": ("depth",), "sam-both": ("color", "depth")}
@@ -150,37 +150,17 @@ class Detection:
     def _timed(self, stage, t0):
         self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t0
 
-    def _poses(self):
-        """Intrinsics and poses both scans are rendered from (reference frame)."""
-        from .viewpoints import coverage_poses, default_intrinsics
+    def poses(self):
+        """The poses stage: ``(intrinsics, poses)`` both scans are rendered from, poses
+        ``(V, 4, 4)`` camera-to-world in the reference frame (metres), chosen by
+        :func:`~.viewpoints.render_poses` from ``params`` (viewpoints, width, max_views)."""
+        from .viewpoints import render_poses
 
         p = self.params
-        frames: Frames | None = self.rescan.frames
-        poses, intr = [], None
-        if p.viewpoints in ("frames", "both") and frames is not None and len(frames):
-            idx = np.unique(np.linspace(0, len(frames) - 1, min(p.max_views, len(frames))).round().astype(int))
-            self._frame_index = idx
-            src = frames.intrinsics
-            height = max(8, int(round(p.width * src.height / src.width)))
-            intr = src.scaled(p.width, height)
-            poses.append(frames.poses[idx])
-        else:
-            self._frame_index = np.zeros(0, dtype=int)
-        if p.viewpoints in ("auto", "both") or not poses:
-            if intr is None:
-                intr = default_intrinsics(p.width, int(round(p.width * 0.75)))
-            ref, res = self.reference, self.rescan
-            poses.append(
-                coverage_poses(
-                    ref.vertices,
-                    ref.faces,
-                    rescan_vertices=res.vertices,
-                    rescan_faces=res.faces,
-                    intrinsics=intr,
-                    max_views=p.max_views,
-                )
-            )
-        return intr, np.concatenate(poses)
+        intr, poses, self._frame_index = render_poses(
+            self.reference, self.rescan, self.rescan.frames, p.viewpoints, p.width, p.max_views
+        )
+        return intr, poses
 
     def _captured_color(self, view: int, intr: Intrinsics):
         """The rescan's captured colour image for render view ``view``, or None."""
@@ -245,7 +225,7 @@ class Detection:
 
         t0 = time.perf_counter()
         yield "poses", 0.0
-        intr, poses = self._poses()
+        intr, poses = self.poses()
         self.info["views"] = int(len(poses))
         self.info["render_size"] = [intr.width, intr.height]
         self._timed("poses", t0)

@@ -36,7 +36,8 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError
 from .normals import check_faces, check_vertices, vertex_normals
-from .scan import Intrinsics
+from .params import default
+from .scan import Frames, Intrinsics, Scan
 
 # Free-space and footprint grid cell (metres): fine enough to tell a wardrobe's inside from
 # the room, coarse enough to bridge the gaps between scan vertices.
@@ -78,6 +79,50 @@ class _Surface:
     clear: np.ndarray
     occluder: tuple
     tolerance: float
+
+
+def render_poses(
+    reference: Scan,
+    rescan: Scan,
+    frames: Frames | None,
+    viewpoints: str = default("viewpoints"),
+    width: int = default("width"),
+    max_views: int = default("max_views"),
+):
+    """The intrinsics and poses both scans are rendered from (the pipeline's poses stage).
+
+    ``viewpoints``: "frames" takes up to ``max_views`` of the rescan's ``frames``, evenly
+    spaced along the sequence, at ``width`` px and the frames' aspect; "auto" takes
+    :func:`coverage_poses` of both scans (at ``width`` x ``0.75 width`` px when no frames
+    give the intrinsics); "both" the frames then the coverage viewpoints. Without frames
+    every mode falls back to the coverage viewpoints.
+
+    Returns ``(intrinsics, poses, frame_index)``: poses ``(V, 4, 4)`` camera-to-world in
+    the reference frame (metres); ``frame_index`` ``(F,)`` int, the frame behind each of
+    the first ``F`` poses (``F`` = 0 without frames).
+    """
+    poses, intr = [], None
+    if viewpoints in ("frames", "both") and frames is not None and len(frames):
+        idx = np.unique(np.linspace(0, len(frames) - 1, min(max_views, len(frames))).round().astype(int))
+        src = frames.intrinsics
+        intr = src.scaled(width, max(8, int(round(width * src.height / src.width))))
+        poses.append(frames.poses[idx])
+    else:
+        idx = np.zeros(0, dtype=int)
+    if viewpoints in ("auto", "both") or not poses:
+        if intr is None:
+            intr = default_intrinsics(width, int(round(width * 0.75)))
+        poses.append(
+            coverage_poses(
+                reference.vertices,
+                reference.faces,
+                rescan_vertices=rescan.vertices,
+                rescan_faces=rescan.faces,
+                intrinsics=intr,
+                max_views=max_views,
+            )
+        )
+    return intr, np.concatenate(poses), idx
 
 
 def coverage_poses(

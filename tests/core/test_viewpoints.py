@@ -238,11 +238,11 @@ def test_frames_need_no_embreex_and_auto_says_what_is_missing():
         from tests.scenes import changing_room
         room = changing_room(spacing=0.1)
         det = Detection(room["reference"], room["rescan"], DetectParams(viewpoints="frames"))
-        intr, poses = det._poses()
+        intr, poses = det.poses()
         print("frames", len(poses))
         det = Detection(room["reference"], room["rescan"], DetectParams(viewpoints="auto"))
         try:
-            det._poses()
+            det.poses()
         except InputError as e:
             print("auto", e)
     """)
