@@ -243,7 +243,7 @@ class Detection:
             self.sides = sides  # kept for diagnostics (seeds, supervoxels per scan)
             yield from self._supervoxels(sides)
             yield from self._render(sides, intr, poses)
-            yield from self._seeds(*sides, intr, poses)
+            yield from self._seeds(*sides)
 
         self._mask_labels = {}  # kind -> per side: list of (S,) mask labels per image
         self._mask_seconds = {}  # kind -> seconds its segmentation took
@@ -414,8 +414,9 @@ class Detection:
                         t0 = time.perf_counter()
             self._timed("render", t0)
 
-    def _seeds(self, ref, res, intr, poses):
+    def _seeds(self, ref, res):
         from .seeds import compute_seeds
+        from .visibility import unseen_seeds
 
         yield "seeds", 0.0
         t0 = time.perf_counter()
@@ -433,43 +434,21 @@ class Detection:
         self._seed_result = sr
         # "Never seen" is not "empty": a seed says the *other* scan is empty there, which
         # only that scan's own cameras can tell (addon/core/visibility.py).
-        unseen = {}
+        p, unseen = self.params, {}
         for side, other in ((res, ref), (ref, res)):
-            cand = np.flatnonzero(side.seed)
-            free = self._seen_free(other, side.scan.vertices[cand], intr)
-            if free is None:
+            dropped = unseen_seeds(side.seed, side.scan.vertices, other.scan, p.renderer, p.seen_margin)
+            if dropped is None:
                 self.log(
                     f"the {other.name} has no poses: its coverage is unknown, so seeds where it has no surface are kept"
                 )
                 continue
-            side.seed_unseen = cand[free == 0]
-            side.seed[side.seed_unseen] = False
-            unseen[side.name] = int(len(side.seed_unseen))
+            side.seed_unseen = dropped
+            side.seed[dropped] = False
+            unseen[side.name] = int(len(dropped))
         self.info["seeds_dropped_unseen"] = unseen
         self.info["seed_vertices"] = {"reference": int(ref.seed.sum()), "rescan": int(res.seed.sum())}
         self.info["seed_threshold_m"] = float(sr.threshold)
         self._timed("seeds", t0)
-
-    def _seen_free(self, side, points, intr):
-        """(k,) views of ``side``'s own frames that saw free space at ``points``, or None
-        when that scan has no poses. Uses its captured depth frames where they exist,
-        else renders its mesh from its own poses."""
-        from .visibility import frame_depths, seen_free
-
-        frames = side.scan.frames
-        if frames is None or not len(frames):
-            return None
-        if not len(points):
-            return np.zeros(0, dtype=np.int32)
-        if frames.depth_paths is not None:
-            return seen_free(points, frame_depths(frames), margin=self.params.seen_margin)
-        from .rendering import make_renderer
-
-        src = frames.intrinsics
-        small = src.scaled(160, max(8, int(round(160 * src.height / src.width))))
-        with make_renderer(self.params.renderer, side.scan, small) as renderer:
-            views = frame_depths(frames, render=lambda pose: (small, renderer.render(pose).depth))
-            return seen_free(points, views, margin=self.params.seen_margin)
 
     def _masks(self, kind, sides, intr, poses):
         """Segment every view of both scans (``kind`` = "color" or "depth") and give each

@@ -26,7 +26,7 @@ from scipy.ndimage import minimum_filter
 
 from .errors import InputError
 from .params import default
-from .scan import Frames, Intrinsics
+from .scan import Frames, Intrinsics, Scan
 
 #: Frames used at the most (evenly spaced along the sequence): enough to cover a room.
 MAX_FRAMES = 120
@@ -134,3 +134,38 @@ def seen_free(points: np.ndarray, views, margin: float = SEEN_MARGIN, near: floa
         obs = nearest[v[k].astype(np.int64), u[k].astype(np.int64)]
         count[k[z[k] < obs - margin]] += 1
     return count
+
+
+def seen_free_by_own_views(
+    scan: Scan, points: np.ndarray, renderer: str, margin: float = SEEN_MARGIN
+) -> Optional[np.ndarray]:
+    """(k,) int32: how many of ``scan``'s own views saw free space at ``points`` ((k, 3)
+    metres, the scan's frame), or None when the scan has no poses. The views are its
+    captured depth frames where it has them, else renders of its mesh (with ``renderer``,
+    at 160 px wide) from its own poses."""
+    frames = scan.frames
+    if frames is None or not len(frames):
+        return None
+    if not len(points):
+        return np.zeros(0, dtype=np.int32)
+    if frames.depth_paths is not None:
+        return seen_free(points, frame_depths(frames), margin=margin)
+    from .rendering import make_renderer
+
+    src = frames.intrinsics
+    small = src.scaled(160, max(8, int(round(160 * src.height / src.width))))
+    with make_renderer(renderer, scan, small) as render:
+        views = frame_depths(frames, render=lambda pose: (small, render.render(pose).depth))
+        return seen_free(points, views, margin=margin)
+
+
+def unseen_seeds(
+    seed: np.ndarray, vertices: np.ndarray, other: Scan, renderer: str, margin: float = SEEN_MARGIN
+) -> Optional[np.ndarray]:
+    """The seeds whose claim the other scan cannot back: (m,) int vertex indices of the
+    ``seed`` vertices ((n,) bool over ``vertices`` (n, 3) metres) at which no view of
+    ``other``'s own (:func:`seen_free_by_own_views`) saw free space; None when ``other``
+    has no poses (its coverage is unknown: nothing is dropped)."""
+    cand = np.flatnonzero(seed)
+    free = seen_free_by_own_views(other, vertices[cand], renderer, margin)
+    return None if free is None else cand[free == 0]
