@@ -148,10 +148,8 @@ def main(argv=None) -> int:
                 for n, v in zip(names, values):
                     setattr(run.params, n, v)
                 for m in methods:
-                    timings = {}
-                    for _ in run._changed(m, run.sides, None, None, timings):
-                        pass
-                    res = run._objects(run.sides)
+                    run.changed(m)
+                    res = run.objects()
                     d = Path(tmp) / m / rid
                     d.mkdir(parents=True)
                     write_json_atomic(d / "changes.json", res.to_json())

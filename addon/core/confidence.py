@@ -99,3 +99,15 @@ def _models() -> dict:
 def model_for(method: str) -> "dict | None":
     """The fitted model of ``method`` (None when none was fitted)."""
     return _models().get(method)
+
+
+def calibrate(objects: list, method: str, min_confidence: float = MIN_CONFIDENCE) -> None:
+    """Each object's score (of ``objects``, ChangeObjects) becomes its confidence: the
+    fitted probability that it is a real change; it is listed when that reaches
+    ``min_confidence``. A method without a fitted model keeps its ranking scores."""
+    model = model_for(method)
+    if model is None:
+        return
+    for o in objects:
+        o.score = probability(model, {"evidence": o.evidence, "type": o.type})
+        o.listed = o.score >= min_confidence

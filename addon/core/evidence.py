@@ -85,6 +85,19 @@ def long_edge_vertices(vertices: np.ndarray, faces: np.ndarray, factor: float = 
     return out
 
 
+def other_distances(vertices: np.ndarray, idx: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """(n,) float metres: for the vertices ``idx`` of ``vertices`` (n, 3), the distance to
+    the nearest of the other scan's vertices ``other`` (m, 3), clipped at
+    :data:`MAX_OTHER_DISTANCE` (only "near" or "far" matters); that bound elsewhere."""
+    far = np.full(len(vertices), MAX_OTHER_DISTANCE)
+    if len(other) and len(idx):
+        from scipy.spatial import cKDTree
+
+        far[idx] = cKDTree(other).query(vertices[idx], distance_upper_bound=MAX_OTHER_DISTANCE)[0]
+        far = np.minimum(far, MAX_OTHER_DISTANCE)
+    return far
+
+
 def thickness(points: np.ndarray) -> float:
     """Extent (metres) of ``points`` (k, 3) along their thinnest principal axis: four
     standard deviations. A patch of a wall or floor that noise made "change" is a thin sheet

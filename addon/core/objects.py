@@ -346,3 +346,102 @@ def _standing(part: np.ndarray, a: np.ndarray, b: np.ndarray, z: np.ndarray) -> 
     n_leave = np.bincount(ends, minlength=n_parts)
     n_down = np.bincount(ends, weights=down, minlength=n_parts)
     return (n_leave > 0) & (n_down == n_leave)
+
+
+def scan_objects(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    changed: np.ndarray,
+    seed: np.ndarray,
+    votes: np.ndarray,
+    seen: np.ndarray,
+    other: np.ndarray,
+    sv,
+    agreement: Optional[np.ndarray] = None,
+    *,
+    voxel: float = DEFAULT_VOXEL,
+    min_vertices: int = MIN_OBJECT_VERTICES,
+    split: bool = default("split_by_masks"),
+    split_concave_deg: float = SPLIT_CONCAVE_DEG,
+    split_min_supervoxels: int = SPLIT_MIN_SUPERVOXELS,
+    split_min_standing: int = SPLIT_MIN_STANDING,
+    split_score: float = SPLIT_SCORE_FACTOR,
+) -> List[Tuple[np.ndarray, float, dict]]:
+    """The objects stage on one scan: its changed vertices as objects, each scored and
+    with its evidence (:func:`~.evidence.object_evidence`).
+
+    The changed vertices' :func:`connected_objects` on the ``voxel`` grid, split where the
+    masks hold touching objects apart (:func:`split_by_masks`, when ``split`` and there is
+    an ``agreement``; concave creases of at least ``split_concave_deg`` held apart too), and
+    kept from ``min_vertices`` vertices. An object cut out of a larger grid object has its
+    :func:`object_score` multiplied by ``split_score`` (DESIGN.md §8).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float64 metres; faces : (F, 3) int, the scan's
+    changed, seed : (n,) bool per vertex
+    votes, seen : (n,) int, views in which a vertex was a seed / comparable (zeros: unknown)
+    other : (m, 3) float64 metres, the other scan's vertices (reference frame; may be empty)
+    sv : Supervoxels (:mod:`.supervoxels`) of the scan
+    agreement : (E,) float in [0, 1] per supervoxel edge, the share of views holding it in
+        one mask (None: the method uses no masks)
+
+    Returns
+    -------
+    list of ``(vertex indices (k,) int64 sorted, score float, evidence dict)``, in the
+    order of the grid's components.
+    """
+    from .evidence import border_vertices, long_edge_vertices, object_evidence, other_distances
+
+    n = len(vertices)
+    border = border_vertices(n, faces)
+    long_edge = long_edge_vertices(vertices, faces)
+    changed_idx = np.flatnonzero(changed)
+    far = other_distances(vertices, changed_idx, other)
+    pieces = [changed_idx[c] for c in connected_objects(vertices[changed_idx], voxel=voxel, min_points=1)]
+    from_split = np.zeros(n, dtype=bool)  # vertex of a split object
+    if split and agreement is not None:
+        # Touching objects the masks tell apart are objects of their own.
+        apart = None
+        if split_concave_deg > 0:
+            from .graph import concave_edges
+
+            apart = concave_edges(sv.edges, sv.centroids, sv.normals, split_concave_deg)
+        pieces, was_split = split_by_masks(
+            pieces,
+            sv.labels,
+            sv.edges,
+            agreement,
+            vertices,
+            min_supervoxels=split_min_supervoxels,
+            apart=apart,
+            heights=sv.centroids[:, 2],
+            min_standing=split_min_standing,
+        )
+        for q, was in zip(pieces, was_split):
+            from_split[q] = was
+    out = []
+    for idx in pieces:
+        if len(idx) < min_vertices:
+            continue
+        idx = np.sort(idx)
+        score = object_score(
+            vertices[idx], seed[idx], voxel=voxel, split_factor=split_score if from_split[idx].any() else 1.0
+        )
+        evidence = object_evidence(
+            idx,
+            vertices,
+            seed,
+            votes,
+            seen,
+            border,
+            long_edge,
+            voxel,
+            sv.labels,
+            sv.edges,
+            agreement,
+            other_distance=far[idx],
+        )
+        evidence["rank_score"] = float(score)
+        out.append((idx, float(score), evidence))
+    return out

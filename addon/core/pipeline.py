@@ -237,6 +237,7 @@ class Detection:
             poses = np.einsum("ij,njk->nik", self.alignment_correction, poses)
             self._timed("align", t0)
 
+        self._views = (intr, poses)  # for masks computed later (changed())
         sides = ()
         if any(m != "c2c" for m in self.methods):
             sides = (_Side("reference", self.reference), _Side("rescan", self.rescan))
@@ -348,6 +349,25 @@ class Detection:
             self.optimisations.setdefault(method, {})[s.name] = opt
             yield "optimise", (k + 1) / 2
         timings["optimise"] = time.perf_counter() - t0
+
+    # -- the public stage API: a finished run's later stages again ----------------------
+    def changed(self, method: str) -> dict:
+        """The optimise stage again, for ``method`` with the current ``params``, on a run
+        whose shared stages are done (:meth:`steps` ran): per scan name, the ``(n,)`` bool
+        changed vertices (also kept for :meth:`objects`). Masks not computed yet are.
+        For parameter sweeps (``headless/tune.py``); ``c2c`` has no such stage."""
+        if method == "c2c" or method not in METHODS:
+            raise InputError(None, f"changed() is for the methods with an optimise stage, not {method!r}")
+        intr, poses = self._views
+        for _ in self._changed(method, self.sides, intr, poses, {}):
+            pass
+        return {s.name: s.changed for s in self.sides}
+
+    def objects(self) -> DetectionResult:
+        """The objects stage again, on the changed vertices of the last :meth:`changed` (or
+        of :meth:`steps`' last method) with the current ``params``: the result without
+        its params and timings."""
+        return self._objects(self.sides)
 
     def mask_labels_for(self, method: str, side_name: str) -> list:
         """The per-image (S,) mask labels ``method`` used on one scan ([] if none)."""
@@ -487,107 +507,59 @@ class Detection:
         return out
 
     def _objects(self, sides) -> DetectionResult:
-        from .objects import connected_objects, object_score
+        """The objects stage: every side's changed vertices as scored, typed objects
+        (:func:`~.objects.scan_objects`), calibrated (:func:`~.confidence.calibrate`) and
+        paired into moves (:func:`~.pairing.pair_objects`)."""
+        from .confidence import calibrate
+        from .objects import scan_objects
 
         p = self.params
-        objects, labels, scores = [], {}, {}
-        next_id = 1
-        from .evidence import MAX_OTHER_DISTANCE, border_vertices, long_edge_vertices, object_evidence
-
-        sr = getattr(self, "_seed_result", None)
+        objects = []
+        sr = self._seed_result
         for k, s in enumerate(sides):
-            lab = np.full(s.scan.n_vertices, -1, dtype=np.int32)
-            sc = np.zeros(s.scan.n_vertices, dtype=np.float32)
             # What each object is made of, for the confidence (addon/core/evidence.py).
             zeros = np.zeros(s.scan.n_vertices, np.int32)
             votes = zeros if sr is None else (sr.ref_votes if s.name == "reference" else sr.rescan_votes)
             seen = zeros if sr is None else (sr.ref_seen if s.name == "reference" else sr.rescan_seen)
-            other = sides[1 - k].scan.vertices if len(sides) == 2 else np.zeros((0, 3))
-            border = border_vertices(s.scan.n_vertices, s.scan.faces)
-            long_edge = long_edge_vertices(s.scan.vertices, s.scan.faces)
-            changed_idx = np.flatnonzero(s.changed)
-            # How far the other scan's surface is from each changed vertex (clipped: only
-            # "near" or "far" matters), for the evidence.
-            far = np.full(s.scan.n_vertices, MAX_OTHER_DISTANCE)
-            if len(other) and len(changed_idx):
-                from scipy.spatial import cKDTree
-
-                far[changed_idx] = cKDTree(other).query(
-                    s.scan.vertices[changed_idx], distance_upper_bound=MAX_OTHER_DISTANCE
-                )[0]
-                far = np.minimum(far, MAX_OTHER_DISTANCE)
-            pieces = [
-                changed_idx[c] for c in connected_objects(s.scan.vertices[changed_idx], voxel=p.voxel, min_points=1)
-            ]
-            agreement = self._agreement.get(self._method, {}).get(s.name)
-            from_split = np.zeros(s.scan.n_vertices, dtype=bool)  # vertex of a split object
-            if p.split_by_masks and agreement is not None:
-                # Touching objects the masks tell apart are objects of their own.
-                from .objects import split_by_masks
-
-                apart = None
-                if p.split_concave_deg > 0:
-                    from .graph import concave_edges
-
-                    apart = concave_edges(s.sv.edges, s.sv.centroids, s.sv.normals, p.split_concave_deg)
-                pieces, was_split = split_by_masks(
-                    pieces,
-                    s.sv.labels,
-                    s.sv.edges,
-                    agreement,
-                    s.scan.vertices,
-                    min_supervoxels=p.split_min_supervoxels,
-                    apart=apart,
-                    heights=s.sv.centroids[:, 2],
-                    min_standing=p.split_min_standing,
-                )
-                for q, split in zip(pieces, was_split):
-                    from_split[q] = split
-            for idx in pieces:
-                if len(idx) < p.min_vertices:
-                    continue
-                idx = np.sort(idx)
-                # An object cut out of a larger grid object ranks lower (DESIGN.md §8).
-                score = object_score(
-                    s.scan.vertices[idx],
-                    s.seed[idx],
-                    voxel=p.voxel,
-                    split_factor=p.split_score if from_split[idx].any() else 1.0,
-                )
+            found = scan_objects(
+                s.scan.vertices,
+                s.scan.faces,
+                s.changed,
+                s.seed,
+                votes,
+                seen,
+                sides[1 - k].scan.vertices if len(sides) == 2 else np.zeros((0, 3)),
+                s.sv,
+                self._agreement.get(self._method, {}).get(s.name),
+                voxel=p.voxel,
+                min_vertices=p.min_vertices,
+                split=p.split_by_masks,
+                split_concave_deg=p.split_concave_deg,
+                split_min_supervoxels=p.split_min_supervoxels,
+                split_min_standing=p.split_min_standing,
+                split_score=p.split_score,
+            )
+            for idx, score, evidence in found:
                 pts = s.scan.vertices[idx]
-                evidence = object_evidence(
-                    idx,
-                    s.scan.vertices,
-                    s.seed,
-                    votes,
-                    seen,
-                    border,
-                    long_edge,
-                    p.voxel,
-                    s.sv.labels,
-                    s.sv.edges,
-                    agreement,
-                    other_distance=far[idx],
-                )
-                evidence["rank_score"] = float(score)
                 objects.append(
                     ChangeObject(
-                        id=next_id,
+                        id=len(objects) + 1,
                         scan=s.name,
                         type="added" if s.name == "rescan" else "removed",
                         vertex_indices=idx,
-                        score=float(score),
+                        score=score,
                         bbox_min=pts.min(0),
                         bbox_max=pts.max(0),
                         centroid=pts.mean(0),
                         evidence=evidence,
                     )
                 )
-                lab[idx] = next_id
-                sc[idx] = score
-                next_id += 1
-            labels[s.name], scores[s.name] = lab, sc
-        self._calibrate(objects, labels, scores)
+        calibrate(objects, self._method, p.min_confidence)
+        labels = {s.name: np.full(s.scan.n_vertices, -1, dtype=np.int32) for s in sides}
+        scores = {s.name: np.zeros(s.scan.n_vertices, dtype=np.float32) for s in sides}
+        for o in objects:  # per vertex: its object's id and confidence (objects are disjoint)
+            labels[o.scan][o.vertex_indices] = o.id
+            scores[o.scan][o.vertex_indices] = o.score
         if p.pair_moves and objects:
             # Old and new places of the same object become one "moved" pair (issue 7), from
             # places confident on their own only: two noise blobs of similar shape are not a
@@ -598,20 +570,6 @@ class Detection:
             paired = iter(pair_objects(self.reference, self.rescan, listed) if listed else [])
             objects = [next(paired) if o.listed else o for o in objects]
         return DetectionResult(self.reference.id, self.rescan.id, objects, labels, scores, params={}, timings={})
-
-    def _calibrate(self, objects: list, labels: dict, scores: dict) -> None:
-        """Each object's score becomes its confidence (the fitted probability that it is a
-        real change, addon/core/confidence.py) and it is listed when that reaches
-        ``min_confidence``; a method without a fitted model keeps its ranking score."""
-        from .confidence import model_for, probability
-
-        model = model_for(self._method)
-        if model is None:
-            return
-        for o in objects:
-            o.score = probability(model, {"evidence": o.evidence, "type": o.type})
-            o.listed = o.score >= self.params.min_confidence
-            scores[o.scan][labels[o.scan] == o.id] = o.score
 
     def _params_json(self, method) -> dict:
         d = dataclasses.asdict(self.params)
