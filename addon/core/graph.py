@@ -15,6 +15,8 @@ from typing import Iterable, Tuple
 
 import numpy as np
 
+from .params import default
+
 #: A supervoxel's winning mask must cover at least this share of its seen pixels in that
 #: image. Without it, a floor supervoxel that SAM left unlabelled but that a few pixels of
 #: the chair's mask bleed onto (depth edges are never pixel exact) would take the chair's
@@ -139,6 +141,31 @@ def mask_agreement(edges: np.ndarray, per_image_labels: Iterable[np.ndarray]) ->
         both += labelled
         same += labelled & (a == b)
     return same, both
+
+
+def mask_edge_weights(
+    edges: np.ndarray, per_image_labels: Iterable[np.ndarray], mask_weight: str = default("mask_weight")
+) -> Tuple[np.ndarray, np.ndarray]:
+    """The optimisation's Potts weight per supervoxel edge from the masks, and the masks'
+    agreement on it (:func:`mask_agreement` of ``per_image_labels``, (S,) per image).
+
+    ``mask_weight``: "any" (the paper: 1 where a shared mask in one image suffices),
+    "majority" (1 where most images seeing both ends put them in one mask), else the share
+    of the images seeing both ends that put them in one mask.
+
+    Returns ``weights`` (E,) float and ``agreement`` (E,) float in [0, 1]: the share of
+    the views holding each edge in one mask, 1 where no view sees both ends (nothing says
+    they are apart), for the enclave fill and the objects stage.
+    """
+    same, both = mask_agreement(edges, per_image_labels)
+    agreement = np.where(both > 0, same / np.maximum(both, 1), 1.0)
+    if mask_weight == "any":
+        weights = (same > 0).astype(float)
+    elif mask_weight == "majority":
+        weights = ((same > 0) & (2 * same >= both)).astype(float)
+    else:
+        weights = same / np.maximum(both, 1)
+    return weights, agreement
 
 
 def same_mask_edges(edges: np.ndarray, per_image_labels: Iterable[np.ndarray]) -> np.ndarray:

@@ -306,21 +306,14 @@ class Detection:
                     t0 += self._mask_seconds[kind]
                 # Every method that uses a mask kind is charged for it, computed or shared.
                 timings["masks_" + kind] = self._mask_seconds[kind]
-            from .graph import mask_agreement
+            from .graph import mask_edge_weights
 
             weights = []
             for k, s in enumerate(sides):
                 per_image = [lab for kind in kinds for lab in self._mask_labels[kind][k]]
-                same, both = mask_agreement(s.sv.edges, per_image)
-                # For the objects stage: the share of views holding each edge in one mask
-                # (1 where no view sees both ends: nothing says they are apart).
-                self._agreement.setdefault(method, {})[s.name] = np.where(both > 0, same / np.maximum(both, 1), 1.0)
-                if p.mask_weight == "any":  # the paper: a shared mask in one image suffices
-                    weights.append((same > 0).astype(float))
-                elif p.mask_weight == "majority":  # most images seeing both ends agree
-                    weights.append(((same > 0) & (2 * same >= both)).astype(float))
-                else:  # the share of the images seeing both ends that put them in one mask
-                    weights.append(same / np.maximum(both, 1))
+                w, agreement = mask_edge_weights(s.sv.edges, per_image, p.mask_weight)
+                self._agreement.setdefault(method, {})[s.name] = agreement  # enclaves, objects
+                weights.append(w)
         yield "optimise", 0.0
         for k, s in enumerate(sides):
             opt = optimise_changes(

@@ -5,7 +5,13 @@ import time
 import numpy as np
 import pytest
 
-from addon.core.graph import mask_agreement, mask_labels_per_supervoxel, photo_weights, same_mask_edges
+from addon.core.graph import (
+    mask_agreement,
+    mask_edge_weights,
+    mask_labels_per_supervoxel,
+    photo_weights,
+    same_mask_edges,
+)
 
 
 def _image():
@@ -138,3 +144,13 @@ def test_concave_edges_cut_where_a_surface_folds_inwards_not_at_convex_edges():
     assert concave_edges(edges, centroids, -normals, 25.0).tolist() == [False, True, False]
     with pytest.raises(ValueError, match="centroids and normals"):
         concave_edges(edges, centroids, normals[:3], 25.0)
+
+
+def test_mask_edge_weights_per_rule():
+    """Edge 0: one mask in 1 of 3 views; edge 1: in 2 of 3; edge 2: never seen by both ends."""
+    edges = np.array([[0, 1], [1, 2], [2, 3]])
+    views = [np.array([0, 0, 0, -1]), np.array([0, 1, 1, -1]), np.array([0, 2, 1, -1])]
+    for rule, want in (("any", [1.0, 1.0, 0.0]), ("majority", [0.0, 1.0, 0.0]), ("fraction", [1 / 3, 2 / 3, 0.0])):
+        weights, agreement = mask_edge_weights(edges, views, rule)
+        assert np.allclose(weights, want), rule
+        assert np.allclose(agreement, [1 / 3, 2 / 3, 1.0])  # 1 where no view sees both ends
