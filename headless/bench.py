@@ -51,6 +51,7 @@ if __package__ in (None, ""):  # run as a script: make the repo root importable
 from addon.blender import register_renderers
 from addon.core.errors import InputError
 from addon.core.geometry import look_at
+from addon.core.pipeline import timing_keys
 from addon.core.rendering import BACKENDS, make_renderer
 from addon.core.scan import Intrinsics, Scan
 from headless.readme_blocks import write_between_markers
@@ -325,10 +326,6 @@ def _detect_worker(cfg_json: str) -> int:
     return 0
 
 
-#: The timed stages both detect tables start with (masks: the depth kind's seconds).
-_FIRST_STAGES = ["check", "poses", "align", "supervoxels", "render", "seeds", "masks_depth"]
-
-
 def bench_detect(args) -> int:
     """Seconds per stage and peak memory of one detection per renderer (fresh processes)."""
     import json
@@ -343,7 +340,7 @@ def bench_detect(args) -> int:
             [sys.executable, __file__, "_detect_worker", cfg], capture_output=True, text=True, check=True
         )
         rows.append((renderer, json.loads(out.stdout.strip().splitlines()[-1])))
-    stages = [*_FIRST_STAGES, "masks_color", "optimise", "objects"]
+    stages = timing_keys(("depth", "color"))
     n = rows[0][1]["vertices"]
     lines = [
         f"{args.method}, {n[0]:,} + {n[1]:,} vertices, {args.views} views at 320x240, "
@@ -497,7 +494,9 @@ def bench_pairing(args) -> int:
 
 # --------------------------------------------------------------------------- large pair
 
-LARGE_STAGES = [*_FIRST_STAGES, "optimise", "objects", "write"]
+#: The large table's columns: the pipeline's timed stages (masks: the depth kind's) and
+#: writing the outputs.
+LARGE_STAGES = [*timing_keys(("depth",)), "write"]
 
 
 def bench_large(args) -> int:

@@ -57,6 +57,18 @@ MASK_KINDS = {"sam-color": ("color",), "sam-depth": ("depth",), "sam-both": ("co
 #: The stages :meth:`Detection.steps` yields, in order ("align" only with
 #: ``refine_alignment``; "masks" and "optimise" only for the methods that use them).
 STAGES = ("check", "poses", "align", "supervoxels", "render", "seeds", "masks", "optimise", "objects", "done")
+#: The stages the mask, photo and seeds methods share and c2c does not run.
+SHARED_STAGES = STAGES[STAGES.index("supervoxels") : STAGES.index("masks")]
+
+
+def timing_keys(mask_kinds=("depth", "color")) -> list:
+    """The keys of a result's ``timings`` (seconds per stage), in the order of
+    :data:`STAGES`: "masks" is one key per mask kind ("masks_depth", ...), "done" has none
+    (c2c's one key, "c2c", replaces the shared stages)."""
+    keys = []
+    for stage in STAGES[:-1]:
+        keys += [f"masks_{kind}" for kind in mask_kinds] if stage == "masks" else [stage]
+    return keys
 
 
 def _float32_positions(scan: Scan) -> Scan:
@@ -380,7 +392,7 @@ class Detection:
             voxel=self.params.voxel,
             min_vertices=self.params.min_vertices,
         )
-        for stage in ("supervoxels", "render", "seeds"):  # shared stages c2c does not use
+        for stage in SHARED_STAGES:  # c2c does not use them
             timings.pop(stage, None)
         timings["c2c"] = time.perf_counter() - t0
         return res

@@ -161,6 +161,7 @@ def test_the_stage_list_is_the_pipelines(tmp_path):
             seen.append(stage)
     assert seen == [s for s in pipeline.STAGES if s in seen]  # in the list's order
     assert seen[:2] == ["check", "poses"] and seen[-1] == "done"
+    assert list(run.result.timings) == [k for k in pipeline.timing_keys() if k in run.result.timings]
 
 
 # ------------------------------------------------------------ files checked before any work
