@@ -1,24 +1,37 @@
-"""The method end to end: seeds, supervoxels, mask constraint, l0 cut pursuit, objects.
+"""The method end to end, as an orchestrator: it calls the stage modules in order, times
+them and reports progress; the stages' logic lives in those modules.
 
 One run is a :class:`Detection`. Its :meth:`Detection.steps` generator advances stage by
 stage and yields ``(stage, fraction)`` so the Blender modal operator can show progress and
 cancel (closing the generator stops the run; nothing is written by this module), and the
 headless CLI can print progress. When the generator is exhausted ``Detection.result``
-holds the :class:`~addon.core.detection_result.DetectionResult`.
+holds the :class:`~addon.core.detection_result.DetectionResult`. A finished run's later
+stages run again, with other parameters, through the public stage API
+:meth:`Detection.changed` and :meth:`Detection.objects` (``headless/tune.py``);
+:meth:`Detection.poses` is the poses stage.
 
-Stages (DESIGN.md §1, :data:`STAGES`), per scan of the pair:
+Stages (DESIGN.md §1, :data:`STAGES`; timings: :func:`timing_keys`), per scan of the pair:
 
 0. check: the pair's sanity (units, overlap, size) and every frame image the run will
-   read (the parameters and their files were checked by ``DetectParams.validate``);
-1. poses: the rescan's frames (already in the reference frame) or coverage viewpoints;
-2. align: refine the rescan→reference alignment on the scans themselves (trimmed ICP);
-3. supervoxels: VCCS on each scan's vertices, with the adjacency graph;
-4. render: depth, colour (and triangle id) of both scans from the same poses;
-5. seeds: render-and-compare in both directions, GHT threshold, back-projection;
-6. masks: 2D label maps on colour and/or depth images, projected onto supervoxels;
-7. optimise: l0 cut pursuit, KL fidelity, Potts weight on same-mask edges;
+   read (the parameters and their files were checked by ``DetectParams.validate``;
+   ``sanity.check_pair``);
+1. poses: the rescan's frames (already in the reference frame) or coverage viewpoints
+   (``viewpoints.render_poses``);
+2. align: refine the rescan→reference alignment on the scans themselves (trimmed ICP,
+   ``align.refine_alignment``);
+3. supervoxels: VCCS on each scan's vertices, with the adjacency graph (``supervoxels.vccs``);
+4. render: depth, colour (and triangle id) of both scans from the same poses (``rendering``);
+5. seeds: render-and-compare in both directions, GHT threshold, back-projection
+   (``seeds.compute_seeds``), less what the other scan's own views never saw free
+   (``visibility.unseen_seeds``);
+6. masks: 2D label maps on colour and/or depth images, projected onto supervoxels
+   (``segmenters``, ``graph.mask_labels_per_supervoxel``, ``graph.mask_edge_weights``);
+7. optimise: l0 cut pursuit, KL fidelity, Potts weight on same-mask edges
+   (``optimise.optimise_changes``, ``optimise.fill_enclaves``);
 8. objects: connected components of changed vertices on a 10 cm grid, split where the
-   masks hold touching objects apart, scored and typed.
+   masks hold touching objects apart, scored, typed and given their evidence
+   (``objects.scan_objects``), calibrated (``confidence.calibrate``) and paired
+   (``pairing.pair_objects``).
 """
 
 from __future__ import annotations
