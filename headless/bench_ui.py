@@ -102,30 +102,46 @@ def drive(renderer: str) -> dict:
         "tick_max_stage": stages[k],
         "ticks": len(ticks),
         "total": total,
-        "changes": len(s.results),
+        "detections": len(s.results),
+        "listed": sum(1 for item in s.results if item.listed),
     }
+
+
+HEADER = (
+    "| pair | vertices | renderer | start ms | longest tick ms | apply ms | ticks | run s | detections (listed) |\n"
+    "|---|---:|---|---:|---:|---:|---:|---:|---:|"
+)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("pair", choices=("demo", "room"))
+    ap.add_argument("pairs", nargs="+", choices=("demo", "room"), help="the pairs to run, a table row each")
     ap.add_argument(
         "--spacing", type=float, default=0.0062, help="room: vertex spacing in metres (0.0062: ~1M vertices per scan)"
     )
     ap.add_argument("--renderer", default="cycles", choices=("cycles", "embree"))
+    ap.add_argument("--readme", help="Markdown file to write the table into (docs/extension.md)")
+    ap.add_argument("--marker", default="bench-ui", help="block name in that file (<!-- NAME:start -->)")
     args = ap.parse_args(argv)
-    bpy.ops.wm.read_homefile(use_empty=True)
-    load_addon()
-    scene_demo() if args.pair == "demo" else scene_room(args.spacing)
-    r = drive(args.renderer)
     ms = lambda x: f"{1000 * x:.0f}"  # noqa: E731
-    print(
-        f"| {args.pair} | {r['vertices']:,} | {r['renderer']} | "
-        f"{ms(r['start'])} ({ms(r['start_cpu'])}) | {ms(r['tick_max'])} ({ms(r['tick_cpu'])}) | "
-        f"{ms(r['finish'])} ({ms(r['finish_cpu'])}) | {r['ticks']} | {r['total']:.1f} | "
-        f"{r['changes']} |",
-        flush=True,
-    )
+    rows = [HEADER]
+    for k, pair in enumerate(args.pairs):
+        bpy.ops.wm.read_homefile(use_empty=True)  # each pair in an empty scene
+        if k == 0:
+            load_addon()  # registered once: its classes outlive the scene
+        scene_demo() if pair == "demo" else scene_room(args.spacing)
+        r = drive(args.renderer)
+        rows.append(
+            f"| {pair} | {r['vertices']:,} | {r['renderer']} | "
+            f"{ms(r['start'])} ({ms(r['start_cpu'])}) | {ms(r['tick_max'])} ({ms(r['tick_cpu'])}) | "
+            f"{ms(r['finish'])} ({ms(r['finish_cpu'])}) | {r['ticks']} | {r['total']:.1f} | "
+            f"{r['detections']} ({r['listed']}) |"
+        )
+        print(rows[-1], flush=True)
+    if args.readme:
+        from headless.readme_blocks import write_between_markers
+
+        write_between_markers(args.readme, args.marker, "\n".join(rows) + "\n")
     return 0
 
 

@@ -21,7 +21,7 @@ def _blocks(path):
 
 def _marker_of(command: str) -> "str | None":
     """The block a writer's command line writes: ``--marker NAME``, or the fixed block of
-    ``bench.py SUB`` and ``extension_matrix.py``; None when it names none."""
+    ``bench.py SUB``, ``bench_ui.py`` and ``extension_matrix.py``; None when it names none."""
     m = re.search(r"--marker (\S+?)`?(\s|$|\))", command)
     if m:
         return m.group(1)
@@ -30,6 +30,8 @@ def _marker_of(command: str) -> "str | None":
         return f"bench-{m.group(1)}"
     if "headless/extension_matrix.py" in command:
         return "extension-matrix"
+    if "headless/bench_ui.py" in command:
+        return "bench-ui"
     return None
 
 
