@@ -677,3 +677,14 @@ def fill_enclaves(
     fill = (n_leaving > 0) & (size <= max_supervoxels) & (n_held >= min_held_share * n_leaving)
     out[un] = fill[region[un]]
     return out
+
+
+def with_enclaves(
+    opt: OptimisationResult, edges: np.ndarray, agreement: np.ndarray, max_supervoxels: int = ENCLAVE_MAX_SUPERVOXELS
+) -> OptimisationResult:
+    """``opt`` with the regions :func:`fill_enclaves` finds added to its ``changed`` (and
+    recorded in ``enclosed``): what the changed supervoxels enclose and the masks hold to
+    them is changed too. ``edges`` (E, 2) supervoxel adjacency; ``agreement`` (E,) in
+    [0, 1], the share of views holding each edge in one mask (held: at least half)."""
+    enclosed = fill_enclaves(opt.changed, edges, agreement >= 0.5, max_supervoxels=max_supervoxels)
+    return dataclasses.replace(opt, changed=opt.changed | enclosed, enclosed=enclosed)

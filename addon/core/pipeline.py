@@ -164,7 +164,10 @@ class Detection:
         # optimiser's OptimisationResult.
         self.optimisations: dict = {}
         self._method = None
-        self._mask_labels: dict = {}
+        # The masks stage's result, per mask kind ("color", "depth"), per scan (reference,
+        # rescan): a list of (S,) int64 mask labels per image (-1: no mask). Public: a sweep
+        # may replace them before changed() (headless/benchmark/oracle.py).
+        self.mask_labels: dict = {}
         # Per mask method, per scan: (E,) share of views putting each supervoxel edge in one mask.
         self._agreement: dict = {}
         # The seeds stage's SeedResult (per vertex: views that voted a seed, views that saw
@@ -271,7 +274,7 @@ class Detection:
             yield from self._render(sides, intr, poses)
             yield from self._seeds(*sides)
 
-        self._mask_labels = {}  # kind -> per side: list of (S,) mask labels per image
+        self.mask_labels = {}
         self._mask_seconds = {}  # kind -> seconds its segmentation took
         for method in self.methods:
             timings = dict(self.timings)
@@ -305,12 +308,13 @@ class Detection:
 
     def _changed(self, method, sides, intr, poses, timings):
         """Per side: which vertices changed under ``method`` (sets ``changed``, ``value``)."""
-        from .optimise import fill_enclaves, optimise_changes
+        from .optimise import optimise_changes, with_enclaves
+        from .seeds import supervoxel_seeds
 
         p = self.params
         self._method = method  # the objects stage merges pieces with this method's masks
         for s in sides:
-            s.sv_seed = np.bincount(s.sv.labels, weights=s.seed, minlength=s.sv.n) > 0
+            s.sv_seed = supervoxel_seeds(s.sv.labels, s.seed, s.sv.n)
         if method == "seeds":
             for s in sides:  # the paper's ablation: seed supervoxels are the answer
                 s.changed = s.sv_seed[s.sv.labels]
@@ -324,9 +328,9 @@ class Detection:
         else:
             kinds = MASK_KINDS[method]
             for kind in kinds:
-                if kind not in self._mask_labels:
+                if kind not in self.mask_labels:
                     t1 = time.perf_counter()
-                    self._mask_labels[kind] = yield from self._masks(kind, sides, intr, poses)
+                    self.mask_labels[kind] = yield from self._masks(kind, sides, intr, poses)
                     self._mask_seconds[kind] = time.perf_counter() - t1
                     t0 += self._mask_seconds[kind]
                 # Every method that uses a mask kind is charged for it, computed or shared.
@@ -335,7 +339,7 @@ class Detection:
 
             weights = []
             for k, s in enumerate(sides):
-                per_image = [lab for kind in kinds for lab in self._mask_labels[kind][k]]
+                per_image = [lab for kind in kinds for lab in self.mask_labels[kind][k]]
                 w, agreement = mask_edge_weights(s.sv.edges, per_image, p.mask_weight)
                 self._agreement.setdefault(method, {})[s.name] = agreement  # enclaves, objects
                 weights.append(w)
@@ -357,11 +361,8 @@ class Detection:
             if opt.split_regions:
                 self.info.setdefault("solver_split_regions", {})[s.name] = list(opt.split_regions)
             if method != "photo" and p.enclave_max_supervoxels > 0:
-                # What the changed supervoxels enclose and the masks hold to them is changed
-                # too: the solver's one value per component left it out (optimise.py).
-                held = self._agreement[method][s.name] >= 0.5
-                enclosed = fill_enclaves(opt.changed, s.sv.edges, held, max_supervoxels=p.enclave_max_supervoxels)
-                opt = dataclasses.replace(opt, changed=opt.changed | enclosed, enclosed=enclosed)
+                # The solver's one value per component left out what it encloses (optimise.py).
+                opt = with_enclaves(opt, s.sv.edges, self._agreement[method][s.name], p.enclave_max_supervoxels)
             s.changed = opt.changed[s.sv.labels]
             s.value = opt.value[s.sv.labels]
             self.optimisations.setdefault(method, {})[s.name] = opt
@@ -391,7 +392,7 @@ class Detection:
         """The per-image (S,) mask labels ``method`` used on one scan ([] if none)."""
         kinds = MASK_KINDS.get(method, ())
         k = [s.name for s in self.sides].index(side_name)
-        return [lab for kind in kinds for lab in self._mask_labels.get(kind, [[], []])[k]]
+        return [lab for kind in kinds for lab in self.mask_labels.get(kind, [[], []])[k]]
 
     def _c2c(self, timings) -> DetectionResult:
         """The cloud-to-cloud baseline on the (aligned) scans; it renders nothing."""

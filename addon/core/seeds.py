@@ -287,3 +287,9 @@ def compute_seeds(
             view_seed_fraction=view_frac,
         ),
     )
+
+
+def supervoxel_seeds(sv_labels: np.ndarray, seed: np.ndarray, n_supervoxels: int) -> np.ndarray:
+    """(S,) bool: the supervoxels holding at least one seed vertex (``sv_labels`` (n,) int
+    supervoxel per vertex, ``seed`` (n,) bool)."""
+    return np.bincount(sv_labels, weights=seed, minlength=n_supervoxels) > 0

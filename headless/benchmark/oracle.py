@@ -76,5 +76,5 @@ def apply_oracle_masks(det, root, rescan_id: str) -> None:
                 f"{side.scan.n_vertices}: oracle masks need the same mesh",
             )
         sv_inst = supervoxel_instances(side.sv.labels, ids, side.sv.n)
-        for kind in det._mask_labels:
-            det._mask_labels[kind][k] = oracle_labels(det._mask_labels[kind][k], sv_inst)
+        for kind in det.mask_labels:
+            det.mask_labels[kind][k] = oracle_labels(det.mask_labels[kind][k], sv_inst)
