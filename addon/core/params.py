@@ -130,9 +130,9 @@ class DetectParams:
         "Method",
         "change detection method",
         "paper (its methods and baselines); `sam-depth` is the cheapest mask method (one mask "
-        "kind) and has the best R@0.50 on the sensor tier's tuning seed (80.4); `sam-both` has "
-        "the best AP@0.25 there (60.0 against 58.1) at the cost of both mask kinds (README, "
-        '"Sensor tier")',
+        "kind) and led at R@0.50 on the sensor tier's tuning seed when it was chosen; `sam-both` "
+        "led at AP@0.25 there at the cost of both mask kinds (the figures: docs/benchmark.md, "
+        '"Sensor tier, tuning seed (0)")',
         choices=METHODS,
     )
     segmenter: str = _p(
@@ -250,10 +250,11 @@ class DetectParams:
         "weight of same-mask edges, per mean supervoxel (how far a seed spreads)",
         "tuned (per mean supervoxel) with `min_seed_share` on the sensor tier's tuning seed, "
         "after the split and the wider crease test: (0.1, 0.3), (0.1, 0.6) and (0.15, 0.6) "
-        "gave the same, best, recall (`sam-depth` R@0.25 87.5 against 85.7 at (0.2, 0.15)); "
-        "re-checked with `refine_cut` on: lam 0.15, lam 0.6 and share 0.15 gave `sam-depth` "
-        "R@0.25 85.7 / 89.3 / 87.5 and AP@0.25 60.0 / 66.0 / 60.9, against 89.3 and 67.4 at "
-        "(0.1, 0.3); the solver's own default (`core/optimise.py`) is the same constant",
+        "gave the same, best, recall, above (0.2, 0.15); re-checked with `refine_cut` on: "
+        "lam 0.15, lam 0.6 and share 0.15 each did no better than (0.1, 0.3) in recall and "
+        "worse in AP@0.25 (no block holds this sweep: `headless/tune.py --root "
+        "out/bench_sensor_seed0 --grid lam=0.15,0.3,0.6 min_seed_share=0.1,0.15` re-makes it); "
+        "the solver's own default (`core/optimise.py`) is the same constant",
         soft_max=1.0,
         step=0.0001,
         **_POSITIVE,
@@ -295,8 +296,9 @@ class DetectParams:
         "a changed component seeded below this share loses, by one min-cut at this share, what bleeding masks flooded",
         "design (§8), tuned on tuning seeds 0 and 2: a changed component seeded below this "
         "share gets one exact two-label min-cut at this share and loses the side it labels "
-        "unchanged (a flood); `sam-depth` on seed 2 R@0.25 85.7 → 89.3, AP@0.25 67.0 → 69.9, "
-        "seed 0 unchanged; 0.15 the same, 0.3 cut a bed (seed 0 R@0.50 −1.8)",
+        "unchanged (a flood); it raised `sam-depth`'s recall and AP@0.25 on seed 2 and left "
+        "seed 0 unchanged; 0.15 did the same, 0.3 cut a bed on seed 0 (docs/ablations.md, "
+        '"Flood trim and split rank")',
         low=0.0,
         high=1.0,
         high_open=True,
@@ -307,13 +309,14 @@ class DetectParams:
         "Enclave size",
         "an unchanged region of at most this many supervoxels that changed ones enclose and "
         "the masks hold to them is changed too (mask methods)",
-        "tuned (§8) on tuning seeds 0, 2 and 3: after the solve, an unchanged region that "
-        "changed supervoxels enclose (no edge joins it to another unchanged supervoxel) and "
-        "the masks hold to them (at least half of its enclosing edges same-mask, "
-        "`ENCLAVE_HELD_SHARE`) is changed too, up to this size (mask methods only); AP@0.25 "
-        "summed over the nine tuning runs (three seeds, three mask methods) 613.5 off, 614.2 "
-        "at 30, 615.4 at 60, 612.0 at 100 (an object lost on seed 3), R@0.50 summed 735.5 "
-        "off, 742.3 at 30 and 60; 0: off",
+        "tuned (§8): after the solve, an unchanged region that changed supervoxels enclose "
+        "(no edge joins it to another unchanged supervoxel) and the masks hold to them (at "
+        "least half of its enclosing edges same-mask, `ENCLAVE_HELD_SHARE`) is changed too, "
+        "up to this size (mask methods only). Chosen first on tuning seeds 0, 2 and 3 and one "
+        "report-seed loss; re-decided this stop on the sensor tuning seeds 0 and 2 (generator "
+        'v2, docs/ablations.md "Enclosed regions"): off is as good or better, so it is to be '
+        "turned off at the next re-fit (the default stays 60 until the tuning runs, the "
+        "confidence fit and the report are redone with it); 0: off",
         low=0,
         note="0: off",
     )
@@ -329,8 +332,10 @@ class DetectParams:
         "Split part size",
         "supervoxels a part needs to be split off as an object of its own",
         "tuned (§8) on tuning seeds 0 and 2 with `split_score`: the size a part needs to be "
-        "an object of its own (about 0.1 m²); 4 and 6 cut objects into fragments (R@0.50 −1.8 "
-        "on seed 0), 12 kept a real object joined (R@0.25 −1.8 on seed 2)",
+        "an object of its own (about 0.1 m²); 4 and 6 cut objects into fragments on seed 0, "
+        "12 kept a real object joined on seed 2 (no block holds this sweep: `headless/tune.py "
+        "--root out/bench_sensor_seed0 --grid split_min_supervoxels=4,6,10,12` re-makes it; "
+        'the rule on and off: docs/ablations.md, "Split by masks")',
         low=1,
     )
     split_concave_deg: float = _p(
@@ -339,9 +344,9 @@ class DetectParams:
         "grid objects are also parted at concave creases sharper than this (an object where it stands on another)",
         "tuned (§8) on tuning seeds 0 and 2: a concave crease between supervoxels whose "
         "normals differ by more than this parts a grid object whatever the masks say (LCCP's "
-        "convexity test, Stein et al. 2014); `sam-depth` R@0.50 83.9 → 85.7 on both seeds for "
-        "every angle from 15 to 30, 10 lost an object at R@0.25 on seed 2, 45 and 60 changed "
-        "nothing; 0 is off",
+        "convexity test, Stein et al. 2014); every angle from 15 to 30 raised `sam-depth`'s "
+        "R@0.50 on both seeds alike, 10 lost recall on seed 2, 45 and 60 changed nothing "
+        '(docs/ablations.md, "Concave creases and the standing rule"); 0 is off',
         low=0.0,
         high=180.0,
         high_open=True,
@@ -355,9 +360,9 @@ class DetectParams:
         "tuned (§8) on tuning seeds 0, 2 and 3 with `split_concave_deg` 25: a part that "
         "stands on the rest of its grid object (every edge leaving it goes down by more than "
         "1 cm, `STANDING_DROP`) is an object from this size, and the object it was lifted off "
-        "keeps its score; R@0.25 `sam-depth` / `sam-color` off → on: seed 0 89.3 / 85.7 → "
-        "89.3 / 87.5, seed 2 89.3 / 87.5 → 91.1 / 89.3, seed 3 83.6 / 82.1 → 89.6 / 89.6 (4: "
-        "the same, 6: objects lost on seeds 0 and 3); 0: off",
+        "keeps its score; it held or raised the R@0.25 of `sam-depth` and `sam-color` on "
+        "every tuning seed (4: the same, 6: lost objects on seeds 0 and 3; docs/ablations.md, "
+        '"Concave creases and the standing rule"); 0: off',
         low=0,
         note="0: off",
     )
@@ -366,8 +371,9 @@ class DetectParams:
         "Split score factor",
         "score factor of objects split from one grid object (they rank lower)",
         "tuned (§8) on tuning seeds 0 and 2: score factor of every object cut out of a larger "
-        "grid object; `sam-depth` AP@0.25 (flood trim off) 70.2 / 56.9 at 1, 75.5 / 67.0 at "
-        "0.15 (0.05: 73.2 / 66.4); recall unchanged",
+        "grid object; against 1 (no penalty) it raised `sam-depth`'s AP@0.25 on both seeds, "
+        "more than 0.05 did, recall unchanged (docs/ablations.md, "
+        '"Flood trim and split rank")',
         **_SHARE,
     )
     photo_gamma: float = _p(
@@ -421,7 +427,7 @@ class DetectParams:
         "SAM masks",
         "amg (paper: automatic mask generator) | seeds (prompts at the seeds, much faster)",
         "paper (automatic mask generator); `seeds` prompts the decoder only at projected seed "
-        'pixels (README "SAM on a CPU")',
+        'pixels (docs/sam.md, "Which mode")',
         choices=SAM_MODES,
     )
     sam_threads: int = _p(
